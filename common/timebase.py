@@ -1,0 +1,52 @@
+"""Simulated time base: integer nanoseconds, one tick = 40 µs (25 kHz, MODEL.md §1).
+
+Algorithms never read a wall clock; they receive ``t_ns`` or a tick index.
+Conversions to seconds and crank degrees happen only at the edges.
+"""
+
+from __future__ import annotations
+
+TICK_NS: int = 40_000
+"""One sample period of CPU2 and the plant, in nanoseconds."""
+
+TICK_S: float = TICK_NS * 1e-9
+NS_PER_S: int = 1_000_000_000
+DEG_PER_CYCLE: float = 720.0
+"""A four-stroke valve event repeats every two crank revolutions."""
+CRANK_RESOLUTION_DEG: float = 1.0 / 3.0
+"""CPU1's digital outputs are synchronised to crank angle at 1/3 degree (MODEL.md §1)."""
+
+
+def ticks_to_ns(ticks: int) -> int:
+    """Return the simulated time of tick ``ticks`` in nanoseconds."""
+    return int(ticks) * TICK_NS
+
+
+def ns_to_s(t_ns: int) -> float:
+    """Convert integer nanoseconds to float seconds (edges only)."""
+    return t_ns * 1e-9
+
+
+def s_to_ticks(t_s: float) -> int:
+    """Round a duration in seconds to the nearest whole tick."""
+    return int(round(t_s / TICK_S))
+
+
+def cycle_period_s(rpm: float) -> float:
+    """Valve period in seconds: two crank revolutions at ``rpm``."""
+    return 120.0 / rpm
+
+
+def deg_per_s(rpm: float) -> float:
+    """Crank angular speed in degrees per second."""
+    return rpm * 6.0
+
+
+def quantise_deg(angle_deg: float) -> float:
+    """Round a crank angle to CPU1's 1/3 degree output resolution."""
+    return round(angle_deg / CRANK_RESOLUTION_DEG) * CRANK_RESOLUTION_DEG
+
+
+def quantise_s_to_tick(t_s: float) -> float:
+    """Round a duration to the 40 µs grid and return it in seconds."""
+    return s_to_ticks(t_s) * TICK_S
