@@ -103,6 +103,8 @@ class EventEstimates:
     lag_s: float
     """The lag that was applied in this event."""
     sol1_on_deg: float
+    supply_pa: float
+    """Mean supply pressure measured over the opening window."""
 
 
 @dataclass

@@ -50,3 +50,19 @@ def quantise_deg(angle_deg: float) -> float:
 def quantise_s_to_tick(t_s: float) -> float:
     """Round a duration to the 40 µs grid and return it in seconds."""
     return s_to_ticks(t_s) * TICK_S
+
+
+def deg_per_tick(rpm: float) -> float:
+    """Crank degrees travelled in one 40 µs tick."""
+    return deg_per_s(rpm) * TICK_S
+
+
+def ticks_to_reach(angle_from_deg: float, angle_to_deg: float, rpm: float) -> int:
+    """Whole ticks until the crank, now at ``angle_from_deg``, is at or past ``angle_to_deg``.
+
+    Angles are absolute (they may exceed 720). Both the plant (cycle starts) and
+    CPU2 (solenoid edges) use this one rule, so they agree to the tick.
+    """
+    import math
+
+    return max(int(math.ceil((angle_to_deg - angle_from_deg) / deg_per_tick(rpm) - 1e-9)), 0)
