@@ -14,12 +14,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from services.plant_bench.oil import COIL_TEMPCO_PER_K, ELECTRICAL_THRESHOLD_FRACTION
 
 STEADY_CURRENT_40_A = 4.0
 SECOND_PEAK_40_A = 3.2
+SECOND_PEAK_OFFSET_A = 0.25
 DIP_A = 0.6
 HOLD_CURRENT_A = 1.0
 TAU_HOLD_S = 0.3e-3
@@ -38,30 +40,41 @@ class CoilActivation:
     temp_c: float
 
 
-def _on_current(t: np.ndarray, act: CoilActivation) -> np.ndarray:
-    """Current while the coil is commanded on, t measured from the command."""
+@numba.njit(cache=True)
+def _on_current(t, delta_e, delta_m, i_ss, tau_l, i_th, i_p2):
+    """Current t seconds after the on command."""
+    if t < 0.0:
+        return 0.0
+    if t < delta_e:
+        return i_ss * (1.0 - math.exp(-t / tau_l))
+    t_end = delta_e + delta_m
+    if t < t_end:
+        u = (t - delta_e) / delta_m
+        return i_th + (i_p2 - i_th) * u - DIP_A * math.sin(math.pi * u)
+    return HOLD_CURRENT_A + (i_p2 - HOLD_CURRENT_A) * math.exp(-(t - t_end) / TAU_HOLD_S)
+
+
+@numba.njit(cache=True)
+def _fill(out, tick0, dt, t_on, t_off, delta_e, delta_m, i_ss, tau_l, i_th, i_p2):
+    i_off = _on_current(t_off - t_on, delta_e, delta_m, i_ss, tau_l, i_th, i_p2) if t_off < 1e300 else 0.0
+    for k in range(out.shape[0]):
+        t = (tick0 + k) * dt
+        if t < t_off:
+            out[k] = _on_current(t - t_on, delta_e, delta_m, i_ss, tau_l, i_th, i_p2)
+        else:
+            out[k] = i_off * math.exp(-(t - t_off) / TAU_OFF_S)
+
+
+def coil_current(tick0: int, dt_s: float, n: int, act: CoilActivation | None) -> np.ndarray:
+    """Coil current in amperes at run times (tick0 + k)·dt_s, k < n, for activation ``act``."""
+    out = np.zeros(n)
+    if act is None:
+        return out
     r_ratio = 1.0 + COIL_TEMPCO_PER_K * (act.temp_c - 40.0)
     i_ss = STEADY_CURRENT_40_A / r_ratio
     tau_l = act.delta_e40_s / -math.log(1.0 - ELECTRICAL_THRESHOLD_FRACTION) / r_ratio
     i_th = ELECTRICAL_THRESHOLD_FRACTION * STEADY_CURRENT_40_A
-    i_p2 = SECOND_PEAK_40_A / r_ratio + 0.25
-    t_end = act.delta_e_s + act.delta_m_s
-    rise = i_ss * (1.0 - np.exp(-np.clip(t, 0.0, None) / tau_l))
-    u = np.clip((t - act.delta_e_s) / act.delta_m_s, 0.0, 1.0)
-    travel = i_th + (i_p2 - i_th) * u - DIP_A * np.sin(np.pi * u)
-    hold = HOLD_CURRENT_A + (i_p2 - HOLD_CURRENT_A) * np.exp(-np.clip(t - t_end, 0.0, None) / TAU_HOLD_S)
-    return np.where(t < 0.0, 0.0, np.where(t < act.delta_e_s, rise, np.where(t < t_end, travel, hold)))
-
-
-def coil_current(t_s: np.ndarray, act: CoilActivation | None) -> np.ndarray:
-    """Coil current in amperes at run times ``t_s`` for activation ``act``."""
-    if act is None:
-        return np.zeros_like(t_s)
-    t = t_s - act.t_on_s
-    on = _on_current(t, act)
-    if math.isinf(act.t_off_s):
-        return on
-    t_off_rel = act.t_off_s - act.t_on_s
-    i_off = float(_on_current(np.array([t_off_rel]), act)[0])
-    decay = i_off * np.exp(-np.clip(t_s - act.t_off_s, 0.0, None) / TAU_OFF_S)
-    return np.where(t_s < act.t_off_s, on, decay)
+    i_p2 = SECOND_PEAK_40_A / r_ratio + SECOND_PEAK_OFFSET_A
+    t_off = act.t_off_s if math.isfinite(act.t_off_s) else 1e301
+    _fill(out, tick0, dt_s, act.t_on_s, t_off, act.delta_e_s, act.delta_m_s, i_ss, tau_l, i_th, i_p2)
+    return out

@@ -20,7 +20,7 @@ import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams
-from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick
+from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick, ticks_to_reach
 from services.plant_bench import physics
 from services.plant_bench.coils import CoilActivation, coil_current
 from services.plant_bench.oil import at_temperature
@@ -41,8 +41,9 @@ class PlantConfig:
     seed: int = 1
     noise: bool = True
     actuator: ActuatorParams = field(default_factory=ActuatorParams)
-    substeps: int = 4
-    """RK4 sub-steps per 40 µs tick (split further at events)."""
+    substeps: int = 2
+    """RK4 sub-steps per 40 µs tick (split further at events); 2 agrees with a
+    1 µs reference to under 1 µm of lift (tests/test_physics.py)."""
     max_sol1_on_s: float = 0.06
     max_sol1_on_fraction: float = 0.6
     """Safety interlock: solenoid 1 is forced off after this share of a cycle."""
@@ -201,10 +202,9 @@ class PlantCore:
             physics.advance(self.state, self._event_params(), self.events, self._record(), self.tick * TICK_S,
                             count, TICK_S, self.config.substeps, x)
             ticks = np.arange(self.tick, self.tick + count)
-            times = ticks * TICK_S
             out["lift"][part] = self._lift_sensor(x)
-            out["coil1"][part] = self._current_sensor(coil_current(times, self._coil[1]), 1)
-            out["coil2"][part] = self._current_sensor(coil_current(times, self._coil[2]), 2)
+            out["coil1"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[1]), 1)
+            out["coil2"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[2]), 2)
             out["supply"][part] = self._supply_sensor(count)
             out["crank"][part] = self._crank_deg0 + (ticks - self._crank_tick0) * deg_per_tick(self.rpm) - DEG_PER_CYCLE * self.cycle
             self.tick += count
@@ -230,8 +230,7 @@ class PlantCore:
         return Header(seq=self._seq, t_ns=self.tick * TICK_NS, sample_t_ns=tick0 * TICK_NS, sender=self.sender)
 
     def _next_cycle_tick(self) -> int:
-        target = DEG_PER_CYCLE * (self.cycle + 1)
-        ticks = math.ceil((target - self._crank_deg0) / deg_per_tick(self.rpm) - 1e-9)
+        ticks = ticks_to_reach(self._crank_deg0, DEG_PER_CYCLE * (self.cycle + 1), self.rpm)
         return self._crank_tick0 + max(ticks, 0)
 
     def _apply_due(self, truths: list[GroundTruth]) -> None:

@@ -1,0 +1,77 @@
+"""CPU1 numerics: feedforward and PI laws, once per valve event (MODEL.md §4, CPU1).
+
+Lift feedforward (eqs. 22–24, 28), two readings of the paper:
+- "first": the first-order approximation, peak assumed where the pulse ends,
+  Δt_ff = −ln(1 − x_d/x_ss)/â_o with â_o the COM's dominant pole (eqs. 20–21);
+- "exact": the pulse whose second-order COM peak is x_d, found numerically.
+Then Δt_s,ff = Δt_ff + δ̂1 − δ̂2.
+
+Closing feedforward (eqs. 25, 30): t_r = ln((x_act − x_e0)/(x_h − x_e0))/â_c,
+t5,ff = t_close,desired − t_r − δ̂1,off.
+
+PI with error-dependent gains and conditional-integration anti-windup (eq. 29).
+Pure functions; no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common import com
+from common.params import NominalModel
+
+
+def lift_feedforward_s(reading: str, x_d_m: float, zeta_open: float, nominal: NominalModel, x_ss_m: float,
+                       delta1_s: float, delta2_s: float) -> float:
+    """Lag Δt_s,ff that gives lift ``x_d_m`` according to the COM (eqs. 22–24, 28)."""
+    wn = nominal.omega_n_rad_s
+    x_e0 = nominal.x_e0_m
+    if reading == "first":
+        a = com.dominant_pole(zeta_open, wn)
+        ratio = min(x_d_m / x_ss_m, 0.999)
+        pulse = -math.log(1.0 - ratio) / a
+    elif reading == "exact":
+        pulse = com.pulse_for_peak(zeta_open, wn, -x_e0, x_ss_m - x_e0, x_d_m - x_e0)
+    else:
+        raise ValueError(f"unknown feedforward reading {reading!r}: use 'first' or 'exact'")
+    return pulse + delta1_s - delta2_s
+
+
+def return_time_s(x_act_m: float, zeta_close: float, nominal: NominalModel) -> float:
+    """First-order return time from lift ``x_act_m`` down to the damper height (eq. 25)."""
+    x_e0 = nominal.x_e0_m
+    a = com.dominant_pole(zeta_close, nominal.omega_n_rad_s)
+    x = max(x_act_m, nominal.damper_height_m + 1e-6)
+    return math.log((x - x_e0) / (nominal.damper_height_m - x_e0)) / a
+
+
+def error_gain(error_abs_mm: float) -> float:
+    """g(|e|) = min(2, 0.5 + |e_mm|/0.5): gains grow with the error [P]."""
+    return min(2.0, 0.5 + error_abs_mm / 0.5)
+
+
+@dataclass(frozen=True)
+class PiOutput:
+    """One PI evaluation: the command, its parts and the new integrator."""
+
+    command: float
+    proportional: float
+    integral: float
+    saturated: bool
+
+
+def pi_step(feedforward: float, error: float, integral: float, kp: float, ki: float, gain: float,
+            lo: float, hi: float) -> PiOutput:
+    """u = ff + g·Kp·e + I, I ← I + w·g·Ki·e, w = 1 only if u stays inside [lo, hi].
+
+    Conditional integration is the anti-windup of the paper: the integrator
+    freezes while the composite command would leave its bounds.
+    """
+    p = gain * kp * error
+    candidate = integral + gain * ki * error
+    u = feedforward + p + candidate
+    saturated = not (lo <= u <= hi)
+    new_integral = integral if saturated else candidate
+    u = min(max(feedforward + p + new_integral, lo), hi)
+    return PiOutput(command=u, proportional=p, integral=new_integral, saturated=saturated)

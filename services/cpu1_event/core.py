@@ -1,0 +1,254 @@
+"""The CPU1 service's core: one control decision per valve event (MODEL.md §4, CPU1).
+
+After CPU2 reports event k (the valve has closed), CPU1 computes the command
+for event k + 1: lift lag from feedforward + PI, solenoid-1 on angle from the
+opening-timing feedforward + PI, solenoid-1 off angle from the closing-time
+feedforward + PI. Mode logic: open loop at a fixed lag while ζ̂ is identified,
+then closed loop, switched bumplessly (the integrators start where the open
+loop left the command). Outputs are quantised: lag to 40 µs, angles to 1/3°.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from common.messages import EventCommand, EventEstimates, Header
+from common.params import NominalModel
+from common.timebase import TICK_NS, deg_per_s, quantise_deg, quantise_s_to_tick
+from services.cpu1_event import control
+
+LEARN_EVENTS = 10
+"""Identification events averaged to hold the timing where open loop had it."""
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A reference change that takes effect from engine cycle ``cycle`` on."""
+
+    cycle: int
+    lift_m: float
+    open_deg: float | None = None
+    close_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class Cpu1Config:
+    """CPU1 configuration; SI units, angles in crank degrees after cycle start."""
+
+    nominal: NominalModel
+    rpm: float = 1200.0
+    closed_loop: bool = True
+    feedforward: str = "exact"
+    identification_cycles: int = 60
+    identification_lag_s: float = 5.0e-3
+    open_loop_lag_s: float = 5.0e-3
+    timing_control: bool = True
+    open_deg: float | None = None
+    close_deg: float | None = None
+    references: tuple[Reference, ...] = ()
+    sol1_on_deg: float = 10.0
+    sol1_duty_deg: float = 180.0
+    """Open loop: solenoid 1 on for 25 % of the cycle [P]."""
+    kp_lift_s: float = 0.06e-3
+    ki_lift_s: float = 0.4e-3
+    """PI gains on the relative lift error (e in units of x_ref, output in s) [P]."""
+    lag_min_s: float = 2.5e-3
+    lag_max_s: float = 8.0e-3
+    kp_timing: float = 0.2
+    ki_timing: float = 0.5
+    """Timing PI gains, crank degree per crank degree of error."""
+
+
+@dataclass
+class _Loop:
+    integral: float = 0.0
+    active: bool = False
+
+
+@dataclass
+class _Learned:
+    open_deg: list[float] = field(default_factory=list)
+    close_deg: list[float] = field(default_factory=list)
+
+
+class Cpu1Core:
+    """Feedforward + PI for lift, opening and closing timing; open/closed-loop mode logic."""
+
+    sender = "cpu1"
+
+    def __init__(self, config: Cpu1Config) -> None:
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Open loop, integrators empty, references from the configuration; idempotent."""
+        self._lift = _Loop()
+        self._open = _Loop()
+        self._close = _Loop()
+        self._learned = _Learned()
+        self._last: EventCommand | None = None
+        self._refs = sorted(self.config.references, key=lambda r: r.cycle)
+        self._overrides: dict[str, float] = {}
+        self._seq = 0
+        self._stamp = Header()
+        self.closed_loop = False
+
+    # -- references -----------------------------------------------------------
+
+    def set_reference(self, quantity: str, value: float) -> None:
+        """Operator set-point: 'lift_mm', 'open_deg' or 'close_deg' (raises ValueError)."""
+        bounds = {"lift_mm": (0.5, 11.5), "open_deg": (0.0, 720.0), "close_deg": (0.0, 720.0)}
+        if quantity not in bounds:
+            raise ValueError(f"unknown reference {quantity!r}; known: {', '.join(bounds)}")
+        lo, hi = bounds[quantity]
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise ValueError(f"{quantity} = {value} is outside [{lo}, {hi}]")
+        self._overrides[quantity] = value
+
+    def reference(self, cycle: int) -> tuple[float, float | None, float | None]:
+        """(lift_m, open_deg, close_deg) in force for ``cycle``."""
+        lift, open_deg, close_deg = math.nan, self.config.open_deg, self.config.close_deg
+        for ref in self._refs:
+            if ref.cycle > cycle:
+                break
+            lift = ref.lift_m
+            open_deg = ref.open_deg if ref.open_deg is not None else open_deg
+            close_deg = ref.close_deg if ref.close_deg is not None else close_deg
+        if "lift_mm" in self._overrides:
+            lift = self._overrides["lift_mm"] * 1e-3
+        open_deg = self._overrides.get("open_deg", open_deg)
+        close_deg = self._overrides.get("close_deg", close_deg)
+        if open_deg is None and len(self._learned.open_deg) >= 1:
+            open_deg = _mean(self._learned.open_deg)
+        if close_deg is None and len(self._learned.close_deg) >= 1:
+            close_deg = _mean(self._learned.close_deg)
+        return lift, open_deg, close_deg
+
+    # -- the per-event law ------------------------------------------------------
+
+    def start(self) -> EventCommand:
+        """The command for cycle 0: open loop at the identification lag."""
+        self._stamp = Header()
+        return self._open_loop_command(0, self.config.identification_lag_s)
+
+    def on_estimates(self, est: EventEstimates) -> EventCommand:
+        """Command for the event after ``est.cycle``."""
+        cfg = self.config
+        self._stamp = est.header
+        cycle = est.cycle + 1
+        rpm = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else cfg.rpm
+        dps = deg_per_s(rpm)
+        open_meas = est.sol1_on_deg + est.open_s * dps if est.valid else math.nan
+        close_meas = est.sol1_on_deg + est.close_s * dps if est.valid else math.nan
+        if not self.closed_loop and est.valid and est.cycle < cfg.identification_cycles:
+            _remember(self._learned.open_deg, open_meas)
+            _remember(self._learned.close_deg, close_meas)
+        converged = est.zeta_open_converged and est.zeta_close_converged
+        lift_ref, open_ref, close_ref = self.reference(cycle)
+        want_closed = cfg.closed_loop and cycle >= cfg.identification_cycles and converged and math.isfinite(lift_ref)
+        if not want_closed:
+            lag = cfg.identification_lag_s if cycle < cfg.identification_cycles else cfg.open_loop_lag_s
+            return self._open_loop_command(cycle, lag)
+        nominal = cfg.nominal
+        supply = est.supply_pa if math.isfinite(est.supply_pa) else nominal.supply_pressure_pa
+        x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
+                - nominal.spring_preload_n) / nominal.spring_rate_n_m
+        ff = control.lift_feedforward_s(cfg.feedforward, lift_ref, est.zeta_open_hat, nominal, x_ss,
+                                        est.delta1_hat_s, est.delta2_hat_s)
+        last = self._last
+        prev_ref = last.ref_lift_m if last is not None and last.closed_loop else math.nan
+        if not self._lift.active:
+            # bumpless: the integrator takes up what open loop showed of the model's error
+            self._lift.active = True
+            if est.valid and math.isfinite(est.lag_s):
+                ff_seen = control.lift_feedforward_s(cfg.feedforward, est.lift_m, est.zeta_open_hat, nominal, x_ss,
+                                                     est.delta1_hat_s, est.delta2_hat_s)
+                self._lift.integral = est.lag_s - ff_seen
+        error_rel = 0.0
+        error_m = math.nan
+        if est.valid and math.isfinite(prev_ref):
+            error_m = prev_ref - est.lift_m
+            error_rel = error_m / prev_ref
+        gain = control.error_gain(abs(error_m) * 1e3 if math.isfinite(error_m) else 0.0)
+        pi = control.pi_step(ff, error_rel, self._lift.integral, cfg.kp_lift_s, cfg.ki_lift_s, gain,
+                             cfg.lag_min_s, cfg.lag_max_s)
+        self._lift.integral = pi.integral
+        lag = quantise_s_to_tick(pi.command)
+        sol1_on = self._opening_angle(est, open_ref, open_meas, dps)
+        sol1_off = self._closing_angle(est, close_ref, close_meas, lift_ref, sol1_on, lag, dps)
+        self.closed_loop = True
+        return self._command(cycle, sol1_on, lag, sol1_off, True, lift_ref, error_m, ff, pi.proportional, pi.integral)
+
+    def _opening_angle(self, est: EventEstimates, ref: float | None, meas: float, dps: float) -> float:
+        """t1 = t_open,desired − δ̂1 (feedforward) + PI on the measured opening angle."""
+        cfg = self.config
+        if not cfg.timing_control or ref is None:
+            return cfg.sol1_on_deg
+        ff = ref - est.delta1_hat_s * dps
+        loop = self._open
+        if not loop.active:
+            loop.active = True
+            loop.integral = cfg.sol1_on_deg - ff
+        error = ref - meas if math.isfinite(meas) else 0.0
+        loop.integral += cfg.ki_timing * error
+        angle = ff + cfg.kp_timing * error + loop.integral
+        return quantise_deg(min(max(angle, 0.0), 360.0))
+
+    def _closing_angle(self, est: EventEstimates, ref: float | None, meas: float, lift_ref: float,
+                       sol1_on: float, lag_s: float, dps: float) -> float:
+        """t5 = t_close,desired − t_r − δ̂1,off (feedforward) + PI on the measured closing angle."""
+        cfg = self.config
+        lo = sol1_on + (lag_s + 1.0e-3) * dps
+        hi = sol1_on + 0.55 * 720.0
+        if not cfg.timing_control or ref is None:
+            return quantise_deg(min(max(sol1_on + cfg.sol1_duty_deg, lo), hi))
+        t_r = control.return_time_s(lift_ref, est.zeta_close_hat, cfg.nominal)
+        ff = ref - (t_r + est.delta1_off_hat_s) * dps
+        loop = self._close
+        if not loop.active:
+            loop.active = True
+            last = self._last
+            loop.integral = (last.sol1_off_deg if last is not None else sol1_on + cfg.sol1_duty_deg) - ff
+        error = ref - meas if math.isfinite(meas) else 0.0
+        loop.integral += cfg.ki_timing * error
+        angle = ff + cfg.kp_timing * error + loop.integral
+        return quantise_deg(min(max(angle, lo), hi))
+
+    def _open_loop_command(self, cycle: int, lag_s: float) -> EventCommand:
+        cfg = self.config
+        lag = quantise_s_to_tick(lag_s)
+        return self._command(cycle, cfg.sol1_on_deg, lag, cfg.sol1_on_deg + cfg.sol1_duty_deg, False, math.nan,
+                             math.nan, math.nan, math.nan, math.nan)
+
+    def _command(self, cycle: int, sol1_on: float, lag: float, sol1_off: float, closed: bool, ref: float,
+                 error: float, ff: float, p: float, i: float) -> EventCommand:
+        self._seq += 1
+        cmd = EventCommand(
+            header=Header(seq=self._seq, t_ns=self._stamp.t_ns, sample_t_ns=self._stamp.sample_t_ns, sender=self.sender),
+            cycle=cycle,
+            sol1_on_deg=quantise_deg(sol1_on),
+            lag_s=lag,
+            sol1_off_deg=quantise_deg(sol1_off),
+            closed_loop=closed,
+            ref_lift_m=ref,
+            lift_error_m=error,
+            lag_ff_s=ff,
+            lag_p_s=p,
+            lag_i_s=i,
+        )
+        self._last = cmd
+        return cmd
+
+
+def _remember(values: list[float], value: float) -> None:
+    if math.isfinite(value):
+        values.append(value)
+        del values[:-LEARN_EVENTS]
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+__all__ = ["Cpu1Config", "Cpu1Core", "Reference", "TICK_NS"]

@@ -1,0 +1,276 @@
+"""The CPU2 service's core: the 40 µs sample loop (MODEL.md §4, CPU2).
+
+Every sample of every frame goes into a ring buffer. For the valve event under
+way CPU2 watches the lift for the end of the closing window (the lift falling
+through the damper height x_h after the peak, or through half the peak for
+small lifts). At that sample it reads the event's delays from the coil
+currents, runs the MRAS windows for ζ_o ([t2, t_p]) and ζ_c ([t6, t_h]), and
+publishes the estimates to CPU1 at once (within the frame, ≤ 1 ms).
+
+It also turns CPU1's per-event command (crank angles and lag) into solenoid
+edges on the 40 µs grid and grants the plant a lockstep horizon: no edge of
+its will fall before the start of the next engine cycle.
+
+Every decision is taken from sample values and tick numbers only, never from
+arrival times, so results do not depend on the frame size or the transport.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from common.messages import EventCommand, EventEstimates, Frame, Header, SolenoidSchedule
+from common.params import NominalModel
+from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, deg_per_tick, ticks_to_reach
+from services.cpu2_fast import mras
+from services.cpu2_fast.delays import detect_delays
+
+RING_TICKS = 1 << 14
+COIL1_WINDOW_S = 8e-3
+COIL2_WINDOW_S = 3.5e-3
+SOL2_HOLD_S = 4e-3
+"""Solenoid 2 is released this long after it was turned on."""
+FALL_THRESHOLD_M = 60e-6
+"""Drop below the dwell level that marks the latch release."""
+MIN_LIFT_M = 0.3e-3
+
+
+@dataclass(frozen=True)
+class Cpu2Config:
+    """CPU2 configuration: the nominal model and the start-up engine speed."""
+
+    nominal: NominalModel
+    rpm: float = 1200.0
+    timeout_deg: float = 690.0
+    """An event not finished by this crank angle is reported invalid."""
+
+
+@dataclass(frozen=True)
+class _Plan:
+    cycle: int
+    t1_tick: int
+    t3_tick: int
+    t5_tick: int
+    lag_s: float
+    sol1_on_deg: float
+
+
+class Cpu2Core:
+    """MRAS estimation, delay detection and solenoid-edge construction."""
+
+    sender = "cpu2"
+
+    def __init__(self, config: Cpu2Config) -> None:
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample, plan and estimate; idempotent."""
+        self._lift = np.zeros(RING_TICKS)
+        self._coil1 = np.zeros(RING_TICKS)
+        self._coil2 = np.zeros(RING_TICKS)
+        self._supply = np.zeros(RING_TICKS)
+        self._last_tick = -1
+        self._ref_tick = 0
+        self._ref_crank_abs = 0.0
+        self._rpm = self.config.rpm
+        self._plans: dict[int, _Plan] = {}
+        self._report_cycle = 0
+        self.zeta_open = mras.MrasState()
+        self.zeta_close = mras.MrasState()
+        nominal = self.config.nominal
+        self.delta1_hat_s = 3.5e-3
+        self.delta2_hat_s = 1.0e-3
+        self.delta1_off_hat_s = 1.8e-3
+        self._x_e0 = nominal.x_e0_m
+        self._seq = 0
+        self.rejected_commands = 0
+
+    # -- commands from CPU1 -------------------------------------------------
+
+    def cycle_start_tick(self, cycle: int) -> int:
+        """Tick at which engine cycle ``cycle`` starts, from the latest crank sample."""
+        return self._ref_tick + ticks_to_reach(self._ref_crank_abs, DEG_PER_CYCLE * cycle, self._rpm)
+
+    def on_command(self, cmd: EventCommand) -> SolenoidSchedule:
+        """Solenoid edges for ``cmd``'s cycle, crank-synchronised on the 40 µs grid.
+
+        A command that is not physically sensible (solenoid 1 off before
+        solenoid 2 on, angles outside the cycle) is refused: the schedule then
+        has no edges (the valve stays shut) but still grants the horizon.
+        """
+        self._seq += 1
+        header = Header(seq=self._seq, t_ns=max(self._last_tick + 1, 0) * TICK_NS,
+                        sample_t_ns=cmd.header.sample_t_ns, sender=self.sender)
+        horizon = self.cycle_start_tick(cmd.cycle + 1)
+        if not (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
+                and 0.5e-3 <= cmd.lag_s <= 12e-3):
+            self.rejected_commands += 1
+            empty = np.zeros(0, dtype=np.int64)
+            return SolenoidSchedule(header=header, cycle=cmd.cycle, edge_tick=empty, channel=empty.astype(np.int8),
+                                    level=empty.astype(np.int8), horizon_tick=horizon)
+        start = self.cycle_start_tick(cmd.cycle)
+        t1 = start + ticks_to_reach(0.0, cmd.sol1_on_deg, self._rpm)
+        t3 = t1 + int(round(cmd.lag_s / TICK_S))
+        t5 = max(start + ticks_to_reach(0.0, cmd.sol1_off_deg, self._rpm), t3 + 1)
+        t_release2 = t3 + int(round(SOL2_HOLD_S / TICK_S))
+        self._plans[cmd.cycle] = _Plan(cmd.cycle, t1, t3, t5, (t3 - t1) * TICK_S, cmd.sol1_on_deg)
+        return SolenoidSchedule(
+            header=header,
+            cycle=cmd.cycle,
+            edge_tick=np.array([t1, t3, t5, t_release2], dtype=np.int64),
+            channel=np.array([1, 2, 1, 2], dtype=np.int8),
+            level=np.array([1, 1, 0, 0], dtype=np.int8),
+            horizon_tick=horizon,
+        )
+
+    # -- samples from the plant ---------------------------------------------
+
+    def on_frame(self, frame: Frame) -> list[EventEstimates]:
+        """Take in a frame of samples; return the estimates of events that ended in it."""
+        n = frame.n_ticks
+        ticks = np.arange(frame.tick0, frame.tick0 + n)
+        idx = ticks % RING_TICKS
+        self._lift[idx] = frame.lift_m
+        self._coil1[idx] = frame.coil1_a
+        self._coil2[idx] = frame.coil2_a
+        self._supply[idx] = frame.supply_pa
+        self._last_tick = frame.tick0 + n - 1
+        self._rpm = frame.rpm
+        self._ref_tick = frame.tick0
+        self._ref_crank_abs = float(frame.crank_deg[0]) + DEG_PER_CYCLE * frame.cycle0
+        out: list[EventEstimates] = []
+        while True:
+            est = self._scan(frame)
+            if est is None:
+                return out
+            out.append(est)
+
+    def _scan(self, frame: Frame) -> EventEstimates | None:
+        """Report the pending cycle if its closing window ended or it timed out."""
+        cycle = self._report_cycle
+        plan = self._plans.get(cycle)
+        timeout_tick = self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self.config.timeout_deg, self._rpm)
+        if plan is not None and self._last_tick >= plan.t1_tick:
+            end = self._find_window_end(plan)
+            if end is not None and end <= timeout_tick:
+                return self._finish(plan, end)
+        if self._last_tick >= timeout_tick:
+            return self._finish(plan, None)
+        return None
+
+    def _find_window_end(self, plan: _Plan) -> int | None:
+        """First tick after the peak where the lift falls through the closing threshold."""
+        if self._last_tick < plan.t5_tick:
+            return None
+        ticks = np.arange(plan.t1_tick, self._last_tick + 1)
+        lift = self._lift[ticks % RING_TICKS]
+        running = np.maximum.accumulate(lift)
+        threshold = np.minimum(self.config.nominal.damper_height_m, 0.5 * running)
+        hit = np.nonzero((ticks >= plan.t5_tick) & (running >= MIN_LIFT_M) & (lift < threshold))[0]
+        return int(ticks[hit[0]]) if hit.shape[0] else None
+
+    def _window(self, ring: np.ndarray, first: int, last: int) -> np.ndarray:
+        return ring[np.arange(first, last + 1) % RING_TICKS]
+
+    def _finish(self, plan: _Plan | None, end_tick: int | None) -> EventEstimates:
+        """Analyse the event (if it completed) and build its estimates message."""
+        cycle = self._report_cycle
+        self._report_cycle += 1
+        self._plans.pop(cycle, None)
+        lift_m = area = open_s = close_s = supply = math.nan
+        valid = plan is not None and end_tick is not None
+        if valid:
+            lift_m, area, open_s, close_s, supply = self._analyse(plan, end_tick)
+        self._seq += 1
+        sample_tick = end_tick if end_tick is not None else self._last_tick
+        return EventEstimates(
+            header=Header(seq=self._seq, t_ns=(self._last_tick + 1) * TICK_NS, sample_t_ns=sample_tick * TICK_NS,
+                          sender=self.sender),
+            cycle=cycle,
+            valid=valid,
+            lift_m=lift_m,
+            area_m_s=area,
+            open_s=open_s,
+            close_s=close_s,
+            zeta_open_hat=self.zeta_open.zeta,
+            zeta_close_hat=self.zeta_close.zeta,
+            zeta_open_converged=self.zeta_open.converged,
+            zeta_close_converged=self.zeta_close.converged,
+            delta1_hat_s=self.delta1_hat_s,
+            delta2_hat_s=self.delta2_hat_s,
+            delta1_off_hat_s=self.delta1_off_hat_s,
+            lag_s=plan.lag_s if plan is not None else math.nan,
+            sol1_on_deg=plan.sol1_on_deg if plan is not None else math.nan,
+            supply_pa=supply,
+            rpm=self._rpm,
+        )
+
+    def _analyse(self, plan: _Plan, end_tick: int) -> tuple[float, float, float, float, float]:
+        """Delays, both MRAS windows and the event's measured timings."""
+        nominal = self.config.nominal
+        wn = nominal.omega_n_rad_s
+        x_e0 = self._x_e0
+        dt = TICK_S
+        t1 = plan.t1_tick
+        lift = self._window(self._lift, t1, end_tick)
+        k_peak = int(np.argmax(lift))
+        peak = float(lift[k_peak])
+        # delays from the coil currents of this event
+        n1 = min(int(COIL1_WINDOW_S / dt), plan.t5_tick - t1)
+        _, d1 = detect_delays(self._window(self._coil1, t1, t1 + n1 - 1), dt)
+        n2 = int(COIL2_WINDOW_S / dt)
+        _, d2 = detect_delays(self._window(self._coil2, plan.t3_tick, plan.t3_tick + n2 - 1), dt)
+        if math.isfinite(d1):
+            self.delta1_hat_s = d1
+        if math.isfinite(d2):
+            self.delta2_hat_s = d2
+        # opening window [t2, t_p]
+        t2_rel = self.delta1_hat_s
+        k2 = int(math.ceil(t2_rel / dt))
+        supply = float(np.mean(self._window(self._supply, t1 + k2, t1 + max(k_peak, k2))))
+        x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
+                - nominal.spring_preload_n) / nominal.spring_rate_n_m
+        pulse_s = plan.lag_s + self.delta2_hat_s - self.delta1_hat_s
+        if k_peak > k2 + 2 and peak >= MIN_LIFT_M:
+            step = mras.window_step(self.zeta_open.zeta, wn, lift[k2:k_peak + 1] - x_e0, -x_e0, 0.0, x_ss - x_e0,
+                                    pulse_s, k2 * dt - t2_rel, dt)
+            self.zeta_open = mras.update(self.zeta_open, step)
+        # latch release t6: the lift leaves its dwell level after solenoid 1 went off
+        k5 = plan.t5_tick - t1
+        k_level = max(k5 + int(0.2e-3 / dt), k_peak + int(0.35e-3 / dt))
+        n_level = int(0.2e-3 / dt)
+        k_end = lift.shape[0] - 1
+        k6 = None
+        if k_level + n_level < k_end:
+            level = float(np.mean(lift[k_level:k_level + n_level]))
+            below = np.nonzero(lift[k_level + n_level:] < level - FALL_THRESHOLD_M)[0]
+            if below.shape[0]:
+                k_cross = k_level + n_level + int(below[0])
+                accel = wn * wn * (level - x_e0)
+                t6_rel = k_cross * dt - math.sqrt(2.0 * FALL_THRESHOLD_M / accel)
+                self.delta1_off_hat_s = t6_rel - k5 * dt
+                k6 = int(math.ceil(t6_rel / dt))
+                if k_end > k6 + 2:
+                    step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, level - x_e0, 0.0,
+                                            0.0, 0.0, k6 * dt - t6_rel, dt)
+                    self.zeta_close = mras.update(self.zeta_close, step)
+        # measured timings, relative to the solenoid-1 command
+        open_s = _crossing_time(lift, nominal.open_threshold_m, rising=True)
+        close_s = _crossing_time(lift, nominal.damper_height_m, rising=False, start=k_peak)
+        area = float(np.sum(np.clip(lift, 0.0, None))) * dt
+        return peak, area, open_s, close_s, supply
+
+
+def _crossing_time(x: np.ndarray, level: float, rising: bool, start: int = 0) -> float:
+    """Interpolated time (from sample 0) of the first crossing of ``level`` after ``start``."""
+    seg = x[start:]
+    hit = np.nonzero(seg > level if rising else seg < level)[0]
+    if hit.shape[0] == 0 or hit[0] == 0:
+        return math.nan
+    k = start + int(hit[0])
+    frac = (level - x[k - 1]) / (x[k] - x[k - 1]) if x[k] != x[k - 1] else 0.0
+    return (k - 1 + frac) * TICK_S

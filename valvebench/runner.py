@@ -1,0 +1,212 @@
+"""In-process transport: the three service cores wired in one process.
+
+The cores exchange the very message objects that the Zenoh services carry;
+only the middleware is missing. The loop is the lockstep rule of the bench:
+the plant never simulates a tick at or past the horizon CPU2 has granted
+(the start of the cycle after the last one it scheduled), so each engine cycle
+costs one round trip plant → CPU2 → CPU1 → CPU2 → plant, whatever the frame size.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.messages import EventCommand, EventEstimates, GroundTruth, Injection, Header
+from common.params import ActuatorParams
+from common.scenario import Scenario
+from common.timebase import TICK_S
+from services.cpu1_event.core import Cpu1Config, Cpu1Core, Reference
+from services.cpu2_fast.core import Cpu2Config, Cpu2Core
+from services.plant_bench.core import PlantConfig, PlantCore
+
+CYCLE_COLUMNS = (
+    "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "true_lift_mm", "area_mm_ms", "true_area_mm_ms",
+    "lag_ms", "lag_ff_ms", "lag_p_ms", "lag_i_ms", "error_mm", "zeta_o_hat", "zeta_c_hat", "zeta_o_true",
+    "zeta_c_true", "delta1_hat_ms", "delta2_hat_ms", "delta1_true_ms", "delta2_true_ms", "delta1_off_hat_ms",
+    "delta1_off_true_ms", "oil_temp_c", "supply_kpa", "open_deg", "close_deg", "sol1_on_deg", "sol1_off_deg",
+    "valid", "seat_speed_m_s", "rpm",
+)
+"""Per-cycle columns a run produces (units in the names)."""
+
+
+@dataclass
+class BenchCores:
+    """The three cores of one bench, configured from a scenario."""
+
+    plant: PlantCore
+    cpu2: Cpu2Core
+    cpu1: Cpu1Core
+
+
+def build_cores(scenario: Scenario, seed: int) -> BenchCores:
+    """Configure plant, CPU2 and CPU1 from ``scenario`` with ``seed``."""
+    actuator = ActuatorParams()
+    nominal = actuator.nominal()
+    plant = PlantCore(PlantConfig(rpm=scenario.rpm, oil_temp_c=scenario.oil_temp_c, seed=seed, noise=scenario.noise,
+                                  actuator=actuator))
+    for d in scenario.disturbances:
+        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
+                                        ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
+    ctl = scenario.control
+    cpu1 = Cpu1Core(Cpu1Config(
+        nominal=nominal,
+        rpm=scenario.rpm,
+        closed_loop=ctl.mode == "closed",
+        feedforward=ctl.feedforward,
+        identification_cycles=scenario.identification.cycles,
+        identification_lag_s=scenario.identification.lag_ms * 1e-3,
+        open_loop_lag_s=ctl.lag_ms * 1e-3,
+        timing_control=ctl.timing_control,
+        open_deg=ctl.open_deg,
+        close_deg=ctl.close_deg,
+        references=tuple(Reference(r.cycle, r.lift_mm * 1e-3, r.open_deg, r.close_deg) for r in scenario.references),
+    ))
+    cpu2 = Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm))
+    return BenchCores(plant, cpu2, cpu1)
+
+
+@dataclass
+class CycleLog:
+    """Collects commands, estimates and truth by cycle and joins them into columns."""
+
+    group: int = 0
+    commands: dict[int, EventCommand] = field(default_factory=dict)
+    estimates: dict[int, EventEstimates] = field(default_factory=dict)
+    truths: dict[int, GroundTruth] = field(default_factory=dict)
+
+    def columns(self, n_cycles: int) -> dict[str, np.ndarray]:
+        """Per-cycle columns for cycles 0 … n_cycles − 1 (NaN where nothing was seen)."""
+        rows = [self._row(c) for c in range(n_cycles)]
+        return {name: np.array([r[name] for r in rows]) for name in CYCLE_COLUMNS}
+
+    def _row(self, c: int) -> dict[str, float]:
+        nan = math.nan
+        cmd, est, tru = self.commands.get(c), self.estimates.get(c), self.truths.get(c)
+        dps = 6.0 * (est.rpm if est is not None else nan)
+        return {
+            "group": self.group,
+            "cycle": c,
+            "closed_loop": bool(cmd.closed_loop) if cmd else False,
+            "ref_mm": cmd.ref_lift_m * 1e3 if cmd else nan,
+            "lift_mm": est.lift_m * 1e3 if est else nan,
+            "true_lift_mm": tru.lift_m * 1e3 if tru else nan,
+            "area_mm_ms": est.area_m_s * 1e6 if est else nan,
+            "true_area_mm_ms": tru.area_m_s * 1e6 if tru else nan,
+            "lag_ms": cmd.lag_s * 1e3 if cmd else nan,
+            "lag_ff_ms": cmd.lag_ff_s * 1e3 if cmd else nan,
+            "lag_p_ms": cmd.lag_p_s * 1e3 if cmd else nan,
+            "lag_i_ms": cmd.lag_i_s * 1e3 if cmd else nan,
+            "error_mm": (cmd.ref_lift_m - est.lift_m) * 1e3 if cmd and est else nan,
+            "zeta_o_hat": est.zeta_open_hat if est else nan,
+            "zeta_c_hat": est.zeta_close_hat if est else nan,
+            "zeta_o_true": tru.zeta_open if tru else nan,
+            "zeta_c_true": tru.zeta_close if tru else nan,
+            "delta1_hat_ms": est.delta1_hat_s * 1e3 if est else nan,
+            "delta2_hat_ms": est.delta2_hat_s * 1e3 if est else nan,
+            "delta1_true_ms": tru.delta1_s * 1e3 if tru else nan,
+            "delta2_true_ms": tru.delta2_s * 1e3 if tru else nan,
+            "delta1_off_hat_ms": est.delta1_off_hat_s * 1e3 if est else nan,
+            "delta1_off_true_ms": tru.delta1_off_s * 1e3 if tru else nan,
+            "oil_temp_c": tru.oil_temp_c if tru else nan,
+            "supply_kpa": tru.supply_pa / 1e3 if tru else nan,
+            "open_deg": est.sol1_on_deg + est.open_s * dps if est else nan,
+            "close_deg": est.sol1_on_deg + est.close_s * dps if est else nan,
+            "sol1_on_deg": cmd.sol1_on_deg if cmd else nan,
+            "sol1_off_deg": cmd.sol1_off_deg if cmd else nan,
+            "valid": bool(est.valid) if est else False,
+            "seat_speed_m_s": tru.seat_speed_m_s if tru else nan,
+            "rpm": tru.rpm if tru else nan,
+        }
+
+
+@dataclass
+class RunResult:
+    """What a batch run produced."""
+
+    cycles: dict[str, np.ndarray]
+    sim_s: float
+    wall_s: float
+    deadline_misses: int = 0
+    interlock_trips: int = 0
+    rejected: int = 0
+
+    @property
+    def rtf(self) -> float:
+        """Real-time factor: simulated seconds per wall second."""
+        return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+class LockstepError(RuntimeError):
+    """The plant reached its horizon and no controller moved it."""
+
+
+def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
+               frame_ticks: int | None = None) -> RunResult:
+    """Run ``scenario`` (every group) with the cores in this process.
+
+    ``frame_ticks`` overrides the scenario's frame size; results do not depend
+    on it (a test checks), so batch runs may use large frames for speed.
+    """
+    groups = scenario.statistics.groups if scenario.statistics is not None else 1
+    total = groups * scenario.cycles
+    columns: list[dict[str, np.ndarray]] = []
+    sim_s = 0.0
+    misses = trips = rejected = 0
+    t_wall = time.perf_counter()
+    for g in range(groups):
+        cores = build_cores(scenario, scenario.seed + g)
+        log = CycleLog(group=g)
+        done_before = g * scenario.cycles
+
+        def progress(done: int) -> None:
+            if on_cycle is not None:
+                on_cycle(done_before + done, total)
+
+        run_cores(cores, log, scenario.cycles, frame_ticks or scenario.frame_ticks, progress)
+        columns.append(log.columns(scenario.cycles))
+        sim_s += cores.plant.tick * TICK_S
+        misses += cores.plant.late_edges
+        trips += cores.plant.interlock_trips
+        rejected += cores.plant.rejected_commands + cores.cpu2.rejected_commands
+    wall = time.perf_counter() - t_wall
+    merged = {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
+    return RunResult(merged, sim_s, wall, misses, trips, rejected)
+
+
+def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
+              progress: Callable[[int], None] | None = None) -> None:
+    """Drive the cores until CPU2 has reported cycle ``n_cycles − 1``."""
+    plant, cpu2, cpu1 = cores.plant, cores.cpu2, cores.cpu1
+    cmd = cpu1.start()
+    log.commands[cmd.cycle] = cmd
+    sched = cpu2.on_command(cmd)
+    plant.apply_schedule(sched)
+    horizon = sched.horizon_tick
+    reported = 0
+    while reported < n_cycles:
+        n = min(frame_ticks, horizon - plant.tick)
+        if n <= 0:
+            raise LockstepError(f"plant at tick {plant.tick} reached horizon {horizon} with no answer")
+        frame, truths = plant.step(n)
+        for t in truths:
+            log.truths[t.cycle] = t
+        for est in cpu2.on_frame(frame):
+            log.estimates[est.cycle] = est
+            reported = est.cycle + 1
+            if progress is not None:
+                progress(reported)
+            if reported >= n_cycles:
+                break
+            cmd = cpu1.on_estimates(est)
+            log.commands[cmd.cycle] = cmd
+            sched = cpu2.on_command(cmd)
+            plant.apply_schedule(sched)
+            horizon = max(horizon, sched.horizon_tick)
+    # let the last event's truth arrive
+    for t in plant.step(min(frame_ticks, max(horizon - plant.tick, 1)))[1]:
+        log.truths[t.cycle] = t
