@@ -210,3 +210,28 @@ def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
     # let the last event's truth arrive
     for t in plant.step(min(frame_ticks, max(horizon - plant.tick, 1)))[1]:
         log.truths[t.cycle] = t
+
+
+def warm_up() -> None:
+    """Load (or compile) the numeric kernels once, so that run timings measure the bench."""
+    from common.scenario import parse_scenario
+
+    warm = parse_scenario('name = "warm-up"\nrpm = 5000\ncycles = 3\n[identification]\ncycles = 1\n'
+                          '[[reference]]\ncycle = 1\nlift_mm = 8.0\n', "<warm-up>")
+    run_inproc(warm)
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of the bench and the libraries that shape its results."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("valvebench", "numpy", "numba", "scipy", "msgpack", "eclipse-zenoh", "rerun-sdk"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    import platform
+
+    out["python"] = platform.python_version()
+    return out

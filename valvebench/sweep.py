@@ -1,0 +1,81 @@
+"""The actuator's open-loop map: lift and timings against lag, speed and oil temperature.
+
+Noise off, one valve event per point, through the plant core and a solenoid
+schedule like CPU2 would send (solenoid 1 for 25 % of the cycle). Times are
+from the solenoid-1 command (MODEL.md §3 timing table).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.messages import Header, SolenoidSchedule
+from common.timebase import TICK_S, cycle_period_s
+from services.plant_bench.core import PlantConfig, PlantCore
+
+SWEEP_FIELDS = ("rpm", "oil_temp_c", "lag_ms", "lift_mm", "open_ms", "peak_ms", "dwell_ms", "close_ms", "seat_ms",
+                "seat_speed_m_s")
+T1_TICK = 10
+"""Solenoid 1 is commanded at this tick of the first cycle."""
+
+
+def sweep_point(rpm: float, oil_temp_c: float, lag_s: float, duty: float = 0.25) -> dict[str, float]:
+    """One noise-free valve event at ``lag_s``; returns the map's fields (ms, mm, m/s)."""
+    plant = PlantCore(PlantConfig(rpm=rpm, oil_temp_c=oil_temp_c, noise=False))
+    period_ticks = int(round(cycle_period_s(rpm) / TICK_S))
+    lag_ticks = int(round(lag_s / TICK_S))
+    off_tick = T1_TICK + int(round(duty * period_ticks))
+    plant.apply_schedule(SolenoidSchedule(
+        header=Header(sender="sweep"), cycle=0,
+        edge_tick=np.array([T1_TICK, T1_TICK + lag_ticks, off_tick, T1_TICK + lag_ticks + 100], dtype=np.int64),
+        channel=np.array([1, 2, 1, 2], dtype=np.int8), level=np.array([1, 1, 0, 0], dtype=np.int8),
+        horizon_tick=period_ticks))
+    truths = []
+    while not truths and plant.tick < 2 * period_ticks:
+        truths = plant.step(period_ticks)[1]
+    t = truths[0] if truths else None
+
+    def ms(value: float | None) -> float:
+        return value * 1e3 if value is not None and math.isfinite(value) else math.nan
+
+    return {
+        "rpm": rpm,
+        "oil_temp_c": oil_temp_c,
+        "lag_ms": lag_ticks * TICK_S * 1e3,
+        "lift_mm": t.lift_m * 1e3 if t else math.nan,
+        "open_ms": ms(t.open_s if t else None),
+        "peak_ms": ms(t.peak_s if t else None),
+        "dwell_ms": ms(t.dwell_s if t else None),
+        "close_ms": ms(t.close_s if t else None),
+        "seat_ms": ms(t.seat_s if t else None),
+        "seat_speed_m_s": t.seat_speed_m_s if t else math.nan,
+    }
+
+
+def parse_range(text: str) -> list[float]:
+    """'3.0:5.8:0.4' → [3.0, 3.4, …, 5.8]; '5' → [5.0]; '1200,5000' → [1200.0, 5000.0].
+
+    Raises ``ValueError`` with a message naming the problem.
+    """
+    text = text.strip()
+    if "," in text:
+        return [float(v) for v in text.split(",") if v.strip()]
+    parts = text.split(":")
+    if len(parts) == 1:
+        return [float(parts[0])]
+    if len(parts) != 3:
+        raise ValueError(f"{text!r}: use START:STOP:STEP, a list A,B,C or one value")
+    start, stop, step = (float(p) for p in parts)
+    if step <= 0 or stop < start:
+        raise ValueError(f"{text!r}: STEP must be > 0 and STOP ≥ START")
+    n = int(math.floor((stop - start) / step + 1e-9)) + 1
+    if n > 1000:
+        raise ValueError(f"{text!r}: {n} points; at most 1000")
+    return [round(start + k * step, 10) for k in range(n)]
+
+
+def sweep(rpms: list[float], temps_c: list[float], lags_ms: list[float]) -> list[dict[str, float]]:
+    """The map over every combination, rpm outermost."""
+    return [sweep_point(r, t, lag * 1e-3) for r in rpms for t in temps_c for lag in lags_ms]
