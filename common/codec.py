@@ -410,7 +410,8 @@ def _array_from_wire(schema: str, spec: FieldSpec, value: object) -> np.ndarray:
     size_bytes = length * spec.array_dtype.itemsize
     if type(data) is not bytes or len(data) != size_bytes:
         size = f"{len(data)} bytes" if type(data) is bytes else type(data).__name__
-        raise DecodeError("wrong_shape", f"data is {size}, shape [{length}] needs {size_bytes} bytes", schema, spec.name)
+        detail = f"data is {size}, shape [{length}] needs {size_bytes} bytes"
+        raise DecodeError("wrong_shape", detail, schema, spec.name)
     array = np.frombuffer(data, dtype=spec.array_dtype)
     if length and not _array_values_ok(array, constraint):
         raise _array_value_error(schema, spec, array)
@@ -503,7 +504,8 @@ def decode(data: bytes, expected: type | None = None) -> object:
     try:
         payload = msgpack.unpackb(data, raw=False)
     except Exception as exc:  # msgpack raises many types on garbage; all mean "not msgpack"
-        raise DecodeError("not_msgpack", f"not a msgpack payload ({type(exc).__name__}: {exc})", expected_schema) from exc
+        cause = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise DecodeError("not_msgpack", f"not a msgpack payload ({cause})", expected_schema) from exc
     if type(payload) is not dict:
         raise DecodeError("not_a_map", f"expected a msgpack map, got {type(payload).__name__}", expected_schema)
     schema = payload.get("schema")
@@ -511,7 +513,8 @@ def decode(data: bytes, expected: type | None = None) -> object:
         raise DecodeError("wrong_type", f"expected a str, got {type(schema).__name__}", expected_schema, "schema")
     spec = SCHEMAS.get(schema)
     if expected is not None and schema != expected_schema:
-        raise DecodeError("unexpected_schema", f"got schema {_short(schema)}, expected {expected_schema!r}", expected_schema, "schema")
+        detail = f"got schema {_short(schema)}, expected {expected_schema!r}"
+        raise DecodeError("unexpected_schema", detail, expected_schema, "schema")
     if spec is None:
         raise DecodeError("unknown_schema", f"unknown schema {_short(schema)}", field="schema")
     version = payload.get("version")

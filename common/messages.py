@@ -105,6 +105,8 @@ class EventEstimates:
     sol1_on_deg: float
     supply_pa: float
     """Mean supply pressure measured over the opening window."""
+    rpm: float
+    """Engine speed CPU2 last read from the crank."""
 
 
 @dataclass

@@ -96,7 +96,9 @@ class ScenarioError(ValueError):
         The file path, ``<builtin:NAME>``, or another label of the text.
     """
 
-    def __init__(self, detail: str, *, key: str = "", line: int | None = None, source: str = "<string>") -> None:
+    def __init__(
+        self, detail: str, *, key: str = "", line: int | None = None, source: str = "<string>"
+    ) -> None:
         where = source if line is None else f"{source}:{line}"
         super().__init__(f"{where}: {detail}")
         self.key = key
@@ -243,7 +245,9 @@ class Scenario:
         document = dict(data)
         source = document.pop("source", "<dict>")
         if not isinstance(source, str):
-            raise ScenarioError(f"'source' must be a string, got {_describe(source)}", key="source", source="<dict>")
+            raise ScenarioError(
+                f"'source' must be a string, got {_describe(source)}", key="source", source="<dict>"
+            )
         return _build(document, _Reader(source, text=None))
 
     def with_overrides(self, seed: int | None = None, cycles: int | None = None) -> Scenario:
@@ -347,7 +351,11 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
 
 def builtin_names() -> list[str]:
     """Return the names of the built-in scenarios, sorted."""
-    return sorted(entry.name.removesuffix(".toml") for entry in _builtin_folder().iterdir() if entry.name.endswith(".toml"))
+    return sorted(
+        entry.name.removesuffix(".toml")
+        for entry in _builtin_folder().iterdir()
+        if entry.name.endswith(".toml")
+    )
 
 
 def reference_at(s: Scenario, cycle: int) -> ReferenceStep | None:
@@ -356,6 +364,7 @@ def reference_at(s: Scenario, cycle: int) -> ReferenceStep | None:
     Parameters
     ----------
     s : Scenario
+        The scenario whose reference schedule is read.
     cycle : int
         Engine cycle, counted from 0.
 
@@ -384,11 +393,9 @@ class _Key:
 
     def contains(self, value: Any) -> bool:
         """Whether ``value`` (already of the right kind) lies within the bounds."""
-        if self.low is not None and value < self.low:
-            return False
-        if self.high is not None and (value >= self.high if self.high_open else value > self.high):
-            return False
-        return True
+        above_low = self.low is None or value >= self.low
+        below_high = self.high is None or (value < self.high if self.high_open else value <= self.high)
+        return above_low and below_high
 
     def bounds_text(self) -> str:
         """The bounds as an interval, e.g. ``[0, 720)`` or ``>= 0``."""
@@ -412,7 +419,13 @@ _TOP_KEYS: Mapping[str, _Key] = {
     "frame_ticks": _Key(int, low=1, high=2500),
     "noise": _Key(bool),
 }
-_TOP_DEFAULTS: Mapping[str, Any] = {"description": "", "seed": 1, "oil_temp_c": 40.0, "frame_ticks": 25, "noise": True}
+_TOP_DEFAULTS: Mapping[str, Any] = {
+    "description": "",
+    "seed": 1,
+    "oil_temp_c": 40.0,
+    "frame_ticks": 25,
+    "noise": True,
+}
 _TABLES = ("identification", "control", "statistics")
 _ARRAYS = ("reference", "disturbance", "expect")
 
@@ -471,13 +484,19 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
     control = Control(**reader.table(reader.section(document, "control"), _CONTROL_KEYS, ("control",)))
     statistics = None
     if "statistics" in document:
-        statistics = Statistics(**reader.table(reader.section(document, "statistics"), _STATISTICS_KEYS, ("statistics",)))
+        statistics = Statistics(
+            **reader.table(reader.section(document, "statistics"), _STATISTICS_KEYS, ("statistics",))
+        )
     references = _read_references(document, reader, identification)
     cycles = top.get("cycles", _default_cycles(identification, statistics, references))
     _check_run_length(reader, cycles, identification, statistics)
     for index, step in enumerate(references):
         if step.cycle >= cycles:
-            raise reader.error(("reference", index), "cycle", f"'cycle' = {step.cycle} is past the end of the run (cycles = {cycles})")
+            raise reader.error(
+                ("reference", index),
+                "cycle",
+                f"'cycle' = {step.cycle} is past the end of the run (cycles = {cycles})",
+            )
     return Scenario(
         name=top["name"],
         description=top["description"],
@@ -497,7 +516,9 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
     )
 
 
-def _read_references(document: Mapping[str, Any], reader: _Reader, identification: Identification) -> tuple[ReferenceStep, ...]:
+def _read_references(
+    document: Mapping[str, Any], reader: _Reader, identification: Identification
+) -> tuple[ReferenceStep, ...]:
     """Read ``[[reference]]``: steps strictly increasing in cycle, none inside identification."""
     steps: list[ReferenceStep] = []
     for index, raw in enumerate(reader.items(document, "reference")):
@@ -513,27 +534,37 @@ def _read_references(document: Mapping[str, Any], reader: _Reader, identificatio
             raise reader.error(
                 ("reference", index),
                 "cycle",
-                f"'cycle' = {step.cycle} falls inside identification (cycles 0 to {identification.cycles - 1});"
-                f" the first closed-loop cycle is {identification.cycles}",
+                f"'cycle' = {step.cycle} falls inside identification"
+                f" (cycles 0 to {identification.cycles - 1}); the first closed-loop cycle is"
+                f" {identification.cycles}",
             )
         steps.append(step)
     return tuple(steps)
 
 
-def _default_cycles(identification: Identification, statistics: Statistics | None, references: Sequence[ReferenceStep]) -> int:
+def _default_cycles(
+    identification: Identification, statistics: Statistics | None, references: Sequence[ReferenceStep]
+) -> int:
     """Run length when ``cycles`` is not given: enough for the statistics, or 500 cycles on the last step."""
     if statistics is not None:
-        return identification.cycles + statistics.settle_cycles + statistics.cycles
+        return _statistics_run_cycles(identification, statistics)
     if references:
         return references[-1].cycle + 500
     return identification.cycles + 200
 
 
-def _check_run_length(reader: _Reader, cycles: int, identification: Identification, statistics: Statistics | None) -> None:
+def _statistics_run_cycles(identification: Identification, statistics: Statistics) -> int:
+    """Cycles a statistics run needs: identification, settling, then the statistics window."""
+    return identification.cycles + statistics.settle_cycles + statistics.cycles
+
+
+def _check_run_length(
+    reader: _Reader, cycles: int, identification: Identification, statistics: Statistics | None
+) -> None:
     """A statistics run must hold identification, settling and the statistics window."""
     if statistics is None:
         return
-    needed = identification.cycles + statistics.settle_cycles + statistics.cycles
+    needed = _statistics_run_cycles(identification, statistics)
     if cycles < needed:
         raise reader.error(
             (),
@@ -555,19 +586,28 @@ def _read_disturbances(document: Mapping[str, Any], reader: _Reader, cycles: int
             raise reader.error(
                 table,
                 "value",
-                f"'value' = {disturbance.value!r} is out of range {bounds.bounds_text()} for quantity {disturbance.quantity!r}",
+                f"'value' = {disturbance.value!r} is out of range for quantity {disturbance.quantity!r}"
+                f" (allowed: {bounds.bounds_text()})",
             )
         if disturbance.at_cycle is not None and disturbance.at_s is not None:
             raise reader.error(table, "at_s", "give either 'at_cycle' or 'at_s', not both")
         if disturbance.at_cycle is None and disturbance.at_s is None:
-            raise reader.error(table, "at_cycle", "needs a start: 'at_cycle' (engine cycle) or 'at_s' (simulated seconds)")
+            raise reader.error(
+                table, "at_cycle", "needs a start: 'at_cycle' (engine cycle) or 'at_s' (simulated seconds)"
+            )
         if disturbance.at_cycle is not None and disturbance.at_cycle >= cycles:
-            raise reader.error(table, "at_cycle", f"'at_cycle' = {disturbance.at_cycle} is past the end of the run (cycles = {cycles})")
+            raise reader.error(
+                table,
+                "at_cycle",
+                f"'at_cycle' = {disturbance.at_cycle} is past the end of the run (cycles = {cycles})",
+            )
         disturbances.append(disturbance)
     return tuple(disturbances)
 
 
-def _read_expectations(document: Mapping[str, Any], reader: _Reader, references: Sequence[ReferenceStep]) -> tuple[Expectation, ...]:
+def _read_expectations(
+    document: Mapping[str, Any], reader: _Reader, references: Sequence[ReferenceStep]
+) -> tuple[Expectation, ...]:
     """Read ``[[expect]]``: a bound or two, ``ref_mm`` only on a level metric and a scheduled level."""
     levels_mm = sorted({step.lift_mm for step in references})
     expectations = []
@@ -575,18 +615,25 @@ def _read_expectations(document: Mapping[str, Any], reader: _Reader, references:
         table: _Path = ("expect", index)
         expectation = Expectation(**reader.table(raw, _EXPECT_KEYS, table))
         if expectation.max is None and expectation.min is None:
-            raise reader.error(table, "max", f"expectation on {expectation.metric!r} needs 'max', 'min' or both")
+            raise reader.error(
+                table, "max", f"expectation on {expectation.metric!r} needs 'max', 'min' or both"
+            )
         if expectation.max is not None and expectation.min is not None and expectation.min > expectation.max:
-            raise reader.error(table, "min", f"'min' = {expectation.min!r} is greater than 'max' = {expectation.max!r}")
+            raise reader.error(
+                table, "min", f"'min' = {expectation.min!r} is greater than 'max' = {expectation.max!r}"
+            )
         if expectation.ref_mm is not None:
             if expectation.metric in RUN_METRICS:
-                raise reader.error(table, "ref_mm", f"'ref_mm' does not apply to the run metric {expectation.metric!r}")
+                raise reader.error(
+                    table, "ref_mm", f"'ref_mm' does not apply to the run metric {expectation.metric!r}"
+                )
             if expectation.ref_mm not in levels_mm:
                 levels_text = ", ".join(f"{level:g}" for level in levels_mm) or "none"
                 raise reader.error(
                     table,
                     "ref_mm",
-                    f"'ref_mm' = {expectation.ref_mm!r} is not a reference level of this scenario (levels: {levels_text})",
+                    f"'ref_mm' = {expectation.ref_mm!r} is not a reference level of this scenario"
+                    f" (levels: {levels_text})",
                 )
         expectations.append(expectation)
     return tuple(expectations)
@@ -604,12 +651,10 @@ class _Reader:
         # Built on the first error only: a valid file never pays for the scan.
         return None if self._text is None else _LineIndex(self._text)
 
-    def error(self, table: _Path, key: str | None, detail: str) -> ScenarioError:
-        """Build the error for ``key`` of ``table`` (the table itself when ``key`` is None)."""
-        path = table if key is None else (*table, key)
-        line = None if self._lines is None else self._lines.line(path)
-        name = key if key is not None else next((part for part in reversed(table) if isinstance(part, str)), "")
-        return ScenarioError(_label(table) + detail, key=name, line=line, source=self.source)
+    def error(self, table: _Path, key: str, detail: str) -> ScenarioError:
+        """Build the error for ``key`` of ``table``, at the key's line (its table's if unwritten)."""
+        line = None if self._lines is None else self._lines.line((*table, key))
+        return ScenarioError(_label(table) + detail, key=key, line=line, source=self.source)
 
     def section(self, document: Mapping[str, Any], name: str) -> Mapping[str, Any]:
         """The table ``[name]`` of the document, empty when absent."""
@@ -622,13 +667,21 @@ class _Reader:
         """The array of tables ``[[name]]`` of the document, empty when absent."""
         raw = document.get(name, [])
         if not isinstance(raw, (list, tuple)):
-            raise self.error((), name, f"{name!r} must be an array of tables ([[{name}]]), got {_describe(raw)}")
+            raise self.error(
+                (), name, f"{name!r} must be an array of tables ([[{name}]]), got {_describe(raw)}"
+            )
         for index, item in enumerate(raw):
             if not isinstance(item, Mapping):
-                raise self.error((name, index), None, f"must be a table, got {_describe(item)}")
+                raise self.error(
+                    (),
+                    name,
+                    f"{name!r} must be an array of tables; element #{index + 1} is {_describe(item)}",
+                )
         return list(raw)
 
-    def table(self, raw: Mapping[str, Any], spec: Mapping[str, _Key], table: _Path, sections: Sequence[str] = ()) -> dict[str, Any]:
+    def table(
+        self, raw: Mapping[str, Any], spec: Mapping[str, _Key], table: _Path, sections: Sequence[str] = ()
+    ) -> dict[str, Any]:
         """Validate the keys of one table; return the values present, floats as ``float``.
 
         ``sections`` are keys allowed here but read separately (sub-tables and arrays).
@@ -637,12 +690,14 @@ class _Reader:
         for key in raw:
             if key not in allowed:
                 close = difflib.get_close_matches(key, allowed, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                hint = f"; did you mean {close[0]!r}?" if close else ""
                 raise self.error(table, key, f"unknown key {key!r}{hint} (allowed: {', '.join(allowed)})")
         for key, key_spec in spec.items():
             if key_spec.required and key not in raw:
                 raise self.error(table, key, f"missing required key {key!r}")
-        return {key: self.value(raw[key], key_spec, table, key) for key, key_spec in spec.items() if key in raw}
+        return {
+            key: self.value(raw[key], key_spec, table, key) for key, key_spec in spec.items() if key in raw
+        }
 
     def value(self, value: Any, spec: _Key, table: _Path, key: str) -> Any:
         """Check the type, finiteness, choices and bounds of one value."""
@@ -655,7 +710,9 @@ class _Reader:
         if spec.choices is not None and value not in spec.choices:
             raise self.error(table, key, f"{key!r} = {value!r} is not one of: {', '.join(spec.choices)}")
         if not spec.contains(value):
-            raise self.error(table, key, f"{key!r} = {value!r} is out of range {spec.bounds_text()}")
+            raise self.error(
+                table, key, f"{key!r} = {value!r} is out of range (allowed: {spec.bounds_text()})"
+            )
         return value
 
 
@@ -670,8 +727,11 @@ def _is_kind(value: Any, kind: type) -> bool:
 
 def _describe(value: Any) -> str:
     """Name a value's TOML type, with the value itself when it is short."""
-    names = {bool: "boolean", int: "integer", float: "float", str: "string", type(None): "null"}
-    for python_type, name in names.items():
+    if isinstance(value, bool):
+        return f"boolean {str(value).lower()}"
+    if value is None:
+        return "null"
+    for python_type, name in ((int, "integer"), (float, "float"), (str, "string")):
         if isinstance(value, python_type):
             shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
             return f"{name} {shown}"
@@ -704,7 +764,8 @@ def _fit_to_cycles(document: dict[str, Any], cycles: int) -> None:
         warm_up_cycles = document["identification"]["cycles"] + statistics["settle_cycles"]
         if cycles <= warm_up_cycles:
             raise ScenarioError(
-                f"cycles = {cycles} leaves no statistics cycles after identification and settling ({warm_up_cycles} cycles)",
+                f"cycles = {cycles} leaves no statistics cycles after identification and settling"
+                f" ({warm_up_cycles} cycles)",
                 key="cycles",
                 source=document["source"],
             )
@@ -712,7 +773,9 @@ def _fit_to_cycles(document: dict[str, Any], cycles: int) -> None:
     document["reference"] = [step for step in document["reference"] if step["cycle"] < cycles]
     document["disturbance"] = [item for item in document["disturbance"] if item.get("at_cycle", -1) < cycles]
     levels_mm = {step["lift_mm"] for step in document["reference"]}
-    document["expect"] = [item for item in document["expect"] if "ref_mm" not in item or item["ref_mm"] in levels_mm]
+    document["expect"] = [
+        item for item in document["expect"] if "ref_mm" not in item or item["ref_mm"] in levels_mm
+    ]
 
 
 def _builtin_folder() -> Any:

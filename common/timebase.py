@@ -6,6 +6,8 @@ Conversions to seconds and crank degrees happen only at the edges.
 
 from __future__ import annotations
 
+import math
+
 TICK_NS: int = 40_000
 """One sample period of CPU2 and the plant, in nanoseconds."""
 
@@ -58,11 +60,10 @@ def deg_per_tick(rpm: float) -> float:
 
 
 def ticks_to_reach(angle_from_deg: float, angle_to_deg: float, rpm: float) -> int:
-    """Whole ticks until the crank, now at ``angle_from_deg``, is at or past ``angle_to_deg``.
+    """Ticks from the crank at ``angle_from_deg`` to the first tick at or past ``angle_to_deg``.
 
-    Angles are absolute (they may exceed 720). Both the plant (cycle starts) and
-    CPU2 (solenoid edges) use this one rule, so they agree to the tick.
+    Angles are absolute (they may exceed 720); the result is negative when the
+    target lies behind. The plant (cycle starts) and CPU2 (solenoid edges) use
+    this one rule, so they agree to the tick.
     """
-    import math
-
-    return max(int(math.ceil((angle_to_deg - angle_from_deg) / deg_per_tick(rpm) - 1e-9)), 0)
+    return int(math.ceil((angle_to_deg - angle_from_deg) / deg_per_tick(rpm) - 1e-9))

@@ -4,7 +4,8 @@ Lift feedforward (eqs. 22–24, 28), two readings of the paper:
 - "first": the first-order approximation, peak assumed where the pulse ends,
   Δt_ff = −ln(1 − x_d/x_ss)/â_o with â_o the COM's dominant pole (eqs. 20–21);
 - "exact": the pulse whose second-order COM peak is x_d, found numerically.
-Then Δt_s,ff = Δt_ff + δ̂1 − δ̂2.
+Then Δt_s,ff = Δt_ff + δ̂1 − δ̂2, with δ̂1 − δ̂2 filtered over events (see
+``DelayFilter``).
 
 Closing feedforward (eqs. 25, 30): t_r = ln((x_act − x_e0)/(x_h − x_e0))/â_c,
 t5,ff = t_close,desired − t_r − δ̂1,off.
@@ -23,8 +24,8 @@ from common.params import NominalModel
 
 
 def lift_feedforward_s(reading: str, x_d_m: float, zeta_open: float, nominal: NominalModel, x_ss_m: float,
-                       delta1_s: float, delta2_s: float) -> float:
-    """Lag Δt_s,ff that gives lift ``x_d_m`` according to the COM (eqs. 22–24, 28)."""
+                       delay_diff_s: float) -> float:
+    """Lag Δt_s,ff = Δt_ff + (δ̂1 − δ̂2) that gives lift ``x_d_m`` according to the COM (eqs. 22–24, 28)."""
     wn = nominal.omega_n_rad_s
     x_e0 = nominal.x_e0_m
     if reading == "first":
@@ -35,7 +36,7 @@ def lift_feedforward_s(reading: str, x_d_m: float, zeta_open: float, nominal: No
         pulse = com.pulse_for_peak(zeta_open, wn, -x_e0, x_ss_m - x_e0, x_d_m - x_e0)
     else:
         raise ValueError(f"unknown feedforward reading {reading!r}: use 'first' or 'exact'")
-    return pulse + delta1_s - delta2_s
+    return pulse + delay_diff_s
 
 
 def return_time_s(x_act_m: float, zeta_close: float, nominal: NominalModel) -> float:
@@ -75,3 +76,24 @@ def pi_step(feedforward: float, error: float, integral: float, kp: float, ki: fl
     new_integral = integral if saturated else candidate
     u = min(max(feedforward + p + new_integral, lo), hi)
     return PiOutput(command=u, proportional=p, integral=new_integral, saturated=saturated)
+
+
+@dataclass
+class DelayFilter:
+    """Exponential filter of δ̂1 − δ̂2 over events, for the feedforward.
+
+    The delay difference drifts slowly (τ ≈ 30 s) but each event's δ2 also
+    carries white jitter, large at short lags (σ ≈ 60 µs near 6 mm). Used raw,
+    the previous event's jitter is added to the next command and the lift
+    variance doubles; filtered, the drift is kept and the jitter averaged out.
+    """
+
+    alpha: float = 0.2
+    value_s: float = math.nan
+
+    def update(self, delta1_s: float, delta2_s: float) -> float:
+        """Take one event's detected delays; return the filtered difference."""
+        diff = delta1_s - delta2_s
+        if math.isfinite(diff):
+            self.value_s = diff if not math.isfinite(self.value_s) else self.value_s + self.alpha * (diff - self.value_s)
+        return self.value_s

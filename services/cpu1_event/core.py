@@ -55,8 +55,10 @@ class Cpu1Config:
     """PI gains on the relative lift error (e in units of x_ref, output in s) [P]."""
     lag_min_s: float = 2.5e-3
     lag_max_s: float = 8.0e-3
-    kp_timing: float = 0.2
-    ki_timing: float = 0.5
+    delay_filter_alpha: float = 0.2
+    """Weight of the newest event in the filtered δ̂1 − δ̂2 (1 = raw, as the paper)."""
+    kp_timing: float = 0.1
+    ki_timing: float = 0.3
     """Timing PI gains, crank degree per crank degree of error."""
 
 
@@ -87,6 +89,7 @@ class Cpu1Core:
         self._open = _Loop()
         self._close = _Loop()
         self._learned = _Learned()
+        self._delays = control.DelayFilter(self.config.delay_filter_alpha)
         self._last: EventCommand | None = None
         self._refs = sorted(self.config.references, key=lambda r: r.cycle)
         self._overrides: dict[str, float] = {}
@@ -144,6 +147,9 @@ class Cpu1Core:
         if not self.closed_loop and est.valid and est.cycle < cfg.identification_cycles:
             _remember(self._learned.open_deg, open_meas)
             _remember(self._learned.close_deg, close_meas)
+        delay_diff = self._delays.update(est.delta1_hat_s, est.delta2_hat_s) if est.valid else self._delays.value_s
+        if not math.isfinite(delay_diff):
+            delay_diff = est.delta1_hat_s - est.delta2_hat_s
         converged = est.zeta_open_converged and est.zeta_close_converged
         lift_ref, open_ref, close_ref = self.reference(cycle)
         want_closed = cfg.closed_loop and cycle >= cfg.identification_cycles and converged and math.isfinite(lift_ref)
@@ -154,8 +160,7 @@ class Cpu1Core:
         supply = est.supply_pa if math.isfinite(est.supply_pa) else nominal.supply_pressure_pa
         x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
                 - nominal.spring_preload_n) / nominal.spring_rate_n_m
-        ff = control.lift_feedforward_s(cfg.feedforward, lift_ref, est.zeta_open_hat, nominal, x_ss,
-                                        est.delta1_hat_s, est.delta2_hat_s)
+        ff = control.lift_feedforward_s(cfg.feedforward, lift_ref, est.zeta_open_hat, nominal, x_ss, delay_diff)
         last = self._last
         prev_ref = last.ref_lift_m if last is not None and last.closed_loop else math.nan
         if not self._lift.active:
@@ -163,7 +168,7 @@ class Cpu1Core:
             self._lift.active = True
             if est.valid and math.isfinite(est.lag_s):
                 ff_seen = control.lift_feedforward_s(cfg.feedforward, est.lift_m, est.zeta_open_hat, nominal, x_ss,
-                                                     est.delta1_hat_s, est.delta2_hat_s)
+                                                     delay_diff)
                 self._lift.integral = est.lag_s - ff_seen
         error_rel = 0.0
         error_m = math.nan

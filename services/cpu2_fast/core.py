@@ -33,8 +33,12 @@ COIL1_WINDOW_S = 8e-3
 COIL2_WINDOW_S = 3.5e-3
 SOL2_HOLD_S = 4e-3
 """Solenoid 2 is released this long after it was turned on."""
-FALL_THRESHOLD_M = 60e-6
-"""Drop below the dwell level that marks the latch release."""
+RELEASE_SPAN = 8
+"""Samples over which the free fall after the latch release is told from the sag."""
+RELEASE_DROP_M = 200e-6
+"""Drop over RELEASE_SPAN samples that only the free fall reaches (the latch sag stays near 100 µm)."""
+FALL_THRESHOLD_M = 40e-6
+"""Drop below the pre-release level that dates the release."""
 MIN_LIFT_M = 0.3e-3
 
 
@@ -241,28 +245,44 @@ class Cpu2Core:
             self.zeta_open = mras.update(self.zeta_open, step)
         # latch release t6: the lift leaves its dwell level after solenoid 1 went off
         k5 = plan.t5_tick - t1
-        k_level = max(k5 + int(0.2e-3 / dt), k_peak + int(0.35e-3 / dt))
-        n_level = int(0.2e-3 / dt)
+        t6_rel = release_time(lift, max(k5, k_peak), wn * wn * (peak - x_e0), dt)
         k_end = lift.shape[0] - 1
-        k6 = None
-        if k_level + n_level < k_end:
-            level = float(np.mean(lift[k_level:k_level + n_level]))
-            below = np.nonzero(lift[k_level + n_level:] < level - FALL_THRESHOLD_M)[0]
-            if below.shape[0]:
-                k_cross = k_level + n_level + int(below[0])
-                accel = wn * wn * (level - x_e0)
-                t6_rel = k_cross * dt - math.sqrt(2.0 * FALL_THRESHOLD_M / accel)
-                self.delta1_off_hat_s = t6_rel - k5 * dt
-                k6 = int(math.ceil(t6_rel / dt))
-                if k_end > k6 + 2:
-                    step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, level - x_e0, 0.0,
-                                            0.0, 0.0, k6 * dt - t6_rel, dt)
-                    self.zeta_close = mras.update(self.zeta_close, step)
+        if math.isfinite(t6_rel):
+            self.delta1_off_hat_s = t6_rel - k5 * dt
+            k6 = int(math.ceil(t6_rel / dt))
+            if k_end > k6 + 2:
+                x6 = float(np.interp(t6_rel / dt, np.arange(lift.shape[0]), lift))
+                step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, x6 - x_e0, 0.0,
+                                        0.0, 0.0, k6 * dt - t6_rel, dt)
+                self.zeta_close = mras.update(self.zeta_close, step)
         # measured timings, relative to the solenoid-1 command
         open_s = _crossing_time(lift, nominal.open_threshold_m, rising=True)
         close_s = _crossing_time(lift, nominal.damper_height_m, rising=False, start=k_peak)
         area = float(np.sum(np.clip(lift, 0.0, None))) * dt
         return peak, area, open_s, close_s, supply
+
+
+def release_time(lift: np.ndarray, k_from: int, accel_m_s2: float, dt_s: float) -> float:
+    """Time (from sample 0) the valve left its dwell: t6, for δ̂1,off [P].
+
+    The free fall after the release is told from the latch's slow sag by its
+    drop over RELEASE_SPAN samples; it is then dated from the first sample
+    FALL_THRESHOLD_M below the level before it, less the time a fall from rest
+    at ``accel_m_s2`` takes to drop that far.
+    """
+    m = RELEASE_SPAN
+    seg = lift[k_from:]
+    if seg.shape[0] <= m:
+        return math.nan
+    drop = seg[:-m] - seg[m:]
+    hit = np.nonzero(drop > RELEASE_DROP_M)[0]
+    if hit.shape[0] == 0 or accel_m_s2 <= 0.0:
+        return math.nan
+    k0 = k_from + int(hit[0])
+    level = float(lift[k0])
+    fallen = np.nonzero(level - lift[k0 : k0 + m + 1] > FALL_THRESHOLD_M)[0]
+    kc = k0 + int(fallen[0])
+    return kc * dt_s - math.sqrt(2.0 * (level - float(lift[kc])) / accel_m_s2)
 
 
 def _crossing_time(x: np.ndarray, level: float, rising: bool, start: int = 0) -> float:
