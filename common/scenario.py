@@ -123,7 +123,7 @@ class Control:
     """
 
     mode: str = "closed"
-    feedforward: str = "exact"
+    feedforward: str = "first"
     lag_ms: float = 5.0
     timing_control: bool = True
     open_deg: float | None = None

@@ -328,7 +328,7 @@ def test_minimal_scenario_gets_the_documented_defaults() -> None:
     assert (scenario.description, scenario.seed, scenario.oil_temp_c) == ("", 1, 40.0)
     assert (scenario.frame_ticks, scenario.noise) == (25, True)
     assert scenario.identification == Identification(cycles=60, lag_ms=5.0)
-    assert scenario.control == Control(mode="closed", feedforward="exact", lag_ms=5.0, timing_control=True)
+    assert scenario.control == Control(mode="closed", feedforward="first", lag_ms=5.0, timing_control=True)
     assert (scenario.references, scenario.disturbances, scenario.expectations) == ((), (), ())
     assert scenario.statistics is None
     assert scenario.cycles == 60 + 200, "identification plus 200 cycles"

@@ -79,21 +79,21 @@ def pi_step(feedforward: float, error: float, integral: float, kp: float, ki: fl
 
 
 @dataclass
-class DelayFilter:
-    """Exponential filter of δ̂1 − δ̂2 over events, for the feedforward.
+class EventFilter:
+    """Exponential filter over events of a detected delay, for the feedforwards.
 
-    The delay difference drifts slowly (τ ≈ 30 s) but each event's δ2 also
-    carries white jitter, large at short lags (σ ≈ 60 µs near 6 mm). Used raw,
-    the previous event's jitter is added to the next command and the lift
-    variance doubles; filtered, the drift is kept and the jitter averaged out.
+    The delays drift slowly (τ ≈ 30 s) but each event also carries white
+    jitter: δ2 up to σ ≈ 60 µs at short lags (near 6 mm), δ1,off σ ≈ 90 µs,
+    a common-mode δ1, δ2 jitter of 50 µs. Fed raw into the next command, the
+    previous event's jitter is added to it and the variance doubles; filtered,
+    the drift is kept and the jitter averaged out.
     """
 
     alpha: float = 0.2
-    value_s: float = math.nan
+    value: float = math.nan
 
-    def update(self, delta1_s: float, delta2_s: float) -> float:
-        """Take one event's detected delays; return the filtered difference."""
-        diff = delta1_s - delta2_s
-        if math.isfinite(diff):
-            self.value_s = diff if not math.isfinite(self.value_s) else self.value_s + self.alpha * (diff - self.value_s)
-        return self.value_s
+    def update(self, sample: float) -> float:
+        """Take one event's value (NaN: none); return the filtered value."""
+        if math.isfinite(sample):
+            self.value = sample if not math.isfinite(self.value) else self.value + self.alpha * (sample - self.value)
+        return self.value

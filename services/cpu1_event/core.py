@@ -39,7 +39,7 @@ class Cpu1Config:
     nominal: NominalModel
     rpm: float = 1200.0
     closed_loop: bool = True
-    feedforward: str = "exact"
+    feedforward: str = "first"
     identification_cycles: int = 60
     identification_lag_s: float = 5.0e-3
     open_loop_lag_s: float = 5.0e-3
@@ -56,9 +56,9 @@ class Cpu1Config:
     lag_min_s: float = 2.5e-3
     lag_max_s: float = 8.0e-3
     delay_filter_alpha: float = 0.2
-    """Weight of the newest event in the filtered δ̂1 − δ̂2 (1 = raw, as the paper)."""
-    kp_timing: float = 0.1
-    ki_timing: float = 0.3
+    """Weight of the newest event in the filtered delays (1 = raw, as the paper)."""
+    kp_timing: float = 0.05
+    ki_timing: float = 0.2
     """Timing PI gains, crank degree per crank degree of error."""
 
 
@@ -89,7 +89,10 @@ class Cpu1Core:
         self._open = _Loop()
         self._close = _Loop()
         self._learned = _Learned()
-        self._delays = control.DelayFilter(self.config.delay_filter_alpha)
+        alpha = self.config.delay_filter_alpha
+        self._delay_diff = control.EventFilter(alpha)
+        self._delta1 = control.EventFilter(alpha)
+        self._delta1_off = control.EventFilter(alpha)
         self._last: EventCommand | None = None
         self._refs = sorted(self.config.references, key=lambda r: r.cycle)
         self._overrides: dict[str, float] = {}
@@ -147,9 +150,11 @@ class Cpu1Core:
         if not self.closed_loop and est.valid and est.cycle < cfg.identification_cycles:
             _remember(self._learned.open_deg, open_meas)
             _remember(self._learned.close_deg, close_meas)
-        delay_diff = self._delays.update(est.delta1_hat_s, est.delta2_hat_s) if est.valid else self._delays.value_s
-        if not math.isfinite(delay_diff):
-            delay_diff = est.delta1_hat_s - est.delta2_hat_s
+        if est.valid:
+            self._delay_diff.update(est.delta1_hat_s - est.delta2_hat_s)
+            self._delta1.update(est.delta1_hat_s)
+            self._delta1_off.update(est.delta1_off_hat_s)
+        delay_diff = _or(self._delay_diff.value, est.delta1_hat_s - est.delta2_hat_s)
         converged = est.zeta_open_converged and est.zeta_close_converged
         lift_ref, open_ref, close_ref = self.reference(cycle)
         want_closed = cfg.closed_loop and cycle >= cfg.identification_cycles and converged and math.isfinite(lift_ref)
@@ -190,15 +195,12 @@ class Cpu1Core:
         cfg = self.config
         if not cfg.timing_control or ref is None:
             return cfg.sol1_on_deg
-        ff = ref - est.delta1_hat_s * dps
+        ff = ref - _or(self._delta1.value, est.delta1_hat_s) * dps
         loop = self._open
         if not loop.active:
             loop.active = True
             loop.integral = cfg.sol1_on_deg - ff
-        error = ref - meas if math.isfinite(meas) else 0.0
-        loop.integral += cfg.ki_timing * error
-        angle = ff + cfg.kp_timing * error + loop.integral
-        return quantise_deg(min(max(angle, 0.0), 360.0))
+        return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, 0.0, 360.0)
 
     def _closing_angle(self, est: EventEstimates, ref: float | None, meas: float, lift_ref: float,
                        sol1_on: float, lag_s: float, dps: float) -> float:
@@ -209,16 +211,20 @@ class Cpu1Core:
         if not cfg.timing_control or ref is None:
             return quantise_deg(min(max(sol1_on + cfg.sol1_duty_deg, lo), hi))
         t_r = control.return_time_s(lift_ref, est.zeta_close_hat, cfg.nominal)
-        ff = ref - (t_r + est.delta1_off_hat_s) * dps
+        ff = ref - (t_r + _or(self._delta1_off.value, est.delta1_off_hat_s)) * dps
         loop = self._close
         if not loop.active:
             loop.active = True
             last = self._last
             loop.integral = (last.sol1_off_deg if last is not None else sol1_on + cfg.sol1_duty_deg) - ff
-        error = ref - meas if math.isfinite(meas) else 0.0
-        loop.integral += cfg.ki_timing * error
-        angle = ff + cfg.kp_timing * error + loop.integral
-        return quantise_deg(min(max(angle, lo), hi))
+        return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, lo, hi)
+
+    def _timing_pi(self, loop: _Loop, ff: float, error_deg: float, lo: float, hi: float) -> float:
+        """Timing PI on a crank-angle error, with the lift loop's anti-windup."""
+        cfg = self.config
+        out = control.pi_step(ff, error_deg, loop.integral, cfg.kp_timing, cfg.ki_timing, 1.0, lo, hi)
+        loop.integral = out.integral
+        return quantise_deg(out.command)
 
     def _open_loop_command(self, cycle: int, lag_s: float) -> EventCommand:
         cfg = self.config
@@ -244,6 +250,10 @@ class Cpu1Core:
         )
         self._last = cmd
         return cmd
+
+
+def _or(value: float, fallback: float) -> float:
+    return value if math.isfinite(value) else fallback
 
 
 def _remember(values: list[float], value: float) -> None:
