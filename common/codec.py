@@ -110,6 +110,9 @@ class Constraint:
         Exact numpy dtype string of an array field, e.g. ``"<f8"``.
     length : tuple of int or None
         Inclusive bounds on the length of a ``str`` or of an array.
+    missing : bool
+        For a float: "not measured" is a legal value. NaN travels as nil and
+        comes back as NaN; any other non-finite value is still rejected.
     """
 
     lo: float | None = None
@@ -117,6 +120,10 @@ class Constraint:
     hi_open: bool = False
     dtype: str | None = None
     length: tuple[int, int] | None = None
+    missing: bool = False
+
+
+_MAY_BE_MISSING = Constraint(missing=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,14 +183,21 @@ _CONSTRAINTS: dict[type, dict[str, Constraint]] = {
     EventEstimates: {
         "zeta_open_hat": Constraint(lo=0.0, hi=10.0),
         "zeta_close_hat": Constraint(lo=0.0, hi=10.0),
+        # an event that did not complete measured nothing
+        **{name: _MAY_BE_MISSING for name in ("lift_m", "area_m_s", "open_s", "close_s", "lag_s", "sol1_on_deg",
+                                               "supply_pa")},
     },
     EventCommand: {
         "sol1_on_deg": Constraint(lo=-720.0, hi=1440.0),
         "lag_s": Constraint(lo=0.0, hi=0.02),
         "sol1_off_deg": Constraint(lo=-720.0, hi=1440.0),
+        # open loop has no reference, error or PI parts
+        **{name: _MAY_BE_MISSING for name in ("ref_lift_m", "lift_error_m", "lag_ff_s", "lag_p_s", "lag_i_s")},
     },
     GroundTruth: {
         "interlock_trips": Constraint(lo=0),
+        # a valve that never opened has no timings
+        **{name: _MAY_BE_MISSING for name in ("open_s", "peak_s", "dwell_s", "close_s", "seat_s", "seat_speed_m_s")},
     },
     Injection: {
         "quantity": Constraint(length=(1, 64)),
@@ -243,10 +257,13 @@ def _int_to_wire(spec: FieldSpec, value: object) -> int:
     return operator.index(value)
 
 
-def _float_to_wire(spec: FieldSpec, value: object) -> float:
+def _float_to_wire(spec: FieldSpec, value: object) -> float | None:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"expected a float, got {type(value).__name__}")
-    return float(value)
+    value = float(value)
+    if spec.constraint.missing and math.isnan(value):
+        return None
+    return value
 
 
 def _bool_to_wire(spec: FieldSpec, value: object) -> bool:
@@ -370,6 +387,8 @@ def _int_from_wire(schema: str, spec: FieldSpec, value: object) -> int:
 
 def _float_from_wire(schema: str, spec: FieldSpec, value: object) -> float:
     value_type = type(value)
+    if value is None and spec.constraint.missing:
+        return math.nan
     if value_type is int:
         value = float(value)
     elif value_type is not float:

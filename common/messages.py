@@ -26,6 +26,9 @@ class Header:
     t_ns: int = 0
     sample_t_ns: int = 0
     sender: str = ""
+    wall_ns: int = 0
+    """Realtime latency stamp: the sender's wall clock (ns since the epoch) when the
+    data it answers arrived; 0 in lockstep and in process. Never used by control."""
 
 
 @dataclass

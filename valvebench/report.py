@@ -633,8 +633,9 @@ def write_plots(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out
     out_dir = Path(out_dir)
     group0 = _group_view(cycles, 0)
     identification_cycles = report["scenario"]["identification"]["cycles"]
+    window_cycles = report["scenario"].get("statistics", {}).get("cycles")
     drawers = (
-        ("lift_histograms.png", lambda: _plot_histograms(plt, cycles)),
+        ("lift_histograms.png", lambda: _plot_histograms(plt, cycles, window_cycles)),
         ("step_response.png", lambda: _plot_step_response(plt, group0)),
         ("zeta_convergence.png", lambda: _plot_zeta(plt, group0, identification_cycles)),
         ("oil_temperature.png", lambda: _plot_oil(plt, group0)),
@@ -650,46 +651,64 @@ def write_plots(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out
     return written
 
 
-def _histogram_samples(cycles: Mapping[str, np.ndarray]) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """Open- and closed-loop samples of every group: (label, lift (mm), lift integral / its mean).
+def _histogram_samples(
+    cycles: Mapping[str, np.ndarray], window_cycles: int | None
+) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The paper's histogram samples: (label, lift (mm), lift integral / its mean) per side.
 
     Open loop: the open-loop cycles from ``HISTOGRAM_SKIP_CYCLES`` on. Closed loop: the
     steady-state cycles of the levels at 9 mm, or else at the reference with the most
-    such cycles. A side without a measured lift is left out.
+    such cycles. In a statistics run (``window_cycles`` set) a group's statistics window
+    is its sample on the side of its loop mode, as in the groups table. As in the
+    paper, each side shows the group with the largest lift 3σ (the groups' means
+    differ, so pooling them would overstate the spread). A side without a measured
+    lift is left out.
     """
-    open_lift, open_area = [], []
-    closed_by_ref: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
+    open_sides, closed_sides = [], []
     for group in np.unique(np.asarray(cycles["group"])):
         view = _group_view(cycles, int(group))
-        lift_ok, area_ok = _measured(view, "lift_mm"), _measured(view, "area_mm_ms")
-        open_rows = ~np.asarray(view["closed_loop"], dtype=bool) & (view["cycle"] >= HISTOGRAM_SKIP_CYCLES)
-        open_lift.append(view["lift_mm"][open_rows & lift_ok])
-        open_area.append(view["area_mm_ms"][open_rows & area_ok])
+        closed = np.asarray(view["closed_loop"], dtype=bool)
+        open_rows = ~closed & (view["cycle"] >= HISTOGRAM_SKIP_CYCLES)
+        steady_rows = np.zeros(len(closed), dtype=bool)
         for start, stop in _segments(view):
-            steady = np.zeros(len(lift_ok), dtype=bool)
-            steady[start + STEADY_STATE_FROM_INDEX : stop] = True
-            closed_by_ref.setdefault(round(float(view["ref_mm"][start]), 6), []).append(
-                (view["lift_mm"][steady & lift_ok], view["area_mm_ms"][steady & area_ok])
-            )
-    sides = [("open loop", np.concatenate(open_lift), np.concatenate(open_area))]
-    counts = {ref_mm: sum(len(lift) for lift, _ in parts) for ref_mm, parts in closed_by_ref.items()}
-    if any(counts.values()):
-        ref_mm = 9.0 if counts.get(9.0) else max(sorted(counts), key=counts.__getitem__)
-        parts = closed_by_ref[ref_mm]
-        sides.append((
-            f"closed loop at {ref_mm:g} mm",
-            np.concatenate([lift for lift, _ in parts]),
-            np.concatenate([area for _, area in parts]),
-        ))
-    return [
-        (label, lift_mm, area_mm_ms / np.mean(area_mm_ms) if len(area_mm_ms) else area_mm_ms)
-        for label, lift_mm, area_mm_ms in sides
-        if len(lift_mm)
-    ]
+            steady_rows[start + STEADY_STATE_FROM_INDEX : stop] = True
+        if window_cycles is not None:
+            window_rows = np.arange(len(closed)) >= len(closed) - window_cycles
+            if not closed[window_rows].any():
+                open_rows = window_rows
+            elif closed[window_rows].all():
+                steady_rows = window_rows & np.isfinite(view["ref_mm"])
+        open_sides.append((int(group), view, open_rows & _measured(view, "lift_mm")))
+        closed_sides.append((int(group), view, steady_rows & _measured(view, "lift_mm")))
+    samples = [_worst_group("open loop", open_sides)]
+    closed_refs_mm = np.concatenate([view["ref_mm"][rows] for _, view, rows in closed_sides])
+    if len(closed_refs_mm):
+        refs_mm, counts = np.unique(np.round(closed_refs_mm, 6), return_counts=True)
+        ref_mm = 9.0 if 9.0 in refs_mm else float(refs_mm[np.argmax(counts)])
+        at_ref = [
+            (group, view, rows & (np.abs(view["ref_mm"] - ref_mm) < REF_TOLERANCE_MM))
+            for group, view, rows in closed_sides
+        ]
+        samples.append(_worst_group(f"closed loop at {ref_mm:g} mm", at_ref))
+    return [sample for sample in samples if sample is not None]
 
 
-def _plot_histograms(plt: Any, cycles: Mapping[str, np.ndarray]) -> Any:
-    samples = _histogram_samples(cycles)
+def _worst_group(
+    label: str, sides: list[tuple[int, Mapping[str, np.ndarray], np.ndarray]]
+) -> tuple[str, np.ndarray, np.ndarray] | None:
+    """The measured lift and normalised lift integral of the group whose lift 3σ is largest."""
+    candidates = [(group, view, rows) for group, view, rows in sides if rows.any()]
+    if not candidates:
+        return None
+    group, view, rows = max(candidates, key=lambda side: _sigma3(side[1]["lift_mm"][side[2]]) or 0.0)
+    area_mm_ms = view["area_mm_ms"][rows & _measured(view, "area_mm_ms")]
+    if len(sides) > 1:
+        label = f"{label}, group {group} (largest 3σ of {len(sides)})"
+    return label, view["lift_mm"][rows], area_mm_ms / np.mean(area_mm_ms) if len(area_mm_ms) else area_mm_ms
+
+
+def _plot_histograms(plt: Any, cycles: Mapping[str, np.ndarray], window_cycles: int | None) -> Any:
+    samples = _histogram_samples(cycles, window_cycles)
     if not samples:
         return None
     figure, (lift_axes, area_axes) = plt.subplots(1, 2, figsize=(11, 4.5))

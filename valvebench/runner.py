@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import EventCommand, EventEstimates, GroundTruth, Injection, Header
+from common.messages import EventCommand, EventEstimates, GroundTruth
 from common.params import ActuatorParams
 from common.scenario import Scenario
 from common.timebase import TICK_S
-from services.cpu1_event.core import Cpu1Config, Cpu1Core, Reference
-from services.cpu2_fast.core import Cpu2Config, Cpu2Core
-from services.plant_bench.core import PlantConfig, PlantCore
+from services.cpu1_event.core import Cpu1Core, cpu1_from_scenario
+from services.cpu2_fast.core import Cpu2Core, cpu2_from_scenario
+from services.plant_bench.core import PlantCore, plant_from_scenario
 
 CYCLE_COLUMNS = (
     "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "true_lift_mm", "area_mm_ms", "true_area_mm_ms",
@@ -45,29 +45,9 @@ class BenchCores:
 
 def build_cores(scenario: Scenario, seed: int) -> BenchCores:
     """Configure plant, CPU2 and CPU1 from ``scenario`` with ``seed``."""
-    actuator = ActuatorParams()
-    nominal = actuator.nominal()
-    plant = PlantCore(PlantConfig(rpm=scenario.rpm, oil_temp_c=scenario.oil_temp_c, seed=seed, noise=scenario.noise,
-                                  actuator=actuator))
-    for d in scenario.disturbances:
-        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
-                                        ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
-    ctl = scenario.control
-    cpu1 = Cpu1Core(Cpu1Config(
-        nominal=nominal,
-        rpm=scenario.rpm,
-        closed_loop=ctl.mode == "closed",
-        feedforward=ctl.feedforward,
-        identification_cycles=scenario.identification.cycles,
-        identification_lag_s=scenario.identification.lag_ms * 1e-3,
-        open_loop_lag_s=ctl.lag_ms * 1e-3,
-        timing_control=ctl.timing_control,
-        open_deg=ctl.open_deg,
-        close_deg=ctl.close_deg,
-        references=tuple(Reference(r.cycle, r.lift_mm * 1e-3, r.open_deg, r.close_deg) for r in scenario.references),
-    ))
-    cpu2 = Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm))
-    return BenchCores(plant, cpu2, cpu1)
+    nominal = ActuatorParams().nominal()
+    return BenchCores(plant_from_scenario(scenario, seed), cpu2_from_scenario(scenario, nominal),
+                      cpu1_from_scenario(scenario, nominal))
 
 
 @dataclass

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 from common.messages import EventCommand, EventEstimates, Header
 from common.params import NominalModel
-from common.timebase import TICK_NS, deg_per_s, quantise_deg, quantise_s_to_tick
+from common.scenario import Scenario
+from common.timebase import deg_per_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 
 LEARN_EVENTS = 10
@@ -266,4 +267,19 @@ def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
 
 
-__all__ = ["Cpu1Config", "Cpu1Core", "Reference", "TICK_NS"]
+def cpu1_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu1Core:
+    """CPU1 configured by ``scenario``: mode, feedforward reading, references (SI)."""
+    ctl = scenario.control
+    return Cpu1Core(Cpu1Config(
+        nominal=nominal,
+        rpm=scenario.rpm,
+        closed_loop=ctl.mode == "closed",
+        feedforward=ctl.feedforward,
+        identification_cycles=scenario.identification.cycles,
+        identification_lag_s=scenario.identification.lag_ms * 1e-3,
+        open_loop_lag_s=ctl.lag_ms * 1e-3,
+        timing_control=ctl.timing_control,
+        open_deg=ctl.open_deg,
+        close_deg=ctl.close_deg,
+        references=tuple(Reference(r.cycle, r.lift_mm * 1e-3, r.open_deg, r.close_deg) for r in scenario.references),
+    ))

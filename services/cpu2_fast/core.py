@@ -24,6 +24,7 @@ import numpy as np
 
 from common.messages import EventCommand, EventEstimates, Frame, Header, SolenoidSchedule
 from common.params import NominalModel
+from common.scenario import Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, deg_per_tick, ticks_to_reach
 from services.cpu2_fast import mras
 from services.cpu2_fast.delays import detect_delays
@@ -294,3 +295,8 @@ def _crossing_time(x: np.ndarray, level: float, rising: bool, start: int = 0) ->
     k = start + int(hit[0])
     frac = (level - x[k - 1]) / (x[k] - x[k - 1]) if x[k] != x[k - 1] else 0.0
     return (k - 1 + frac) * TICK_S
+
+
+def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
+    """CPU2 configured for ``scenario``'s start-up engine speed."""
+    return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm))

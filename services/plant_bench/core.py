@@ -20,6 +20,7 @@ import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams
+from common.scenario import Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick, ticks_to_reach
 from services.plant_bench import physics
 from services.plant_bench.coils import CoilActivation, coil_current
@@ -402,3 +403,14 @@ class PlantCore:
         level = self._event.supply_pa if self._event is not None else self._cycle_values["supply_pressure_kpa"] * 1e3
         noise = self._sensor_rng[3].standard_normal(n)
         return level + noise * (SUPPLY_NOISE_PA if self.config.noise else 0.0)
+
+
+def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
+    """A plant configured by ``scenario`` with its timed disturbances queued."""
+    actuator = ActuatorParams()
+    plant = PlantCore(PlantConfig(rpm=scenario.rpm, oil_temp_c=scenario.oil_temp_c, seed=seed, noise=scenario.noise,
+                                  actuator=actuator))
+    for d in scenario.disturbances:
+        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
+                                        ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
+    return plant
