@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from common.scenario import LEVEL_METRICS, RUN_METRICS, Scenario
+from common.scenario import RUN_METRICS, Expectation, Scenario
 
 REPORT_VERSION = 1
 """Version of the ``report.json`` layout; raised when a field changes meaning or is removed."""
@@ -190,19 +190,14 @@ def _group_view(cycles: Mapping[str, np.ndarray], group: int) -> dict[str, np.nd
 
 def _segments(view: Mapping[str, np.ndarray]) -> list[tuple[int, int]]:
     """Index ranges ``[start, stop)`` of consecutive closed-loop rows with one finite reference."""
-    closed = np.asarray(view["closed_loop"], dtype=bool) & np.isfinite(view["ref_mm"])
     ref_mm = view["ref_mm"]
-    segments: list[tuple[int, int]] = []
-    start = None
-    for index in range(len(ref_mm)):
-        if start is not None and not (closed[index] and abs(ref_mm[index] - ref_mm[start]) < REF_TOLERANCE_MM):
-            segments.append((start, index))
-            start = None
-        if start is None and closed[index]:
-            start = index
-    if start is not None:
-        segments.append((start, len(ref_mm)))
-    return segments
+    closed = np.asarray(view["closed_loop"], dtype=bool) & np.isfinite(ref_mm)
+    continues = np.zeros(len(ref_mm), dtype=bool)
+    continues[1:] = closed[1:] & closed[:-1] & (np.abs(np.diff(ref_mm)) < REF_TOLERANCE_MM)
+    breaks = np.append(np.flatnonzero(~continues), len(ref_mm))
+    starts = np.flatnonzero(closed & ~continues)
+    stops = breaks[np.searchsorted(breaks, starts, side="right")]
+    return [(int(start), int(stop)) for start, stop in zip(starts, stops)]
 
 
 def _measured(view: Mapping[str, np.ndarray], name: str) -> np.ndarray:
@@ -213,10 +208,11 @@ def _measured(view: Mapping[str, np.ndarray], name: str) -> np.ndarray:
 def _levels(view: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
     """One entry per closed-loop reference level of a group's ordered rows."""
     closed = np.asarray(view["closed_loop"], dtype=bool)
+    measured = _measured(view, "lift_mm")
     levels = []
     for start, stop in _segments(view):
         ref_mm = float(view["ref_mm"][start])
-        lift_ok = _measured(view, "lift_mm")[start:stop]
+        lift_ok = measured[start:stop]
         abs_error_mm = np.where(lift_ok, np.abs(view["lift_mm"][start:stop] - ref_mm), np.inf)
         steady_error_mm = abs_error_mm[STEADY_STATE_FROM_INDEX:]
         levels.append({
@@ -262,7 +258,7 @@ def _groups(cycles: Mapping[str, np.ndarray], window_cycles: int) -> list[dict[s
     entries = []
     for group in np.unique(np.asarray(cycles["group"])):
         view = _group_view(cycles, int(group))
-        window = slice(max(len(view["cycle"]) - window_cycles, 0), None)
+        window = _statistics_window(len(view["cycle"]), window_cycles)
         closed = bool(np.all(view["closed_loop"][window]))
         ref_mm = view["ref_mm"][window]
         single_ref = closed and np.all(np.abs(ref_mm - ref_mm[0]) < REF_TOLERANCE_MM)
@@ -275,6 +271,11 @@ def _groups(cycles: Mapping[str, np.ndarray], window_cycles: int) -> list[dict[s
             **_lift_statistics(view, window),
         })
     return entries
+
+
+def _statistics_window(n_rows: int, window_cycles: int) -> slice:
+    """The last ``window_cycles`` rows of a group (all of them, if it is shorter)."""
+    return slice(max(n_rows - window_cycles, 0), n_rows)
 
 
 def _zeta_convergence(zeta_hat: np.ndarray, identification_cycles: int) -> tuple[int | None, float | None]:
@@ -324,18 +325,18 @@ def _json_clean(value: Any) -> Any:
     return value
 
 
-def _evaluate(expectation: Any, report: Mapping[str, Any]) -> dict[str, Any]:
-    """Check one scenario expectation against the report.
+def _evaluate(expectation: Expectation, report: Mapping[str, Any]) -> dict[str, Any]:
+    """Check one scenario expectation against the report (without its expectations).
 
-    With ``ref_mm`` a level metric applies to every level at that reference; without,
-    the lift statistics apply to every group of a statistics run, and otherwise (and
-    the step metrics always) to every level. A run metric is read from the report.
-    A None value fails, and so does an expectation that matches nothing.
+    A run metric is read from the report. With ``ref_mm`` a level metric applies to every
+    level at that reference; without, the lift statistics apply to every group of a
+    statistics run, and otherwise (and the step metrics always) to every level. A None
+    value fails, and so does an expectation that matches nothing.
     """
     metric = expectation.metric
     if metric in RUN_METRICS:
-        subjects, values = ["run"], [report.get(metric)]
-    elif metric in LEVEL_METRICS:
+        subjects, values = ["run"], [report[metric]]
+    else:
         if expectation.ref_mm is None and metric in _GROUP_METRICS and report["groups"]:
             matched = [(f"group {entry['group']}", entry) for entry in report["groups"]]
         else:
@@ -346,8 +347,6 @@ def _evaluate(expectation: Any, report: Mapping[str, Any]) -> dict[str, Any]:
             ]
         subjects = [subject for subject, _ in matched]
         values = [entry[metric] for _, entry in matched]
-    else:
-        subjects, values = [], []
     passed = bool(values) and all(
         value is not None
         and (expectation.min is None or value >= expectation.min)
@@ -442,7 +441,7 @@ def _fmt(value: Any, spec: str = ".3f") -> str:
     """A number for the summary; an em dash for None."""
     if value is None:
         return "—"
-    if isinstance(value, bool) or isinstance(value, str):
+    if isinstance(value, (bool, str)):
         return str(value)
     return format(value, spec)
 
@@ -529,9 +528,11 @@ def _groups_section(groups: list[Mapping[str, Any]], paper: Mapping[str, Any]) -
         lines.append(
             f"| {group['group']} | {group['first_cycle']}–{last_cycle} | "
             f"{'closed' if group['closed_loop'] else 'open'} | {_fmt(group['ref_mm'], 'g')} | "
-            f"{_fmt(group['mean_mm'])} | {_fmt(group['sigma3_mm'])} | {_fmt(group['area_sigma3_pct'], '.2f')} |"
+            f"{_fmt(group['mean_mm'])} | {_fmt(group['sigma3_mm'])} |"
+            f" {_fmt(group['area_sigma3_pct'], '.2f')} |"
         )
-    loop = "closed" if all(group["closed_loop"] for group in groups) else "open"
+    n_closed = sum(group["closed_loop"] for group in groups)
+    loop = "closed" if n_closed == len(groups) else "open" if n_closed == 0 else "open and closed"
     worst_sigma3 = max((g["sigma3_mm"] for g in groups if g["sigma3_mm"] is not None), default=None)
     worst_area = max((g["area_sigma3_pct"] for g in groups if g["area_sigma3_pct"] is not None), default=None)
     means = [g["mean_mm"] for g in groups if g["mean_mm"] is not None]
@@ -539,12 +540,13 @@ def _groups_section(groups: list[Mapping[str, Any]], paper: Mapping[str, Any]) -
     return [
         *lines,
         "",
-        f"| {loop} loop | run | paper, open → closed loop ({paper['sigma3_ref_mm']:g} mm, worst of 5 groups) |",
+        f"| {loop} loop | run | paper, open → closed loop"
+        f" ({paper['sigma3_ref_mm']:g} mm, worst of 5 groups) |",
         "|---|---|---|",
         f"| worst lift 3σ (mm) | {_fmt(worst_sigma3)} | {paper['open_loop_sigma3_mm']:.2f} →"
         f" {paper['closed_loop_sigma3_mm']:.2f} |",
-        f"| worst lift-integral 3σ (%) | {_fmt(worst_area, '.2f')} | {paper['open_loop_area_sigma3_pct']:.2f} →"
-        f" {paper['closed_loop_area_sigma3_pct']:.2f} |",
+        f"| worst lift-integral 3σ (%) | {_fmt(worst_area, '.2f')} |"
+        f" {paper['open_loop_area_sigma3_pct']:.2f} → {paper['closed_loop_area_sigma3_pct']:.2f} |",
         f"| range of lift means (mm) | {f'{min(means):.2f}–{max(means):.2f}' if means else '—'} |"
         f" {low_mm:.2f}–{high_mm:.2f} (open loop) |",
         "",
@@ -583,7 +585,8 @@ def _expectations_section(expectations: list[Mapping[str, Any]]) -> list[str]:
         found = ", ".join(
             f"{subject}: {_fmt(value, '.4g')}" for subject, value in zip(result["subjects"], result["values"])
         ) or "nothing matched"
-        lines.append(f"- {'✓' if result['passed'] else '✗'} `{result['metric']}`{where} {bounds}: {found}")
+        mark = "✓" if result["passed"] else "✗"
+        lines.append(f"- {mark} `{result['metric']}`{where} {bounds}: {found}")
     return [*lines, ""]
 
 
@@ -603,7 +606,9 @@ def _versions_section(versions: Mapping[str, Any]) -> list[str]:
 # --- plots ----------------------------------------------------------------------------------
 
 
-def write_plots(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
+def write_plots(
+    cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path
+) -> list[Path]:
     """Draw the paper-style plots of a run as PNG files.
 
     ``lift_histograms.png`` (Figs. 12-13), ``step_response.png`` (Figs. 15-16, when
@@ -673,7 +678,8 @@ def _histogram_samples(
         for start, stop in _segments(view):
             steady_rows[start + STEADY_STATE_FROM_INDEX : stop] = True
         if window_cycles is not None:
-            window_rows = np.arange(len(closed)) >= len(closed) - window_cycles
+            window_rows = np.zeros(len(closed), dtype=bool)
+            window_rows[_statistics_window(len(closed), window_cycles)] = True
             if not closed[window_rows].any():
                 open_rows = window_rows
             elif closed[window_rows].all():
@@ -746,7 +752,8 @@ def _plot_step_response(plt: Any, view: Mapping[str, np.ndarray]) -> Any:
     for bound_mm in (-WITHIN_MM, WITHIN_MM):
         error_axes.axhline(bound_mm, color="grey", ls=":", lw=0.8)
     error_axes.set_ylabel("ref − lift (mm)")
-    for name, label in (("lag_ms", "lag command Δt_s"), ("lag_ff_ms", "feedforward"), ("lag_i_ms", "integral")):
+    lags = (("lag_ms", "lag command Δt_s"), ("lag_ff_ms", "feedforward"), ("lag_i_ms", "integral"))
+    for name, label in lags:
         lag_axes.plot(cycle, view[name], lw=0.8, label=label)
     lag_axes.set_ylabel("solenoid lag (ms)")
     lag_axes.set_xlabel("engine cycle")
@@ -858,9 +865,8 @@ def write_outputs(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = compute_report(cycles, scenario, run_info)
-    (out_dir / "report.json").write_text(
-        json.dumps(report, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False) + "\n", encoding="utf-8"
-    )
+    text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False)
+    (out_dir / "report.json").write_text(text + "\n", encoding="utf-8")
     write_summary(report, out_dir / "summary.md")
     write_plots(cycles, report, out_dir)
     write_cycles_csv(cycles, out_dir / "cycles.csv")

@@ -19,7 +19,6 @@ import numpy as np
 from common.messages import EventCommand, EventEstimates, GroundTruth
 from common.params import ActuatorParams
 from common.scenario import Scenario
-from common.timebase import TICK_S
 from services.cpu1_event.core import Cpu1Core, cpu1_from_scenario
 from services.cpu2_fast.core import Cpu2Core, cpu2_from_scenario
 from services.plant_bench.core import PlantCore, plant_from_scenario
@@ -58,6 +57,12 @@ class CycleLog:
     commands: dict[int, EventCommand] = field(default_factory=dict)
     estimates: dict[int, EventEstimates] = field(default_factory=dict)
     truths: dict[int, GroundTruth] = field(default_factory=dict)
+
+    def sim_s(self) -> float:
+        """Simulated time at which the last event was reported (transport-independent)."""
+        if not self.estimates:
+            return 0.0
+        return self.estimates[max(self.estimates)].header.sample_t_ns * 1e-9
 
     def columns(self, n_cycles: int) -> dict[str, np.ndarray]:
         """Per-cycle columns for cycles 0 … n_cycles − 1 (NaN where nothing was seen)."""
@@ -149,7 +154,7 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
 
         run_cores(cores, log, scenario.cycles, frame_ticks or scenario.frame_ticks, progress)
         columns.append(log.columns(scenario.cycles))
-        sim_s += cores.plant.tick * TICK_S
+        sim_s += log.sim_s()
         misses += cores.plant.late_edges
         trips += cores.plant.interlock_trips
         rejected += cores.plant.rejected_commands + cores.cpu2.rejected_commands

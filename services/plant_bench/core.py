@@ -200,7 +200,7 @@ class PlantCore:
             count = max(stop - self.tick, 1)
             part = slice(j, j + count)
             x = out["lift"][part]
-            physics.advance(self.state, self._event_params(), self.events, self._record(), self.tick * TICK_S,
+            physics.advance(self.state, self._event_params(), self.events, self._record(), self.tick,
                             count, TICK_S, self.config.substeps, x)
             ticks = np.arange(self.tick, self.tick + count)
             out["lift"][part] = self._lift_sensor(x)

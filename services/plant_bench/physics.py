@@ -209,17 +209,18 @@ def _build(decorate):
         s[S_SEATED] = 1.0 if seated else 0.0
 
     @decorate
-    def advance(s, prm, ev, rec, t0, n_ticks, dt, n_sub, out_x):
-        """Integrate n_ticks ticks of length dt from run time t0.
+    def advance(s, prm, ev, rec, tick0, n_ticks, dt, n_sub, out_x):
+        """Integrate n_ticks ticks of length dt from tick ``tick0`` (run time tick0·dt).
 
         ``out_x[j]`` receives the displacement at the start of tick j. Stage
-        changes happen exactly at the event times in ``ev``.
+        changes happen exactly at the event times in ``ev``. Times are formed
+        from whole tick numbers so that any split into frames gives the same bits.
         """
         h_max = dt / n_sub
         for j in range(n_ticks):
             out_x[j] = s[S_X]
-            t = t0 + j * dt
-            t_stop = t + dt
+            t = (tick0 + j) * dt
+            t_stop = (tick0 + j + 1) * dt
             while t < t_stop - 1e-15:
                 # stage changes due at t
                 if t >= ev[E_AIR_ON] and s[S_STAGE] == CLOSING and t < ev[E_RELEASE] and rec[R_OPENED] == 0.0 and math.isnan(rec[R_LATCH_T]):

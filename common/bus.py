@@ -1,0 +1,212 @@
+"""The bus: how a service shell publishes and receives messages.
+
+Two implementations with one interface:
+
+- ``ZenohBus``: a real Zenoh session; messages travel as msgpack (``common.codec``).
+- ``LocalNetwork`` / ``LocalBus``: an in-memory hub for driving shells in tests;
+  it runs the very same encode/decode, so a payload Zenoh would refuse is
+  refused here too.
+
+Incoming messages are decoded on the transport's thread and queued on
+``inbox`` as ``(topic_name, message)``; the service loop reads the queue, so
+callbacks stay short and never block. Undecodable payloads are counted in
+``rejects`` and dropped; the service goes on.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Callable
+
+import msgpack
+
+from common import topics
+from common.codec import RejectCounter, decode, encode
+
+log = logging.getLogger(__name__)
+
+MAX_MAP_BYTES = 65536
+
+
+def _decode_map(data: bytes) -> dict | None:
+    """A plain msgpack map (loop statistics), or None if it is not one."""
+    if len(data) > MAX_MAP_BYTES:
+        return None
+    try:
+        value = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception:  # noqa: BLE001 - any garbage is just not a map
+        return None
+    return value if isinstance(value, dict) else None
+
+
+class _BusBase:
+    """What both buses share: the inbox, the reject counter, the liveliness view."""
+
+    def __init__(self, bench_id: str, service: str) -> None:
+        self.bench_id = topics.validate_bench_id(bench_id)
+        self.service = service
+        self.inbox: queue.Queue = queue.Queue()
+        self.rejects = RejectCounter(log)
+        self._alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+
+    def _deliver(self, topic_name: str, data: bytes) -> None:
+        topic = topics.TOPICS[topic_name]
+        if topic.message_type is None:
+            value = _decode_map(data)
+            if value is None:
+                self._reject_map()
+                return
+            self.inbox.put((topic_name, value))
+            return
+        msg = self.rejects.decode(data, topic.message_type)
+        if msg is not None:
+            self.inbox.put((topic_name, msg))
+
+    def _reject_map(self) -> None:
+        self.rejects.by_reason["map: not_a_map"] = self.rejects.by_reason.get("map: not_a_map", 0) + 1
+        self.rejects.total += 1
+
+    def _set_alive(self, service: str, alive: bool) -> None:
+        with self._alive_lock:
+            (self._alive.add if alive else self._alive.discard)(service)
+
+    def alive(self) -> set[str]:
+        """Services whose liveliness token is visible now."""
+        with self._alive_lock:
+            return set(self._alive)
+
+
+class ZenohBus(_BusBase):
+    """A service's Zenoh session: publishers, subscribers, liveliness."""
+
+    def __init__(self, session, bench_id: str, service: str) -> None:
+        super().__init__(bench_id, service)
+        self._session = session
+        self._publishers: dict[str, object] = {}
+        self._subscribers: list[object] = []
+        self._token = None
+
+    @classmethod
+    def open(cls, options, bench_id: str, service: str) -> "ZenohBus":
+        """Open a session with ``options`` (``common.zenoh_conf.ZenohOptions``)."""
+        import zenoh
+
+        from common.zenoh_conf import build_config
+
+        return cls(zenoh.open(build_config(options)), bench_id, service)
+
+    def _publisher(self, topic_name: str, service: str | None):
+        k = topics.key(self.bench_id, topic_name, service)
+        pub = self._publishers.get(k)
+        if pub is None:
+            import zenoh
+
+            reliable = topics.TOPICS[topic_name].reliable
+            pub = self._session.declare_publisher(
+                k, congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP)
+            self._publishers[k] = pub
+        return pub
+
+    def publish(self, topic_name: str, msg) -> None:
+        """Encode and publish a message on its topic."""
+        self._publisher(topic_name, None).put(encode(msg))
+
+    def publish_map(self, topic_name: str, value: dict) -> None:
+        """Publish a plain map on this service's own key of a per-service topic (stats)."""
+        self._publisher(topic_name, self.service).put(msgpack.packb(value, use_bin_type=True))
+
+    def publish_raw(self, key_expr: str, data: bytes) -> None:
+        """Publish bytes on any key (tests and fault injection only)."""
+        self._session.put(key_expr, data)
+
+    def subscribe(self, topic_name: str) -> None:
+        """Queue every valid message of ``topic_name`` on ``inbox``."""
+        topic = topics.TOPICS[topic_name]
+        service = topics.ANY_SERVICE if topic.per_service else None
+        k = topics.key(self.bench_id, topic_name, service)
+        self._subscribers.append(
+            self._session.declare_subscriber(k, lambda sample: self._deliver(topic_name, sample.payload.to_bytes())))
+
+    def declare_alive(self) -> None:
+        """Declare this service's liveliness token."""
+        self._token = self._session.liveliness().declare_token(topics.liveliness_key(self.bench_id, self.service))
+
+    def watch_alive(self, on_change: Callable[[str, bool], None] | None = None) -> None:
+        """Track the bench's liveliness tokens in ``alive()``."""
+        import zenoh
+
+        def changed(sample) -> None:
+            service = str(sample.key_expr).rsplit("/", 1)[-1]
+            up = sample.kind == zenoh.SampleKind.PUT
+            self._set_alive(service, up)
+            if on_change is not None:
+                on_change(service, up)
+
+        self._subscribers.append(self._session.liveliness().declare_subscriber(
+            topics.liveliness_key(self.bench_id, topics.ANY_SERVICE), changed, history=True))
+
+    def close(self) -> None:
+        """Undeclare everything, then close the session."""
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with the session
+                pass
+        if self._token is not None:
+            self._token.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        self._session.close()
+
+
+class LocalNetwork:
+    """An in-memory hub joining ``LocalBus`` endpoints (tests of the shells)."""
+
+    def __init__(self) -> None:
+        self._subscribers: dict[str, list["LocalBus"]] = {}
+        self._members: list["LocalBus"] = []
+
+    def bus(self, bench_id: str, service: str) -> "LocalBus":
+        b = LocalBus(self, bench_id, service)
+        self._members.append(b)
+        return b
+
+    def _route(self, topic_name: str, data: bytes) -> None:
+        for b in self._subscribers.get(topic_name, []):
+            b._deliver(topic_name, data)
+
+    def _liveliness(self, service: str, up: bool) -> None:
+        for b in self._members:
+            b._set_alive(service, up)
+
+
+class LocalBus(_BusBase):
+    """One service's endpoint on a ``LocalNetwork``."""
+
+    def __init__(self, network: LocalNetwork, bench_id: str, service: str) -> None:
+        super().__init__(bench_id, service)
+        self._network = network
+
+    def publish(self, topic_name: str, msg) -> None:
+        self._network._route(topic_name, encode(msg))
+
+    def publish_map(self, topic_name: str, value: dict) -> None:
+        self._network._route(topic_name, msgpack.packb(value, use_bin_type=True))
+
+    def publish_raw_topic(self, topic_name: str, data: bytes) -> None:
+        self._network._route(topic_name, data)
+
+    def subscribe(self, topic_name: str) -> None:
+        self._network._subscribers.setdefault(topic_name, []).append(self)
+
+    def declare_alive(self) -> None:
+        self._network._liveliness(self.service, True)
+
+    def watch_alive(self, on_change: Callable[[str, bool], None] | None = None) -> None:
+        """Liveliness is tracked by the hub for every endpoint already."""
+
+    def close(self) -> None:
+        self._network._liveliness(self.service, False)

@@ -1,0 +1,84 @@
+"""Command-line options and start-up shared by the three service programs.
+
+``python -m services.plant_bench`` (and cpu2_fast, cpu1_event) all take the
+same bench and Zenoh options, open the bus the same way and stop cleanly on
+SIGINT or SIGTERM. ``main()`` parses and connects; ``run(bus, clock, core, …)``
+in each shell does the work (STYLE.md §5).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Callable
+
+import click
+
+from common.zenoh_conf import MODES, ZenohOptions
+
+MODES_OF_TIME = ("lockstep", "realtime")
+
+
+def service_options(func: Callable) -> Callable:
+    """Decorate a click command with the shared bench and Zenoh options."""
+    options = [
+        click.option("--bench-id", default="bench", show_default=True, envvar="VALVEBENCH_BENCH_ID",
+                     help="Bench name: keys live under valvebench/<bench-id>/."),
+        click.option("--mode", type=click.Choice(MODES_OF_TIME), default="realtime", show_default=True,
+                     envvar="VALVEBENCH_MODE", help="Time model."),
+        click.option("--zenoh-mode", type=click.Choice(MODES), default="peer", show_default=True,
+                     envvar="VALVEBENCH_ZENOH_MODE"),
+        click.option("--connect", multiple=True, envvar="VALVEBENCH_CONNECT",
+                     help="Zenoh endpoint to connect to (repeatable), e.g. tcp/router:7447."),
+        click.option("--listen", multiple=True, envvar="VALVEBENCH_LISTEN", help="Zenoh endpoint to listen on."),
+        click.option("--scenario", default="paper-steps-1200", show_default=True, envvar="VALVEBENCH_SCENARIO",
+                     help="Scenario name or TOML file that configures the core."),
+        click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the scenario's seed."),
+        click.option("--cycles", type=click.IntRange(min=1), default=None,
+                     help="Stop after this many cycles (lockstep runs)."),
+        click.option("--log-level", type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"]), default="INFO",
+                     show_default=True),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def zenoh_options(zenoh_mode: str, connect: tuple[str, ...], listen: tuple[str, ...]) -> ZenohOptions:
+    """Split comma-separated endpoints (from the environment) and build the options."""
+
+    def split(values: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(e.strip() for v in values for e in v.replace(" ", ",").split(",") if e.strip())
+
+    try:
+        return ZenohOptions(mode=zenoh_mode, connect=split(connect), listen=split(listen))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from exc
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (Python skips atexit on SIGTERM otherwise)."""
+    stop = threading.Event()
+
+    def handler(signum, frame) -> None:  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def setup_logging(level: str, service: str) -> logging.Logger:
+    logging.basicConfig(level=getattr(logging, level), format=f"%(asctime)s {service} %(levelname)s %(message)s")
+    return logging.getLogger(service)
+
+
+def load_scenario_or_exit(name: str, seed: int | None, cycles: int | None):
+    """The scenario, or exit 2 with its error."""
+    from common.scenario import ScenarioError, load_scenario
+
+    try:
+        return load_scenario(name).with_overrides(seed=seed, cycles=cycles)
+    except (ScenarioError, FileNotFoundError) as exc:
+        raise click.UsageError(str(exc)) from exc

@@ -1,0 +1,34 @@
+"""``python -m services.cpu1_event``: the CPU1 service."""
+
+from __future__ import annotations
+
+import click
+
+from common.bus import ZenohBus
+from common.clock import MonotonicClock
+from common.params import ActuatorParams
+from common.service_cli import load_scenario_or_exit, service_options, setup_logging, stop_on_signals, zenoh_options
+from services.cpu1_event import shell
+from services.cpu1_event.core import cpu1_from_scenario
+
+
+@click.command()
+@service_options
+def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, log_level) -> None:
+    """CPU1: once-per-event feedforward + PI, crank-synchronised commands."""
+    setup_logging(log_level, "cpu1")
+    sc = load_scenario_or_exit(scenario, seed, cycles)
+    stop = stop_on_signals()
+    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "cpu1")
+    try:
+        for topic in shell.subscriptions():
+            bus.subscribe(topic)
+        bus.watch_alive()
+        bus.declare_alive()
+        shell.run(bus, MonotonicClock(), cpu1_from_scenario(sc, ActuatorParams().nominal()), stop)
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+"""The CPU1 service's shell: estimates in, one command per event out.
+
+At start-up CPU1 repeats its command for cycle 0 until the first estimates
+arrive (a publication before CPU2's subscription is routed would be lost);
+CPU2 drops the repeats. Operator set-points arrive as injections of
+``lift_mm``, ``open_deg`` or ``close_deg``.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+
+from common.clock import MonotonicClock
+from common.messages import EventEstimates, Injection
+from common.stats import LoopStats
+from services.cpu1_event.core import Cpu1Core
+
+log = logging.getLogger("cpu1")
+START_REPEAT_S = 0.25
+REFERENCES = ("lift_mm", "open_deg", "close_deg")
+
+
+def subscriptions() -> tuple[str, ...]:
+    """Topics CPU1 listens to (checked against common.topics by a test)."""
+    return ("estimates", "injection")
+
+
+def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats_period_s: float = 1.0,
+        wait_for: tuple[str, ...] = ("cpu2", "plant")) -> None:
+    """The CPU1 loop; returns when ``stop`` is set."""
+    stats = LoopStats("cpu1")
+    started = False
+    next_start = clock.now_ns()
+    next_stats = clock.now_ns() + int(stats_period_s * 1e9)
+    while not stop.is_set():
+        now = clock.now_ns()
+        if not started and now >= next_start and all(s in bus.alive() for s in wait_for):
+            bus.publish("command", core.start())
+            next_start = now + int(START_REPEAT_S * 1e9)
+        try:
+            topic, msg = bus.inbox.get(timeout=0.02)
+        except queue.Empty:
+            topic, msg = None, None
+        if isinstance(msg, EventEstimates):
+            arrived = clock.wall_ns()
+            if msg.header.wall_ns:
+                stats.latency("estimate_latency", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+            started = True
+            t0 = clock.now_ns()
+            cmd = core.on_estimates(msg)
+            bus.publish("command", cmd)
+            stats.latency("event_exec", (clock.now_ns() - t0) * 1e-9)
+            stats.count("events")
+            stats.count("invalid_events", 0 if msg.valid else 1)
+            stats.values.update({"cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3, "ref_mm": cmd.ref_lift_m * 1e3,
+                                 "closed_loop": cmd.closed_loop, "zeta_open_hat": msg.zeta_open_hat,
+                                 "zeta_close_hat": msg.zeta_close_hat, "lag_ms": cmd.lag_s * 1e3})
+        elif isinstance(msg, Injection) and msg.quantity in REFERENCES:
+            try:
+                core.set_reference(msg.quantity, msg.value)
+                log.info("set %s = %g", msg.quantity, msg.value)
+                stats.count("setpoints")
+            except ValueError as exc:
+                log.warning("set-point refused: %s", exc)
+                stats.count("setpoints_refused")
+        if now >= next_stats:
+            next_stats = now + int(stats_period_s * 1e9)
+            stats.counters["rejected"] = bus.rejects.total
+            bus.publish_map("stats", stats.snapshot())

@@ -1,0 +1,33 @@
+"""``python -m services.cpu2_fast``: the CPU2 service."""
+
+from __future__ import annotations
+
+import click
+
+from common.bus import ZenohBus
+from common.clock import MonotonicClock
+from common.params import ActuatorParams
+from common.service_cli import load_scenario_or_exit, service_options, setup_logging, stop_on_signals, zenoh_options
+from services.cpu2_fast import shell
+from services.cpu2_fast.core import cpu2_from_scenario
+
+
+@click.command()
+@service_options
+def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, log_level) -> None:
+    """CPU2: the 40 µs loop (MRAS, delay detection, solenoid edges)."""
+    setup_logging(log_level, "cpu2")
+    sc = load_scenario_or_exit(scenario, seed, cycles)
+    stop = stop_on_signals()
+    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "cpu2")
+    try:
+        for topic in shell.subscriptions():
+            bus.subscribe(topic)
+        bus.declare_alive()
+        shell.run(bus, MonotonicClock(), cpu2_from_scenario(sc, ActuatorParams().nominal()), stop)
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    main()

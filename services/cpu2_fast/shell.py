@@ -1,0 +1,67 @@
+"""The CPU2 service's shell: frames in, estimates out; commands in, edges out.
+
+Frames are checked by sequence number (lost or out-of-order frames are
+counted); every estimate carries, as its latency stamp, the wall time its
+closing-window frame arrived, so CPU1 can measure CPU2's compute plus the link
+against the paper's 1 ms budget.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+from common.clock import MonotonicClock
+from common.messages import EventCommand, Frame
+from common.stats import LoopStats
+from services.cpu2_fast.core import Cpu2Core
+
+
+def subscriptions() -> tuple[str, ...]:
+    """Topics CPU2 listens to (checked against common.topics by a test)."""
+    return ("frame", "command")
+
+
+def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
+    """The CPU2 loop; returns when ``stop`` is set."""
+    stats = LoopStats("cpu2")
+    last_seq: int | None = None
+    scheduled: set[int] = set()
+    next_stats = clock.now_ns() + int(stats_period_s * 1e9)
+    while not stop.is_set():
+        try:
+            topic, msg = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            topic, msg = None, None
+        if isinstance(msg, Frame):
+            arrived = clock.wall_ns()
+            if msg.header.wall_ns:
+                stats.latency("frame_transport", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+            if last_seq is not None and msg.header.seq != last_seq + 1:
+                stats.count("frames_lost" if msg.header.seq > last_seq + 1 else "frames_out_of_order",
+                            abs(msg.header.seq - last_seq - 1) or 1)
+            last_seq = msg.header.seq
+            t0 = clock.now_ns()
+            for est in core.on_frame(msg):
+                est.header.wall_ns = arrived
+                bus.publish("estimates", est)
+                stats.count("estimates")
+            stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
+            stats.count("frames")
+        elif isinstance(msg, EventCommand):
+            if msg.cycle in scheduled:  # CPU1 repeats its first command until it is heard
+                stats.count("duplicate_commands")
+            else:
+                scheduled.add(msg.cycle)
+                scheduled.discard(msg.cycle - 64)
+                sched = core.on_command(msg)
+                bus.publish("schedule", sched)
+                stats.count("schedules")
+        now = clock.now_ns()
+        if now >= next_stats:
+            next_stats = now + int(stats_period_s * 1e9)
+            stats.values.update({"zeta_open_hat": core.zeta_open.zeta, "zeta_close_hat": core.zeta_close.zeta,
+                                 "converged": core.zeta_open.converged and core.zeta_close.converged,
+                                 "rejected_commands": core.rejected_commands})
+            stats.counters["rejected"] = bus.rejects.total
+            bus.publish_map("stats", stats.snapshot())

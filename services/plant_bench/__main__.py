@@ -1,0 +1,43 @@
+"""``python -m services.plant_bench``: the plant service."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from common.bus import ZenohBus
+from common.clock import MonotonicClock
+from common.service_cli import load_scenario_or_exit, service_options, setup_logging, stop_on_signals, zenoh_options
+from services.plant_bench import shell
+from services.plant_bench.core import plant_from_scenario
+
+
+@click.command()
+@service_options
+@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True,
+              envvar="VALVEBENCH_FRAME_TICKS", help="40 µs ticks per published frame.")
+def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, log_level, frame_ticks) -> None:
+    """The EPVA plant: physics, sensors, crank; the bench's time master."""
+    log = setup_logging(log_level, "plant")
+    sc = load_scenario_or_exit(scenario, seed, cycles)
+    stop = stop_on_signals()
+    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "plant")
+    try:
+        for topic in shell.subscriptions():
+            bus.subscribe(topic)
+        bus.watch_alive()
+        bus.declare_alive()
+        core = plant_from_scenario(sc, sc.seed)
+        settings = shell.PlantShellSettings(mode=mode, frame_ticks=frame_ticks,
+                                            max_cycles=None if cycles is None else sc.cycles + 1)
+        shell.run(bus, MonotonicClock(), core, settings, stop)
+    except shell.ParticipantLost as exc:
+        log.error("%s", exc)
+        sys.exit(3)
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""The plant service's shell: receive edges and injections, step the core, publish frames.
+
+Lockstep: the plant never simulates a tick at or past the horizon CPU2 has
+granted; while it waits it watches the controllers' liveliness, and a lost
+participant ends the run with ``ParticipantLost``. Realtime: frames are paced
+by the wall clock; an edge that arrives after its tick is a deadline miss.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+
+from common.clock import MonotonicClock
+from common.messages import Frame, Injection, SolenoidSchedule
+from common.stats import LoopStats
+from common.timebase import TICK_NS
+from services.plant_bench.core import PlantCore
+
+log = logging.getLogger("plant")
+
+
+class ParticipantLost(RuntimeError):
+    """A controller disappeared while the lockstep plant waited for it."""
+
+
+@dataclass(frozen=True)
+class PlantShellSettings:
+    mode: str = "realtime"
+    frame_ticks: int = 25
+    participants: tuple[str, ...] = ("cpu2", "cpu1")
+    lost_after_s: float = 3.0
+    """Lockstep: how long a participant may be missing while the plant waits."""
+    start_timeout_s: float = 30.0
+    stats_period_s: float = 1.0
+    max_cycles: int | None = None
+    """Stop after this many engine cycles (None: run until stopped)."""
+
+
+def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSettings, stop: threading.Event) -> None:
+    """The plant loop; returns when ``stop`` is set or ``max_cycles`` are done."""
+    stats = LoopStats("plant")
+    horizon = 0
+    t_start = clock.now_ns()
+    epoch_wall = clock.wall_ns()
+    next_stats = t_start + int(settings.stats_period_s * 1e9)
+    missing_since: int | None = None
+
+    def handle(topic: str, msg) -> None:
+        nonlocal horizon
+        if topic == "schedule" and isinstance(msg, SolenoidSchedule):
+            before = core.late_edges
+            core.apply_schedule(msg)
+            stats.count("late_edges", core.late_edges - before)
+            horizon = max(horizon, msg.horizon_tick)
+        elif topic == "injection" and isinstance(msg, Injection):
+            try:
+                log.info("injection: %s", core.apply_injection(msg))
+                stats.count("injections")
+            except ValueError as exc:
+                log.warning("injection refused: %s", exc)
+                stats.count("injections_refused")
+
+    def drain(block_s: float = 0.0) -> bool:
+        got = False
+        try:
+            item = bus.inbox.get(timeout=block_s) if block_s > 0 else bus.inbox.get_nowait()
+            handle(*item)
+            got = True
+            while True:
+                handle(*bus.inbox.get_nowait())
+        except queue.Empty:
+            return got
+
+    if settings.mode == "lockstep":
+        _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
+    while not stop.is_set():
+        drain()
+        if settings.max_cycles is not None and core.cycle >= settings.max_cycles:
+            break
+        if settings.mode == "lockstep":
+            n = min(settings.frame_ticks, horizon - core.tick)
+            if n <= 0:
+                if not drain(block_s=0.05):
+                    missing = [p for p in settings.participants if p not in bus.alive()]
+                    now = clock.now_ns()
+                    if missing:
+                        missing_since = missing_since or now
+                        if now - missing_since > settings.lost_after_s * 1e9:
+                            raise ParticipantLost(f"lockstep plant at tick {core.tick} (cycle {core.cycle}) lost "
+                                                  f"{', '.join(missing)}")
+                    else:
+                        missing_since = None
+                    stats.count("horizon_waits")
+                continue
+        else:
+            n = settings.frame_ticks
+            due = t_start + (core.tick + n) * TICK_NS
+            clock.sleep_until(due)
+            stats.latency("frame_lateness", max(clock.now_ns() - due, 0) * 1e-9)
+        t0 = clock.now_ns()
+        frame, truths = core.step(n)
+        frame.header.wall_ns = clock.wall_ns()
+        bus.publish("frame", frame)
+        for t in truths:
+            bus.publish("truth", t)
+        stats.latency("step_exec", (clock.now_ns() - t0) * 1e-9)
+        stats.count("frames")
+        now = clock.now_ns()
+        if now >= next_stats:
+            next_stats = now + int(settings.stats_period_s * 1e9)
+            _publish_stats(bus, stats, core, now - t_start, epoch_wall, settings.mode)
+    _publish_stats(bus, stats, core, clock.now_ns() - t_start, epoch_wall, settings.mode)
+
+
+def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_wall: int, mode: str) -> None:
+    sim_s = core.tick * TICK_NS * 1e-9
+    stats.values.update({
+        "mode": mode, "tick": core.tick, "cycle": core.cycle, "sim_s": sim_s,
+        "rtf": sim_s / (wall_ns * 1e-9) if wall_ns > 0 else None, "epoch_wall_ns": epoch_wall,
+        "oil_temp_c": core.values["oil_temp_c"], "rpm": core.rpm, "interlock_trips": core.interlock_trips,
+        "late_edges": core.late_edges, "rejected": bus.rejects.total,
+    })
+    stats.counters["rejected"] = bus.rejects.total
+    bus.publish_map("stats", stats.snapshot())
+
+
+def _wait_for(bus, services: tuple[str, ...], timeout_s: float, stop: threading.Event) -> None:
+    """Block until every service in ``services`` shows its liveliness token."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set():
+        missing = [s for s in services if s not in bus.alive()]
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise ParticipantLost(f"lockstep plant: {', '.join(missing)} never came up")
+        time.sleep(0.02)
+
+
+def subscriptions() -> tuple[str, ...]:
+    """Topics the plant listens to (checked against common.topics by a test)."""
+    return ("schedule", "injection")
+
+
+__all__ = ["Frame", "ParticipantLost", "PlantShellSettings", "run", "subscriptions"]

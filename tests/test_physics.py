@@ -1,0 +1,331 @@
+"""EPVA truth model (services/plant_bench/physics.py) and the plant core around it.
+
+Layers (STYLE.md §9): golden tables from MODEL.md §3, the same model two ways
+(the numba integrator against the interpreted fine-step reference), invariants
+with Hypothesis, and the plant core's bookkeeping (frame-size independence,
+seeding, quantisation, interlock, late edges, injections).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.messages import Header, Injection, SolenoidSchedule
+from common.params import ActuatorParams
+from common.timebase import TICK_S, cycle_period_s
+from services.plant_bench import physics
+from services.plant_bench.core import LIFT_QUANTUM_M, PlantConfig, PlantCore
+from services.plant_bench.oil import at_temperature
+from valvebench.sweep import sweep_point
+
+ACTUATOR = ActuatorParams()
+STOP_M = ACTUATOR.stroke_stop_m
+
+# -- golden table (MODEL.md §3, noise off, 40 °C) ---------------------------------
+
+# rpm, lag_ms, lift_mm, opens_ms, peak_ms, dwell_ms, seat_ms, seat_speed_m_s
+TIMING_TABLE = [
+    (1200, 3.4, 2.94, 3.81, 5.26, 21.5, 29.3, 0.37),
+    (1200, 5.0, 8.99, 3.81, 6.62, 20.2, 31.4, 0.38),
+    (5000, 5.0, 8.99, 3.81, 6.62, 1.2, 12.4, 0.38),
+]
+
+LIFT_VS_LAG = [(3.0, 1.30), (3.4, 2.94), (3.8, 4.59), (4.2, 6.16), (4.6, 7.64), (5.0, 8.99), (5.4, 10.21),
+               (5.8, 11.29)]
+
+
+@pytest.mark.parametrize(("rpm", "lag_ms", "lift_mm", "open_ms", "peak_ms", "dwell_ms", "seat_ms", "speed"),
+                         TIMING_TABLE)
+def test_timing_table_of_model_md(rpm, lag_ms, lift_mm, open_ms, peak_ms, dwell_ms, seat_ms, speed):
+    p = sweep_point(rpm, 40.0, lag_ms * 1e-3)
+    assert p["lift_mm"] == pytest.approx(lift_mm, abs=0.15)
+    assert p["open_ms"] == pytest.approx(open_ms, abs=0.1)
+    assert p["peak_ms"] == pytest.approx(peak_ms, abs=0.1)
+    # MODEL.md's dwell is t6 − t_p
+    assert p["dwell_ms"] == pytest.approx(dwell_ms, abs=0.1)
+    assert p["seat_ms"] == pytest.approx(seat_ms, abs=0.1)
+    assert p["seat_speed_m_s"] == pytest.approx(speed, abs=0.02)
+
+
+@pytest.mark.parametrize(("lag_ms", "lift_mm"), LIFT_VS_LAG)
+def test_lift_against_lag_row_of_model_md(lag_ms, lift_mm):
+    assert sweep_point(1200, 40.0, lag_ms * 1e-3)["lift_mm"] == pytest.approx(lift_mm, abs=0.15)
+
+
+def test_dwell_exists_at_1200_and_is_short_at_5000():
+    slow, fast = sweep_point(1200, 40.0, 5e-3), sweep_point(5000, 40.0, 5e-3)
+    assert slow["dwell_ms"] > 15.0
+    assert 0.0 < fast["dwell_ms"] < 3.0
+
+
+# -- the same model two ways --------------------------------------------------------
+
+PRM_40 = physics.param_vector(at_temperature(ACTUATOR, 40.0).params)
+T1_S = 10 * TICK_S
+DELTA1_S = ACTUATOR.delta1_electrical_s + ACTUATOR.delta1_magnetic_s
+DELTA2_S = ACTUATOR.delta2_electrical_s + ACTUATOR.delta2_magnetic_s
+
+
+def _one_event(kernel, rpm: float, lag_s: float, n_sub: int, n_ticks: int = 875, prm: np.ndarray = PRM_40):
+    """One valve event (solenoid 1 on for 25 % of the cycle) integrated by ``kernel``."""
+    state, events, record = physics.new_state(), physics.new_events(), physics.new_record()
+    events[physics.E_AIR_ON] = T1_S + DELTA1_S
+    events[physics.E_AIR_OFF] = max(T1_S + lag_s + DELTA2_S, events[physics.E_AIR_ON])
+    events[physics.E_RELEASE] = T1_S + 0.25 * cycle_period_s(rpm) + ACTUATOR.delta1_off_s
+    x = np.empty(n_ticks)
+    kernel(state, prm, events, record, 0.0, n_ticks, TICK_S, n_sub, x)
+    return x, record, state
+
+
+@pytest.mark.parametrize(("rpm", "lag_s"), [(1200, 3.4e-3), (1200, 5.0e-3), (1200, 5.8e-3), (5000, 4.2e-3),
+                                            (5000, 5.0e-3)])
+def test_fast_integrator_matches_fine_step_reference(rpm, lag_s):
+    n_sub = PlantConfig().substeps
+    x_fast, rec_fast, _ = _one_event(physics.advance, rpm, lag_s, n_sub)
+    x_ref, rec_ref, _ = _one_event(physics.advance_reference, rpm, lag_s, 40)  # 1 µs steps
+    assert rec_ref[physics.R_OPENED] == 1.0 and math.isfinite(rec_ref[physics.R_SEAT_T])
+    assert np.max(np.abs(x_fast - x_ref)) < 5e-6
+    assert abs(rec_fast[physics.R_SEAT_T] - rec_ref[physics.R_SEAT_T]) < 5e-6
+    assert abs(rec_fast[physics.R_PEAK_X] - rec_ref[physics.R_PEAK_X]) < 2e-6
+
+
+def test_compiled_kernel_is_the_interpreted_source():
+    """At the same step the numba kernel and the interpreted one differ only by rounding."""
+    x_fast, rec_fast, _ = _one_event(physics.advance, 5000, 5e-3, 2, n_ticks=400)
+    x_ref, rec_ref, _ = _one_event(physics.advance_reference, 5000, 5e-3, 2, n_ticks=400)
+    assert np.max(np.abs(x_fast - x_ref)) < 1e-12
+    np.testing.assert_allclose(rec_fast, rec_ref, rtol=1e-9, atol=1e-12)
+
+
+# -- invariants -----------------------------------------------------------------------
+
+
+@settings(max_examples=40, deadline=None)
+@given(lag_ms=st.floats(0.5, 9.0), rpm=st.sampled_from([1200.0, 5000.0]), temp_c=st.floats(0.0, 100.0))
+def test_displacement_stays_between_seat_and_stop(lag_ms, rpm, temp_c):
+    prm = physics.param_vector(at_temperature(ACTUATOR, temp_c).params)
+    x, _, state = _one_event(physics.advance, rpm, lag_ms * 1e-3, 2, prm=prm)
+    assert np.all(np.isfinite(x))
+    assert x.min() >= 0.0
+    assert x.max() <= STOP_M
+    assert 0.0 <= state[physics.S_X] <= STOP_M
+
+
+@settings(max_examples=40, deadline=None)
+@given(a_ms=st.floats(3.0, 6.0), b_ms=st.floats(3.0, 6.0))
+def test_lift_is_monotone_in_lag(a_ms, b_ms):
+    lo, hi = sorted((a_ms, b_ms))
+    lift_lo = sweep_point(1200, 40.0, lo * 1e-3)["lift_mm"]
+    lift_hi = sweep_point(1200, 40.0, hi * 1e-3)["lift_mm"]
+    assert lift_lo <= lift_hi
+
+
+def _single_event_frame(lag_s: float, rpm: float = 1200.0, sol2: bool = True):
+    plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
+    period = int(round(cycle_period_s(rpm) / TICK_S))
+    lag_ticks = int(round(lag_s / TICK_S))
+    ticks, channels, levels = [10, 10 + period // 4], [1, 1], [1, 0]
+    if sol2:
+        ticks += [10 + lag_ticks, 10 + lag_ticks + 100]
+        channels += [2, 2]
+        levels += [1, 0]
+    plant.apply_schedule(_schedule(ticks, channels, levels))
+    frame, truths = plant.step(period)
+    return plant, frame, truths
+
+
+def _schedule(ticks, channels, levels, cycle: int = 0, horizon: int = 0) -> SolenoidSchedule:
+    return SolenoidSchedule(header=Header(sender="test"), cycle=cycle, edge_tick=np.array(ticks, dtype=np.int64),
+                            channel=np.array(channels, dtype=np.int8), level=np.array(levels, dtype=np.int8),
+                            horizon_tick=horizon)
+
+
+@pytest.mark.parametrize("lag_ms", [1.0, 2.0, 2.5])
+def test_lag_too_short_for_the_air_force_gives_no_opening(lag_ms):
+    # Δt = Δt_s + δ2 − δ1 ≤ 0: solenoid 2 cuts the air before it arrives
+    plant, frame, _ = _single_event_frame(lag_ms * 1e-3)
+    assert np.all(frame.lift_m == 0.0)
+    assert plant._event.record[physics.R_OPENED] == 0.0
+
+
+@pytest.mark.parametrize("lag_ms", [6.0, 6.5, 8.0])
+def test_stroke_stop_caps_lift_for_long_lags(lag_ms):
+    plant, frame, _ = _single_event_frame(lag_ms * 1e-3)
+    assert frame.lift_m.max() == pytest.approx(STOP_M, abs=LIFT_QUANTUM_M)
+    assert plant._event.record[physics.R_PEAK_X] == pytest.approx(STOP_M, abs=1e-12)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG physics.py substep: a valve resting on the stroke stop when the air "
+                   "goes (lag >= 6.2 ms) never latches (the reversal test needs v > 0, but the stop clamped v to 0); "
+                   "it falls back in the opening stage, no seat is recorded and no GroundTruth is published")
+@pytest.mark.parametrize("lag_ms", [6.5, 8.0])
+def test_long_lag_latches_at_the_stop_and_seats(lag_ms):
+    p = sweep_point(1200, 40.0, lag_ms * 1e-3)
+    assert p["lift_mm"] == pytest.approx(STOP_M * 1e3, abs=1e-6)
+    assert p["dwell_ms"] > 15.0
+    assert math.isfinite(p["seat_ms"])
+
+
+def test_no_solenoid_2_runs_to_the_stop_and_interlock_ends_the_event():
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_schedule(_schedule([10], [1], [1]))  # solenoid 1 on, no off edge
+    frame, truths = plant.step(2500)
+    limit_ticks = int(round(min(plant.config.max_sol1_on_s, plant.config.max_sol1_on_fraction * 0.1) / TICK_S))
+    assert plant.interlock_trips == 1
+    assert frame.lift_m.max() == pytest.approx(STOP_M, abs=LIFT_QUANTUM_M)
+    # coil 1 carries its hold current until the trip, then decays
+    assert frame.coil1_a[10 + limit_ticks - 1] > 0.9
+    assert frame.coil1_a[10 + limit_ticks + 50] < 0.01
+    assert len(truths) == 1 and truths[0].interlock_trips == 1
+    assert math.isfinite(truths[0].seat_s)
+
+
+# -- the plant core -------------------------------------------------------------------
+
+
+def _two_cycle_schedule(rpm: float = 1200.0) -> SolenoidSchedule:
+    period = int(round(cycle_period_s(rpm) / TICK_S))
+    ticks, channels, levels = [], [], []
+    for c, lag in ((0, 125), (1, 100)):
+        t1 = 10 + c * period
+        ticks += [t1, t1 + lag, t1 + period // 4, t1 + lag + 100]
+        channels += [1, 2, 1, 2]
+        levels += [1, 1, 0, 0]
+    return _schedule(ticks, channels, levels, horizon=2 * period)
+
+
+FRAME_FIELDS = ("lift_m", "coil1_a", "coil2_a", "supply_pa", "crank_deg")
+
+
+def _run_plant(frame_ticks: int, seed: int = 1, noise: bool = True, total: int = 5000):
+    plant = PlantCore(PlantConfig(seed=seed, noise=noise))
+    plant.apply_schedule(_two_cycle_schedule())
+    chunks = {name: [] for name in FRAME_FIELDS}
+    truths = []
+    while plant.tick < total:
+        frame, tr = plant.step(min(frame_ticks, total - plant.tick))
+        for name in FRAME_FIELDS:
+            chunks[name].append(getattr(frame, name))
+        truths += tr
+    return {name: np.concatenate(v) for name, v in chunks.items()}, truths
+
+
+def _truth_fields(t) -> tuple:
+    return tuple(getattr(t, f.name) for f in fields(t) if f.name != "header")
+
+
+def test_plant_results_do_not_depend_on_frame_size():
+    reference, truths_ref = _run_plant(2500)
+    assert len(truths_ref) == 2
+    for frame_ticks in (1, 25):
+        other, truths = _run_plant(frame_ticks)
+        for name in FRAME_FIELDS:
+            assert reference[name].tobytes() == other[name].tobytes(), (frame_ticks, name)
+        # the truth record is not quantised: the kernel's run time t0 + j·dt rounds differently with the
+        # frame boundaries, so it agrees to rounding only (about 1e-17 m seen)
+        assert len(truths) == len(truths_ref)
+        for t, r in zip(truths, truths_ref):
+            assert _truth_fields(t) == pytest.approx(_truth_fields(r), rel=1e-12, abs=1e-15)
+
+
+def test_same_seed_same_frames_different_seed_different_frames():
+    a, truths_a = _run_plant(2500, seed=7)
+    b, truths_b = _run_plant(2500, seed=7)
+    c, truths_c = _run_plant(2500, seed=8)
+    for name in FRAME_FIELDS:
+        assert a[name].tobytes() == b[name].tobytes()
+    assert [_truth_fields(t) for t in truths_a] == [_truth_fields(t) for t in truths_b]
+    for name in ("lift_m", "coil1_a", "coil2_a", "supply_pa"):
+        assert not np.array_equal(a[name], c[name]), name
+    assert truths_a[0].lift_m != truths_c[0].lift_m
+
+
+def test_noise_off_lift_is_the_physics_quantised_to_15_um():
+    frames, truths = _run_plant(2500, noise=False, total=2500)
+    lift = frames["lift_m"]
+    counts = lift / LIFT_QUANTUM_M
+    assert np.max(np.abs(counts - np.round(counts))) < 1e-9
+    assert len(np.unique(np.round(counts))) > 100
+    # the truth peak, quantised, is the largest reading
+    assert lift.max() == pytest.approx(round(truths[0].lift_m / LIFT_QUANTUM_M) * LIFT_QUANTUM_M, abs=1e-12)
+    x, _, _ = _one_event(physics.advance, 1200, 125 * TICK_S, 2, n_ticks=2500)
+    assert np.max(np.abs(lift - x)) <= 0.5 * LIFT_QUANTUM_M + 1e-12
+
+
+def test_noise_on_lift_is_quantised_but_noisy():
+    noisy, _ = _run_plant(2500, noise=True, total=2500)
+    clean, _ = _run_plant(2500, noise=False, total=2500)
+    counts = noisy["lift_m"] / LIFT_QUANTUM_M
+    assert np.max(np.abs(counts - np.round(counts))) < 1e-9
+    assert not np.array_equal(noisy["coil1_a"], clean["coil1_a"])
+
+
+def test_sol1_interlock_trips_once_and_is_counted():
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_schedule(_schedule([10, 135, 235], [1, 2, 2], [1, 1, 0]))  # no solenoid-1 off edge
+    plant.step(1000)
+    assert plant.interlock_trips == 0
+    plant.step(1500)
+    assert plant.interlock_trips == 1
+    assert plant._sol[1] == 0
+
+
+def test_edge_in_the_past_is_late_and_applied_now():
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.step(100)
+    plant.apply_schedule(_schedule([50], [1], [1]))
+    assert plant.late_edges == 1
+    frame, _ = plant.step(10)
+    assert frame.coil1_a[0] == 0.0 and frame.coil1_a[1] > 0.0  # the coil is switched at tick 100
+
+
+def _injection(quantity: str, value: float, ramp_s: float = 0.0) -> Injection:
+    return Injection(header=Header(sender="test"), quantity=quantity, value=value, ramp_s=ramp_s)
+
+
+@pytest.mark.parametrize(("quantity", "value"), [("oil_temperature", 80.0), ("oil_temp_c", 151.0),
+                                                 ("oil_temp_c", -31.0), ("rpm", math.nan), ("rpm", math.inf),
+                                                 ("supply_pressure_kpa", 50.0)])
+def test_bad_injection_is_refused_and_changes_nothing(quantity, value):
+    def run(inject: bool):
+        plant = PlantCore(PlantConfig(seed=3))
+        plant.apply_schedule(_two_cycle_schedule())
+        first, _ = plant.step(100)
+        if inject:
+            before = dict(plant.values)
+            with pytest.raises(ValueError):
+                plant.apply_injection(_injection(quantity, value))
+            assert plant.values == before
+        rest, truths = plant.step(4900)
+        return np.concatenate([first.lift_m, rest.lift_m]), [_truth_fields(t) for t in truths], plant.values
+
+    lift_a, truths_a, values_a = run(False)
+    lift_b, truths_b, values_b = run(True)
+    assert lift_a.tobytes() == lift_b.tobytes()
+    assert truths_a == truths_b
+    assert values_a == values_b
+
+
+def test_oil_temperature_injection_takes_effect_at_the_next_cycle_start():
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_schedule(_two_cycle_schedule())
+    plant.step(100)
+    ack = plant.apply_injection(_injection("oil_temp_c", 80.0))
+    assert "oil_temp_c" in ack
+    _, truths = plant.step(2300)  # cycle 0 ends at tick 2500
+    assert plant.values["oil_temp_c"] == 40.0
+    _, later = plant.step(2600)
+    t0, t1 = truths[0], later[0]
+    assert (t0.cycle, t1.cycle) == (0, 1)
+    assert t0.oil_temp_c == 40.0 and t1.oil_temp_c == 80.0
+    hot = at_temperature(ACTUATOR, 80.0).params
+    assert t0.zeta_open == pytest.approx(ACTUATOR.zeta_open)
+    assert t1.zeta_open == pytest.approx(hot.zeta_open)
+    # thinner oil opens further at the same lag (4.0 ms: 6.16 mm at 40 °C)
+    assert t1.lift_m > sweep_point(1200, 40.0, 4.0e-3)["lift_mm"] * 1e-3 + 0.5e-3

@@ -1,0 +1,174 @@
+"""Batch runs over Zenoh: the three services as processes, the runner listening.
+
+The runner starts plant, CPU2 and CPU1 as child processes on loopback with
+explicit endpoints (or joins a router), collects commands, estimates and
+ground truth from the bus into the same per-cycle log as the in-process
+transport, and stops the children when the last cycle is reported. A child
+that dies ends the run with ``BenchFailure`` and what was collected so far.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+from common.messages import EventCommand, EventEstimates, GroundTruth
+from common.scenario import Scenario
+from common.zenoh_conf import ZenohOptions, loopback_endpoint
+from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
+
+SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
+QUIET_S = 30.0
+"""A run with no new message for this long has stalled."""
+
+
+class BenchFailure(RuntimeError):
+    """A service died or the bench stalled; ``log`` holds what was collected."""
+
+    def __init__(self, message: str, log: CycleLog) -> None:
+        super().__init__(message)
+        self.log = log
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` TCP ports free on loopback now."""
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+@dataclass
+class Bench:
+    """Child processes of one bench and how to reach them."""
+
+    processes: dict[str, subprocess.Popen] = field(default_factory=dict)
+    endpoints: tuple[str, ...] = ()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """SIGTERM every child, then SIGKILL what is left after ``timeout_s``."""
+        for p in self.processes.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for p in self.processes.values():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def dead(self) -> list[str]:
+        return [name for name, p in self.processes.items() if p.poll() is not None]
+
+
+def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
+                router: str | None = None, log_dir: str | None = None,
+                extra: dict[str, list[str]] | None = None) -> Bench:
+    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``."""
+    bench = Bench()
+    if router is None:
+        ports = free_ports(len(SERVICES))
+        listens = [loopback_endpoint(p) for p in ports]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for i, (name, module) in enumerate(SERVICES):
+        args = [sys.executable, "-m", module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
+        if router is None:
+            args += ["--listen", listens[i]]
+            for ep in listens[:i]:
+                args += ["--connect", ep]
+        else:
+            args += ["--zenoh-mode", "client", "--connect", router]
+        if name == "plant":
+            args += ["--frame-ticks", str(frame_ticks)]
+        args += (extra or {}).get(name, [])
+        out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
+        bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env,
+                                                 start_new_session=False)
+    bench.endpoints = tuple(listens) if router is None else (router,)
+    return bench
+
+
+def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> None:
+    """Fill ``log`` from the bus until cycle ``n_cycles − 1`` is reported with its truth."""
+    last_news = time.monotonic()
+    while True:
+        try:
+            topic, msg = bus.inbox.get(timeout=0.2)
+            last_news = time.monotonic()
+        except queue.Empty:
+            topic, msg = None, None
+            dead = bench.dead()
+            if dead:
+                raise BenchFailure(f"service(s) {', '.join(dead)} exited during the run", log)
+            if time.monotonic() - last_news > QUIET_S:
+                raise BenchFailure(f"no message for {QUIET_S:.0f} s: the bench stalled", log)
+        if isinstance(msg, EventEstimates):
+            log.estimates[msg.cycle] = msg
+            if on_cycle is not None:
+                on_cycle(msg.cycle + 1)
+        elif isinstance(msg, EventCommand):
+            log.commands[msg.cycle] = msg
+        elif isinstance(msg, GroundTruth):
+            log.truths[msg.cycle] = msg
+        last = n_cycles - 1
+        if last in log.estimates and last in log.truths and all(c in log.commands for c in range(n_cycles)):
+            return
+
+
+def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_ticks: int, bench_id: str,
+              router: str | None, log_dir: str | None, on_cycle=None) -> tuple[CycleLog, float]:
+    """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log and the simulated seconds."""
+    from common.bus import ZenohBus
+
+    seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
+    bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir)
+    log = CycleLog(group=group)
+    opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints)
+    bus = ZenohBus.open(opts, bench_id, "runner")
+    try:
+        for topic in ("estimates", "command", "truth"):
+            bus.subscribe(topic)
+        bus.declare_alive()
+        collect(bus, log, scenario.cycles, bench, on_cycle)
+    finally:
+        bus.close()
+        bench.stop()
+    return log, log.sim_s()
+
+
+def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
+              router: str | None = None, log_dir: str | None = None, on_cycle=None) -> RunResult:
+    """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group)."""
+    import numpy as np
+
+    groups = scenario.statistics.groups if scenario.statistics is not None else 1
+    total = groups * scenario.cycles
+    bench_id = bench_id or f"run{os.getpid()}"
+    columns, sim_s = [], 0.0
+    t0 = time.perf_counter()
+    for g in range(groups):
+        def progress(done: int, g: int = g) -> None:
+            if on_cycle is not None:
+                on_cycle(g * scenario.cycles + done, total)
+
+        log, s = run_group(scenario, scenario_arg, g, frame_ticks, f"{bench_id}-g{g}", router, log_dir, progress)
+        columns.append(log.columns(scenario.cycles))
+        sim_s += s
+    wall = time.perf_counter() - t0
+    merged = {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
+    return RunResult(merged, sim_s, wall)
+
+
+__all__ = ["BenchFailure", "Bench", "collect", "free_ports", "run_group", "run_zenoh", "start_bench"]
