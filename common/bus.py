@@ -111,8 +111,9 @@ class ZenohBus(_BusBase):
         return pub
 
     def publish(self, topic_name: str, msg) -> None:
-        """Encode and publish a message on its topic."""
-        self._publisher(topic_name, None).put(encode(msg))
+        """Encode and publish a message on its topic (this service's key of a per-service topic)."""
+        service = self.service if topics.TOPICS[topic_name].per_service else None
+        self._publisher(topic_name, service).put(encode(msg))
 
     def publish_map(self, topic_name: str, value: dict) -> None:
         """Publish a plain map on this service's own key of a per-service topic (stats)."""

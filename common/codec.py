@@ -49,6 +49,7 @@ from common.messages import (
     GroundTruth,
     Header,
     Injection,
+    Ack,
     SolenoidSchedule,
 )
 
@@ -202,6 +203,12 @@ _CONSTRAINTS: dict[type, dict[str, Constraint]] = {
     Injection: {
         "quantity": Constraint(length=(1, 64)),
         "ramp_s": Constraint(lo=0.0),
+    },
+    Ack: {
+        "request_seq": Constraint(lo=0),
+        "request_sender": Constraint(length=(0, 64)),
+        "quantity": Constraint(length=(1, 64)),
+        "detail": Constraint(length=(0, 1024)),
     },
 }
 """Explicit bounds and array dtypes, by message type and field name."""

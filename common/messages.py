@@ -163,6 +163,10 @@ class GroundTruth:
     interlock_trips: int
 
 
+SETPOINT_QUANTITIES: tuple[str, ...] = ("lift_mm", "open_deg", "close_deg")
+"""Injections CPU1 takes as references; every other quantity is the plant's."""
+
+
 @dataclass
 class Injection:
     """Operator → plant/controllers: set or ramp a quantity, or clear it."""
@@ -176,7 +180,23 @@ class Injection:
     clear: bool = False
 
 
-MESSAGE_TYPES: tuple[type, ...] = (Frame, SolenoidSchedule, EventEstimates, EventCommand, GroundTruth, Injection)
+@dataclass
+class Ack:
+    """Plant or CPU1 → operator, viewer: what became of one injection or set-point."""
+
+    SCHEMA: ClassVar[str] = "ack"
+    VERSION: ClassVar[int] = 1
+    header: Header
+    request_seq: int
+    """``header.seq`` of the injection this answers."""
+    request_sender: str
+    quantity: str
+    accepted: bool
+    detail: str
+    """What was applied and from when, or why it was refused."""
+
+
+MESSAGE_TYPES: tuple[type, ...] = (Frame, SolenoidSchedule, EventEstimates, EventCommand, GroundTruth, Injection, Ack)
 """Every message class, for codecs and wiring checks."""
 
 __all__ = [
@@ -187,6 +207,7 @@ __all__ = [
     "EventCommand",
     "GroundTruth",
     "Injection",
+    "Ack",
     "MESSAGE_TYPES",
     "field",
 ]

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 from common.messages import (
+    Ack,
     EventCommand,
     EventEstimates,
     Frame,
@@ -84,9 +85,12 @@ TOPICS: MappingProxyType[str, Topic] = MappingProxyType(
             Topic("frame", "plant/frame", Frame, "plant", ("cpu2", "viewer"), reliable=True),
             Topic("truth", "plant/truth", GroundTruth, "plant", ("viewer", "runner"), reliable=True),
             Topic("schedule", "cpu2/schedule", SolenoidSchedule, "cpu2", ("plant", "viewer"), reliable=True),
-            Topic("estimates", "cpu2/estimates", EventEstimates, "cpu2", ("cpu1", "viewer"), reliable=True),
-            Topic("command", "cpu1/command", EventCommand, "cpu1", ("cpu2", "viewer"), reliable=True),
+            Topic("estimates", "cpu2/estimates", EventEstimates, "cpu2", ("cpu1", "viewer", "runner", "operator"),
+                  reliable=True),
+            Topic("command", "cpu1/command", EventCommand, "cpu1", ("cpu2", "viewer", "runner", "operator"),
+                  reliable=True),
             Topic("injection", "operator/injection", Injection, "operator", ("plant", "cpu1", "viewer"), reliable=True),
+            Topic("ack", "ack/{service}", Ack, ANY_SERVICE, ("operator", "viewer"), reliable=True),
             Topic("stats", "stats/{service}", None, ANY_SERVICE, ("viewer", "operator"), reliable=False),
         )
     }

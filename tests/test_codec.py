@@ -22,6 +22,7 @@ from common.messages import (
     GroundTruth,
     Header,
     Injection,
+    Ack,
     SolenoidSchedule,
 )
 
@@ -111,7 +112,16 @@ injections = scalar_messages(
     Injection, quantity=st.text(min_size=1, max_size=64), ramp_s=st.floats(min_value=0.0, allow_infinity=False)
 )
 
+acks = scalar_messages(
+    Ack,
+    request_seq=st.integers(0, 2**63 - 1),
+    request_sender=st.text(max_size=64),
+    quantity=st.text(min_size=1, max_size=64),
+    detail=st.text(max_size=200),
+)
+
 MESSAGES = {
+    Ack: acks,
     Frame: frames(),
     SolenoidSchedule: schedules(),
     EventEstimates: estimates,

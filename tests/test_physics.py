@@ -79,7 +79,7 @@ def _one_event(kernel, rpm: float, lag_s: float, n_sub: int, n_ticks: int = 875,
     events[physics.E_AIR_OFF] = max(T1_S + lag_s + DELTA2_S, events[physics.E_AIR_ON])
     events[physics.E_RELEASE] = T1_S + 0.25 * cycle_period_s(rpm) + ACTUATOR.delta1_off_s
     x = np.empty(n_ticks)
-    kernel(state, prm, events, record, 0.0, n_ticks, TICK_S, n_sub, x)
+    kernel(state, prm, events, record, 0, n_ticks, TICK_S, n_sub, x)
     return x, record, state
 
 
@@ -161,15 +161,18 @@ def test_stroke_stop_caps_lift_for_long_lags(lag_ms):
     assert plant._event.record[physics.R_PEAK_X] == pytest.approx(STOP_M, abs=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG physics.py substep: a valve resting on the stroke stop when the air "
-                   "goes (lag >= 6.2 ms) never latches (the reversal test needs v > 0, but the stop clamped v to 0); "
-                   "it falls back in the opening stage, no seat is recorded and no GroundTruth is published")
-@pytest.mark.parametrize("lag_ms", [6.5, 8.0])
-def test_long_lag_latches_at_the_stop_and_seats(lag_ms):
-    p = sweep_point(1200, 40.0, lag_ms * 1e-3)
-    assert p["lift_mm"] == pytest.approx(STOP_M * 1e3, abs=1e-6)
-    assert p["dwell_ms"] > 15.0
-    assert math.isfinite(p["seat_ms"])
+@pytest.mark.xfail(strict=True, reason="BUG physics.py substep: a valve that reaches the stroke stop with the air "
+                   "still on has its velocity clamped to 0, so the latch test (v > 0 and vn <= 0) only fires by "
+                   "rounding luck; mostly it never latches, falls back in the opening stage, no seat is recorded "
+                   "and no GroundTruth is published in the cycle (1200 r/min, lags 6.2-8 ms)")
+def test_long_lag_latches_at_the_stop_and_seats():
+    unlatched = []
+    for lag_ticks in range(150, 201):  # 6.0 … 8.0 ms on the 40 µs grid
+        p = sweep_point(1200, 40.0, lag_ticks * TICK_S)
+        if not (p["lift_mm"] == pytest.approx(STOP_M * 1e3, abs=1e-6) and p["dwell_ms"] > 15.0
+                and math.isfinite(p["seat_ms"])):
+            unlatched.append(round(lag_ticks * TICK_S * 1e3, 2))
+    assert unlatched == []
 
 
 def test_no_solenoid_2_runs_to_the_stop_and_interlock_ends_the_event():
@@ -227,11 +230,8 @@ def test_plant_results_do_not_depend_on_frame_size():
         other, truths = _run_plant(frame_ticks)
         for name in FRAME_FIELDS:
             assert reference[name].tobytes() == other[name].tobytes(), (frame_ticks, name)
-        # the truth record is not quantised: the kernel's run time t0 + j·dt rounds differently with the
-        # frame boundaries, so it agrees to rounding only (about 1e-17 m seen)
-        assert len(truths) == len(truths_ref)
-        for t, r in zip(truths, truths_ref):
-            assert _truth_fields(t) == pytest.approx(_truth_fields(r), rel=1e-12, abs=1e-15)
+        # the truth is not quantised, so this also checks the kernel's times are formed from whole ticks
+        assert [_truth_fields(t) for t in truths] == [_truth_fields(t) for t in truths_ref]
 
 
 def test_same_seed_same_frames_different_seed_different_frames():

@@ -103,15 +103,15 @@ def test_the_viewer_hears_every_topic() -> None:
 
 
 def test_publishers_and_subscribers_by_service() -> None:
-    assert [topic.name for topic in topics_published_by("plant")] == ["frame", "truth", "stats"]
-    assert [topic.name for topic in topics_published_by("cpu2")] == ["schedule", "estimates", "stats"]
-    assert [topic.name for topic in topics_published_by("cpu1")] == ["command", "stats"]
-    assert [topic.name for topic in topics_published_by("operator")] == ["injection", "stats"]
+    assert [topic.name for topic in topics_published_by("plant")] == ["frame", "truth", "ack", "stats"]
+    assert [topic.name for topic in topics_published_by("cpu2")] == ["schedule", "estimates", "ack", "stats"]
+    assert [topic.name for topic in topics_published_by("cpu1")] == ["command", "ack", "stats"]
+    assert [topic.name for topic in topics_published_by("operator")] == ["injection", "ack", "stats"]
     assert [topic.name for topic in topics_subscribed_by("plant")] == ["schedule", "injection"]
     assert [topic.name for topic in topics_subscribed_by("cpu2")] == ["frame", "command"]
     assert [topic.name for topic in topics_subscribed_by("cpu1")] == ["estimates", "injection"]
-    assert [topic.name for topic in topics_subscribed_by("runner")] == ["truth"]
-    assert [topic.name for topic in topics_subscribed_by("operator")] == ["stats"]
+    assert [topic.name for topic in topics_subscribed_by("runner")] == ["truth", "estimates", "command"]
+    assert [topic.name for topic in topics_subscribed_by("operator")] == ["estimates", "command", "ack", "stats"]
 
 
 def test_only_statistics_may_be_lost() -> None:

@@ -34,13 +34,14 @@ def main() -> None:
               help="Output folder (default runs/<scenario>-s<seed>).")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the scenario's seed.")
 @click.option("--cycles", type=click.IntRange(min=1), default=None, help="Shorten the run to this many cycles per group.")
-@click.option("--transport", type=click.Choice(["inproc"]), default="inproc", show_default=True,
-              help="inproc: the three cores in this process.")
-@click.option("--frame-ticks", type=click.IntRange(1, 25000), default=2500, show_default=True,
-              help="Ticks per plant frame in process (results do not depend on it).")
+@click.option("--transport", type=click.Choice(["inproc", "zenoh"]), default="inproc", show_default=True,
+              help="inproc: the three cores in this process; zenoh: three service processes in lockstep.")
+@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
+              help="Ticks per plant frame (default 2500 in process, 250 over Zenoh; results do not depend on it).")
+@click.option("--router", default=None, help="With --transport zenoh: join this router instead of peer-to-peer.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
-        frame_ticks: int, progress: bool) -> None:
+        frame_ticks: int | None, router: str | None, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     try:
         sc = load_scenario(scenario).with_overrides(seed=seed, cycles=cycles)
@@ -49,22 +50,42 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
     from valvebench import report as report_mod
-    from valvebench.runner import run_inproc, warm_up, software_versions
+    from valvebench.runner import run_inproc, software_versions, warm_up
 
     t0 = time.perf_counter()
-    warm_up()
+    if transport == "inproc":
+        warm_up()
     startup_s = time.perf_counter() - t0
     out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+
+    def execute(on_cycle=None):
+        if transport == "inproc":
+            return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500)
+        from valvebench.zenoh_run import BenchFailure, run_zenoh
+
+        source = sc.source[len("<builtin:"):-1] if sc.source.startswith("<builtin:") else str(Path(sc.source).resolve())
+        try:
+            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or 250, router=router,
+                             log_dir=str(out), on_cycle=on_cycle)
+        except BenchFailure as exc:
+            n = max(exc.log.estimates, default=-1) + 1
+            partial = {"sim_s": exc.log.sim_s(), "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
+                       "transport": transport, "error": str(exc), "versions": software_versions()}
+            if n:
+                report_mod.write_outputs(out, exc.log.columns(n), sc, partial)
+            click.echo(f"error: {exc}; partial report of {n} cycles in {out}", err=True)
+            sys.exit(3)
+
     if progress and sys.stderr.isatty():
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
         with Progress("[bold]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       transient=True) as bar:
             task = bar.add_task(sc.name, total=None)
-            result = run_inproc(sc, on_cycle=lambda done, total: bar.update(task, completed=done, total=total),
-                                frame_ticks=frame_ticks)
+            result = execute(lambda done, total: bar.update(task, completed=done, total=total))
     else:
-        result = run_inproc(sc, frame_ticks=frame_ticks)
+        result = execute()
     run_info = {
         "sim_s": result.sim_s,
         "wall_s": result.wall_s,
@@ -129,6 +150,171 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
     for r in rows:
         table.add_row(*("–" if not math.isfinite(r[k]) else fmt.format(r[k]) for _, k, fmt in heads))
     Console().print(table)
+
+
+@main.command()
+@click.option("--mode", type=click.Choice(["realtime", "lockstep"]), default="realtime", show_default=True)
+@click.option("--scenario", default="paper-steps-1200", show_default=True,
+              help="Scenario that configures the cores (references, oil temperature, speed).")
+@click.option("--bench-id", default="bench", show_default=True)
+@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True)
+@click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/up"),
+              show_default=True, help="Folder for the services' logs.")
+def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path) -> None:
+    """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
+    import signal as signal_mod
+
+    from valvebench.operator import UP_PORTS, gather_status, open_operator
+    from valvebench.zenoh_run import start_bench
+
+    try:
+        sc = load_scenario(scenario)
+    except (ScenarioError, FileNotFoundError) as exc:
+        _fail_input(str(exc))
+    source = sc.source[len("<builtin:"):-1] if sc.source.startswith("<builtin:") else str(Path(sc.source).resolve())
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stopping = {"now": False}
+
+    def on_term(signum, frame) -> None:  # noqa: ARG001
+        stopping["now"] = True
+
+    signal_mod.signal(signal_mod.SIGTERM, on_term)
+    bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=list(UP_PORTS))
+    click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1 on {', '.join(bench.endpoints)}; "
+               f"logs in {log_dir}; Ctrl-C stops", err=True)
+    bus = open_operator(bench_id, bench.endpoints)
+    code = 0
+    try:
+        while not stopping["now"]:
+            dead = bench.dead()
+            if dead:
+                click.echo(f"\nerror: {', '.join(dead)} exited; see {log_dir}", err=True)
+                code = 1
+                break
+            click.echo("\r" + _status_line(gather_status(bus, 0.5)) + "   ", nl=False, err=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        click.echo("\nstopping…", err=True)
+        bus.close()
+        bench.stop()
+    sys.exit(code)
+
+
+def _status_line(st: dict) -> str:
+    ev, cmd = st.get("last_event", {}), st.get("last_command", {})
+    plant = st.get("stats", {}).get("plant", {}).get("values", {})
+    misses = st.get("stats", {}).get("plant", {}).get("counters", {}).get("late_edges", 0)
+
+    def f(v, spec):
+        return "–" if v is None else format(v, spec)
+
+    return (f"cycle {ev.get('cycle', '–')}  {'closed' if cmd.get('closed_loop') else 'open'}  "
+            f"ref {f(cmd.get('ref_mm'), '.2f')} mm  lift {f(ev.get('lift_mm'), '.2f')} mm  "
+            f"ζ̂o {f(ev.get('zeta_open_hat'), '.3f')} ζ̂c {f(ev.get('zeta_close_hat'), '.3f')}  "
+            f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  misses {misses}  alive {','.join(st['alive'])}")
+
+
+@main.command()
+@click.option("--bench-id", default="bench", show_default=True)
+@click.option("--connect", multiple=True, help="Zenoh endpoint(s) of the bench (default: valvebench up's ports).")
+@click.option("--json", "as_json", is_flag=True)
+@click.option("--wait", "wait_s", type=click.FloatRange(0.2, 30), default=1.5, show_default=True)
+def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float) -> None:
+    """List the live services of a bench with their loop statistics."""
+    from valvebench.operator import gather_status, open_operator
+
+    bus = open_operator(bench_id, connect)
+    try:
+        st = gather_status(bus, wait_s)
+    finally:
+        bus.close()
+    if as_json:
+        click.echo(json.dumps(st, indent=2, default=str))
+        return
+    click.echo(f"bench {bench_id}: alive {', '.join(st['alive']) or 'none'}")
+    for service, snap in sorted(st["stats"].items()):
+        lat = "; ".join(f"{k} p50 {v['p50_ms']:.3f} p99 {v['p99_ms']:.3f} max {v['max_ms']:.3f} ms"
+                        for k, v in snap.get("latency", {}).items() if v.get("p50_ms") is not None)
+        counters = ", ".join(f"{k} {v}" for k, v in sorted(snap.get("counters", {}).items()))
+        click.echo(f"  {service}: {counters}" + (f"\n    {lat}" if lat else ""))
+    if "last_event" in st:
+        click.echo("  " + _status_line(st))
+
+
+def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: float | None, ramp: str | None,
+             clear: bool) -> None:
+    from valvebench.operator import open_operator, parse_duration_s, send_request, validate_request
+
+    try:
+        validate_request(quantity, value, clear)
+        ramp_s = parse_duration_s(ramp) if ramp else 0.0
+    except ValueError as exc:
+        _fail_input(str(exc))
+    bus = open_operator(bench_id, connect)
+    try:
+        acks = send_request(bus, quantity, value, ramp_s, clear)
+    finally:
+        bus.close()
+    if not acks:
+        click.echo(f"error: no service acknowledged {quantity} (is the bench up?)", err=True)
+        sys.exit(1)
+    for ack in acks:
+        state = "applied" if ack.accepted else "REFUSED"
+        click.echo(f"{ack.header.sender}: {state} at t={ack.header.t_ns * 1e-9:.3f} s (simulated): {ack.detail}")
+    if not all(a.accepted for a in acks):
+        sys.exit(2)
+
+
+@main.command()
+@click.argument("quantity")
+@click.argument("value", type=float, required=False)
+@click.option("--ramp", default=None, help="Ramp to VALUE over this long (30s, 2m); a step without it.")
+@click.option("--clear", is_flag=True, help="Remove the injection: back to the scenario's value.")
+@click.option("--bench-id", default="bench", show_default=True)
+@click.option("--connect", multiple=True)
+def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, bench_id: str,
+           connect: tuple[str, ...]) -> None:
+    """Inject a plant quantity on a running bench: oil_temp_c, supply_pressure_kpa, rpm, delay faults…
+
+    Short names work: oil-temp, supply-pressure, engine-speed.
+    """
+    aliases = {"oil-temp": "oil_temp_c", "supply-pressure": "supply_pressure_kpa", "engine-speed": "rpm",
+               "rpm": "rpm", "delay1": "delay1_offset_ms", "delay2": "delay2_offset_ms",
+               "lift-sensor-offset": "lift_sensor_offset_mm", "lift-sensor-dropout": "lift_sensor_dropout"}
+    _request(bench_id, connect, aliases.get(quantity, quantity), value, ramp, clear)
+
+
+@main.command("set")
+@click.argument("reference", type=click.Choice(["lift", "open", "close"]))
+@click.argument("value", type=float, required=False)
+@click.option("--clear", is_flag=True, help="Back to the scenario's reference schedule.")
+@click.option("--bench-id", default="bench", show_default=True)
+@click.option("--connect", multiple=True)
+def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, connect: tuple[str, ...]) -> None:
+    """Set a reference on a running bench: lift (mm), open or close (crank degrees)."""
+    quantity = {"lift": "lift_mm", "open": "open_deg", "close": "close_deg"}[reference]
+    _request(bench_id, connect, quantity, value, None, clear)
+
+
+@main.command()
+@click.option("--listen", multiple=True, default=("tcp/0.0.0.0:7447",), show_default=True)
+def router(listen: tuple[str, ...]) -> None:
+    """Run a Zenoh router (no separate binary needed for compose or several hosts)."""
+    import signal as signal_mod
+    import threading
+
+    import zenoh
+
+    from common.zenoh_conf import ZenohOptions, build_config
+
+    stop = threading.Event()
+    for sig in (signal_mod.SIGINT, signal_mod.SIGTERM):
+        signal_mod.signal(sig, lambda *_: stop.set())
+    session = zenoh.open(build_config(ZenohOptions(mode="router", listen=listen)))
+    click.echo(f"zenoh router listening on {', '.join(listen)}", err=True)
+    stop.wait()
+    session.close()
 
 
 @main.command("scenarios")

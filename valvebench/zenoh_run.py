@@ -73,14 +73,23 @@ class Bench:
         return [name for name, p in self.processes.items() if p.poll() is not None]
 
 
+def _die_with_parent() -> None:
+    """Child side of fork: get SIGTERM if the parent dies, so no service is orphaned."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
                 router: str | None = None, log_dir: str | None = None,
-                extra: dict[str, list[str]] | None = None) -> Bench:
+                extra: dict[str, list[str]] | None = None, ports: list[int] | None = None) -> Bench:
     """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``."""
     bench = Bench()
     if router is None:
-        ports = free_ports(len(SERVICES))
-        listens = [loopback_endpoint(p) for p in ports]
+        listens = [loopback_endpoint(p) for p in (ports or free_ports(len(SERVICES)))]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for i, (name, module) in enumerate(SERVICES):
         args = [sys.executable, "-m", module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
@@ -95,7 +104,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
         args += (extra or {}).get(name, [])
         out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
         bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env,
-                                                 start_new_session=False)
+                                                 preexec_fn=_die_with_parent)
     bench.endpoints = tuple(listens) if router is None else (router,)
     return bench
 

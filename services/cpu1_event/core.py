@@ -113,6 +113,15 @@ class Cpu1Core:
             raise ValueError(f"{quantity} = {value} is outside [{lo}, {hi}]")
         self._overrides[quantity] = value
 
+    def clear_reference(self, quantity: str) -> None:
+        """Drop an operator set-point: the scenario's schedule applies again."""
+        self._overrides.pop(quantity, None)
+
+    @property
+    def last_cycle(self) -> int:
+        """Cycle of the last command issued (−1 before the first)."""
+        return self._last.cycle if self._last is not None else -1
+
     def reference(self, cycle: int) -> tuple[float, float | None, float | None]:
         """(lift_m, open_deg, close_deg) in force for ``cycle``."""
         lift, open_deg, close_deg = math.nan, self.config.open_deg, self.config.close_deg
@@ -283,3 +292,10 @@ def cpu1_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu1Core:
         close_deg=ctl.close_deg,
         references=tuple(Reference(r.cycle, r.lift_mm * 1e-3, r.open_deg, r.close_deg) for r in scenario.references),
     ))
+
+
+def warm_up() -> None:
+    """Load the compiled COM kernels before the loop must keep up."""
+    from common import com
+
+    com.pulse_for_peak(1.1, 651.0, 0.005, 0.02, 0.01)

@@ -13,13 +13,12 @@ import queue
 import threading
 
 from common.clock import MonotonicClock
-from common.messages import EventEstimates, Injection
+from common.messages import SETPOINT_QUANTITIES, Ack, EventEstimates, Header, Injection
 from common.stats import LoopStats
 from services.cpu1_event.core import Cpu1Core
 
 log = logging.getLogger("cpu1")
 START_REPEAT_S = 0.25
-REFERENCES = ("lift_mm", "open_deg", "close_deg")
 
 
 def subscriptions() -> tuple[str, ...]:
@@ -45,7 +44,7 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             topic, msg = None, None
         if isinstance(msg, EventEstimates):
             arrived = clock.wall_ns()
-            if msg.header.wall_ns:
+            if msg.header.wall_ns and started:
                 stats.latency("estimate_latency", max(arrived - msg.header.wall_ns, 0) * 1e-9)
             started = True
             t0 = clock.now_ns()
@@ -57,14 +56,23 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             stats.values.update({"cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3, "ref_mm": cmd.ref_lift_m * 1e3,
                                  "closed_loop": cmd.closed_loop, "zeta_open_hat": msg.zeta_open_hat,
                                  "zeta_close_hat": msg.zeta_close_hat, "lag_ms": cmd.lag_s * 1e3})
-        elif isinstance(msg, Injection) and msg.quantity in REFERENCES:
+        elif isinstance(msg, Injection) and msg.quantity in SETPOINT_QUANTITIES:
             try:
-                core.set_reference(msg.quantity, msg.value)
-                log.info("set %s = %g", msg.quantity, msg.value)
+                if msg.clear:
+                    core.clear_reference(msg.quantity)
+                    detail = f"{msg.quantity} back to the scenario's schedule"
+                else:
+                    core.set_reference(msg.quantity, msg.value)
+                    detail = f"{msg.quantity} = {msg.value:g} from the next event (after cycle {core.last_cycle})"
+                accepted = True
                 stats.count("setpoints")
             except ValueError as exc:
-                log.warning("set-point refused: %s", exc)
+                detail, accepted = str(exc), False
                 stats.count("setpoints_refused")
+            log.info("set-point %s: %s", "applied" if accepted else "refused", detail)
+            bus.publish("ack", Ack(header=Header(sender="cpu1"), request_seq=msg.header.seq,
+                                   request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
+                                   detail=detail))
         if now >= next_stats:
             next_stats = now + int(stats_period_s * 1e9)
             stats.counters["rejected"] = bus.rejects.total

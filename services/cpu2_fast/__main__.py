@@ -9,7 +9,7 @@ from common.clock import MonotonicClock
 from common.params import ActuatorParams
 from common.service_cli import load_scenario_or_exit, service_options, setup_logging, stop_on_signals, zenoh_options
 from services.cpu2_fast import shell
-from services.cpu2_fast.core import cpu2_from_scenario
+from services.cpu2_fast.core import cpu2_from_scenario, warm_up
 
 
 @click.command()
@@ -19,6 +19,7 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, lo
     setup_logging(log_level, "cpu2")
     sc = load_scenario_or_exit(scenario, seed, cycles)
     stop = stop_on_signals()
+    warm_up()
     bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "cpu2")
     try:
         for topic in shell.subscriptions():

@@ -300,3 +300,9 @@ def _crossing_time(x: np.ndarray, level: float, rising: bool, start: int = 0) ->
 def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
     """CPU2 configured for ``scenario``'s start-up engine speed."""
     return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm))
+
+
+def warm_up() -> None:
+    """Load the compiled COM kernels before the loop must keep up."""
+    y = np.empty(8)
+    mras.window_step(1.5, 651.0, y, 0.005, 0.0, 0.02, 0.003, 0.0, TICK_S)

@@ -10,7 +10,7 @@ from common.bus import ZenohBus
 from common.clock import MonotonicClock
 from common.service_cli import load_scenario_or_exit, service_options, setup_logging, stop_on_signals, zenoh_options
 from services.plant_bench import shell
-from services.plant_bench.core import plant_from_scenario
+from services.plant_bench.core import plant_from_scenario, warm_up
 
 
 @click.command()
@@ -22,6 +22,7 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, lo
     log = setup_logging(log_level, "plant")
     sc = load_scenario_or_exit(scenario, seed, cycles)
     stop = stop_on_signals()
+    warm_up()
     bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "plant")
     try:
         for topic in shell.subscriptions():

@@ -122,7 +122,7 @@ class PlantCore:
         self._variation = VariationModel(cfg.seed, cfg.noise)
         seeds = np.random.SeedSequence([cfg.seed, 2]).spawn(4)
         self._sensor_rng = [np.random.Generator(np.random.PCG64(s)) for s in seeds]
-        self._seq = 0
+        self._seq = {"frame": 0, "truth": 0}
         self.values = {
             "oil_temp_c": cfg.oil_temp_c,
             "supply_pressure_kpa": cfg.actuator.supply_pressure_pa / 1e3,
@@ -212,7 +212,7 @@ class PlantCore:
             j += count
             self._finish_event_if_seated(truths)
         frame = Frame(
-            header=self._header(tick0),
+            header=self._header("frame", tick0),
             tick0=tick0,
             rpm=rpm0,
             cycle0=cycle0,
@@ -226,9 +226,10 @@ class PlantCore:
 
     # -- internals ----------------------------------------------------------
 
-    def _header(self, tick0: int) -> Header:
-        self._seq += 1
-        return Header(seq=self._seq, t_ns=self.tick * TICK_NS, sample_t_ns=tick0 * TICK_NS, sender=self.sender)
+    def _header(self, stream: str, tick0: int) -> Header:
+        """Header with its own sequence per stream, so gaps in frames mean lost frames."""
+        self._seq[stream] += 1
+        return Header(seq=self._seq[stream], t_ns=self.tick * TICK_NS, sample_t_ns=tick0 * TICK_NS, sender=self.sender)
 
     def _next_cycle_tick(self) -> int:
         ticks = ticks_to_reach(self._crank_deg0, DEG_PER_CYCLE * (self.cycle + 1), self.rpm)
@@ -365,7 +366,7 @@ class PlantCore:
             return t - t1 if math.isfinite(t) else math.nan
 
         return GroundTruth(
-            header=self._header(self.tick),
+            header=self._header("truth", self.tick),
             cycle=ev.cycle,
             t1_tick=ev.t1_tick,
             lift_m=float(r[physics.R_PEAK_X]),
@@ -414,3 +415,9 @@ def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
         plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
                                         ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
     return plant
+
+
+def warm_up() -> None:
+    """Load the compiled kernels (numba cache) before a realtime loop starts pacing."""
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.step(10)

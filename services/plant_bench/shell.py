@@ -14,7 +14,7 @@ import threading
 from dataclasses import dataclass
 
 from common.clock import MonotonicClock
-from common.messages import Frame, Injection, SolenoidSchedule
+from common.messages import SETPOINT_QUANTITIES, Ack, Frame, Header, Injection, SolenoidSchedule
 from common.stats import LoopStats
 from common.timebase import TICK_NS
 from services.plant_bench.core import PlantCore
@@ -55,13 +55,17 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
             core.apply_schedule(msg)
             stats.count("late_edges", core.late_edges - before)
             horizon = max(horizon, msg.horizon_tick)
-        elif topic == "injection" and isinstance(msg, Injection):
+        elif topic == "injection" and isinstance(msg, Injection) and msg.quantity not in SETPOINT_QUANTITIES:
             try:
-                log.info("injection: %s", core.apply_injection(msg))
+                detail, accepted = core.apply_injection(msg), True
                 stats.count("injections")
             except ValueError as exc:
-                log.warning("injection refused: %s", exc)
+                detail, accepted = str(exc), False
                 stats.count("injections_refused")
+            log.info("injection %s: %s", "applied" if accepted else "refused", detail)
+            bus.publish("ack", Ack(header=Header(t_ns=core.tick * TICK_NS, sender="plant"), request_seq=msg.header.seq,
+                                   request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
+                                   detail=detail))
 
     def drain(block_s: float = 0.0) -> bool:
         got = False
@@ -74,8 +78,12 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         except queue.Empty:
             return got
 
-    if settings.mode == "lockstep":
-        _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
+    # both modes start when the controllers are up and the first edges are in
+    _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
+    while horizon <= 0 and not stop.is_set():
+        drain(block_s=0.05)
+    t_start = clock.now_ns()
+    epoch_wall = clock.wall_ns()
     while not stop.is_set():
         drain()
         if settings.max_cycles is not None and core.cycle >= settings.max_cycles:

@@ -1,0 +1,314 @@
+"""CPU1: the per-event laws (control.py), the COM's first-order pole, and the core's mode logic."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from common import com
+from common.messages import EventEstimates, Header
+from common.params import ActuatorParams
+from common.timebase import CRANK_RESOLUTION_DEG, TICK_S
+from services.cpu1_event import control
+from services.cpu1_event.core import Cpu1Config, Cpu1Core, Reference
+
+NOMINAL = ActuatorParams().nominal()
+WN = NOMINAL.omega_n_rad_s
+X_E0 = NOMINAL.x_e0_m
+X_SS = NOMINAL.x_ss_m
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+# -- PI with conditional integration --------------------------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(ff=st.floats(-0.02, 0.02, **finite), error=st.floats(-2.0, 2.0, **finite),
+       integral=st.floats(-0.01, 0.01, **finite), kp=st.floats(0.0, 1e-3, **finite),
+       ki=st.floats(0.0, 1e-2, **finite), gain=st.floats(0.5, 2.0, **finite),
+       lo=st.floats(0.0, 5e-3, **finite), width=st.floats(1e-4, 1e-2, **finite))
+def test_pi_anti_windup(ff, error, integral, kp, ki, gain, lo, width):
+    hi = lo + width
+    out = control.pi_step(ff, error, integral, kp, ki, gain, lo, hi)
+    assert lo <= out.command <= hi
+    assert out.proportional == gain * kp * error
+    candidate = integral + gain * ki * error
+    would_saturate = not (lo <= ff + out.proportional + candidate <= hi)
+    assert out.saturated == would_saturate
+    if would_saturate:
+        assert out.integral == integral  # frozen while the command would leave its bounds
+    else:
+        assert out.integral == candidate
+        assert out.command == ff + out.proportional + candidate
+
+
+def test_pi_integrates_a_persistent_error_and_freezes_at_the_limit():
+    integral, commands = 0.0, []
+    for _ in range(200):
+        out = control.pi_step(5e-3, 1.0, integral, 0.06e-3, 0.4e-3, 1.0, 2.5e-3, 8e-3)
+        integral = out.integral
+        commands.append(out.command)
+    assert commands[0] < commands[1] < commands[2]
+    assert commands[-1] == commands[-2] <= 8e-3
+    # the integrator stopped where one more step would have crossed the limit
+    assert 5e-3 + 0.06e-3 + integral <= 8e-3 < 5e-3 + 0.06e-3 + integral + 0.4e-3
+    back = control.pi_step(5e-3, -1.0, integral, 0.06e-3, 0.4e-3, 1.0, 2.5e-3, 8e-3)
+    assert back.command < 8e-3  # no wound-up integrator to unwind
+
+
+@settings(max_examples=100, deadline=None)
+@given(e=st.floats(0.0, 10.0, **finite))
+def test_error_gain(e):
+    assert control.error_gain(e) == pytest.approx(min(2.0, 0.5 + e / 0.5), rel=1e-15)
+
+
+def test_error_gain_points():
+    assert control.error_gain(0.0) == 0.5
+    assert control.error_gain(0.5) == 1.5
+    assert control.error_gain(0.75) == 2.0
+    assert control.error_gain(5.0) == 2.0
+
+
+# -- first-order pole of the COM ----------------------------------------------------------
+
+
+@settings(max_examples=100, deadline=None)
+@given(zeta=st.floats(1.0001, 5.0))
+def test_dominant_pole_overdamped_is_the_slow_real_root(zeta):
+    a = com.dominant_pole(zeta, WN)
+    fast = WN * (zeta + math.sqrt(zeta * zeta - 1.0))
+    assert a == pytest.approx(WN * (zeta - math.sqrt(zeta * zeta - 1.0)), rel=1e-12)
+    # s² + 2ζω s + ω² = 0 has roots −a, −fast: product ω², sum 2ζω
+    assert a * fast == pytest.approx(WN * WN, rel=1e-9)
+    assert a + fast == pytest.approx(2.0 * zeta * WN, rel=1e-12)
+    assert 0.0 < a < WN
+
+
+@settings(max_examples=100, deadline=None)
+@given(zeta=st.floats(0.05, 1.0))
+def test_dominant_pole_underdamped_is_the_real_part(zeta):
+    assert com.dominant_pole(zeta, WN) == zeta * WN
+
+
+def test_dominant_pole_is_continuous_at_critical_damping():
+    assert com.dominant_pole(1.0, WN) == WN
+    for eps in (1e-4, 1e-6, 1e-8, 1e-10):
+        above, below = com.dominant_pole(1.0 + eps, WN), com.dominant_pole(1.0 - eps, WN)
+        # the overdamped branch approaches ω_n like ω_n·(1 − √(2ε))
+        assert abs(above - below) <= WN * (2.0 * math.sqrt(2.0 * eps) + 2.0 * eps)
+    assert com.dominant_pole(1.0 + 1e-12, WN) == pytest.approx(WN, rel=1e-5)
+
+
+# -- lift feedforward ---------------------------------------------------------------------
+
+
+@settings(max_examples=100, deadline=None)
+@given(x_mm=st.floats(0.5, 11.5), zeta=st.floats(0.8, 2.0), diff_ms=st.floats(1.0, 3.5))
+def test_first_order_feedforward_is_the_closed_form(x_mm, zeta, diff_ms):
+    x, diff = x_mm * 1e-3, diff_ms * 1e-3
+    a = WN * (zeta - math.sqrt(zeta * zeta - 1.0)) if zeta > 1.0 else zeta * WN
+    expected = -math.log(1.0 - x / X_SS) / a + diff
+    assert control.lift_feedforward_s("first", x, zeta, NOMINAL, X_SS, diff) == expected
+
+
+@settings(max_examples=60, deadline=None)
+@given(a_mm=st.floats(0.5, 11.5), b_mm=st.floats(0.5, 11.5), zeta=st.floats(0.8, 2.0))
+def test_first_order_feedforward_increases_with_lift(a_mm, b_mm, zeta):
+    assume(abs(a_mm - b_mm) > 1e-6)
+    lo, hi = sorted((a_mm * 1e-3, b_mm * 1e-3))
+    f = lambda x: control.lift_feedforward_s("first", x, zeta, NOMINAL, X_SS, 2.5e-3)  # noqa: E731
+    assert f(lo) < f(hi)
+
+
+@settings(max_examples=30, deadline=None)
+@given(x_mm=st.floats(0.5, 11.5), zeta=st.floats(0.8, 2.0), diff_ms=st.floats(1.0, 3.5))
+def test_exact_feedforward_gives_the_target_com_peak(x_mm, zeta, diff_ms):
+    x, diff = x_mm * 1e-3, diff_ms * 1e-3
+    lag = control.lift_feedforward_s("exact", x, zeta, NOMINAL, X_SS, diff)
+    pulse = lag - diff
+    assert 0.0 < pulse < 0.012
+    peak = com.pulse_peak(zeta, WN, -X_E0, X_SS - X_E0, pulse) + X_E0
+    assert abs(peak - x) < 1e-6
+
+
+def test_unknown_feedforward_reading_is_refused():
+    with pytest.raises(ValueError, match="reading"):
+        control.lift_feedforward_s("second", 9e-3, 1.1, NOMINAL, X_SS, 2.5e-3)
+
+
+def test_return_time_is_the_first_order_formula():
+    a = com.dominant_pole(1.33, WN)
+    expected = math.log((9e-3 - X_E0) / (NOMINAL.damper_height_m - X_E0)) / a
+    assert control.return_time_s(9e-3, 1.33, NOMINAL) == pytest.approx(expected, rel=1e-12)
+    assert control.return_time_s(0.5e-3, 1.33, NOMINAL) == pytest.approx(0.0, abs=1e-5)
+
+
+# -- event filter ---------------------------------------------------------------------------
+
+
+def test_event_filter_converges_to_a_constant_and_ignores_nan():
+    f = control.EventFilter(alpha=0.2)
+    assert math.isnan(f.value)
+    assert math.isnan(f.update(math.nan))
+    assert f.update(1.0) == 1.0  # the first sample is taken as is
+    for _ in range(100):
+        f.update(2.0)
+    assert f.value == pytest.approx(2.0, abs=1e-9)
+    before = f.value
+    assert f.update(math.nan) == before
+    assert f.update(math.inf) == before
+    assert f.update(3.0) == pytest.approx(before + 0.2 * (3.0 - before))
+
+
+# -- the core --------------------------------------------------------------------------------
+
+
+def _estimates(cycle: int, converged: bool = True, lift_m: float = 9e-3, lag_s: float = 5e-3, valid: bool = True,
+               zeta_open: float = 1.14, zeta_close: float = 1.34, delta1_s: float = 3.5e-3,
+               delta2_s: float = 1.0e-3, rpm: float = 1200.0) -> EventEstimates:
+    return EventEstimates(
+        header=Header(seq=cycle + 1, t_ns=cycle * 100_000_000 + 35_000_000, sample_t_ns=cycle * 100_000_000,
+                      sender="cpu2"),
+        cycle=cycle, valid=valid, lift_m=lift_m, area_m_s=1.8e-4, open_s=3.81e-3, close_s=30.2e-3,
+        zeta_open_hat=zeta_open, zeta_close_hat=zeta_close, zeta_open_converged=converged,
+        zeta_close_converged=converged, delta1_hat_s=delta1_s, delta2_hat_s=delta2_s, delta1_off_hat_s=1.8e-3,
+        lag_s=lag_s, sol1_on_deg=10.0, supply_pa=NOMINAL.supply_pressure_pa, rpm=rpm)
+
+
+def _core(**changes) -> Cpu1Core:
+    config = dict(nominal=NOMINAL, identification_cycles=60, identification_lag_s=5e-3, open_loop_lag_s=4.2e-3,
+                  references=(Reference(60, 9e-3), Reference(120, 7e-3)))
+    config.update(changes)
+    return Cpu1Core(Cpu1Config(**config))
+
+
+def test_open_loop_during_identification_even_when_converged():
+    core = _core()
+    first = core.start()
+    assert first.cycle == 0 and not first.closed_loop and first.lag_s == pytest.approx(5e-3)
+    for c in range(59):
+        cmd = core.on_estimates(_estimates(c, converged=True))
+        assert cmd.cycle == c + 1
+        assert not cmd.closed_loop and cmd.lag_s == pytest.approx(5e-3)
+        assert math.isnan(cmd.ref_lift_m)
+    assert not core.closed_loop
+
+
+def test_open_loop_until_both_estimates_have_converged():
+    core = _core()
+    core.start()
+    for c in range(59):
+        core.on_estimates(_estimates(c, converged=False))
+    for c in range(59, 70):
+        est = _estimates(c, converged=False)
+        if c >= 65:
+            est = _estimates(c, converged=True)
+            est.zeta_close_converged = c >= 68
+        cmd = core.on_estimates(est)
+        if c < 68:
+            assert not cmd.closed_loop
+            assert cmd.lag_s == pytest.approx(4.2e-3)  # the configured open-loop lag after identification
+        else:
+            assert cmd.closed_loop
+            assert cmd.ref_lift_m == 9e-3
+    assert core.closed_loop
+
+
+def test_open_mode_never_closes_the_loop():
+    core = _core(closed_loop=False)
+    core.start()
+    for c in range(100):
+        assert not core.on_estimates(_estimates(c)).closed_loop
+
+
+def _is_multiple(value: float, step: float) -> bool:
+    k = value / step
+    return abs(k - round(k)) < 1e-6
+
+
+@settings(max_examples=80, deadline=None)
+@given(lift_mm=st.floats(0.5, 11.5), ref_mm=st.sampled_from([6.0, 7.0, 9.0, 9.3, 10.0]),
+       zeta_open=st.floats(0.9, 1.6), zeta_close=st.floats(1.0, 1.6), delta1_ms=st.floats(3.0, 4.0),
+       delta2_ms=st.floats(0.7, 1.3), open_deg=st.one_of(st.none(), st.floats(20.0, 60.0)),
+       close_deg=st.one_of(st.none(), st.floats(200.0, 260.0)), rpm=st.sampled_from([1200.0, 5000.0]),
+       feedforward=st.sampled_from(["first", "exact"]))
+def test_commands_are_quantised(lift_mm, ref_mm, zeta_open, zeta_close, delta1_ms, delta2_ms, open_deg, close_deg,
+                                rpm, feedforward):
+    core = _core(references=(Reference(2, ref_mm * 1e-3),), identification_cycles=2, open_deg=open_deg,
+                 close_deg=close_deg, rpm=rpm, feedforward=feedforward)
+    commands = [core.start()]
+    for c in range(6):
+        est = _estimates(c, lift_m=lift_mm * 1e-3 if c >= 2 else 9e-3, lag_s=commands[-1].lag_s,
+                         zeta_open=zeta_open, zeta_close=zeta_close, delta1_s=delta1_ms * 1e-3,
+                         delta2_s=delta2_ms * 1e-3, rpm=rpm)
+        commands.append(core.on_estimates(est))
+    assert commands[-1].closed_loop
+    for cmd in commands:
+        assert _is_multiple(cmd.lag_s, TICK_S), cmd.lag_s
+        assert _is_multiple(cmd.sol1_on_deg, CRANK_RESOLUTION_DEG), cmd.sol1_on_deg
+        assert _is_multiple(cmd.sol1_off_deg, CRANK_RESOLUTION_DEG), cmd.sol1_off_deg
+        # one 40 µs step of rounding at most outside the anti-windup limits
+        assert 2.5e-3 - TICK_S <= cmd.lag_s <= 8e-3 + TICK_S
+        assert cmd.sol1_on_deg < cmd.sol1_off_deg
+
+
+@pytest.mark.parametrize(("quantity", "value"), [("lift", 9.0), ("lift_m", 0.009), ("lift_mm", 0.4),
+                                                 ("lift_mm", 11.6), ("lift_mm", math.nan), ("open_deg", -1.0),
+                                                 ("close_deg", 721.0), ("close_deg", math.inf)])
+def test_set_reference_refuses_unknown_names_and_out_of_range_values(quantity, value):
+    core = _core()
+    before = core.reference(100)
+    with pytest.raises(ValueError):
+        core.set_reference(quantity, value)
+    assert core.reference(100) == before
+
+
+def test_set_reference_overrides_the_schedule():
+    core = _core()
+    assert core.reference(100)[0] == 9e-3 and core.reference(130)[0] == 7e-3
+    assert math.isnan(core.reference(10)[0])
+    core.set_reference("lift_mm", 8.0)
+    core.set_reference("open_deg", 40.0)
+    lift, open_deg, _ = core.reference(130)
+    assert lift == pytest.approx(8e-3) and open_deg == 40.0
+
+
+def test_switch_to_closed_loop_is_bumpless():
+    """Reference = the lift open loop showed: the first closed-loop lag is the open-loop one."""
+    core = _core(references=(Reference(60, 8.955e-3),))
+    last_open = core.start()
+    for c in range(59):
+        last_open = core.on_estimates(_estimates(c, converged=c >= 30, lift_m=8.955e-3, lag_s=last_open.lag_s))
+    assert not last_open.closed_loop
+    first_closed = core.on_estimates(_estimates(59, lift_m=8.955e-3, lag_s=last_open.lag_s))
+    assert first_closed.closed_loop and first_closed.cycle == 60
+    assert abs(first_closed.lag_s - last_open.lag_s) <= TICK_S + 1e-12
+    # and it stays there while the lift keeps matching the reference
+    nxt = core.on_estimates(_estimates(60, lift_m=8.955e-3, lag_s=first_closed.lag_s))
+    assert abs(nxt.lag_s - last_open.lag_s) <= TICK_S + 1e-12
+
+
+def test_closed_loop_corrects_in_the_right_direction():
+    core = _core(references=(Reference(60, 9e-3),))
+    cmd = core.start()
+    for c in range(60):
+        cmd = core.on_estimates(_estimates(c, lift_m=9e-3, lag_s=cmd.lag_s))
+    base = cmd.lag_s
+    low = core.on_estimates(_estimates(60, lift_m=8e-3, lag_s=base))  # lift short: lengthen the lag
+    assert low.lag_s > base
+    assert low.lift_error_m == pytest.approx(1e-3)
+
+
+def test_reset_is_idempotent_and_returns_to_open_loop():
+    core = _core()
+    cmd = core.start()
+    for c in range(65):
+        cmd = core.on_estimates(_estimates(c, lag_s=cmd.lag_s))
+    assert core.closed_loop
+    core.reset()
+    core.reset()
+    assert not core.closed_loop
+    assert not core.on_estimates(_estimates(0)).closed_loop

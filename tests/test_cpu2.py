@@ -1,0 +1,353 @@
+"""CPU2: delay detection, MRAS identification and solenoid-edge construction.
+
+Oracles: coil traces from the plant's own coil model with known delays, COM data
+with a known ζ, a synthetic free fall; then the core driven by a noise-free
+PlantCore through an in-test lockstep loop, checked against the plant's truth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import com
+from common.messages import EventCommand, Header
+from common.params import ActuatorParams
+from common.timebase import DEG_PER_CYCLE, TICK_S, quantise_deg, ticks_to_reach
+from services.cpu2_fast import mras
+from services.cpu2_fast.core import COIL1_WINDOW_S, SOL2_HOLD_S, Cpu2Config, Cpu2Core, release_time
+from services.cpu2_fast.delays import detect_delays
+from services.plant_bench.coils import CoilActivation, coil_current
+from services.plant_bench.core import CURRENT_NOISE_A, PlantConfig, PlantCore
+from services.plant_bench.oil import electrical_delay_s
+
+NOMINAL = ActuatorParams().nominal()
+WN = NOMINAL.omega_n_rad_s
+X_E0 = NOMINAL.x_e0_m
+X_SS = NOMINAL.x_ss_m
+DT = TICK_S
+N_COIL = int(COIL1_WINDOW_S / DT)
+
+# -- delay detection ------------------------------------------------------------------
+
+
+def _coil_trace(delta_e40_s: float, delta_m_s: float, temp_c: float, noise_seed: int | None = None):
+    """A coil trace starting at the command, from the plant's coil model; returns (trace, δ_e, δ_m)."""
+    delta_e = electrical_delay_s(delta_e40_s, temp_c)  # the plant's electrical delay at temp_c
+    trace = coil_current(0, DT, N_COIL, CoilActivation(0.0, math.inf, delta_e, delta_m_s, delta_e40_s, temp_c))
+    if noise_seed is not None:
+        trace = trace + CURRENT_NOISE_A * np.random.default_rng(noise_seed).standard_normal(trace.shape[0])
+    return trace, delta_e, delta_m_s
+
+
+DELAYS = dict(delta_e40_ms=st.floats(0.3, 1.5), delta_m_ms=st.floats(0.3, 3.0), temp_c=st.floats(0.0, 100.0))
+
+
+def _delay_grid():
+    """Both coils' nominal delays, the second peak moved across one sample, cold, warm and hot oil."""
+    for delta_e40_s, delta_m0_s in ((1.0e-3, 2.5e-3), (0.5e-3, 0.5e-3)):
+        for temp_c in (0.0, 40.0, 100.0):
+            for fraction in np.linspace(0.0, 1.0, 20, endpoint=False):
+                yield delta_e40_s, delta_m0_s + fraction * DT, temp_c
+
+
+@pytest.mark.xfail(strict=True, reason="BUG delays.py detect_delays: the dip is searched from the first sample "
+                   "above half the second peak (still on the RL rise), so argmin lands on that sample, kd == ka "
+                   "and δ_e is always NaN")
+def test_detects_the_electrical_delay_within_5us_without_noise():
+    errors = []
+    for delta_e40_s, delta_m_s, temp_c in _delay_grid():
+        trace, delta_e, _ = _coil_trace(delta_e40_s, delta_m_s, temp_c)
+        errors.append(abs(detect_delays(trace, DT)[0] - delta_e))
+    assert max(errors) < 5e-6  # NaN fails too
+
+
+@pytest.mark.xfail(strict=True, reason="detect_delays: the line fits around the second peak are biased (the hold "
+                   "decay, τ = 7.5 samples, is fitted with a straight line, and argmax may fall one sample past the "
+                   "kink): up to 21 µs without noise")
+def test_detects_the_whole_delay_within_5us_without_noise():
+    errors = []
+    for delta_e40_s, delta_m_s, temp_c in _delay_grid():
+        trace, delta_e, delta_m = _coil_trace(delta_e40_s, delta_m_s, temp_c)
+        errors.append(abs(detect_delays(trace, DT)[1] - (delta_e + delta_m)))
+    assert max(errors) < 5e-6
+
+
+@pytest.mark.xfail(strict=True, reason="detect_delays: the same bias as without noise; about 5 % of these traces "
+                   "are off by more than 20 µs (up to 22 µs) with the plant's current noise")
+def test_detects_the_whole_delay_within_20us_with_plant_noise():
+    errors = []
+    for delta_e40_s, delta_m_s, temp_c in _delay_grid():
+        for seed in range(5):
+            trace, delta_e, delta_m = _coil_trace(delta_e40_s, delta_m_s, temp_c, noise_seed=seed)
+            errors.append(abs(detect_delays(trace, DT)[1] - (delta_e + delta_m)))
+    assert max(errors) < 20e-6
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), noisy=st.booleans(), **DELAYS)
+def test_detects_the_whole_delay_within_one_sample(seed, noisy, delta_e40_ms, delta_m_ms, temp_c):
+    """What the detector achieves today: a guard against it getting worse."""
+    trace, delta_e, delta_m = _coil_trace(delta_e40_ms * 1e-3, delta_m_ms * 1e-3, temp_c,
+                                          noise_seed=seed if noisy else None)
+    _, found = detect_delays(trace, DT)
+    assert abs(found - (delta_e + delta_m)) < DT
+
+
+@pytest.mark.parametrize("trace", [np.zeros(N_COIL), np.zeros(5), np.full(N_COIL, np.nan), np.full(N_COIL, 0.3)])
+def test_no_signature_gives_nan(trace):
+    found_e, found = detect_delays(trace, DT)
+    assert math.isnan(found_e) and math.isnan(found)
+
+
+# -- MRAS -----------------------------------------------------------------------------
+
+
+def _com_window(zeta: float, kind: str):
+    """COM data with a known ζ: (measured y, y0, u_height, pulse_s) of an opening or closing window."""
+    if kind == "open":
+        y0, u, pulse, n = -X_E0, X_SS - X_E0, 2.5e-3, 80
+    else:
+        y0, u, pulse, n = 9e-3 - X_E0, 0.0, 0.0, 120
+    y, s = np.empty(n), np.empty(n)
+    com.simulate(zeta, WN, y0, 0.0, u, pulse, 0.0, DT, n, 4, y, s)
+    return y, y0, u, pulse
+
+
+def _step(zeta_hat: float, window) -> float:
+    y, y0, u, pulse = window
+    return mras.window_step(zeta_hat, WN, y, y0, 0.0, u, pulse, 0.0, DT)
+
+
+@pytest.mark.parametrize("kind", ["open", "close"])
+@pytest.mark.parametrize("zeta", [0.8, 1.08, 1.33, 2.0])
+def test_normalised_step_is_a_gauss_newton_step(kind, zeta):
+    """e ≈ −s·(ζ̂ − ζ) near the truth, so ∫e·s/∫s² ≈ ζ − ζ̂; exactly 0 at the truth."""
+    window = _com_window(zeta, kind)
+    assert abs(_step(zeta, window)) < 1e-9
+    for offset in (-0.02, 0.02):
+        assert _step(zeta + offset, window) == pytest.approx(-offset, rel=0.1)
+
+
+@pytest.mark.parametrize("kind", ["open", "close"])
+@pytest.mark.parametrize("zeta", [0.8, 1.08, 1.33, 2.5])
+def test_mras_converges_to_the_true_zeta_from_the_start_value(kind, zeta):
+    window = _com_window(zeta, kind)
+    state = mras.MrasState()
+    assert state.zeta == mras.ZETA_START == 1.8
+    errors = []
+    for _ in range(200):
+        state = mras.update(state, _step(state.zeta, window))
+        errors.append(abs(state.zeta - zeta))
+    assert all(b <= a + 1e-12 for a, b in zip(errors, errors[1:]))  # never moves away
+    # 60 updates leave 0.009-0.015: the gain drops to 0.03 once |Δζ̂| < 0.01, i.e. about 0.08 from ζ
+    assert errors[59] < 0.015
+    assert errors[-1] < 1e-3
+    assert state.converged and state.events == 200
+
+
+def test_gain_drops_to_low_after_five_small_steps():
+    state = mras.MrasState()
+    big = mras.update(state, 1.0)
+    assert big.zeta == pytest.approx(state.zeta + mras.HIGH_GAIN)
+    assert big.small_steps == 0 and not big.converged
+    for k in range(1, 6):
+        assert not state.converged
+        state = mras.update(state, 0.05)  # |Δζ̂| = 0.006 < 0.01
+        assert state.small_steps == k
+    assert state.converged
+    after = mras.update(state, 1.0)
+    assert after.zeta == pytest.approx(state.zeta + mras.LOW_GAIN)
+    assert after.converged  # a large step does not undo convergence
+
+
+def test_a_large_step_restarts_the_count_of_small_ones():
+    state = mras.MrasState()
+    for _ in range(4):
+        state = mras.update(state, 0.05)
+    state = mras.update(state, 0.5)
+    assert state.small_steps == 0 and not state.converged
+
+
+def test_estimate_stays_inside_its_bounds():
+    state = mras.update(mras.MrasState(), -100.0)
+    assert state.zeta == mras.ZETA_BOUNDS[0]
+    state = mras.update(mras.MrasState(), 100.0)
+    assert state.zeta == mras.ZETA_BOUNDS[1]
+
+
+@pytest.mark.parametrize("step", [math.nan, math.inf, -math.inf])
+def test_non_finite_step_changes_nothing(step):
+    state = replace(mras.MrasState(), zeta=1.3, small_steps=3, events=7)
+    assert mras.update(state, step) == state
+
+
+def test_short_window_gives_no_step():
+    assert mras.window_step(1.5, WN, np.zeros(2), 0.0, 0.0, 0.0, 0.0, 0.0, DT) == 0.0
+
+
+# -- the core, driven by a noise-free plant ---------------------------------------------
+
+
+def _command(cycle: int, lag_s: float = 5e-3, on_deg: float = 10.0, off_deg: float = 190.0) -> EventCommand:
+    nan = math.nan
+    return EventCommand(header=Header(sender="test"), cycle=cycle, sol1_on_deg=on_deg, lag_s=lag_s,
+                        sol1_off_deg=off_deg, closed_loop=False, ref_lift_m=nan, lift_error_m=nan, lag_ff_s=nan,
+                        lag_p_s=nan, lag_i_s=nan)
+
+
+def _lockstep(n_events: int, rpm: float = 1200.0, lag_s: float = 5e-3, frame_ticks: int = 500):
+    """Plant and CPU2 in lockstep, a fixed open-loop command each event (CPU1 left out)."""
+    off_deg = 10.0 + 0.25 * DEG_PER_CYCLE
+    plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
+    cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=rpm))
+    estimates, truths = [], {}
+    schedule = cpu2.on_command(_command(0, lag_s, off_deg=off_deg))
+    plant.apply_schedule(schedule)
+    horizon = schedule.horizon_tick
+    while len(estimates) < n_events:
+        n = min(frame_ticks, horizon - plant.tick)
+        assert n > 0, "CPU2 stopped granting the plant a horizon"
+        frame, done = plant.step(n)
+        truths.update((t.cycle, t) for t in done)
+        for est in cpu2.on_frame(frame):
+            estimates.append(est)
+            schedule = cpu2.on_command(_command(est.cycle + 1, lag_s, off_deg=off_deg))
+            plant.apply_schedule(schedule)
+            horizon = max(horizon, schedule.horizon_tick)
+    plant.step(max(horizon - plant.tick, 1))  # the last truth
+    return estimates, truths, plant
+
+
+@pytest.fixture(scope="module")
+def loop_1200():
+    return _lockstep(60)
+
+
+def test_every_event_is_reported_in_order_and_valid(loop_1200):
+    estimates, truths, plant = loop_1200
+    assert [e.cycle for e in estimates] == list(range(60))
+    assert all(e.valid for e in estimates)
+    assert plant.late_edges == 0 and plant.interlock_trips == 0
+
+
+def test_zeta_estimates_converge_where_model_md_says(loop_1200):
+    estimates, _, _ = loop_1200
+    zo = np.array([e.zeta_open_hat for e in estimates])
+    zc = np.array([e.zeta_close_hat for e in estimates])
+    assert 1.08 <= zo[-1] <= 1.2
+    assert 1.3 <= zc[-1] <= 1.4
+    assert estimates[-1].zeta_open_converged and estimates[-1].zeta_close_converged
+    for z in (zo, zc):
+        ninety = mras.ZETA_START + 0.9 * (z[-1] - mras.ZETA_START)
+        first = int(np.argmax(z <= ninety))
+        assert z[first] <= ninety and first < 25
+        assert np.all(np.diff(z[:first + 1]) < 0)  # a steady approach from 1.8
+
+
+def test_detected_delays_match_the_truth(loop_1200):
+    estimates, truths, _ = loop_1200
+    for est in estimates:
+        truth = truths[est.cycle]
+        assert abs(est.delta1_hat_s - truth.delta1_s) < 20e-6
+        assert abs(est.delta2_hat_s - truth.delta2_s) < 20e-6
+        assert abs(est.delta1_off_hat_s - truth.delta1_off_s) < DT
+        assert abs(est.lift_m - truth.lift_m) <= 7.5e-6 + 1e-12  # half a sensor quantum
+        assert est.lag_s == pytest.approx(5e-3, abs=1e-12)
+
+
+def test_delays_and_lift_at_5000_rpm():
+    estimates, truths, _ = _lockstep(12, rpm=5000.0, lag_s=4.2e-3, frame_ticks=50)
+    assert all(e.valid for e in estimates)
+    for est in estimates:
+        truth = truths[est.cycle]
+        assert abs(est.delta1_hat_s - truth.delta1_s) < 20e-6
+        assert abs(est.delta2_hat_s - truth.delta2_s) < 20e-6
+        assert abs(est.lift_m - truth.lift_m) <= 7.5e-6 + 1e-12
+
+
+# -- commands to edges ------------------------------------------------------------------
+
+
+def _cpu2_with_crank(rpm: float):
+    """A CPU2 that has read the crank from a plant frame of cycle 0, and that frame's plant."""
+    plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
+    cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=rpm))
+    cpu2.on_frame(plant.step(100)[0])
+    return cpu2, plant
+
+
+@pytest.mark.parametrize("bad", [dict(on_deg=200.0, off_deg=150.0), dict(on_deg=720.0, off_deg=800.0),
+                                 dict(on_deg=-1.0, off_deg=190.0), dict(lag_s=0.2e-3), dict(lag_s=13e-3),
+                                 dict(on_deg=10.0, off_deg=1081.0)])
+def test_senseless_command_is_refused_but_the_horizon_is_granted(bad):
+    cpu2, _ = _cpu2_with_crank(1200.0)
+    good = cpu2.on_command(_command(1))
+    refused = cpu2.on_command(_command(2, **bad))
+    assert cpu2.rejected_commands == 1
+    assert refused.edge_tick.shape == (0,) and refused.channel.shape == (0,) and refused.level.shape == (0,)
+    assert refused.horizon_tick == cpu2.cycle_start_tick(3)
+    assert refused.horizon_tick > good.horizon_tick == cpu2.cycle_start_tick(2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rpm=st.sampled_from([1200.0, 5000.0]), on_steps=st.integers(0, 1079), lag_ticks=st.integers(63, 200),
+       duty_steps=st.integers(30, 700))
+def test_edges_land_on_the_tick_of_the_requested_crank_angle(rpm, on_steps, lag_ticks, duty_steps):
+    on_deg = quantise_deg(on_steps / 3.0)
+    off_deg = quantise_deg(on_deg + duty_steps / 3.0)
+    lag_s = lag_ticks * TICK_S
+    cpu2, _ = _cpu2_with_crank(rpm)
+    sched = cpu2.on_command(_command(1, lag_s, on_deg, off_deg))
+    start = cpu2.cycle_start_tick(1)
+    assert start == ticks_to_reach(0.0, DEG_PER_CYCLE, rpm)
+    t1, t3, t5, t2_off = sched.edge_tick.tolist()
+    assert sched.channel.tolist() == [1, 2, 1, 2] and sched.level.tolist() == [1, 1, 0, 0]
+    assert t1 == start + ticks_to_reach(0.0, on_deg, rpm)
+    assert t3 - t1 == lag_ticks
+    assert t5 == max(start + ticks_to_reach(0.0, off_deg, rpm), t3 + 1)
+    assert t2_off == t3 + int(round(SOL2_HOLD_S / TICK_S))
+    assert sched.horizon_tick == cpu2.cycle_start_tick(2)
+    # the plant's own crank agrees: t1 is the first tick of cycle 1 at or past the angle
+    deg_per_tick = rpm * 6.0 * TICK_S
+    crank_at = lambda tick: (tick - start) * deg_per_tick  # noqa: E731 - the plant's crank in cycle 1
+    assert crank_at(t1) >= on_deg - 2e-9 and crank_at(t1 - 1) < on_deg
+
+
+def test_plant_crank_and_cpu2_agree_on_the_cycle_start():
+    for rpm in (1200.0, 5000.0):
+        cpu2, plant = _cpu2_with_crank(rpm)
+        start = cpu2.cycle_start_tick(1)
+        frame, _ = plant.step(start - plant.tick + 5)
+        assert frame.crank_deg[start - frame.tick0 - 1] > 700.0
+        assert frame.crank_deg[start - frame.tick0] == pytest.approx(0.0, abs=1e-9)
+
+
+# -- latch release ----------------------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(level_mm=st.floats(2.0, 11.5), k6=st.integers(40, 300), frac=st.floats(0.0, 0.999),
+       sag_um=st.floats(0.0, 100.0), quantised=st.booleans())
+def test_release_time_dates_a_free_fall_within_one_sample(level_mm, k6, frac, sag_um, quantised):
+    level = level_mm * 1e-3
+    t6 = (k6 + frac) * DT
+    accel = WN * WN * (level - X_E0)
+    t = np.arange(600) * DT
+    lift = level - sag_um * 1e-6 * np.clip(t / t6, 0.0, 1.0)  # the latch's slow sag, then the free fall
+    lift = np.where(t > t6, lift - 0.5 * accel * (t - t6) ** 2, lift)
+    lift = np.clip(lift, 0.0, None)
+    if quantised:
+        lift = np.round(lift / 15e-6) * 15e-6
+    assert abs(release_time(lift, 10, accel, DT) - t6) < DT
+
+
+def test_release_time_is_nan_without_a_fall():
+    plateau = np.full(400, 9e-3) - np.linspace(0.0, 100e-6, 400)  # sag only
+    assert math.isnan(release_time(plateau, 0, WN * WN * (9e-3 - X_E0), DT))
+    assert math.isnan(release_time(plateau[:5], 0, 1.0, DT))

@@ -1,0 +1,115 @@
+"""The operator's side of a running bench: status, injections and set-points.
+
+``valvebench status``, ``inject`` and ``set`` open a Zenoh session of their own
+("operator"), speak only through the bench's topics, and wait for the
+services' acknowledgements. ``valvebench up`` starts a bench as child
+processes on fixed loopback ports so that these commands find it by default.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import time
+
+from common.messages import SETPOINT_QUANTITIES, Ack, EventCommand, EventEstimates, Header, Injection
+from common.zenoh_conf import ZenohOptions, loopback_endpoint
+from services.plant_bench.core import QUANTITIES as PLANT_QUANTITIES
+
+UP_PORTS = (7447, 7448, 7449)
+"""Loopback ports of plant, CPU2 and CPU1 under ``valvebench up``."""
+DEFAULT_CONNECT = tuple(loopback_endpoint(p) for p in UP_PORTS)
+SETPOINT_BOUNDS = {"lift_mm": (0.5, 11.5), "open_deg": (0.0, 720.0), "close_deg": (0.0, 720.0)}
+
+
+def validate_request(quantity: str, value: float | None, clear: bool) -> None:
+    """Refuse an unknown quantity or an out-of-range value before anything is sent."""
+    bounds = {**PLANT_QUANTITIES, **SETPOINT_BOUNDS}
+    if quantity not in bounds:
+        raise ValueError(f"unknown quantity {quantity!r}; known: {', '.join(sorted(bounds))}")
+    if clear:
+        return
+    lo, hi = bounds[quantity]
+    if value is None or not math.isfinite(value) or not lo <= value <= hi:
+        raise ValueError(f"{quantity} = {value} is outside [{lo:g}, {hi:g}]")
+
+
+def open_operator(bench_id: str, connect: tuple[str, ...]):
+    """An operator session on the bench, listening to acks, stats and the control path."""
+    from common.bus import ZenohBus
+
+    bus = ZenohBus.open(ZenohOptions(mode="peer", connect=connect or DEFAULT_CONNECT), bench_id, "operator")
+    for topic in ("ack", "stats", "estimates", "command"):
+        bus.subscribe(topic)
+    bus.watch_alive()
+    return bus
+
+
+def gather_status(bus, wait_s: float = 1.5) -> dict:
+    """Live services and their latest statistics, listening for ``wait_s``."""
+    stats: dict[str, dict] = {}
+    last: dict[str, object] = {}
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        try:
+            topic, msg = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if topic == "stats" and isinstance(msg, dict) and isinstance(msg.get("service"), str):
+            stats[msg["service"]] = msg
+        elif isinstance(msg, (EventEstimates, EventCommand)):
+            last[topic] = msg
+    alive = sorted(bus.alive() - {"operator"})
+    out = {"bench_id": bus.bench_id, "alive": alive, "stats": stats}
+    est, cmd = last.get("estimates"), last.get("command")
+    if isinstance(est, EventEstimates):
+        out["last_event"] = {"cycle": est.cycle, "lift_mm": _mm(est.lift_m), "zeta_open_hat": est.zeta_open_hat,
+                             "zeta_close_hat": est.zeta_close_hat, "valid": est.valid}
+    if isinstance(cmd, EventCommand):
+        out["last_command"] = {"cycle": cmd.cycle, "closed_loop": cmd.closed_loop, "ref_mm": _mm(cmd.ref_lift_m),
+                               "lag_ms": cmd.lag_s * 1e3}
+    return out
+
+
+def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0) -> list[Ack]:
+    """Publish an injection or set-point and return the acknowledgements that answer it."""
+    seq = int(time.time_ns() % (1 << 62))
+    # let the session's routes to the services settle before the one publication
+    deadline = time.monotonic() + timeout_s
+    wanted = "cpu1" if quantity in SETPOINT_QUANTITIES else "plant"
+    while wanted not in bus.alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.2)
+    bus.publish("injection", Injection(header=Header(seq=seq, sender="operator"), quantity=quantity,
+                                       value=0.0 if value is None else float(value), ramp_s=ramp_s, clear=clear))
+    acks: list[Ack] = []
+    while time.monotonic() < deadline and not acks:
+        try:
+            topic, msg = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if isinstance(msg, Ack) and msg.request_seq == seq:
+            acks.append(msg)
+    return acks
+
+
+def _mm(value_m: float) -> float | None:
+    return value_m * 1e3 if math.isfinite(value_m) else None
+
+
+def parse_duration_s(text: str) -> float:
+    """'30s', '2m', '500ms' or a bare number of seconds → seconds (ValueError otherwise)."""
+    t = text.strip().lower()
+    for suffix, scale in (("ms", 1e-3), ("s", 1.0), ("m", 60.0), ("h", 3600.0)):
+        if t.endswith(suffix):
+            number = t[: -len(suffix)]
+            break
+    else:
+        number, scale = t, 1.0
+    try:
+        value = float(number) * scale
+    except ValueError:
+        raise ValueError(f"{text!r} is not a duration (e.g. 30s, 2m, 500ms)") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{text!r} must be a finite, non-negative duration")
+    return value
