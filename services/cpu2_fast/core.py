@@ -31,7 +31,9 @@ from services.cpu2_fast.delays import detect_delays
 
 RING_TICKS = 1 << 14
 COIL1_WINDOW_S = 8e-3
-COIL2_WINDOW_S = 3.5e-3
+COIL2_TICKS = int(round(3.5e-3 / TICK_S))
+PEAK_WINDOW_TICKS = int(round(4e-3 / TICK_S))
+"""The peak lift is sought up to 4 ms after solenoid 2 (the air force is gone ~1 ms after it)."""
 SOL2_HOLD_S = 4e-3
 """Solenoid 2 is released this long after it was turned on."""
 RELEASE_SPAN = 8
@@ -51,6 +53,17 @@ class Cpu2Config:
     rpm: float = 1200.0
     timeout_deg: float = 690.0
     """An event not finished by this crank angle is reported invalid."""
+
+
+@dataclass(frozen=True)
+class _Opening:
+    """What the opening stage of an event found (sample indices from the solenoid-1 tick)."""
+
+    cycle: int
+    k_peak: int
+    peak: float
+    supply_pa: float
+    open_s: float
 
 
 @dataclass(frozen=True)
@@ -84,6 +97,7 @@ class Cpu2Core:
         self._rpm = self.config.rpm
         self._plans: dict[int, _Plan] = {}
         self._report_cycle = 0
+        self._opening: _Opening | None = None
         self.zeta_open = mras.MrasState()
         self.zeta_close = mras.MrasState()
         nominal = self.config.nominal
@@ -160,8 +174,10 @@ class Cpu2Core:
         plan = self._plans.get(cycle)
         timeout_tick = self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self.config.timeout_deg, self._rpm)
         if plan is not None and self._last_tick >= plan.t1_tick:
+            if self._opening is None and self._last_tick >= self._opening_ready_tick(plan):
+                self._opening = self._analyse_opening(plan)
             end = self._find_window_end(plan)
-            if end is not None and end <= timeout_tick:
+            if end is not None and end <= timeout_tick and self._opening is not None:
                 return self._finish(plan, end)
         if self._last_tick >= timeout_tick:
             return self._finish(plan, None)
@@ -186,10 +202,12 @@ class Cpu2Core:
         cycle = self._report_cycle
         self._report_cycle += 1
         self._plans.pop(cycle, None)
+        opening, self._opening = self._opening, None
         lift_m = area = open_s = close_s = supply = math.nan
-        valid = plan is not None and end_tick is not None
+        valid = plan is not None and end_tick is not None and opening is not None
         if valid:
-            lift_m, area, open_s, close_s, supply = self._analyse(plan, end_tick)
+            close_s, area = self._analyse_closing(plan, opening, end_tick)
+            lift_m, open_s, supply = opening.peak, opening.open_s, opening.supply_pa
         self._seq += 1
         sample_tick = end_tick if end_tick is not None else self._last_tick
         return EventEstimates(
@@ -214,26 +232,34 @@ class Cpu2Core:
             rpm=self._rpm,
         )
 
-    def _analyse(self, plan: _Plan, end_tick: int) -> tuple[float, float, float, float, float]:
-        """Delays, both MRAS windows and the event's measured timings."""
+    def _opening_ready_tick(self, plan: _Plan) -> int:
+        """Last sample the opening stage needs: the peak window and both coil windows."""
+        return max(plan.t3_tick + PEAK_WINDOW_TICKS, plan.t1_tick + self._coil1_ticks(plan) - 1,
+                   plan.t3_tick + COIL2_TICKS - 1)
+
+    def _coil1_ticks(self, plan: _Plan) -> int:
+        return min(int(COIL1_WINDOW_S / TICK_S), plan.t5_tick - plan.t1_tick)
+
+    def _analyse_opening(self, plan: _Plan) -> _Opening:
+        """Delays from this event's coil currents and the MRAS step for ζ_o over [t2, t_p].
+
+        Runs as soon as its samples are in, well before the closing window
+        ends, so that little work is left for the moment the estimates are due.
+        """
         nominal = self.config.nominal
         wn = nominal.omega_n_rad_s
         x_e0 = self._x_e0
         dt = TICK_S
         t1 = plan.t1_tick
-        lift = self._window(self._lift, t1, end_tick)
+        lift = self._window(self._lift, t1, plan.t3_tick + PEAK_WINDOW_TICKS)
         k_peak = int(np.argmax(lift))
         peak = float(lift[k_peak])
-        # delays from the coil currents of this event
-        n1 = min(int(COIL1_WINDOW_S / dt), plan.t5_tick - t1)
-        _, d1 = detect_delays(self._window(self._coil1, t1, t1 + n1 - 1), dt)
-        n2 = int(COIL2_WINDOW_S / dt)
-        _, d2 = detect_delays(self._window(self._coil2, plan.t3_tick, plan.t3_tick + n2 - 1), dt)
+        _, d1 = detect_delays(self._window(self._coil1, t1, t1 + self._coil1_ticks(plan) - 1), dt)
+        _, d2 = detect_delays(self._window(self._coil2, plan.t3_tick, plan.t3_tick + COIL2_TICKS - 1), dt)
         if math.isfinite(d1):
             self.delta1_hat_s = d1
         if math.isfinite(d2):
             self.delta2_hat_s = d2
-        # opening window [t2, t_p]
         t2_rel = self.delta1_hat_s
         k2 = int(math.ceil(t2_rel / dt))
         supply = float(np.mean(self._window(self._supply, t1 + k2, t1 + max(k_peak, k2))))
@@ -244,9 +270,20 @@ class Cpu2Core:
             step = mras.window_step(self.zeta_open.zeta, wn, lift[k2:k_peak + 1] - x_e0, -x_e0, 0.0, x_ss - x_e0,
                                     pulse_s, k2 * dt - t2_rel, dt)
             self.zeta_open = mras.update(self.zeta_open, step)
-        # latch release t6: the lift leaves its dwell level after solenoid 1 went off
+        open_s = _crossing_time(lift, nominal.open_threshold_m, rising=True)
+        return _Opening(plan.cycle, k_peak, peak, supply, open_s)
+
+    def _analyse_closing(self, plan: _Plan, opening: _Opening, end_tick: int) -> tuple[float, float]:
+        """δ̂1,off from the latch release, the MRAS step for ζ_c over [t6, t_h]; (close_s, area)."""
+        nominal = self.config.nominal
+        wn = nominal.omega_n_rad_s
+        x_e0 = self._x_e0
+        dt = TICK_S
+        t1 = plan.t1_tick
+        lift = self._window(self._lift, t1, end_tick)
+        k_peak = opening.k_peak
         k5 = plan.t5_tick - t1
-        t6_rel = release_time(lift, max(k5, k_peak), wn * wn * (peak - x_e0), dt)
+        t6_rel = release_time(lift, max(k5, k_peak), wn * wn * (opening.peak - x_e0), dt)
         k_end = lift.shape[0] - 1
         if math.isfinite(t6_rel):
             self.delta1_off_hat_s = t6_rel - k5 * dt
@@ -256,11 +293,9 @@ class Cpu2Core:
                 step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, x6 - x_e0, 0.0,
                                         0.0, 0.0, k6 * dt - t6_rel, dt)
                 self.zeta_close = mras.update(self.zeta_close, step)
-        # measured timings, relative to the solenoid-1 command
-        open_s = _crossing_time(lift, nominal.open_threshold_m, rising=True)
         close_s = _crossing_time(lift, nominal.damper_height_m, rising=False, start=k_peak)
         area = float(np.sum(np.clip(lift, 0.0, None))) * dt
-        return peak, area, open_s, close_s, supply
+        return close_s, area
 
 
 def release_time(lift: np.ndarray, k_from: int, accel_m_s2: float, dt_s: float) -> float:

@@ -45,6 +45,7 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
             for est in core.on_frame(msg):
                 est.header.wall_ns = arrived
                 bus.publish("estimates", est)
+                stats.latency("estimate_compute", (clock.wall_ns() - arrived) * 1e-9)
                 stats.count("estimates")
             stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("frames")
