@@ -271,9 +271,12 @@ def test_sol1_interlock_trips_once_and_is_counted():
     plant.apply_schedule(_schedule([10, 135, 235], [1, 2, 2], [1, 1, 0]))  # no solenoid-1 off edge
     plant.step(1000)
     assert plant.interlock_trips == 0
-    plant.step(1500)
+    frame, _ = plant.step(1500)
     assert plant.interlock_trips == 1
-    assert plant._sol[1] == 0
+    trip = 10 + int(round(plant.config.max_sol1_on_s / TICK_S)) - frame.tick0  # 60 ms < 0.6 of the cycle
+    assert frame.coil1_a[trip - 1] > 0.9 and frame.coil1_a[trip + 50] < 0.01
+    plant.step(2500)
+    assert plant.interlock_trips == 1  # counted once
 
 
 def test_edge_in_the_past_is_late_and_applied_now():
@@ -329,3 +332,21 @@ def test_oil_temperature_injection_takes_effect_at_the_next_cycle_start():
     assert t1.zeta_open == pytest.approx(hot.zeta_open)
     # thinner oil opens further at the same lag (4.0 ms: 6.16 mm at 40 °C)
     assert t1.lift_m > sweep_point(1200, 40.0, 4.0e-3)["lift_mm"] * 1e-3 + 0.5e-3
+
+
+@pytest.mark.xfail(strict=True, reason="BUG plant_bench/core.py _truth: oil_temp_c and rpm are read when the truth "
+                   "is published, not from the event; an event that never seats is published at the next "
+                   "solenoid-1 on, with the next cycle's oil temperature and speed")
+def test_truth_of_a_late_published_event_carries_its_own_conditions():
+    plant = PlantCore(PlantConfig(noise=False))
+    # cycle 0: a 2 ms lag never opens the valve; cycle 1: a normal event
+    plant.apply_schedule(_schedule([10, 60, 635, 160, 2510, 2635, 3135, 2735], [1, 2, 1, 2, 1, 2, 1, 2],
+                                   [1, 1, 0, 0, 1, 1, 0, 0]))
+    plant.step(100)
+    plant.apply_injection(_injection("oil_temp_c", 80.0))
+    _, early = plant.step(2400)
+    _, late = plant.step(2500)
+    assert early == []
+    truth0 = next(t for t in late if t.cycle == 0)
+    assert truth0.lift_m == 0.0 and truth0.zeta_open == pytest.approx(ACTUATOR.zeta_open)
+    assert truth0.oil_temp_c == 40.0

@@ -38,8 +38,8 @@ SOL2_HOLD_S = 4e-3
 """Solenoid 2 is released this long after it was turned on."""
 RELEASE_SPAN = 8
 """Samples over which the free fall after the latch release is told from the sag."""
-RELEASE_DROP_M = 200e-6
-"""Drop over RELEASE_SPAN samples that only the free fall reaches (the latch sag stays near 100 µm)."""
+RELEASE_DROP_MIN_M = 90e-6
+"""Least drop over RELEASE_SPAN samples taken for the free fall (the latch sag stays below it)."""
 FALL_THRESHOLD_M = 40e-6
 """Drop below the pre-release level that dates the release."""
 MIN_LIFT_M = 0.3e-3
@@ -302,20 +302,22 @@ def release_time(lift: np.ndarray, k_from: int, accel_m_s2: float, dt_s: float) 
     """Time (from sample 0) the valve left its dwell: t6, for δ̂1,off [P].
 
     The free fall after the release is told from the latch's slow sag by its
-    drop over RELEASE_SPAN samples; it is then dated from the first sample
-    FALL_THRESHOLD_M below the level before it, less the time a fall from rest
-    at ``accel_m_s2`` takes to drop that far.
+    drop over RELEASE_SPAN samples: more than 60 % of what a fall from rest at
+    ``accel_m_s2`` covers in that span, and at least RELEASE_DROP_MIN_M. It is
+    dated from the first sample FALL_THRESHOLD_M below the level just before
+    the span, less the time a fall from rest takes to drop that far.
     """
     m = RELEASE_SPAN
     seg = lift[k_from:]
-    if seg.shape[0] <= m:
+    if seg.shape[0] <= m or accel_m_s2 <= 0.0:
         return math.nan
+    span_drop = max(0.6 * 0.5 * accel_m_s2 * (m * dt_s) ** 2, RELEASE_DROP_MIN_M)
     drop = seg[:-m] - seg[m:]
-    hit = np.nonzero(drop > RELEASE_DROP_M)[0]
-    if hit.shape[0] == 0 or accel_m_s2 <= 0.0:
+    hit = np.nonzero(drop > span_drop)[0]
+    if hit.shape[0] == 0:
         return math.nan
     k0 = k_from + int(hit[0])
-    level = float(lift[k0])
+    level = float(np.max(lift[max(k_from, k0 - 2) : k0 + 1]))
     fallen = np.nonzero(level - lift[k0 : k0 + m + 1] > FALL_THRESHOLD_M)[0]
     kc = k0 + int(fallen[0])
     return kc * dt_s - math.sqrt(2.0 * (level - float(lift[kc])) / accel_m_s2)

@@ -4,7 +4,10 @@ The current rises after the command, peaks when the armature starts to move
 (end of the electrical delay), dips while it travels and peaks again at the end
 of travel (end of the magnetic delay, i.e. the whole delay δ = δ_e + δ_m). Both
 peaks are kinks: each is located to a fraction of a sample by intersecting
-straight lines fitted to the samples on either side.
+straight lines fitted to the samples on either side of the highest sample,
+leaving that sample out since it may lie on either side of the kink. Over the
+plant's waveforms this is within 6 µs without noise and 9 µs with its noise
+(tests/test_cpu2.py), the size of the delays' own per-event jitter.
 """
 
 from __future__ import annotations
@@ -13,7 +16,12 @@ import math
 
 import numpy as np
 
-FIT_SAMPLES = 3
+LEFT_SAMPLES = 3
+RIGHT_SAMPLES = 2
+FALL_SAMPLES = 3
+"""The first peak is the first sample the next FALL_SAMPLES all lie below."""
+FALL_MARGIN_A = 0.01
+"""…by this much (2.5 σ of the plant's current noise)."""
 
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -25,13 +33,15 @@ def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 
 def _kink_time(i: np.ndarray, k: int, dt_s: float) -> float:
-    """Time of the kink near sample k: intersection of left and right line fits."""
-    lo, hi = k - FIT_SAMPLES, k + FIT_SAMPLES + 1
+    """Time of the kink at the highest sample k: intersection of the side lines."""
+    lo, hi = k - LEFT_SAMPLES, k + 1 + RIGHT_SAMPLES
     if lo < 0 or hi > i.shape[0]:
         return k * dt_s
-    a1, b1 = _line(np.arange(lo, k + 1, dtype=float), i[lo : k + 1])
-    a2, b2 = _line(np.arange(k, hi, dtype=float), i[k:hi])
-    if abs(a1 - a2) < 1e-12:
+    left = np.arange(lo, k, dtype=float)
+    right = np.arange(k + 1, hi, dtype=float)
+    a1, b1 = _line(left, i[lo:k])
+    a2, b2 = _line(right, i[k + 1 : hi])
+    if a1 - a2 < 1e-12:  # not a peak: the left side must rise faster than the right
         return k * dt_s
     k_star = (b2 - b1) / (a1 - a2)
     if not (k - 1.0 <= k_star <= k + 1.0):
@@ -45,17 +55,22 @@ def detect_delays(current_a: np.ndarray, dt_s: float) -> tuple[float, float]:
     Returns NaNs when the trace shows no two-peak signature (coil open, too short).
     """
     i = np.asarray(current_a, dtype=float)
-    if i.shape[0] < 4 * FIT_SAMPLES or not np.all(np.isfinite(i)):
+    if i.shape[0] < 4 * LEFT_SAMPLES or not np.all(np.isfinite(i)):
         return math.nan, math.nan
     k2 = int(np.argmax(i))
     if i[k2] < 0.5:
         return math.nan, math.nan
+    delta = _kink_time(i, k2, dt_s)
     above = np.nonzero(i[:k2] > 0.5 * i[k2])[0]
     if above.shape[0] == 0:
-        return math.nan, math.nan
+        return math.nan, delta
     ka = int(above[0])
-    kd = ka + int(np.argmin(i[ka:k2 + 1]))
-    if kd <= ka:
-        return math.nan, _kink_time(i, k2, dt_s)
-    k1 = ka + int(np.argmax(i[ka:kd + 1]))
-    return _kink_time(i, k1, dt_s), _kink_time(i, k2, dt_s)
+    seg = i[ka : k2 + 1]
+    n = seg.shape[0] - FALL_SAMPLES
+    if n <= 0:
+        return math.nan, delta
+    ahead = np.max(np.lib.stride_tricks.sliding_window_view(seg[1:], FALL_SAMPLES)[:n], axis=1)
+    falls = np.nonzero(seg[:n] > ahead + FALL_MARGIN_A)[0]
+    if falls.shape[0] == 0:
+        return math.nan, delta
+    return _kink_time(i, ka + int(falls[0]), dt_s), delta

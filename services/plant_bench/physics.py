@@ -197,8 +197,9 @@ def _build(decorate):
             rec[R_PEAK_T] = t_end
         if stage == CLOSING and x >= prm[P_XH] > xn and math.isnan(rec[R_DAMPER_T]):
             rec[R_DAMPER_T] = t + h * (x - prm[P_XH]) / (x - xn)
-        # latch: first velocity reversal once the air force is gone
-        if stage == OPENING and not air_on and v > 0.0 and vn <= 0.0 and xn > 0.0:
+        # latch: the valve stops opening once the air force is gone (a velocity
+        # reversal, or resting at the stroke stop where the velocity was clamped)
+        if stage == OPENING and not air_on and vn <= 0.0 and xn > 0.0:
             s[S_STAGE] = LATCHED
             s[S_XLOCK] = xn
             s[S_P0] = prm[P_POIL]
