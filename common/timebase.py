@@ -30,8 +30,10 @@ def ns_to_s(t_ns: int) -> float:
 
 
 def s_to_ticks(t_s: float) -> int:
-    """Round a duration in seconds to the nearest whole tick."""
-    return int(round(t_s / TICK_S))
+    """Round a duration in seconds to the nearest whole tick (halves away from zero,
+    so that a bound on the 40 µs grid, 2.5 ms say, stays on it)."""
+    q = t_s / TICK_S
+    return int(math.floor(q + 0.5)) if q >= 0 else -int(math.floor(-q + 0.5))
 
 
 def cycle_period_s(rpm: float) -> float:

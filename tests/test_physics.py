@@ -126,16 +126,13 @@ def test_lift_is_monotone_in_lag(a_ms, b_ms):
     assert lift_lo <= lift_hi
 
 
-def _single_event_frame(lag_s: float, rpm: float = 1200.0, sol2: bool = True):
+def _single_event_frame(lag_s: float, rpm: float = 1200.0):
+    """One noise-free event like ``sweep_point``'s; returns the plant, its frame of the cycle and the truths."""
     plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
     period = int(round(cycle_period_s(rpm) / TICK_S))
     lag_ticks = int(round(lag_s / TICK_S))
-    ticks, channels, levels = [10, 10 + period // 4], [1, 1], [1, 0]
-    if sol2:
-        ticks += [10 + lag_ticks, 10 + lag_ticks + 100]
-        channels += [2, 2]
-        levels += [1, 0]
-    plant.apply_schedule(_schedule(ticks, channels, levels))
+    plant.apply_schedule(_schedule([10, 10 + lag_ticks, 10 + period // 4, 10 + lag_ticks + 100], [1, 2, 1, 2],
+                                   [1, 1, 0, 0]))
     frame, truths = plant.step(period)
     return plant, frame, truths
 
@@ -161,11 +158,8 @@ def test_stroke_stop_caps_lift_for_long_lags(lag_ms):
     assert plant._event.record[physics.R_PEAK_X] == pytest.approx(STOP_M, abs=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG physics.py substep: a valve that reaches the stroke stop with the air "
-                   "still on has its velocity clamped to 0, so the latch test (v > 0 and vn <= 0) only fires by "
-                   "rounding luck; mostly it never latches, falls back in the opening stage, no seat is recorded "
-                   "and no GroundTruth is published in the cycle (1200 r/min, lags 6.2-8 ms)")
 def test_long_lag_latches_at_the_stop_and_seats():
+    """Resting on the stop when the air goes is the end of opening too: the latch must engage there."""
     unlatched = []
     for lag_ticks in range(150, 201):  # 6.0 … 8.0 ms on the 40 µs grid
         p = sweep_point(1200, 40.0, lag_ticks * TICK_S)
@@ -334,9 +328,6 @@ def test_oil_temperature_injection_takes_effect_at_the_next_cycle_start():
     assert t1.lift_m > sweep_point(1200, 40.0, 4.0e-3)["lift_mm"] * 1e-3 + 0.5e-3
 
 
-@pytest.mark.xfail(strict=True, reason="BUG plant_bench/core.py _truth: oil_temp_c and rpm are read when the truth "
-                   "is published, not from the event; an event that never seats is published at the next "
-                   "solenoid-1 on, with the next cycle's oil temperature and speed")
 def test_truth_of_a_late_published_event_carries_its_own_conditions():
     plant = PlantCore(PlantConfig(noise=False))
     # cycle 0: a 2 ms lag never opens the valve; cycle 1: a normal event

@@ -160,11 +160,13 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True)
 @click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/up"),
               show_default=True, help="Folder for the services' logs.")
-def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path) -> None:
+@click.option("--port-base", type=click.IntRange(1024, 65000), default=7447, show_default=True,
+              help="Plant, CPU2 and CPU1 listen on loopback at this port and the next two.")
+def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
-    from valvebench.operator import UP_PORTS, gather_status, open_operator
+    from valvebench.operator import gather_status, open_operator
     from valvebench.zenoh_run import start_bench
 
     try:
@@ -179,7 +181,8 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path)
         stopping["now"] = True
 
     signal_mod.signal(signal_mod.SIGTERM, on_term)
-    bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=list(UP_PORTS))
+    ports = [port_base + i for i in range(3)]
+    bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports)
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1 on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
     bus = open_operator(bench_id, bench.endpoints)

@@ -45,6 +45,9 @@ class PlantConfig:
     substeps: int = 2
     """RK4 sub-steps per 40 µs tick (split further at events); 2 agrees with a
     1 µs reference to under 1 µm of lift (tests/test_physics.py)."""
+    reference_kernel: bool = False
+    """Integrate with the interpreted fine-step oracle (``physics.advance_reference``)
+    instead of the compiled kernel: for tests and the speed baseline only."""
     max_sol1_on_s: float = 0.06
     max_sol1_on_fraction: float = 0.6
     """Safety interlock: solenoid 1 is forced off after this share of a cycle."""
@@ -91,6 +94,8 @@ class _Event:
     friction_n: float
     short_lag_normal: float
     record: np.ndarray
+    oil_temp_c: float
+    rpm: float
     published: bool = False
 
 
@@ -101,6 +106,7 @@ class PlantCore:
 
     def __init__(self, config: PlantConfig) -> None:
         self.config = config
+        self._advance = physics.advance_reference if config.reference_kernel else physics.advance
         self.reset()
 
     def reset(self) -> None:
@@ -200,8 +206,8 @@ class PlantCore:
             count = max(stop - self.tick, 1)
             part = slice(j, j + count)
             x = out["lift"][part]
-            physics.advance(self.state, self._event_params(), self.events, self._record(), self.tick,
-                            count, TICK_S, self.config.substeps, x)
+            self._advance(self.state, self._event_params(), self.events, self._record(), self.tick,
+                          count, TICK_S, self.config.substeps, x)
             ticks = np.arange(self.tick, self.tick + count)
             out["lift"][part] = self._lift_sensor(x)
             out["coil1"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[1]), 1)
@@ -341,6 +347,8 @@ class PlantCore:
             friction_n=p.coulomb_friction_n * var.friction_factor,
             short_lag_normal=var.short_lag_normal,
             record=physics.new_record(),
+            oil_temp_c=v["oil_temp_c"],
+            rpm=self.rpm,
         )
         self._event.delta1_s = max(self._event.delta1_s, p.delta1_electrical_s + 0.2e-3)
         self._event_prm = physics.param_vector(p, supply_pa=self._event.supply_pa, friction_n=self._event.friction_n)
@@ -382,9 +390,9 @@ class PlantCore:
             delta1_s=ev.delta1_s,
             delta2_s=ev.delta2_s,
             delta1_off_s=ev.delta1_off_s,
-            oil_temp_c=self._cycle_values["oil_temp_c"],
+            oil_temp_c=ev.oil_temp_c,
             supply_pa=ev.supply_pa,
-            rpm=self.rpm,
+            rpm=ev.rpm,
             interlock_trips=self.interlock_trips,
         )
 

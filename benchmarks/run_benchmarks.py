@@ -1,0 +1,141 @@
+"""Speed benchmarks of the bench, with figures measured in one run (quoted in README.md).
+
+    python benchmarks/run_benchmarks.py inproc      # RTF in process vs a fine-step pure-Python plant
+    python benchmarks/run_benchmarks.py zenoh       # RTF lockstep over Zenoh vs in process
+    python benchmarks/run_benchmarks.py realtime --rpm 5000 --duration 300
+
+Each prints a JSON object; ``--out FILE`` writes it too. Timings are wall-clock
+on a shared machine: compare the ratios measured in one run, not across runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.messages import Header, SolenoidSchedule
+from common.scenario import load_scenario
+from common.timebase import TICK_S
+from services.plant_bench.core import PlantConfig, PlantCore
+from valvebench.runner import run_inproc, warm_up
+
+
+def machine() -> dict:
+    return {"cpus": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine()}
+
+
+def plant_rtf(reference: bool, cycles: int) -> float:
+    """Real-time factor of the plant alone, open loop at 5 ms lag, 1200 r/min, 1 ms frames."""
+    plant = PlantCore(PlantConfig(rpm=1200.0, reference_kernel=reference, substeps=40 if reference else 2))
+    period = 2500
+    t0 = time.perf_counter()
+    for c in range(cycles):
+        t1 = c * period + 10
+        plant.apply_schedule(SolenoidSchedule(
+            header=Header(), cycle=c, edge_tick=np.array([t1, t1 + 125, t1 + 625, t1 + 225], dtype=np.int64),
+            channel=np.array([1, 2, 1, 2], dtype=np.int8), level=np.array([1, 1, 0, 0], dtype=np.int8),
+            horizon_tick=(c + 1) * period))
+        for _ in range(period // 25):
+            plant.step(25)
+    wall = time.perf_counter() - t0
+    return cycles * period * TICK_S / wall
+
+
+def bench_inproc(args) -> dict:
+    warm_up()
+    sc = load_scenario("paper-steps-1200")
+    result = run_inproc(sc)
+    plant_fast = plant_rtf(False, 20)
+    plant_ref = plant_rtf(True, args.reference_cycles)
+    return {
+        "benchmark": "inproc paper-steps-1200", "machine": machine(),
+        "sim_s": result.sim_s, "wall_s": result.wall_s, "rtf_inproc_full_bench": result.rtf,
+        "rtf_plant_compiled_1ms_frames": plant_fast, "rtf_plant_pure_python_1us_rk4": plant_ref,
+        "speedup_full_bench_vs_pure_python_plant": result.rtf / plant_ref,
+    }
+
+
+def bench_zenoh(args) -> dict:
+    from valvebench.zenoh_run import run_zenoh
+
+    warm_up()
+    sc = load_scenario("paper-steps-1200")
+    if args.cycles:
+        sc = sc.with_overrides(cycles=args.cycles)
+    inproc = run_inproc(sc)
+    out = {"benchmark": "lockstep over zenoh, paper-steps-1200", "machine": machine(), "sim_s": inproc.sim_s,
+           "rtf_inproc": inproc.rtf}
+    for ft in args.frame_ticks:
+        z = run_zenoh(sc, ["--scenario", "paper-steps-1200"], frame_ticks=ft)
+        same = all(np.array_equal(z.cycles[k], inproc.cycles[k], equal_nan=z.cycles[k].dtype.kind == "f")
+                   for k in z.cycles)
+        out[f"rtf_zenoh_frames_{ft}"] = z.rtf
+        out[f"identical_to_inproc_frames_{ft}"] = same
+    return out
+
+
+def bench_realtime(args) -> dict:
+    """A realtime bench for ``duration`` seconds; the services' own statistics at the end."""
+    from valvebench.operator import gather_status, open_operator
+    from valvebench.zenoh_run import free_ports, start_bench
+
+    scenario = "paper-cl-5000" if args.rpm == 5000 else "paper-cl-1200"
+    ports = free_ports(3)
+    log_dir = Path(args.log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports)
+    bus = open_operator("rtbench", bench.endpoints)
+    try:
+        time.sleep(args.duration)
+        status = gather_status(bus, 2.5)
+    finally:
+        bus.close()
+        bench.stop()
+    stats = status["stats"]
+    return {
+        "benchmark": f"realtime {args.rpm} r/min for {args.duration} s", "machine": machine(),
+        "deadline_misses_late_edges": stats.get("plant", {}).get("counters", {}).get("late_edges", 0),
+        "invalid_events": stats.get("cpu1", {}).get("counters", {}).get("invalid_events"),
+        "events": stats.get("cpu1", {}).get("counters", {}).get("events"),
+        "estimate_latency_ms": stats.get("cpu1", {}).get("latency", {}).get("estimate_latency"),
+        "estimate_compute_ms": stats.get("cpu2", {}).get("latency", {}).get("estimate_compute"),
+        "frame_lateness_ms": stats.get("plant", {}).get("latency", {}).get("frame_lateness"),
+        "frame_transport_ms": stats.get("cpu2", {}).get("latency", {}).get("frame_transport"),
+        "frames_lost": stats.get("cpu2", {}).get("counters", {}).get("frames_lost", 0),
+        "alive": status["alive"],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="which", required=True)
+    p = sub.add_parser("inproc")
+    p.add_argument("--reference-cycles", type=int, default=5)
+    p = sub.add_parser("zenoh")
+    p.add_argument("--cycles", type=int, default=None)
+    p.add_argument("--frame-ticks", type=int, nargs="+", default=[250, 25])
+    p = sub.add_parser("realtime")
+    p.add_argument("--rpm", type=int, choices=[1200, 5000], default=5000)
+    p.add_argument("--duration", type=float, default=300.0)
+    p.add_argument("--log-dir", default="runs/benchmark-realtime")
+    for p in sub.choices.values():
+        p.add_argument("--out", default=None)
+    args = parser.parse_args()
+    result = {"inproc": bench_inproc, "zenoh": bench_zenoh, "realtime": bench_realtime}[args.which](args)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

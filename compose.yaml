@@ -1,0 +1,46 @@
+# A virtual valve bench: `docker compose up`, then open http://localhost:9090 (Rerun web viewer).
+# Every service connects to the Zenoh router by its service name; nothing assumes one host.
+
+x-service: &service
+  build: .
+  image: valvebench:latest
+  init: true                      # SIGTERM reaches Python, so recordings and reports are finished
+  restart: unless-stopped
+  depends_on: [router]
+  environment: &env
+    VALVEBENCH_BENCH_ID: bench
+    VALVEBENCH_MODE: realtime
+    VALVEBENCH_ZENOH_MODE: client
+    VALVEBENCH_CONNECT: tcp/router:7447
+    VALVEBENCH_SCENARIO: paper-steps-1200
+
+services:
+  router:
+    build: .
+    image: valvebench:latest
+    init: true
+    restart: unless-stopped
+    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    ports: ["7447:7447"]
+
+  plant:
+    <<: *service
+    entrypoint: ["python", "-m", "services.plant_bench"]
+    command: []
+
+  cpu2:
+    <<: *service
+    entrypoint: ["python", "-m", "services.cpu2_fast"]
+    command: []
+
+  cpu1:
+    <<: *service
+    entrypoint: ["python", "-m", "services.cpu1_event"]
+    command: []
+
+  # operator CLI, run once: `docker compose run --rm cli status` or `cli inject oil-temp 90 --ramp 30s`
+  cli:
+    <<: *service
+    restart: "no"
+    profiles: [cli]
+    command: ["status", "--connect", "tcp/router:7447"]

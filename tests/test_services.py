@@ -1,0 +1,273 @@
+"""The three services as real processes over real Zenoh sessions (issue: services).
+
+Lockstep over Zenoh gives the same per-cycle results as in process, peer to
+peer and through a router; a participant that dies ends a run with a clear
+error; garbage on every topic is rejected and counted while the bench keeps
+running; ``valvebench up`` leaves no process behind on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import topics
+from common.bus import ZenohBus
+from common.codec import encode
+from common.messages import EventCommand, Frame, Header, Injection, SolenoidSchedule
+from common.scenario import parse_scenario
+from common.zenoh_conf import ZenohOptions
+from valvebench.runner import CycleLog, run_inproc
+from valvebench.zenoh_run import BenchFailure, collect, free_ports, run_zenoh, start_bench
+
+SHORT = """
+name = "short-steps"
+rpm = {rpm}
+cycles = {cycles}
+[identification]
+cycles = 60
+[[reference]]
+cycle = 60
+lift_mm = 9.0
+[[reference]]
+cycle = {step}
+lift_mm = 7.0
+"""
+
+
+def short_scenario(tmp_path: Path, rpm: int = 1200, cycles: int = 90) -> tuple[object, list[str]]:
+    text = SHORT.format(rpm=rpm, cycles=cycles, step=cycles - 15)
+    path = tmp_path / f"short-{rpm}.toml"
+    path.write_text(text)
+    return parse_scenario(text, str(path)), ["--scenario", str(path)]
+
+
+def assert_same_columns(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for name in a:
+        x, y = a[name], b[name]
+        if x.dtype.kind == "f":
+            assert np.array_equal(x, y, equal_nan=True), name
+        else:
+            assert np.array_equal(x, y), name
+
+
+def test_lockstep_over_zenoh_equals_in_process(tmp_path: Path) -> None:
+    scenario, arg = short_scenario(tmp_path, rpm=5000, cycles=90)
+    over_zenoh = run_zenoh(scenario, arg, frame_ticks=25, log_dir=str(tmp_path))
+    in_process = run_inproc(scenario, frame_ticks=2500)
+    assert_same_columns(over_zenoh.cycles, in_process.cycles)
+    assert over_zenoh.sim_s == in_process.sim_s
+    assert over_zenoh.cycles["closed_loop"][-1]
+    assert abs(over_zenoh.cycles["lift_mm"][-1] - 7.0) < 1.0
+
+
+def test_lockstep_through_a_router_equals_in_process(tmp_path: Path) -> None:
+    (port,) = free_ports(1)
+    router = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        scenario, arg = short_scenario(tmp_path, cycles=70)
+        through_router = run_zenoh(scenario, arg, frame_ticks=250, router=f"tcp/127.0.0.1:{port}",
+                                   log_dir=str(tmp_path))
+        logs = {name: (tmp_path / f"{name}.log").read_text() for name in ("plant", "cpu2", "cpu1")}
+    finally:
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=10)
+    assert_same_columns(through_router.cycles, run_inproc(scenario).cycles)
+    assert all("Traceback" not in text for text in logs.values()), logs
+
+
+def test_a_participant_that_dies_ends_a_lockstep_run_with_a_partial_log(tmp_path: Path) -> None:
+    scenario, arg = short_scenario(tmp_path, cycles=400)
+    bench = start_bench(arg, "dies", "lockstep", 250, log_dir=str(tmp_path))
+    bus = ZenohBus.open(ZenohOptions(connect=bench.endpoints), "dies", "runner")
+    log = CycleLog()
+    failure: list[BenchFailure] = []
+
+    def collector() -> None:
+        try:
+            collect(bus, log, scenario.cycles, bench)
+        except BenchFailure as exc:
+            failure.append(exc)
+
+    for topic in ("estimates", "command", "truth"):
+        bus.subscribe(topic)
+    worker = threading.Thread(target=collector)
+    worker.start()
+    try:
+        deadline = time.monotonic() + 60
+        while len(log.estimates) < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(log.estimates) >= 20
+        bench.processes["cpu1"].kill()
+        worker.join(timeout=40)
+        assert not worker.is_alive()
+        plant_code = bench.processes["plant"].wait(timeout=20)
+    finally:
+        bus.close()
+        bench.stop()
+    assert failure and "cpu1" in str(failure[0])
+    assert 20 <= len(failure[0].log.estimates) < scenario.cycles
+    assert plant_code == 3  # ParticipantLost: a clear error, not a hang
+    assert "lost cpu1" in (tmp_path / "plant.log").read_text()
+
+
+def _garbage(bench_id: str, rng: np.random.Generator) -> list[tuple[str, bytes]]:
+    """Payloads that must all be refused: random bytes, wrong versions, NaN, out-of-range, wrong types."""
+    out: list[tuple[str, bytes]] = []
+    header = Header(seq=1, sender="fuzz")
+    good_frame = encode(Frame(header=header, tick0=0, rpm=1200.0, cycle0=0, lift_m=np.zeros(4), coil1_a=np.zeros(4),
+                              coil2_a=np.zeros(4), supply_pa=np.zeros(4), crank_deg=np.zeros(4)))
+    wrong_version = msgpack.unpackb(good_frame)
+    wrong_version["version"] = 99
+    nan_frame = msgpack.unpackb(good_frame)
+    nan_frame["rpm"] = float("nan")
+    bad_command = encode(EventCommand(header=header, cycle=5, sol1_on_deg=10.0, lag_s=5e-3, sol1_off_deg=190.0,
+                                      closed_loop=True, ref_lift_m=9e-3, lift_error_m=0.0, lag_ff_s=5e-3, lag_p_s=0.0,
+                                      lag_i_s=0.0))
+    out_of_range = msgpack.unpackb(bad_command)
+    out_of_range["lag_s"] = 1.0
+    bad_schedule = msgpack.unpackb(encode(SolenoidSchedule(
+        header=header, cycle=0, edge_tick=np.array([5], dtype=np.int64), channel=np.array([1], dtype=np.int8),
+        level=np.array([1], dtype=np.int8), horizon_tick=0)))
+    bad_schedule["channel"] = {"dtype": "|i1", "shape": [1], "data": b"\x07"}
+    bad_injection = msgpack.unpackb(encode(Injection(header=header, quantity="oil_temp_c", value=90.0)))
+    bad_injection["value"] = "hot"
+    for name in ("frame", "schedule", "estimates", "command", "injection", "truth"):
+        out.append((name, rng.bytes(int(rng.integers(0, 300)))))
+    out += [("frame", msgpack.packb(wrong_version)), ("frame", msgpack.packb(nan_frame)),
+            ("command", msgpack.packb(out_of_range)), ("schedule", msgpack.packb(bad_schedule)),
+            ("injection", msgpack.packb(bad_injection)), ("estimates", msgpack.packb([1, 2, 3]))]
+    return [(topics.key(bench_id, name), data) for name, data in out]
+
+
+def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path: Path) -> None:
+    from valvebench.operator import gather_status, open_operator
+
+    bench = start_bench(["--scenario", "paper-cl-1200"], "fuzz", "realtime", 25, log_dir=str(tmp_path))
+    op = open_operator("fuzz", bench.endpoints)
+    fuzz = ZenohBus.open(ZenohOptions(connect=bench.endpoints), "fuzz", "operator")
+    rng = np.random.default_rng(7)
+    try:
+        time.sleep(4.0)  # warm-up: services up, bench synchronised
+        before = gather_status(op, 1.5)
+        sent = 0
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            for key, data in _garbage("fuzz", rng):
+                fuzz.publish_raw(key, data)
+                sent += 1
+        time.sleep(0.5)
+        after = gather_status(op, 2.5)
+    finally:
+        fuzz.close()
+        op.close()
+        alive_processes = [name for name, p in bench.processes.items() if p.poll() is None]
+        bench.stop()
+    assert sent > 1000
+    assert alive_processes == ["plant", "cpu2", "cpu1"]
+    assert set(after["alive"]) >= {"plant", "cpu2", "cpu1"}
+    for service in ("plant", "cpu2", "cpu1"):
+        assert after["stats"][service]["counters"]["rejected"] > 0, service
+    # the control loop went on: events kept coming while the garbage flowed
+    assert after["stats"]["cpu1"]["counters"]["events"] > before["stats"]["cpu1"]["counters"]["events"] + 20
+    for name in ("plant", "cpu2", "cpu1"):
+        assert "Traceback" not in (tmp_path / f"{name}.log").read_text(), name
+
+
+def _descendants_alive(pids: list[int]) -> list[int]:
+    return [pid for pid in pids if Path(f"/proc/{pid}").exists() and
+            "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]]
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
+def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int) -> None:
+    base = free_ports(1)[0] if how == signal.SIGTERM else free_ports(1)[0]
+    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "uptest", "--port-base",
+                           str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        time.sleep(6.0)
+        children = _children_of(up.pid)
+        assert len(children) == 3
+        connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+        status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest", "--json",
+                                 *connect], capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0, status.stderr
+        st = json.loads(status.stdout)
+        assert set(st["alive"]) == {"plant", "cpu2", "cpu1"}
+        assert st["stats"]["plant"]["values"]["mode"] == "realtime"
+        assert st["stats"]["cpu1"]["counters"]["events"] > 0
+        up.send_signal(how)
+        assert up.wait(timeout=30) == 0
+    finally:
+        if up.poll() is None:
+            up.kill()
+    deadline = time.monotonic() + 10
+    while _descendants_alive(children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _descendants_alive(children) == []
+
+
+def test_every_service_subscribes_to_what_the_wiring_says() -> None:
+    from services.cpu1_event import shell as cpu1_shell
+    from services.cpu2_fast import shell as cpu2_shell
+    from services.plant_bench import shell as plant_shell
+
+    for service, shell in (("plant", plant_shell), ("cpu2", cpu2_shell), ("cpu1", cpu1_shell)):
+        assert set(shell.subscriptions()) == {t.name for t in topics.topics_subscribed_by(service)}, service
+
+
+def test_a_service_refuses_a_bad_endpoint_with_a_clear_error() -> None:
+    result = subprocess.run([sys.executable, "-m", "services.plant_bench", "--connect", "localhost"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "expected PROTOCOL/ADDRESS:PORT" in result.stderr
+
+
+def test_a_service_refuses_a_bad_scenario_with_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nrpm = 1200\nspeed = 3\n')
+    result = subprocess.run([sys.executable, "-m", "services.cpu2_fast", "--scenario", str(bad)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "speed" in result.stderr and "line 3" in result.stderr or "bad.toml:3" in result.stderr
+
+
+@pytest.fixture(autouse=True)
+def _no_stray_services():
+    yield
+    # a failing test must not leave services running into the next one
+    out = subprocess.run(["pgrep", "-f", "services\\.(plant_bench|cpu2_fast|cpu1_event)"], capture_output=True,
+                         text=True)
+    for pid in out.stdout.split():
+        if int(pid) != os.getpid():
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
