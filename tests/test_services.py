@@ -25,42 +25,11 @@ from common import topics
 from common.bus import ZenohBus
 from common.codec import encode
 from common.messages import EventCommand, Frame, Header, Injection, SolenoidSchedule
-from common.scenario import parse_scenario
 from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
 from valvebench.zenoh_run import BenchFailure, collect, free_ports, run_zenoh, start_bench
 
-SHORT = """
-name = "short-steps"
-rpm = {rpm}
-cycles = {cycles}
-[identification]
-cycles = 60
-[[reference]]
-cycle = 60
-lift_mm = 9.0
-[[reference]]
-cycle = {step}
-lift_mm = 7.0
-"""
-
-
-def short_scenario(tmp_path: Path, rpm: int = 1200, cycles: int = 90) -> tuple[object, list[str]]:
-    text = SHORT.format(rpm=rpm, cycles=cycles, step=cycles - 15)
-    path = tmp_path / f"short-{rpm}.toml"
-    path.write_text(text)
-    return parse_scenario(text, str(path)), ["--scenario", str(path)]
-
-
-def assert_same_columns(a: dict, b: dict) -> None:
-    assert a.keys() == b.keys()
-    for name in a:
-        x, y = a[name], b[name]
-        if x.dtype.kind == "f":
-            assert np.array_equal(x, y, equal_nan=True), name
-        else:
-            assert np.array_equal(x, y), name
-
+from helpers import assert_same_columns, short_scenario
 
 def test_lockstep_over_zenoh_equals_in_process(tmp_path: Path) -> None:
     scenario, arg = short_scenario(tmp_path, rpm=5000, cycles=90)
@@ -78,7 +47,7 @@ def test_lockstep_through_a_router_equals_in_process(tmp_path: Path) -> None:
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
-        scenario, arg = short_scenario(tmp_path, cycles=70)
+        scenario, arg = short_scenario(tmp_path, cycles=80)
         through_router = run_zenoh(scenario, arg, frame_ticks=250, router=f"tcp/127.0.0.1:{port}",
                                    log_dir=str(tmp_path))
         logs = {name: (tmp_path / f"{name}.log").read_text() for name in ("plant", "cpu2", "cpu1")}
