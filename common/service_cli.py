@@ -37,6 +37,9 @@ def service_options(func: Callable) -> Callable:
         click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the scenario's seed."),
         click.option("--cycles", type=click.IntRange(min=1), default=None,
                      help="Stop after this many cycles (lockstep runs)."),
+        click.option("--cpus", default=None, envvar="VALVEBENCH_CPUS",
+                     help="Pin the process to these CPUs (e.g. 1 or 0,1): realtime deployments keep CPU2 and CPU1 "
+                          "on one core so the estimate hand-off does not wait for a wake-up on the other."),
         click.option("--log-level", type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"]), default="INFO",
                      show_default=True),
     ]
@@ -67,6 +70,19 @@ def stop_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+def pin_cpus(cpus: str | None) -> None:
+    """Restrict this process to ``cpus`` ('1', '0,1'); bad lists are a usage error."""
+    if not cpus:
+        return
+    import os
+
+    try:
+        wanted = {int(c) for c in cpus.split(",") if c.strip()}
+        os.sched_setaffinity(0, wanted)
+    except (ValueError, OSError) as exc:
+        raise click.BadParameter(f"--cpus {cpus!r}: {exc}") from exc
 
 
 def setup_logging(level: str, service: str) -> logging.Logger:

@@ -24,6 +24,9 @@ from common.zenoh_conf import ZenohOptions, loopback_endpoint
 from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
+REALTIME_CPUS = {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1}
+"""Realtime pinning: the plant on one core, CPU2 and CPU1 together on another, so the
+estimate hand-off between them is a same-core wake-up (~50 µs) rather than a cross-core one."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
 
@@ -101,6 +104,8 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             args += ["--zenoh-mode", "client", "--connect", router]
         if name == "plant":
             args += ["--frame-ticks", str(frame_ticks)]
+        if mode == "realtime" and (os.cpu_count() or 1) >= 2:
+            args += ["--cpus", str(REALTIME_CPUS[name](os.cpu_count()))]
         args += (extra or {}).get(name, [])
         out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
         bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env,
