@@ -97,8 +97,10 @@ def assert_located(error: ScenarioError, key: str, line: int | None) -> None:
 # --- built-ins -------------------------------------------------------------------------
 
 
-def test_builtin_names_are_the_paper_protocols_and_warmup() -> None:
+def test_builtin_names_are_the_paper_protocols_and_the_oil_scenarios() -> None:
     assert builtin_names() == [
+        "oil-ramp",
+        "oil-ramp-open",
         "paper-cl-1200",
         "paper-cl-5000",
         "paper-ol-1200",
@@ -359,7 +361,7 @@ def test_load_scenario_reports_a_missing_file_and_an_unknown_builtin(tmp_path: P
         load_scenario(str(missing))
     assert caught.value.source == str(missing)
     with pytest.raises(
-        ScenarioError, match=r"unknown built-in scenario 'paper-steps-9000' \(built-ins: paper-cl-1200"
+        ScenarioError, match=r"unknown built-in scenario 'paper-steps-9000' \(built-ins: oil-ramp, oil-ramp-open, paper-cl-1200"
     ):
         load_scenario("paper-steps-9000")
 

@@ -22,6 +22,7 @@ from common.scenario import Scenario
 from services.cpu1_event.core import Cpu1Core, cpu1_from_scenario
 from services.cpu2_fast.core import Cpu2Core, cpu2_from_scenario
 from services.plant_bench.core import PlantCore, plant_from_scenario
+from valvebench.rerun_adapter import NULL_TRACER, Tracer
 
 CYCLE_COLUMNS = (
     "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "true_lift_mm", "area_mm_ms", "true_area_mm_ms",
@@ -131,11 +132,14 @@ class LockstepError(RuntimeError):
 
 
 def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
-               frame_ticks: int | None = None) -> RunResult:
+               frame_ticks: int | None = None, tracer: Tracer = NULL_TRACER) -> RunResult:
     """Run ``scenario`` (every group) with the cores in this process.
 
     ``frame_ticks`` overrides the scenario's frame size; results do not depend
     on it (a test checks), so batch runs may use large frames for speed.
+    ``tracer`` receives every message as it flows (``valvebench.rerun_adapter``),
+    each group announced by ``tracer.begin_run``; it never changes the results,
+    and the default `NULL_TRACER` does nothing. The caller closes it.
     """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
@@ -152,7 +156,8 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
             if on_cycle is not None:
                 on_cycle(done_before + done, total)
 
-        run_cores(cores, log, scenario.cycles, frame_ticks or scenario.frame_ticks, progress)
+        tracer.begin_run(f"group {g}, seed {scenario.seed + g}")
+        run_cores(cores, log, scenario.cycles, frame_ticks or scenario.frame_ticks, progress, tracer)
         columns.append(log.columns(scenario.cycles))
         sim_s += log.sim_s()
         misses += cores.plant.late_edges
@@ -164,12 +169,15 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
 
 
 def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
-              progress: Callable[[int], None] | None = None) -> None:
-    """Drive the cores until CPU2 has reported cycle ``n_cycles − 1``."""
+              progress: Callable[[int], None] | None = None, tracer: Tracer = NULL_TRACER) -> None:
+    """Drive the cores until CPU2 has reported cycle ``n_cycles − 1``; ``tracer`` sees every message."""
     plant, cpu2, cpu1 = cores.plant, cores.cpu2, cores.cpu1
+    trace = tracer.on_message
     cmd = cpu1.start()
+    trace("command", cmd)
     log.commands[cmd.cycle] = cmd
     sched = cpu2.on_command(cmd)
+    trace("schedule", sched)
     plant.apply_schedule(sched)
     horizon = sched.horizon_tick
     reported = 0
@@ -178,9 +186,12 @@ def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
         if n <= 0:
             raise LockstepError(f"plant at tick {plant.tick} reached horizon {horizon} with no answer")
         frame, truths = plant.step(n)
+        trace("frame", frame)
         for t in truths:
+            trace("truth", t)
             log.truths[t.cycle] = t
         for est in cpu2.on_frame(frame):
+            trace("estimates", est)
             log.estimates[est.cycle] = est
             reported = est.cycle + 1
             if progress is not None:
@@ -188,12 +199,17 @@ def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
             if reported >= n_cycles:
                 break
             cmd = cpu1.on_estimates(est)
+            trace("command", cmd)
             log.commands[cmd.cycle] = cmd
             sched = cpu2.on_command(cmd)
+            trace("schedule", sched)
             plant.apply_schedule(sched)
             horizon = max(horizon, sched.horizon_tick)
     # let the last event's truth arrive
-    for t in plant.step(min(frame_ticks, max(horizon - plant.tick, 1)))[1]:
+    frame, truths = plant.step(min(frame_ticks, max(horizon - plant.tick, 1)))
+    trace("frame", frame)
+    for t in truths:
+        trace("truth", t)
         log.truths[t.cycle] = t
 
 
