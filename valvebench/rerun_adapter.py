@@ -340,7 +340,7 @@ class RerunTracer:
         self._now_cycle = 0
         self._runs = 0
         # frame columns waiting to be sent
-        self._frames: list[tuple[np.ndarray, ...]] = []
+        self._frames: list[Frame] = []
         self._pending_ticks = 0
         self._last_frame_cycle: int | None = None
         # per-event rows waiting to be sent: entity → (cycles, times in ns, values)
@@ -408,6 +408,8 @@ class RerunTracer:
             self._on_stats(msg)
         else:
             log.debug("not traced: %s %s", topic_name, type(msg).__name__)
+        if self._pending_ticks >= self._batch_ticks or self._pending_rows >= _MAX_PENDING_ROWS:
+            self._flush()
 
     def begin_run(self, label: str) -> None:
         """Start a new run after everything recorded so far, and mark it in the operator log.
@@ -471,24 +473,44 @@ class RerunTracer:
     # -- messages -------------------------------------------------------------------
 
     def _on_frame(self, frame: Frame) -> None:
+        """Keep the frame for the next batch (messages are never changed once sent)."""
         n = frame.n_ticks
         if n == 0:
             return
-        crank = np.asarray(frame.crank_deg, dtype=float)
-        ticks = frame.tick0 + self._tick_offset + np.arange(n, dtype=np.int64)
-        wraps = np.concatenate(([0], np.cumsum(np.diff(crank) < 0)))
-        cycles = frame.cycle0 + self._cycle_offset + wraps.astype(np.int64)
-        self._frames.append((ticks, cycles, np.asarray(frame.lift_m) * 1e3, np.asarray(frame.coil1_a),
-                             np.asarray(frame.coil2_a), np.asarray(frame.supply_pa) * 1e-3, crank))
+        self._frames.append(frame)
         self._pending_ticks += n
         self.frame_samples += n
-        self._see(int(ticks[-1]), int(cycles[-1]))
+        self._see(frame.tick0 + self._tick_offset + n - 1, frame.cycle0 + self._cycle_offset)
+
+    def _frame_columns(self) -> tuple[np.ndarray, ...]:
+        """Recorded ticks and cycles, and the value columns in `_FRAME_SERIES` order, of the buffered frames.
+
+        A sample's cycle is its frame's ``cycle0`` plus the crank wraps (720° → 0°)
+        before it in the frame.
+        """
+        frames = self._frames
+        lengths = np.array([f.n_ticks for f in frames])
+        starts = np.cumsum(lengths) - lengths
+        first_tick = np.repeat(np.array([f.tick0 for f in frames], dtype=np.int64) + self._tick_offset, lengths)
+        ticks = first_tick + np.arange(lengths.sum(), dtype=np.int64) - np.repeat(starts, lengths)
+        crank = np.concatenate([f.crank_deg for f in frames])
+        wrap = np.zeros(crank.shape, dtype=bool)
+        wrap[1:] = crank[1:] < crank[:-1]
+        wrap[starts] = False
+        wraps = np.cumsum(wrap)
+        first_cycle = np.array([f.cycle0 for f in frames], dtype=np.int64) + self._cycle_offset
+        cycles = np.repeat(first_cycle, lengths) + wraps - np.repeat(wraps[starts], lengths)
+        return (ticks, cycles, np.concatenate([f.lift_m for f in frames]) * 1e3,
+                np.concatenate([f.coil1_a for f in frames]), np.concatenate([f.coil2_a for f in frames]),
+                np.concatenate([f.supply_pa for f in frames]) * 1e-3, crank)
+
+    def _cycle_starts(self, ticks: np.ndarray, cycles: np.ndarray) -> None:
+        """Step the held lift reference at each cycle's first sample in this batch."""
         previous = cycles[0] - 1 if self._last_frame_cycle is None else self._last_frame_cycle
         for j in np.flatnonzero(np.diff(cycles, prepend=previous)):
             self._cycle_started(int(cycles[j]), int(ticks[j]) * TICK_NS)
         self._last_frame_cycle = int(cycles[-1])
-        if self._pending_ticks >= self._batch_ticks:
-            self._flush()
+        self._see(int(ticks[-1]), int(cycles[-1]))
 
     def _cycle_started(self, cycle: int, t_ns: int) -> None:
         """Step the held reference at the first sample of ``cycle`` (recorded cycle)."""
@@ -621,8 +643,6 @@ class RerunTracer:
         times.append(t_ns)
         values.append(float(value))
         self._pending_rows += 1
-        if self._pending_rows >= _MAX_PENDING_ROWS:
-            self._flush()
 
     def _rows_at(self, cycle: int, t_ns: int, pairs: tuple[tuple[str, float], ...]) -> None:
         for entity, value in pairs:
@@ -644,8 +664,9 @@ class RerunTracer:
         import rerun as rr
 
         if self._frames:
-            ticks, cycles, *values = (np.concatenate(parts) for parts in zip(*self._frames))
+            ticks, cycles, *values = self._frame_columns()
             self._frames.clear()
+            self._cycle_starts(ticks, cycles)
             self._pending_ticks = 0
             for stream in self._streams:
                 keep = slice(None) if stream.every_n == 1 else ticks % stream.every_n == 0

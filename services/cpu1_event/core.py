@@ -118,6 +118,11 @@ class Cpu1Core:
         self._overrides.pop(quantity, None)
 
     @property
+    def setpoints(self) -> dict[str, float]:
+        """Operator set-points now overriding the scenario's references."""
+        return dict(self._overrides)
+
+    @property
     def last_cycle(self) -> int:
         """Cycle of the last command issued (−1 before the first)."""
         return self._last.cycle if self._last is not None else -1

@@ -75,5 +75,6 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
                                    detail=detail))
         if now >= next_stats:
             next_stats = now + int(stats_period_s * 1e9)
+            stats.values["setpoints"] = core.setpoints
             stats.counters["rejected"] = bus.rejects.total
             bus.publish_map("stats", stats.snapshot())

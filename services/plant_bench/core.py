@@ -183,6 +183,19 @@ class PlantCore:
         what = "clear" if msg.clear else f"{msg.value:g}" + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else "")
         return f"{msg.quantity} -> {what} from the next cycle start after t={self.tick * TICK_S:.3f} s"
 
+    def active_injections(self) -> dict[str, dict[str, float | str]]:
+        """Quantities now away from the configuration, ramping or waiting to apply."""
+        defaults = self._defaults()
+        out: dict[str, dict[str, float | str]] = {}
+        for name, value in self.values.items():
+            if value != defaults[name]:
+                out[name] = {"value": value, "state": "applied"}
+        for name, ramp in self._ramps.items():
+            out[name] = {"value": self.values[name], "target": ramp.end_value, "state": "ramping"}
+        for _, _, msg in self._pending:
+            out[msg.quantity] = {"target": msg.value, "state": "clear pending" if msg.clear else "pending"}
+        return out
+
     # -- stepping -----------------------------------------------------------
 
     def step(self, n_ticks: int) -> tuple[Frame, list[GroundTruth]]:

@@ -129,7 +129,7 @@ def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_w
         "mode": mode, "tick": core.tick, "cycle": core.cycle, "sim_s": sim_s,
         "rtf": sim_s / (wall_ns * 1e-9) if wall_ns > 0 else None, "epoch_wall_ns": epoch_wall,
         "oil_temp_c": core.values["oil_temp_c"], "rpm": core.rpm, "interlock_trips": core.interlock_trips,
-        "late_edges": core.late_edges, "rejected": bus.rejects.total,
+        "late_edges": core.late_edges, "rejected": bus.rejects.total, "injections": core.active_injections(),
     })
     stats.counters["rejected"] = bus.rejects.total
     bus.publish_map("stats", stats.snapshot())

@@ -1,0 +1,123 @@
+"""The operator's command line, run as users run it (issue: core and operator's bench)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from valvebench.zenoh_run import free_ports
+
+
+def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_run_writes_the_report_plots_and_summary_and_passes(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = cli("run", "paper-steps-1200", "--cycles", "200", "--out", str(out), "--no-progress")
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((out / "report.json").read_text())
+    for field in ("levels", "groups", "zeta_o_cycles_to_90pct", "zeta_c_cycles_to_90pct", "sim_s", "wall_s", "rtf",
+                  "seed", "scenario"):
+        assert field in report
+    assert report["levels"][0]["ref_mm"] == pytest.approx(9.3)
+    for field in ("ref_mm", "cycles_to_within_0p5mm", "max_ss_abs_error_mm", "mean_mm", "sigma3_mm",
+                  "area_sigma3_pct"):
+        assert field in report["levels"][0]
+    assert report["passed"] is True
+    for name in ("summary.md", "step_response.png", "zeta_convergence.png", "lift_histograms.png", "cycles.csv"):
+        assert (out / name).stat().st_size > 0, name
+    assert "paper" in (out / "summary.md").read_text()
+
+
+def test_same_scenario_and_seed_give_the_same_report(tmp_path: Path) -> None:
+    reports = []
+    for k in range(2):
+        out = tmp_path / f"r{k}"
+        assert cli("run", "paper-ol-5000", "--cycles", "120", "--out", str(out), "--no-progress").returncode in (0, 1)
+        report = json.loads((out / "report.json").read_text())
+        for wall_clock in ("wall_s", "rtf"):
+            report.pop(wall_clock)
+        reports.append(report)
+    assert reports[0] == reports[1]
+    assert reports[0]["groups"] and reports[0]["groups"][0]["sigma3_mm"] > 0
+
+
+def test_a_failed_expectation_exits_1(tmp_path: Path) -> None:
+    scenario = tmp_path / "strict.toml"
+    scenario.write_text('name = "strict"\nrpm = 1200\ncycles = 100\n[[reference]]\ncycle = 60\nlift_mm = 9.0\n'
+                        '[[expect]]\nmetric = "max_ss_abs_error_mm"\nref_mm = 9.0\nmax = 0.001\n')
+    result = cli("run", str(scenario), "--out", str(tmp_path / "o"), "--no-progress")
+    assert result.returncode == 1
+    assert "FAIL max_ss_abs_error_mm" in result.stdout
+
+
+def test_a_bad_scenario_exits_2_names_key_and_line_and_runs_nothing(tmp_path: Path) -> None:
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text('name = "bad"\nrpm = 1200\n[control]\nlagms = 5\n')
+    out = tmp_path / "never"
+    result = cli("run", str(scenario), "--out", str(out), "--no-progress")
+    assert result.returncode == 2
+    assert "bad.toml:4" in result.stderr and "lagms" in result.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args", [["run", "no-such-scenario"], ["run", "paper-ol-1200", "--cycles", "0"],
+                                  ["run", "paper-ol-1200", "--transport", "carrier-pigeon"],
+                                  ["sweep", "--lag-ms", "5:3:1"], ["sweep", "--rpm", "99999"],
+                                  ["inject", "oil-temp", "900"], ["inject", "warp-drive", "1"], ["set", "lift", "20"],
+                                  ["inject", "oil-temp", "90", "--ramp", "soon"]])
+def test_bad_arguments_exit_2_with_a_message(args: list[str]) -> None:
+    result = cli(*args)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.strip()
+
+
+def test_sweep_json_has_the_documented_fields_and_the_model_table() -> None:
+    result = cli("sweep", "--rpm", "1200", "--oil-temp", "40", "--lag-ms", "3.4,5.0", "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)
+    assert [r["lag_ms"] for r in rows] == [3.4, 5.0]
+    for field in ("lag_ms", "lift_mm", "open_ms", "peak_ms", "dwell_ms", "seat_ms", "seat_speed_m_s"):
+        assert all(field in r for r in rows)
+    assert rows[1]["lift_mm"] == pytest.approx(8.99, abs=0.15)
+    assert rows[0]["lift_mm"] == pytest.approx(2.94, abs=0.15)
+
+
+def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(tmp_path: Path) -> None:
+    base = free_ports(1)[0]
+    connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+    bench_args = ["--bench-id", "clitest"]
+    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *bench_args, "--port-base", str(base),
+                           "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(6.0)
+        oil = cli("inject", "oil-temp", "90", "--ramp", "30s", *bench_args, *connect)
+        assert oil.returncode == 0, oil.stdout + oil.stderr
+        assert "plant: applied" in oil.stdout and "oil_temp_c -> 90 over 30 s" in oil.stdout
+        lift = cli("set", "lift", "7.0", *bench_args, *connect)
+        assert lift.returncode == 0, lift.stdout + lift.stderr
+        assert "cpu1: applied" in lift.stdout and "lift_mm = 7" in lift.stdout
+        time.sleep(2.5)
+        st = json.loads(cli("status", "--json", *bench_args, *connect).stdout)
+        injections = st["stats"]["plant"]["values"]["injections"]
+        assert injections["oil_temp_c"]["state"] == "ramping" and injections["oil_temp_c"]["target"] == 90.0
+        assert 40.0 < st["stats"]["plant"]["values"]["oil_temp_c"] < 90.0
+        assert st["stats"]["cpu1"]["values"]["setpoints"] == {"lift_mm": 7.0}
+        assert st["stats"]["cpu1"]["values"]["ref_mm"] == pytest.approx(7.0)
+        cleared = cli("set", "lift", "--clear", *bench_args, *connect)
+        assert cleared.returncode == 0 and "back to the scenario" in cleared.stdout
+        time.sleep(1.5)
+        st = json.loads(cli("status", "--json", *bench_args, *connect).stdout)
+        assert st["stats"]["cpu1"]["values"]["setpoints"] == {}
+    finally:
+        up.send_signal(signal.SIGTERM)
+        up.wait(timeout=30)
