@@ -23,7 +23,8 @@ from collections.abc import Callable
 import msgpack
 
 from common import topics
-from common.codec import RejectCounter, decode, encode
+from common.codec import RejectCounter, encode
+from common.link_faults import DelayLine, LinkFaults
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +89,8 @@ class ZenohBus(_BusBase):
         self._publishers: dict[str, object] = {}
         self._subscribers: list[object] = []
         self._token = None
+        self.faults = LinkFaults(seed=sum(service.encode()))
+        self._delay_line: DelayLine | None = None
 
     @classmethod
     def open(cls, options, bench_id: str, service: str) -> "ZenohBus":
@@ -111,9 +114,22 @@ class ZenohBus(_BusBase):
         return pub
 
     def publish(self, topic_name: str, msg) -> None:
-        """Encode and publish a message on its topic (this service's key of a per-service topic)."""
+        """Encode and publish a message on its topic (this service's key of a per-service topic).
+
+        Link faults set on the topic (``faults``) drop or delay it.
+        """
         service = self.service if topics.TOPICS[topic_name].per_service else None
-        self._publisher(topic_name, service).put(encode(msg))
+        publisher = self._publisher(topic_name, service)
+        data = encode(msg)
+        drop, delay_s = self.faults.plan(topic_name)
+        if drop:
+            return
+        if delay_s > 0.0:
+            if self._delay_line is None:
+                self._delay_line = DelayLine()
+            self._delay_line.after(delay_s, lambda: publisher.put(data))
+            return
+        publisher.put(data)
 
     def publish_map(self, topic_name: str, value: dict) -> None:
         """Publish a plain map on this service's own key of a per-service topic (stats)."""
@@ -151,6 +167,8 @@ class ZenohBus(_BusBase):
 
     def close(self) -> None:
         """Undeclare everything, then close the session."""
+        if self._delay_line is not None:
+            self._delay_line.close()
         for sub in self._subscribers:
             try:
                 sub.undeclare()
@@ -190,6 +208,7 @@ class LocalBus(_BusBase):
     def __init__(self, network: LocalNetwork, bench_id: str, service: str) -> None:
         super().__init__(bench_id, service)
         self._network = network
+        self.faults = LinkFaults()
 
     def publish(self, topic_name: str, msg) -> None:
         self._network._route(topic_name, encode(msg))

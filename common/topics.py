@@ -89,7 +89,8 @@ TOPICS: MappingProxyType[str, Topic] = MappingProxyType(
                   reliable=True),
             Topic("command", "cpu1/command", EventCommand, "cpu1", ("cpu2", "viewer", "runner", "operator"),
                   reliable=True),
-            Topic("injection", "operator/injection", Injection, "operator", ("plant", "cpu1", "viewer"), reliable=True),
+            Topic("injection", "operator/injection", Injection, "operator", ("plant", "cpu2", "cpu1", "viewer"),
+                  reliable=True),
             Topic("ack", "ack/{service}", Ack, ANY_SERVICE, ("operator", "viewer"), reliable=True),
             Topic("stats", "stats/{service}", None, ANY_SERVICE, ("viewer", "operator"), reliable=False),
         )

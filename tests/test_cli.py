@@ -121,3 +121,28 @@ def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(t
     finally:
         up.send_signal(signal.SIGTERM)
         up.wait(timeout=30)
+
+
+def test_link_faults_are_applied_by_the_publisher_and_show_in_status(tmp_path: Path) -> None:
+    base = free_ports(1)[0]
+    connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+    bench_args = ["--bench-id", "linktest"]
+    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *bench_args, "--port-base", str(base),
+                           "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(6.0)
+        delay = cli("inject", "link-delay", "20", "--topic", "estimates", *bench_args, *connect)
+        assert delay.returncode == 0, delay.stdout + delay.stderr
+        assert delay.stdout.startswith("cpu2: applied") and "link_delay_ms = 20 on estimates" in delay.stdout
+        bad = cli("inject", "link-delay", "20", "--topic", "bogus", *bench_args, *connect)
+        assert bad.returncode == 2 and "needs a topic" in bad.stderr
+        time.sleep(2.5)
+        st = json.loads(cli("status", "--json", *bench_args, *connect).stdout)
+        assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_ms": 20.0}}
+        assert st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0
+        cleared = cli("inject", "link-delay", "--clear", "--topic", "estimates", *bench_args, *connect)
+        assert cleared.returncode == 0 and "cleared on estimates" in cleared.stdout
+    finally:
+        up.send_signal(signal.SIGTERM)
+        up.wait(timeout=30)

@@ -274,18 +274,25 @@ def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: floa
 @click.argument("value", type=float, required=False)
 @click.option("--ramp", default=None, help="Ramp to VALUE over this long (30s, 2m); a step without it.")
 @click.option("--clear", is_flag=True, help="Remove the injection: back to the scenario's value.")
+@click.option("--topic", default=None, help="For link faults (link-delay, link-jitter, link-drop): the topic.")
 @click.option("--bench-id", default="bench", show_default=True)
 @click.option("--connect", multiple=True)
-def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, bench_id: str,
+def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, topic: str | None, bench_id: str,
            connect: tuple[str, ...]) -> None:
-    """Inject a plant quantity on a running bench: oil_temp_c, supply_pressure_kpa, rpm, delay faults…
+    """Inject a quantity on a running bench: oil temperature, supply pressure, engine speed, solenoid
+    delay and sensor faults on the plant, and link faults on a topic.
 
-    Short names work: oil-temp, supply-pressure, engine-speed.
+    Short names work: oil-temp, supply-pressure, engine-speed, delay1, delay2, lift-sensor-offset,
+    lift-sensor-dropout, link-delay (ms), link-jitter (ms), link-drop (0..1) with --topic.
     """
     aliases = {"oil-temp": "oil_temp_c", "supply-pressure": "supply_pressure_kpa", "engine-speed": "rpm",
                "rpm": "rpm", "delay1": "delay1_offset_ms", "delay2": "delay2_offset_ms",
-               "lift-sensor-offset": "lift_sensor_offset_mm", "lift-sensor-dropout": "lift_sensor_dropout"}
-    _request(bench_id, connect, aliases.get(quantity, quantity), value, ramp, clear)
+               "lift-sensor-offset": "lift_sensor_offset_mm", "lift-sensor-dropout": "lift_sensor_dropout",
+               "link-delay": "link_delay_ms", "link-jitter": "link_jitter_ms", "link-drop": "link_drop"}
+    name = aliases.get(quantity, quantity)
+    if name.startswith("link_") and ":" not in name:
+        name = f"{name}:{topic or ''}"
+    _request(bench_id, connect, name, value, ramp, clear)
 
 
 @main.command("set")

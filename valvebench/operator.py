@@ -12,7 +12,9 @@ import math
 import queue
 import time
 
+from common import topics
 from common.messages import SETPOINT_QUANTITIES, Ack, EventCommand, EventEstimates, Header, Injection
+from common.link_faults import link_bounds, parse_link_quantity
 from common.zenoh_conf import ZenohOptions, loopback_endpoint
 from services.plant_bench.core import QUANTITIES as PLANT_QUANTITIES
 
@@ -25,6 +27,8 @@ SETPOINT_BOUNDS = {"lift_mm": (0.5, 11.5), "open_deg": (0.0, 720.0), "close_deg"
 def validate_request(quantity: str, value: float | None, clear: bool) -> None:
     """Refuse an unknown quantity or an out-of-range value before anything is sent."""
     bounds = {**PLANT_QUANTITIES, **SETPOINT_BOUNDS}
+    if quantity.startswith("link_"):
+        bounds[quantity] = link_bounds(quantity)  # ValueError names the problem
     if quantity not in bounds:
         raise ValueError(f"unknown quantity {quantity!r}; known: {', '.join(sorted(bounds))}")
     if clear:
@@ -76,7 +80,9 @@ def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, t
     seq = int(time.time_ns() % (1 << 62))
     # let the session's routes to the services settle before the one publication
     deadline = time.monotonic() + timeout_s
-    wanted = "cpu1" if quantity in SETPOINT_QUANTITIES else "plant"
+    link = parse_link_quantity(quantity)
+    wanted = ("cpu1" if quantity in SETPOINT_QUANTITIES else
+              topics.TOPICS[link[1]].publisher if link else "plant")
     while wanted not in bus.alive() and time.monotonic() < deadline:
         time.sleep(0.02)
     time.sleep(0.2)

@@ -13,6 +13,7 @@ import queue
 import threading
 
 from common.clock import MonotonicClock
+from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, EventEstimates, Header, Injection
 from common.stats import LoopStats
 from services.cpu1_event.core import Cpu1Core
@@ -56,6 +57,10 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             stats.values.update({"cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3, "ref_mm": cmd.ref_lift_m * 1e3,
                                  "closed_loop": cmd.closed_loop, "zeta_open_hat": msg.zeta_open_hat,
                                  "zeta_close_hat": msg.zeta_close_hat, "lag_ms": cmd.lag_s * 1e3})
+        elif isinstance(msg, Injection) and msg.quantity.startswith("link_"):
+            ack = answer_link_injection(bus, msg)
+            if ack is not None:
+                bus.publish("ack", ack)
         elif isinstance(msg, Injection) and msg.quantity in SETPOINT_QUANTITIES:
             try:
                 if msg.clear:
@@ -76,5 +81,6 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
         if now >= next_stats:
             next_stats = now + int(stats_period_s * 1e9)
             stats.values["setpoints"] = core.setpoints
+            stats.values["link_faults"] = bus.faults.active()
             stats.counters["rejected"] = bus.rejects.total
             bus.publish_map("stats", stats.snapshot())

@@ -110,6 +110,11 @@ class Cpu2Core:
 
     # -- commands from CPU1 -------------------------------------------------
 
+    @property
+    def last_tick(self) -> int:
+        """Tick of the newest sample seen (−1 before the first frame)."""
+        return self._last_tick
+
     def cycle_start_tick(self, cycle: int) -> int:
         """Tick at which engine cycle ``cycle`` starts, from the latest crank sample."""
         return self._ref_tick + ticks_to_reach(self._ref_crank_abs, DEG_PER_CYCLE * cycle, self._rpm)

@@ -12,14 +12,16 @@ import queue
 import threading
 
 from common.clock import MonotonicClock
-from common.messages import EventCommand, Frame
+from common.link_faults import answer_link_injection
+from common.messages import EventCommand, Frame, Injection
 from common.stats import LoopStats
+from common.timebase import TICK_NS
 from services.cpu2_fast.core import Cpu2Core
 
 
 def subscriptions() -> tuple[str, ...]:
     """Topics CPU2 listens to (checked against common.topics by a test)."""
-    return ("frame", "command")
+    return ("frame", "command", "injection")
 
 
 def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
@@ -49,6 +51,10 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
                 stats.count("estimates")
             stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("frames")
+        elif isinstance(msg, Injection):
+            ack = answer_link_injection(bus, msg, max(core.last_tick, 0) * TICK_NS)
+            if ack is not None:
+                bus.publish("ack", ack)
         elif isinstance(msg, EventCommand):
             if msg.cycle in scheduled:  # CPU1 repeats its first command until it is heard
                 stats.count("duplicate_commands")
@@ -63,6 +69,7 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
             next_stats = now + int(stats_period_s * 1e9)
             stats.values.update({"zeta_open_hat": core.zeta_open.zeta, "zeta_close_hat": core.zeta_close.zeta,
                                  "converged": core.zeta_open.converged and core.zeta_close.converged,
-                                 "rejected_commands": core.rejected_commands})
+                                 "rejected_commands": core.rejected_commands,
+                                 "link_faults": bus.faults.active()})
             stats.counters["rejected"] = bus.rejects.total
             bus.publish_map("stats", stats.snapshot())

@@ -14,6 +14,7 @@ import threading
 from dataclasses import dataclass
 
 from common.clock import MonotonicClock
+from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, Frame, Header, Injection, SolenoidSchedule
 from common.stats import LoopStats
 from common.timebase import TICK_NS
@@ -55,6 +56,10 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
             core.apply_schedule(msg)
             stats.count("late_edges", core.late_edges - before)
             horizon = max(horizon, msg.horizon_tick)
+        elif topic == "injection" and isinstance(msg, Injection) and msg.quantity.startswith("link_"):
+            ack = answer_link_injection(bus, msg, core.tick * TICK_NS)
+            if ack is not None:
+                bus.publish("ack", ack)
         elif topic == "injection" and isinstance(msg, Injection) and msg.quantity not in SETPOINT_QUANTITIES:
             try:
                 detail, accepted = core.apply_injection(msg), True
@@ -130,6 +135,7 @@ def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_w
         "rtf": sim_s / (wall_ns * 1e-9) if wall_ns > 0 else None, "epoch_wall_ns": epoch_wall,
         "oil_temp_c": core.values["oil_temp_c"], "rpm": core.rpm, "interlock_trips": core.interlock_trips,
         "late_edges": core.late_edges, "rejected": bus.rejects.total, "injections": core.active_injections(),
+        "link_faults": bus.faults.active(),
     })
     stats.counters["rejected"] = bus.rejects.total
     bus.publish_map("stats", stats.snapshot())

@@ -1,0 +1,167 @@
+"""Link faults a publisher applies to its own topics: added delay, jitter, drops.
+
+They emulate a worse link than loopback Zenoh (the rig's IEEE 1394 bus, a busy
+lab network) on one topic at a time. An injection names them
+``link_delay_ms:<topic>``, ``link_jitter_ms:<topic>`` or ``link_drop:<topic>``;
+the service that publishes the topic applies it to what it sends. Delayed
+messages leave from a delay line in order of their due time, so jitter can
+reorder them, as a real network does. Drops are drawn from a seeded generator.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+LINK_TOPICS = ("frame", "schedule", "estimates", "command")
+LINK_QUANTITIES: dict[str, tuple[float, float]] = {
+    "link_delay_ms": (0.0, 100.0),
+    "link_jitter_ms": (0.0, 100.0),
+    "link_drop": (0.0, 1.0),
+}
+
+
+def parse_link_quantity(quantity: str) -> tuple[str, str] | None:
+    """``"link_delay_ms:estimates"`` → ("link_delay_ms", "estimates"); None if not a link fault.
+
+    Raises ``ValueError`` for a link fault with an unknown kind or topic.
+    """
+    if not quantity.startswith("link_"):
+        return None
+    kind, _, topic = quantity.partition(":")
+    if kind not in LINK_QUANTITIES:
+        raise ValueError(f"unknown link fault {kind!r}; known: {', '.join(LINK_QUANTITIES)}")
+    if topic not in LINK_TOPICS:
+        raise ValueError(f"link fault {kind} needs a topic, one of {', '.join(LINK_TOPICS)} (e.g. {kind}:estimates)")
+    return kind, topic
+
+
+def link_bounds(quantity: str) -> tuple[float, float]:
+    """Value bounds of a link-fault quantity."""
+    parsed = parse_link_quantity(quantity)
+    if parsed is None:
+        raise ValueError(f"{quantity!r} is not a link fault")
+    return LINK_QUANTITIES[parsed[0]]
+
+
+class LinkFaults:
+    """The faults now set on each topic, and the seeded draws that apply them."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self._settings: dict[str, dict[str, float]] = {}
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self.dropped = 0
+        self.delayed = 0
+
+    def set(self, quantity: str, value: float) -> str:
+        """Set a fault; returns what was applied. ValueError for bad names or values."""
+        kind, topic = parse_link_quantity(quantity) or (None, None)
+        if kind is None:
+            raise ValueError(f"{quantity!r} is not a link fault")
+        lo, hi = LINK_QUANTITIES[kind]
+        if not lo <= value <= hi:
+            raise ValueError(f"{kind} = {value} is outside [{lo:g}, {hi:g}]")
+        with self._lock:
+            self._settings.setdefault(topic, {})[kind] = float(value)
+        return f"{kind} = {value:g} on {topic}"
+
+    def clear(self, quantity: str) -> str:
+        kind, topic = parse_link_quantity(quantity) or (None, None)
+        if kind is None:
+            raise ValueError(f"{quantity!r} is not a link fault")
+        with self._lock:
+            self._settings.get(topic, {}).pop(kind, None)
+        return f"{kind} cleared on {topic}"
+
+    def active(self) -> dict[str, dict[str, float]]:
+        with self._lock:
+            return {t: dict(s) for t, s in self._settings.items() if s}
+
+    def plan(self, topic: str) -> tuple[bool, float]:
+        """(drop, delay_s) for the next message on ``topic``."""
+        with self._lock:
+            s = self._settings.get(topic)
+            if not s:
+                return False, 0.0
+            if s.get("link_drop", 0.0) > 0.0 and self._rng.random() < s["link_drop"]:
+                self.dropped += 1
+                return True, 0.0
+            delay = s.get("link_delay_ms", 0.0) + s.get("link_jitter_ms", 0.0) * abs(self._rng.standard_normal())
+        if delay > 0.0:
+            self.delayed += 1
+        return False, delay * 1e-3
+
+
+class DelayLine:
+    """A thread that runs callables at their due (monotonic) time, earliest first."""
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._order = itertools.count()
+        self._wake = threading.Condition()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="link-delay", daemon=True)
+        self._thread.start()
+
+    def after(self, delay_s: float, action: Callable[[], None]) -> None:
+        with self._wake:
+            heapq.heappush(self._heap, (time.monotonic() + delay_s, next(self._order), action))
+            self._wake.notify()
+
+    def _run(self) -> None:
+        with self._wake:
+            while not self._stopped:
+                if not self._heap:
+                    self._wake.wait()
+                    continue
+                due, _, action = self._heap[0]
+                wait = due - time.monotonic()
+                if wait > 0:
+                    self._wake.wait(wait)
+                    continue
+                heapq.heappop(self._heap)
+                self._wake.release()
+                try:
+                    action()
+                finally:
+                    self._wake.acquire()
+
+    def close(self) -> None:
+        with self._wake:
+            self._stopped = True
+            self._wake.notify()
+        self._thread.join(timeout=1.0)
+
+
+def answer_link_injection(bus, msg, t_ns: int = 0):
+    """Apply a link-fault injection if ``bus``'s service publishes its topic; return the Ack or None.
+
+    Every service shell calls this for each injection it receives, so the one
+    place that handles link faults is here.
+    """
+    from common import topics
+    from common.messages import Ack, Header
+
+    try:
+        parsed = parse_link_quantity(msg.quantity)
+    except ValueError as exc:
+        parsed, error = None, str(exc)
+        if bus.service != "plant":  # one service answers a malformed link fault
+            return None
+        return Ack(header=Header(t_ns=t_ns, sender=bus.service), request_seq=msg.header.seq,
+                   request_sender=msg.header.sender, quantity=msg.quantity, accepted=False, detail=error)
+    if parsed is None or topics.TOPICS[parsed[1]].publisher != bus.service:
+        return None
+    try:
+        detail = bus.faults.clear(msg.quantity) if msg.clear else bus.faults.set(msg.quantity, msg.value)
+        accepted = True
+    except ValueError as exc:
+        detail, accepted = str(exc), False
+    return Ack(header=Header(t_ns=t_ns, sender=bus.service), request_seq=msg.header.seq,
+               request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted, detail=detail)
