@@ -273,13 +273,17 @@ def test_sol1_interlock_trips_once_and_is_counted():
     assert plant.interlock_trips == 1  # counted once
 
 
-def test_edge_in_the_past_is_late_and_applied_now():
+def test_a_schedule_that_arrives_after_its_first_edge_is_a_miss_and_is_dropped():
     plant = PlantCore(PlantConfig(noise=False))
     plant.step(100)
-    plant.apply_schedule(_schedule([50], [1], [1]))
+    plant.apply_schedule(_schedule([50, 175, 675, 275], [1, 2, 1, 2], [1, 1, 0, 0]))
     assert plant.late_edges == 1
-    frame, _ = plant.step(10)
-    assert frame.coil1_a[0] == 0.0 and frame.coil1_a[1] > 0.0  # the coil is switched at tick 100
+    frame, truths = plant.step(2400)
+    assert not frame.coil1_a.any() and not frame.coil2_a.any()  # nothing fires, not even shifted
+    assert frame.lift_m.max() == 0.0 and truths == []
+    plant.apply_schedule(_schedule([2510], [1], [1]))  # an in-time schedule still works
+    frame, _ = plant.step(20)
+    assert plant.late_edges == 1 and frame.coil1_a[-1] > 0.0
 
 
 def _injection(quantity: str, value: float, ramp_s: float = 0.0) -> Injection:

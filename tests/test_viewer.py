@@ -8,6 +8,7 @@ must never change what the bench computes.
 
 from __future__ import annotations
 
+import inspect
 import threading
 from collections import defaultdict
 
@@ -21,7 +22,7 @@ from common.messages import Ack, EventCommand, Frame, Header, Injection
 from common.scenario import parse_scenario
 from common.timebase import TICK_NS
 from valvebench.rerun_adapter import NULL_TRACER, RerunSinks, RerunTracer
-from valvebench.runner import CYCLE_COLUMNS, run_inproc
+from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
 from valvebench import viewer
 
 CYCLES = 200
@@ -126,7 +127,16 @@ def test_the_recording_holds_every_entity_and_a_blueprint(recorded):
         "cpu2/schedule/sol1", "cpu2/schedule/sol2", "operator/run",
     }
     assert expected <= set(rec.batches), sorted(expected - set(rec.batches))
-    assert rec.reader.blueprints(), "no blueprint in the file"
+    blueprints = rec.reader.blueprints()
+    assert len(blueprints) == 1, "no blueprint in the file"
+    names = set()
+    for chunk in rec.reader.stream(store=blueprints[0]).to_chunks():
+        batch = chunk.to_record_batch()
+        for column in batch.schema.names:
+            if column.endswith(":display_name") or column == "TimePanelBlueprint:timeline":
+                names.update(batch.column(column).flatten().to_pylist())
+    assert {"valve: lift and reference", "coils", "per event", "identification", "delays", "timing",
+            "oil & supply", "operator log", "stats", "sim_time"} <= names
     assert rec.texts("operator/run") == ["run 1: group 0, seed 1"]
 
 
@@ -291,7 +301,8 @@ def test_the_null_tracer_is_the_default_and_does_nothing():
     NULL_TRACER.on_message("frame", object())
     NULL_TRACER.begin_run("anything")
     NULL_TRACER.close()
-    assert run_inproc.__kwdefaults__ is None and run_inproc.__defaults__[-1] is NULL_TRACER
+    for function in (run_inproc, run_cores):
+        assert inspect.signature(function).parameters["tracer"].default is NULL_TRACER
 
 
 def test_sinks_are_checked():
@@ -299,3 +310,9 @@ def test_sinks_are_checked():
         RerunSinks()
     with pytest.raises(ValueError, match="live_every_n"):
         RerunSinks(serve_web=True, live_every_n=0)
+
+
+def test_the_viewer_subscribes_to_what_the_wiring_says():
+    from common.topics import topics_subscribed_by
+
+    assert viewer.subscriptions() == tuple(topic.name for topic in topics_subscribed_by("viewer"))

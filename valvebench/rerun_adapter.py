@@ -425,7 +425,7 @@ class RerunTracer:
         if self._closed:
             return
         self._flush()
-        if self._runs:
+        if self._end_tick or self._end_cycle:  # something is recorded: start after it
             self._tick_offset, self._cycle_offset = self._end_tick, self._end_cycle
             self._refs.clear()
             self._cycle_start_ns.clear()

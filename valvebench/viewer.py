@@ -21,7 +21,7 @@ import threading
 import click
 
 from common.clock import MonotonicClock
-from common.service_cli import service_options, setup_logging, stop_on_signals, zenoh_options
+from common.service_cli import pin_cpus, service_options, setup_logging, stop_on_signals, zenoh_options
 from common.topics import TOPICS
 from valvebench.rerun_adapter import RerunSinks, RerunTracer, Tracer, has_display
 
@@ -112,15 +112,17 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
               help="gRPC port the web viewer reads the recording from.")
 @click.option("--live-every", "live_every_n", type=click.IntRange(min=1), default=5, show_default=True,
               help="Live viewers get every Nth 40 µs sample; the .rrd file keeps all of them.")
-def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, log_level,
-         rrd_path, spawn, serve_web, web_port, grpc_port, live_every_n) -> None:
+def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, spawn, serve_web, web_port,
+         grpc_port, live_every_n, cpus=None, **_core_options) -> None:
     """Viewer bridge: log every topic of the bench to Rerun.
 
     With no sink option it spawns the native viewer when there is a display and
     serves the web viewer otherwise. --mode and --scenario only name the
-    recording; --seed and --cycles are accepted, like every service's, and unused.
+    recording; the options that configure a core (--seed, --cycles) are accepted,
+    like every service's, and unused.
     """
     setup_logging(log_level, SERVICE)
+    pin_cpus(cpus)
     if spawn and not has_display():
         log.warning("no display: serving the web viewer instead of spawning the native one")
         spawn, serve_web = False, True

@@ -75,6 +75,13 @@ class Bench:
     def dead(self) -> list[str]:
         return [name for name, p in self.processes.items() if p.poll() is not None]
 
+    def restart(self, name: str) -> None:
+        """Start service ``name`` again with the arguments it had (fault tests)."""
+        old = self.processes[name]
+        self.processes[name] = subprocess.Popen(old.args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                                                env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                                preexec_fn=_die_with_parent)
+
 
 def _die_with_parent() -> None:
     """Child side of fork: get SIGTERM if the parent dies, so no service is orphaned."""

@@ -27,7 +27,8 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, cp
             bus.subscribe(topic)
         bus.watch_alive()
         bus.declare_alive()
-        shell.run(bus, MonotonicClock(), cpu1_from_scenario(sc, ActuatorParams().nominal()), stop)
+        shell.run(bus, MonotonicClock(), cpu1_from_scenario(sc, ActuatorParams().nominal()), stop,
+                  open_the_run=mode == "lockstep")
     finally:
         bus.close()
 

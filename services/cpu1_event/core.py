@@ -19,6 +19,8 @@ from common.scenario import Scenario
 from common.timebase import deg_per_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 
+NOMINAL_DELAY_DIFF_S = 2.5e-3
+"""δ1 − δ2 by design (3.5 − 1.0 ms), until an event has shown the real one."""
 LEARN_EVENTS = 10
 """Identification events averaged to hold the timing where open loop had it."""
 
@@ -99,7 +101,10 @@ class Cpu1Core:
         self._overrides: dict[str, float] = {}
         self._seq = 0
         self._stamp = Header()
+        self._held: tuple[float, float] | None = None
         self.closed_loop = False
+        self.degraded = False
+        """True while CPU1 runs on held estimates because CPU2's are not (or no longer) converged."""
 
     # -- references -----------------------------------------------------------
 
@@ -169,10 +174,24 @@ class Cpu1Core:
             self._delay_diff.update(est.delta1_hat_s - est.delta2_hat_s)
             self._delta1.update(est.delta1_hat_s)
             self._delta1_off.update(est.delta1_off_hat_s)
-        delay_diff = _or(self._delay_diff.value, est.delta1_hat_s - est.delta2_hat_s)
+        delay_diff = _or(self._delay_diff.value, est.delta1_hat_s - est.delta2_hat_s if est.valid else
+                         NOMINAL_DELAY_DIFF_S)
         converged = est.zeta_open_converged and est.zeta_close_converged
+        zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
+        if converged:
+            self._held = (zeta_open, zeta_close)
+            self.degraded = False
+        elif self._held is not None:
+            # CPU2 lost its identification (restarted): go on with the last good estimates
+            zeta_open, zeta_close = self._held
+            converged, self.degraded = True, True
         lift_ref, open_ref, close_ref = self.reference(cycle)
-        want_closed = cfg.closed_loop and cycle >= cfg.identification_cycles and converged and math.isfinite(lift_ref)
+        if self.closed_loop and not math.isfinite(lift_ref) and self._last is not None:
+            # the plant restarted and counts its cycles from 0 again: the loop is
+            # identified already, so hold the last reference instead of starting over
+            lift_ref = self._last.ref_lift_m
+        identified = cycle >= cfg.identification_cycles or self.closed_loop
+        want_closed = cfg.closed_loop and identified and converged and math.isfinite(lift_ref)
         if not want_closed:
             lag = cfg.identification_lag_s if cycle < cfg.identification_cycles else cfg.open_loop_lag_s
             return self._open_loop_command(cycle, lag)
@@ -180,14 +199,14 @@ class Cpu1Core:
         supply = est.supply_pa if math.isfinite(est.supply_pa) else nominal.supply_pressure_pa
         x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
                 - nominal.spring_preload_n) / nominal.spring_rate_n_m
-        ff = control.lift_feedforward_s(cfg.feedforward, lift_ref, est.zeta_open_hat, nominal, x_ss, delay_diff)
+        ff = control.lift_feedforward_s(cfg.feedforward, lift_ref, zeta_open, nominal, x_ss, delay_diff)
         last = self._last
         prev_ref = last.ref_lift_m if last is not None and last.closed_loop else math.nan
         if not self._lift.active:
             # bumpless: the integrator takes up what open loop showed of the model's error
             self._lift.active = True
             if est.valid and math.isfinite(est.lag_s):
-                ff_seen = control.lift_feedforward_s(cfg.feedforward, est.lift_m, est.zeta_open_hat, nominal, x_ss,
+                ff_seen = control.lift_feedforward_s(cfg.feedforward, est.lift_m, zeta_open, nominal, x_ss,
                                                      delay_diff)
                 self._lift.integral = est.lag_s - ff_seen
         error_rel = 0.0
@@ -201,7 +220,7 @@ class Cpu1Core:
         self._lift.integral = pi.integral
         lag = quantise_s_to_tick(pi.command)
         sol1_on = self._opening_angle(est, open_ref, open_meas, dps)
-        sol1_off = self._closing_angle(est, close_ref, close_meas, lift_ref, sol1_on, lag, dps)
+        sol1_off = self._closing_angle(est, zeta_close, close_ref, close_meas, lift_ref, sol1_on, lag, dps)
         self.closed_loop = True
         return self._command(cycle, sol1_on, lag, sol1_off, True, lift_ref, error_m, ff, pi.proportional, pi.integral)
 
@@ -217,15 +236,15 @@ class Cpu1Core:
             loop.integral = cfg.sol1_on_deg - ff
         return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, 0.0, 360.0)
 
-    def _closing_angle(self, est: EventEstimates, ref: float | None, meas: float, lift_ref: float,
-                       sol1_on: float, lag_s: float, dps: float) -> float:
+    def _closing_angle(self, est: EventEstimates, zeta_close: float, ref: float | None, meas: float,
+                       lift_ref: float, sol1_on: float, lag_s: float, dps: float) -> float:
         """t5 = t_close,desired − t_r − δ̂1,off (feedforward) + PI on the measured closing angle."""
         cfg = self.config
         lo = sol1_on + (lag_s + 1.0e-3) * dps
         hi = sol1_on + 0.55 * 720.0
         if not cfg.timing_control or ref is None:
             return quantise_deg(min(max(sol1_on + cfg.sol1_duty_deg, lo), hi))
-        t_r = control.return_time_s(lift_ref, est.zeta_close_hat, cfg.nominal)
+        t_r = control.return_time_s(lift_ref, zeta_close, cfg.nominal)
         ff = ref - (t_r + _or(self._delta1_off.value, est.delta1_off_hat_s)) * dps
         loop = self._close
         if not loop.active:

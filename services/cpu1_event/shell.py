@@ -1,8 +1,11 @@
 """The CPU1 service's shell: estimates in, one command per event out.
 
-At start-up CPU1 repeats its command for cycle 0 until the first estimates
-arrive (a publication before CPU2's subscription is routed would be lost);
-CPU2 drops the repeats. Operator set-points arrive as injections of
+In lockstep CPU1 opens the run: it repeats its command for cycle 0 until the
+first estimates arrive (a publication before CPU2's subscription is routed
+would be lost; CPU2 drops the repeats). In realtime the plant runs on its own
+and CPU2 reports every cycle, complete or not, so CPU1 simply answers the
+estimates it gets: a CPU1 that (re)joins a running bench takes over at the
+next cycle. Operator set-points arrive as injections of
 ``lift_mm``, ``open_deg`` or ``close_deg``.
 """
 
@@ -28,10 +31,10 @@ def subscriptions() -> tuple[str, ...]:
 
 
 def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats_period_s: float = 1.0,
-        wait_for: tuple[str, ...] = ("cpu2", "plant")) -> None:
-    """The CPU1 loop; returns when ``stop`` is set."""
+        wait_for: tuple[str, ...] = ("cpu2", "plant"), open_the_run: bool = True) -> None:
+    """The CPU1 loop; returns when ``stop`` is set. ``open_the_run``: lockstep start-up."""
     stats = LoopStats("cpu1")
-    started = False
+    started = not open_the_run
     next_start = clock.now_ns()
     next_stats = clock.now_ns() + int(stats_period_s * 1e9)
     while not stop.is_set():
@@ -54,7 +57,7 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             stats.latency("event_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("events")
             stats.count("invalid_events", 0 if msg.valid else 1)
-            stats.values.update({"cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3, "ref_mm": cmd.ref_lift_m * 1e3,
+            stats.values.update({"degraded": core.degraded, "cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3, "ref_mm": cmd.ref_lift_m * 1e3,
                                  "closed_loop": cmd.closed_loop, "zeta_open_hat": msg.zeta_open_hat,
                                  "zeta_close_hat": msg.zeta_close_hat, "lag_ms": cmd.lag_s * 1e3})
         elif isinstance(msg, Injection) and msg.quantity.startswith("link_"):

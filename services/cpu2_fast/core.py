@@ -87,16 +87,15 @@ class Cpu2Core:
 
     def reset(self) -> None:
         """Forget every sample, plan and estimate; idempotent."""
-        self._lift = np.zeros(RING_TICKS)
-        self._coil1 = np.zeros(RING_TICKS)
-        self._coil2 = np.zeros(RING_TICKS)
-        self._supply = np.zeros(RING_TICKS)
+        self._ring_reset()
         self._last_tick = -1
+        self.restarts = 0
         self._ref_tick = 0
         self._ref_crank_abs = 0.0
         self._rpm = self.config.rpm
         self._plans: dict[int, _Plan] = {}
-        self._report_cycle = 0
+        self._report_cycle: int | None = None
+        """Next cycle to report; set from the first frame seen."""
         self._opening: _Opening | None = None
         self.zeta_open = mras.MrasState()
         self.zeta_close = mras.MrasState()
@@ -109,6 +108,12 @@ class Cpu2Core:
         self.rejected_commands = 0
 
     # -- commands from CPU1 -------------------------------------------------
+
+    def _ring_reset(self) -> None:
+        self._lift = np.zeros(RING_TICKS)
+        self._coil1 = np.zeros(RING_TICKS)
+        self._coil2 = np.zeros(RING_TICKS)
+        self._supply = np.zeros(RING_TICKS)
 
     @property
     def last_tick(self) -> int:
@@ -123,14 +128,16 @@ class Cpu2Core:
         """Solenoid edges for ``cmd``'s cycle, crank-synchronised on the 40 µs grid.
 
         A command that is not physically sensible (solenoid 1 off before
-        solenoid 2 on, angles outside the cycle) is refused: the schedule then
-        has no edges (the valve stays shut) but still grants the horizon.
+        solenoid 2 on, angles outside the cycle), or for a cycle already
+        reported, is refused: the schedule then has no edges (the valve stays
+        shut) but still grants the horizon.
         """
         self._seq += 1
         header = Header(seq=self._seq, t_ns=max(self._last_tick + 1, 0) * TICK_NS,
                         sample_t_ns=cmd.header.sample_t_ns, sender=self.sender)
         horizon = self.cycle_start_tick(cmd.cycle + 1)
-        if not (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
+        reported = self._report_cycle is not None and cmd.cycle < self._report_cycle
+        if reported or not (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
                 and 0.5e-3 <= cmd.lag_s <= 12e-3):
             self.rejected_commands += 1
             empty = np.zeros(0, dtype=np.int64)
@@ -153,8 +160,25 @@ class Cpu2Core:
 
     # -- samples from the plant ---------------------------------------------
 
+    def restart_timeline(self) -> None:
+        """Forget samples, plans and the cycle count, keep what was identified.
+
+        For a plant that restarted (its ticks begin again at 0) or a CPU2 that
+        joins a bench already running: reporting resumes at the first cycle seen.
+        """
+        self._ring_reset()
+        self._last_tick = -1
+        self._plans.clear()
+        self._opening = None
+        self._report_cycle = None
+
     def on_frame(self, frame: Frame) -> list[EventEstimates]:
         """Take in a frame of samples; return the estimates of events that ended in it."""
+        if frame.tick0 <= self._last_tick:
+            self.restarts += 1
+            self.restart_timeline()
+        if self._report_cycle is None:
+            self._report_cycle = frame.cycle0
         n = frame.n_ticks
         ticks = np.arange(frame.tick0, frame.tick0 + n)
         idx = ticks % RING_TICKS
@@ -176,6 +200,8 @@ class Cpu2Core:
     def _scan(self, frame: Frame) -> EventEstimates | None:
         """Report the pending cycle if its closing window ended or it timed out."""
         cycle = self._report_cycle
+        if cycle is None:
+            return None
         plan = self._plans.get(cycle)
         timeout_tick = self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self.config.timeout_deg, self._rpm)
         if plan is not None and self._last_tick >= plan.t1_tick:
@@ -184,7 +210,9 @@ class Cpu2Core:
             end = self._find_window_end(plan)
             if end is not None and end <= timeout_tick and self._opening is not None:
                 return self._finish(plan, end)
-        if self._last_tick >= timeout_tick:
+        if self._last_tick >= timeout_tick or (plan is None and self._last_tick >= self.cycle_start_tick(cycle)):
+            # nothing was scheduled for this cycle: say so at once, leaving CPU1 a whole
+            # cycle to command the next one (a bench joining or recovering starts here)
             return self._finish(plan, None)
         return None
 

@@ -44,7 +44,13 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
                             abs(msg.header.seq - last_seq - 1) or 1)
             last_seq = msg.header.seq
             t0 = clock.now_ns()
-            for est in core.on_frame(msg):
+            restarts = core.restarts
+            estimates = core.on_frame(msg)
+            if core.restarts != restarts:  # the plant restarted: its cycles count from 0 again
+                scheduled.clear()
+                last_seq = msg.header.seq
+                stats.count("plant_restarts")
+            for est in estimates:
                 est.header.wall_ns = arrived
                 bus.publish("estimates", est)
                 stats.latency("estimate_compute", (clock.wall_ns() - arrived) * 1e-9)

@@ -148,20 +148,28 @@ class PlantCore:
         self._idle_record = physics.new_record()
         self._event_prm = self._idle_prm
         self.interlock_trips = 0
+        self.watchdog_trips = 0
         self.late_edges = 0
         self.rejected_commands = 0
 
     # -- inputs -------------------------------------------------------------
 
     def apply_schedule(self, msg: SolenoidSchedule) -> None:
-        """Queue the edges of ``msg``; an edge for a past tick is late and applied now."""
-        for tick, channel, level in zip(msg.edge_tick.tolist(), msg.channel.tolist(), msg.level.tolist()):
+        """Queue the edges of ``msg`` for their ticks.
+
+        A schedule whose first edge is already past arrived too late: it is a
+        deadline miss, counted in ``late_edges`` and dropped whole, so the valve
+        stays shut for that event rather than firing shifted (as an output
+        compare set after its time never fires).
+        """
+        ticks = msg.edge_tick.tolist()
+        if ticks and min(ticks) < self.tick:
+            self.late_edges += 1
+            return
+        for tick, channel, level in zip(ticks, msg.channel.tolist(), msg.level.tolist()):
             if channel not in (1, 2) or level not in (0, 1):
                 self.rejected_commands += 1
                 continue
-            if tick < self.tick:
-                self.late_edges += 1
-                tick = self.tick
             heapq.heappush(self._edges, (int(tick), self._edge_order, int(channel), int(level)))
             self._edge_order += 1
 
@@ -182,6 +190,19 @@ class PlantCore:
         self._pending.append((at_s, at_cycle, msg))
         what = "clear" if msg.clear else f"{msg.value:g}" + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else "")
         return f"{msg.quantity} -> {what} from the next cycle start after t={self.tick * TICK_S:.3f} s"
+
+    def watchdog_off(self) -> bool:
+        """Solenoids off now and pending edges dropped (the controllers went quiet).
+
+        Returns True if that changed anything (a solenoid was on or an edge pending).
+        """
+        changed = bool(self._edges) or any(self._sol.values())
+        self._edges.clear()
+        for channel in (1, 2):
+            self._set_solenoid(channel, 0)
+        if changed:
+            self.watchdog_trips += 1
+        return changed
 
     def active_injections(self) -> dict[str, dict[str, float | str]]:
         """Quantities now away from the configuration, ramping or waiting to apply."""

@@ -17,7 +17,7 @@ from common.clock import MonotonicClock
 from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, Frame, Header, Injection, SolenoidSchedule
 from common.stats import LoopStats
-from common.timebase import TICK_NS
+from common.timebase import TICK_NS, cycle_period_s
 from services.plant_bench.core import PlantCore
 
 log = logging.getLogger("plant")
@@ -36,6 +36,8 @@ class PlantShellSettings:
     """Lockstep: how long a participant may be missing while the plant waits."""
     start_timeout_s: float = 30.0
     stats_period_s: float = 1.0
+    watchdog_cycles: float = 1.5
+    """Realtime: with no schedule for this many engine cycles the solenoids are switched off."""
     max_cycles: int | None = None
     """Stop after this many engine cycles (None: run until stopped)."""
 
@@ -48,10 +50,13 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
     epoch_wall = clock.wall_ns()
     next_stats = t_start + int(settings.stats_period_s * 1e9)
     missing_since: int | None = None
+    last_schedule_ns = t_start
 
     def handle(topic: str, msg) -> None:
         nonlocal horizon
+        nonlocal last_schedule_ns
         if topic == "schedule" and isinstance(msg, SolenoidSchedule):
+            last_schedule_ns = clock.now_ns()
             before = core.late_edges
             core.apply_schedule(msg)
             stats.count("late_edges", core.late_edges - before)
@@ -83,11 +88,19 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         except queue.Empty:
             return got
 
-    # both modes start when the controllers are up and the first edges are in
-    _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
-    while horizon <= 0 and not stop.is_set():
-        drain(block_s=0.05)
+    if settings.mode == "lockstep":
+        # the run starts when the controllers are up and the first edges are in
+        _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
+        while horizon <= 0 and not stop.is_set():
+            drain(block_s=0.05)
+    else:
+        # realtime: give the controllers a moment to come up, then run whatever happens
+        try:
+            _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
+        except ParticipantLost as exc:
+            log.warning("%s; running without them", exc)
     t_start = clock.now_ns()
+    last_schedule_ns = t_start
     epoch_wall = clock.wall_ns()
     while not stop.is_set():
         drain()
@@ -110,6 +123,11 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                 continue
         else:
             n = settings.frame_ticks
+            if clock.now_ns() - last_schedule_ns > settings.watchdog_cycles * cycle_period_s(core.rpm) * 1e9:
+                if core.watchdog_off():  # CPU2 went quiet: shut the valve, forget stale edges
+                    stats.count("watchdog_trips")
+                    log.warning("watchdog: no solenoid schedule for %.1f cycles; solenoids off",
+                                settings.watchdog_cycles)
             due = t_start + (core.tick + n) * TICK_NS
             clock.sleep_until(due)
             stats.latency("frame_lateness", max(clock.now_ns() - due, 0) * 1e-9)
@@ -133,7 +151,7 @@ def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_w
     stats.values.update({
         "mode": mode, "tick": core.tick, "cycle": core.cycle, "sim_s": sim_s,
         "rtf": sim_s / (wall_ns * 1e-9) if wall_ns > 0 else None, "epoch_wall_ns": epoch_wall,
-        "oil_temp_c": core.values["oil_temp_c"], "rpm": core.rpm, "interlock_trips": core.interlock_trips,
+        "oil_temp_c": core.values["oil_temp_c"], "rpm": core.rpm, "interlock_trips": core.interlock_trips, "watchdog_trips": core.watchdog_trips,
         "late_edges": core.late_edges, "rejected": bus.rejects.total, "injections": core.active_injections(),
         "link_faults": bus.faults.active(),
     })
