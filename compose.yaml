@@ -38,6 +38,14 @@ services:
     entrypoint: ["python", "-m", "services.cpu1_event"]
     command: []
 
+  # the Rerun web viewer: open http://localhost:9090 (ports published 1:1, the viewer's address uses localhost)
+  viewer:
+    <<: *service
+    entrypoint: ["python", "-m", "valvebench.viewer"]
+    command: ["--serve-web", "--web-port", "9090", "--grpc-port", "9876", "--rrd", "/data/bench.rrd"]
+    ports: ["9090:9090", "9876:9876"]
+    volumes: ["./runs:/data"]
+
   # operator CLI, run once: `docker compose run --rm cli status` or `cli inject oil-temp 90 --ramp 30s`
   cli:
     <<: *service

@@ -39,9 +39,11 @@ def main() -> None:
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
               help="Ticks per plant frame (default 2500 in process, 250 over Zenoh; results do not depend on it).")
 @click.option("--router", default=None, help="With --transport zenoh: join this router instead of peer-to-peer.")
+@click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
+              help="Write recording.rrd (full-rate traces, about 2.6 MB per simulated second) in process.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
-        frame_ticks: int | None, router: str | None, progress: bool) -> None:
+        frame_ticks: int | None, router: str | None, record: bool, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     try:
         sc = load_scenario(scenario).with_overrides(seed=seed, cycles=cycles)
@@ -61,7 +63,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
     def execute(on_cycle=None):
         if transport == "inproc":
-            return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500)
+            if not record:
+                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500)
+            from valvebench.rerun_adapter import RerunTracer
+
+            with RerunTracer(sc.name, out / "recording.rrd") as tracer:
+                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500, tracer=tracer)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 
         source = sc.source[len("<builtin:"):-1] if sc.source.startswith("<builtin:") else str(Path(sc.source).resolve())
@@ -162,7 +169,13 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               show_default=True, help="Folder for the services' logs.")
 @click.option("--port-base", type=click.IntRange(1024, 65000), default=7447, show_default=True,
               help="Plant, CPU2 and CPU1 listen on loopback at this port and the next two.")
-def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int) -> None:
+@click.option("--viewer/--no-viewer", default=True, show_default=True,
+              help="Start the Rerun viewer bridge: the native viewer with a display, else the web viewer.")
+@click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also record the bench to this .rrd file.")
+@click.option("--web-port", type=click.IntRange(1, 65534), default=9090, show_default=True)
+def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
+       rrd_path: Path | None, web_port: int) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -185,6 +198,16 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports)
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1 on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
+    if viewer:
+        from valvebench.rerun_adapter import has_display
+        from valvebench.zenoh_run import start_viewer
+
+        sink = ["--spawn"] if has_display() else ["--serve-web", "--web-port", str(web_port)]
+        if rrd_path is not None:
+            sink += ["--rrd", str(rrd_path)]
+        start_viewer(bench, bench_id, sink, str(log_dir))
+        if "--serve-web" in sink:
+            click.echo(f"Rerun web viewer: http://localhost:{web_port} (no display here)", err=True)
     bus = open_operator(bench_id, bench.endpoints)
     code = 0
     try:

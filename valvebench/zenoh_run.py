@@ -121,6 +121,17 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
     return bench
 
 
+def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str | None = None) -> None:
+    """Add the Rerun viewer bridge to ``bench``, connected to its services (off the control path)."""
+    args = [sys.executable, "-m", "valvebench.viewer", "--bench-id", bench_id, *sink_args]
+    for ep in bench.endpoints:
+        args += ["--connect", ep]
+    out = open(os.path.join(log_dir, "viewer.log"), "w") if log_dir else subprocess.DEVNULL
+    bench.processes["viewer"] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT,
+                                                 env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                                 preexec_fn=_die_with_parent)
+
+
 def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> None:
     """Fill ``log`` from the bus until cycle ``n_cycles − 1`` is reported with its truth."""
     last_news = time.monotonic()
