@@ -32,6 +32,9 @@ def service_options(func: Callable) -> Callable:
         click.option("--connect", multiple=True, envvar="VALVEBENCH_CONNECT",
                      help="Zenoh endpoint to connect to (repeatable), e.g. tcp/router:7447."),
         click.option("--listen", multiple=True, envvar="VALVEBENCH_LISTEN", help="Zenoh endpoint to listen on."),
+        click.option("--user", default=None, envvar="VALVEBENCH_USER",
+                     help="Authenticate to a secured router as this user (the service's name)."),
+        click.option("--password", default=None, envvar="VALVEBENCH_PASSWORD", help="Password for --user."),
         click.option("--scenario", default="paper-steps-1200", show_default=True, envvar="VALVEBENCH_SCENARIO",
                      help="Scenario name or TOML file that configures the core."),
         click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the scenario's seed."),
@@ -48,14 +51,16 @@ def service_options(func: Callable) -> Callable:
     return func
 
 
-def zenoh_options(zenoh_mode: str, connect: tuple[str, ...], listen: tuple[str, ...]) -> ZenohOptions:
+def zenoh_options(zenoh_mode: str, connect: tuple[str, ...], listen: tuple[str, ...], user: str | None = None,
+                  password: str | None = None) -> ZenohOptions:
     """Split comma-separated endpoints (from the environment) and build the options."""
 
     def split(values: tuple[str, ...]) -> tuple[str, ...]:
         return tuple(e.strip() for v in values for e in v.replace(" ", ",").split(",") if e.strip())
 
     try:
-        return ZenohOptions(mode=zenoh_mode, connect=split(connect), listen=split(listen))
+        return ZenohOptions(mode=zenoh_mode, connect=split(connect), listen=split(listen), user=user,
+                            password=password)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from exc
 

@@ -24,8 +24,15 @@ class ZenohOptions:
     shared_memory: bool = False
     lease_ms: int = 2000
     """A hung peer is declared gone after this long (liveliness)."""
+    user: str | None = None
+    password: str | None = None
+    """Credentials this session authenticates with (the router's dictionary)."""
+    users_file: str | None = None
+    """Router only: the user/password dictionary to check sessions against."""
+    access_control: dict | None = None
+    """Router only: the access-control policy (``common.security.access_policy``)."""
     extra: dict[str, str] = field(default_factory=dict)
-    """Further JSON5 settings by path, e.g. access control (issue 5)."""
+    """Further JSON5 settings by path."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -51,6 +58,13 @@ def build_config(opts: ZenohOptions):
     if opts.mode == "client":
         # wait for a router that is not up yet instead of failing at once
         conf.insert_json5("connect/timeout_ms", "-1")
+    if opts.user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(opts.user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(opts.password or ""))
+    if opts.users_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(opts.users_file))
+    if opts.access_control is not None:
+        conf.insert_json5("access_control", json.dumps(opts.access_control))
     for path, value in opts.extra.items():
         conf.insert_json5(path, value)
     return conf

@@ -332,8 +332,16 @@ def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, con
 
 @main.command()
 @click.option("--listen", multiple=True, default=("tcp/0.0.0.0:7447",), show_default=True)
-def router(listen: tuple[str, ...]) -> None:
-    """Run a Zenoh router (no separate binary needed for compose or several hosts)."""
+@click.option("--users", "users_file", type=click.Path(exists=True, dir_okay=False), default=None,
+              envvar="VALVEBENCH_USERS_FILE",
+              help="Require authentication against this user:password file and enforce the bench's access policy.")
+@click.option("--bench-id", default="bench", show_default=True, help="With --users: the bench the policy is for.")
+def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> None:
+    """Run a Zenoh router (no separate binary needed for compose or several hosts).
+
+    With --users only known services may connect, each may publish and subscribe
+    only what the bench's wiring gives it (common/security.py).
+    """
     import signal as signal_mod
     import threading
 
@@ -344,10 +352,32 @@ def router(listen: tuple[str, ...]) -> None:
     stop = threading.Event()
     for sig in (signal_mod.SIGINT, signal_mod.SIGTERM):
         signal_mod.signal(sig, lambda *_: stop.set())
-    session = zenoh.open(build_config(ZenohOptions(mode="router", listen=listen)))
-    click.echo(f"zenoh router listening on {', '.join(listen)}", err=True)
+    opts = ZenohOptions(mode="router", listen=listen)
+    if users_file is not None:
+        from common.security import access_policy, read_users
+
+        try:
+            read_users(users_file)
+            topics_bench = access_policy(bench_id)
+        except ValueError as exc:
+            _fail_input(str(exc))
+        opts = ZenohOptions(mode="router", listen=listen, users_file=str(Path(users_file).resolve()),
+                            access_control=topics_bench)
+    session = zenoh.open(build_config(opts))
+    click.echo(f"zenoh router listening on {', '.join(listen)}"
+               + (f", authenticated, access control for bench {bench_id!r}" if users_file else ""), err=True)
     stop.wait()
     session.close()
+
+
+@main.command()
+@click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
+def credentials(path: Path) -> None:
+    """Write a user:password file with a random password for every service (for router --users)."""
+    from common.security import write_users
+
+    users = write_users(path)
+    click.echo(f"wrote {path} for {', '.join(users)}; give each service VALVEBENCH_USER and VALVEBENCH_PASSWORD")
 
 
 @main.command("scenarios")

@@ -113,7 +113,7 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
 @click.option("--live-every", "live_every_n", type=click.IntRange(min=1), default=5, show_default=True,
               help="Live viewers get every Nth 40 µs sample; the .rrd file keeps all of them.")
 def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, spawn, serve_web, web_port,
-         grpc_port, live_every_n, cpus=None, **_core_options) -> None:
+         grpc_port, live_every_n, cpus=None, user=None, password=None, **_core_options) -> None:
     """Viewer bridge: log every topic of the bench to Rerun.
 
     With no sink option it spawns the native viewer when there is a display and
@@ -135,7 +135,7 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_p
     if tracer.web_address is not None:
         click.echo(f"Rerun web viewer: {tracer.web_address}")
     try:
-        bus = _open_bus(zenoh_options(zenoh_mode, connect, listen), bench_id)
+        bus = _open_bus(zenoh_options(zenoh_mode, connect, listen, user, password), bench_id)
         try:
             run(bus, tracer, stop)
         finally:

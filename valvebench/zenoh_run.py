@@ -95,7 +95,8 @@ def _die_with_parent() -> None:
 
 def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
                 router: str | None = None, log_dir: str | None = None,
-                extra: dict[str, list[str]] | None = None, ports: list[int] | None = None) -> Bench:
+                extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
+                credentials: dict[str, str] | None = None) -> Bench:
     """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``."""
     bench = Bench()
     if router is None:
@@ -114,8 +115,12 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
         if mode == "realtime" and (os.cpu_count() or 1) >= 2:
             args += ["--cpus", str(REALTIME_CPUS[name](os.cpu_count()))]
         args += (extra or {}).get(name, [])
+        if credentials is not None:
+            env_name = dict(env, VALVEBENCH_USER=name, VALVEBENCH_PASSWORD=credentials[name])
+        else:
+            env_name = env
         out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
-        bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env,
+        bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env_name,
                                                  preexec_fn=_die_with_parent)
     bench.endpoints = tuple(listens) if router is None else (router,)
     return bench
@@ -160,14 +165,17 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
 
 
 def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_ticks: int, bench_id: str,
-              router: str | None, log_dir: str | None, on_cycle=None) -> tuple[CycleLog, float]:
+              router: str | None, log_dir: str | None, on_cycle=None,
+              credentials: dict[str, str] | None = None) -> tuple[CycleLog, float]:
     """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log and the simulated seconds."""
     from common.bus import ZenohBus
 
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
-    bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir)
+    bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
+                        credentials=credentials)
     log = CycleLog(group=group)
-    opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints)
+    opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints,
+                        user="runner" if credentials else None, password=(credentials or {}).get("runner"))
     bus = ZenohBus.open(opts, bench_id, "runner")
     try:
         for topic in ("estimates", "command", "truth"):
@@ -181,7 +189,8 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
 
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
-              router: str | None = None, log_dir: str | None = None, on_cycle=None) -> RunResult:
+              router: str | None = None, log_dir: str | None = None, on_cycle=None,
+              credentials: dict[str, str] | None = None) -> RunResult:
     """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group)."""
     import numpy as np
 
@@ -195,7 +204,8 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
             if on_cycle is not None:
                 on_cycle(g * scenario.cycles + done, total)
 
-        log, s = run_group(scenario, scenario_arg, g, frame_ticks, f"{bench_id}-g{g}", router, log_dir, progress)
+        log, s = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
+                           router, log_dir, progress, credentials)
         columns.append(log.columns(scenario.cycles))
         sim_s += s
     wall = time.perf_counter() - t0

@@ -14,14 +14,14 @@ from services.cpu1_event.core import cpu1_from_scenario, warm_up
 
 @click.command()
 @service_options
-def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, cpus, log_level) -> None:
+def main(bench_id, mode, zenoh_mode, connect, listen, user, password, scenario, seed, cycles, cpus, log_level) -> None:
     """CPU1: once-per-event feedforward + PI, crank-synchronised commands."""
     setup_logging(log_level, "cpu1")
     sc = load_scenario_or_exit(scenario, seed, cycles)
     pin_cpus(cpus)
     stop = stop_on_signals()
     warm_up()
-    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "cpu1")
+    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen, user, password), bench_id, "cpu1")
     try:
         for topic in shell.subscriptions():
             bus.subscribe(topic)

@@ -14,14 +14,14 @@ from services.cpu2_fast.core import cpu2_from_scenario, warm_up
 
 @click.command()
 @service_options
-def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, cpus, log_level) -> None:
+def main(bench_id, mode, zenoh_mode, connect, listen, user, password, scenario, seed, cycles, cpus, log_level) -> None:
     """CPU2: the 40 µs loop (MRAS, delay detection, solenoid edges)."""
     setup_logging(log_level, "cpu2")
     sc = load_scenario_or_exit(scenario, seed, cycles)
     pin_cpus(cpus)
     stop = stop_on_signals()
     warm_up()
-    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "cpu2")
+    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen, user, password), bench_id, "cpu2")
     try:
         for topic in shell.subscriptions():
             bus.subscribe(topic)

@@ -17,14 +17,14 @@ from services.plant_bench.core import plant_from_scenario, warm_up
 @service_options
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True,
               envvar="VALVEBENCH_FRAME_TICKS", help="40 µs ticks per published frame.")
-def main(bench_id, mode, zenoh_mode, connect, listen, scenario, seed, cycles, log_level, cpus, frame_ticks) -> None:
+def main(bench_id, mode, zenoh_mode, connect, listen, user, password, scenario, seed, cycles, log_level, cpus, frame_ticks) -> None:
     """The EPVA plant: physics, sensors, crank; the bench's time master."""
     log = setup_logging(log_level, "plant")
     sc = load_scenario_or_exit(scenario, seed, cycles)
     pin_cpus(cpus)
     stop = stop_on_signals()
     warm_up()
-    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen), bench_id, "plant")
+    bus = ZenohBus.open(zenoh_options(zenoh_mode, connect, listen, user, password), bench_id, "plant")
     try:
         for topic in shell.subscriptions():
             bus.subscribe(topic)
