@@ -146,3 +146,31 @@ def test_link_faults_are_applied_by_the_publisher_and_show_in_status(tmp_path: P
     finally:
         up.send_signal(signal.SIGTERM)
         up.wait(timeout=30)
+
+
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])
+def test_a_killed_run_leaves_a_readable_partial_report_and_recording(tmp_path: Path, how: int) -> None:
+    from rerun.chunk import RrdReader
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "run", "paper-steps-1200", "--out", str(out),
+                             "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            report = out / "report.json"
+            if report.exists() and json.loads(report.read_text()).get("cycles_done", 0) >= 300:
+                break
+            time.sleep(0.2)
+        proc.send_signal(how)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    report = json.loads((out / "report.json").read_text())  # never half written
+    assert report["partial"] is True and report["cycles_done"] >= 300
+    assert report["levels"] and report["levels"][0]["ref_mm"] == pytest.approx(9.3)
+    assert not (out / "report.json.tmp").exists() or how == signal.SIGKILL
+    chunks = RrdReader(str(out / "recording.rrd")).stream().filter(content="/plant/frame/lift").to_chunks()
+    samples = sum(chunk.to_record_batch().num_rows for chunk in chunks)
+    assert samples > 0

@@ -60,15 +60,29 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     startup_s = time.perf_counter() - t0
     out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
     out.mkdir(parents=True, exist_ok=True)
+    import signal as signal_mod
+
+    # SIGTERM ends the run like Ctrl-C: the recording is closed, the last checkpoint stays
+    signal_mod.signal(signal_mod.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+
+    def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
+        return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
+                "transport": transport, "partial": True, "cycles_done": cycles_done, "error": error,
+                "versions": software_versions()}
+
+    def checkpoint(columns, sim_s: float) -> None:
+        """A report of what is done so far, replaced atomically: a killed run leaves it."""
+        report_mod.write_report_json(out, columns, sc, partial_info(sim_s, int(len(columns["cycle"]))))
 
     def execute(on_cycle=None):
         if transport == "inproc":
             if not record:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500)
+                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500, checkpoint=checkpoint)
             from valvebench.rerun_adapter import RerunTracer
 
             with RerunTracer(sc.name, out / "recording.rrd") as tracer:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500, tracer=tracer)
+                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500, tracer=tracer,
+                                  checkpoint=checkpoint)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 
         source = sc.source[len("<builtin:"):-1] if sc.source.startswith("<builtin:") else str(Path(sc.source).resolve())
@@ -77,22 +91,24 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
                              log_dir=str(out), on_cycle=on_cycle)
         except BenchFailure as exc:
             n = max(exc.log.estimates, default=-1) + 1
-            partial = {"sim_s": exc.log.sim_s(), "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
-                       "transport": transport, "error": str(exc), "versions": software_versions()}
             if n:
-                report_mod.write_outputs(out, exc.log.columns(n), sc, partial)
+                report_mod.write_outputs(out, exc.log.columns(n), sc, partial_info(exc.log.sim_s(), n, str(exc)))
             click.echo(f"error: {exc}; partial report of {n} cycles in {out}", err=True)
             sys.exit(3)
 
-    if progress and sys.stderr.isatty():
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+    try:
+        if progress and sys.stderr.isatty():
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-        with Progress("[bold]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                      transient=True) as bar:
-            task = bar.add_task(sc.name, total=None)
-            result = execute(lambda done, total: bar.update(task, completed=done, total=total))
-    else:
-        result = execute()
+            with Progress("[bold]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                          transient=True) as bar:
+                task = bar.add_task(sc.name, total=None)
+                result = execute(lambda done, total: bar.update(task, completed=done, total=total))
+        else:
+            result = execute()
+    except KeyboardInterrupt:
+        click.echo(f"interrupted; the last checkpoint report and the recording are in {out}", err=True)
+        sys.exit(130)
     run_info = {
         "sim_s": result.sim_s,
         "wall_s": result.wall_s,

@@ -105,6 +105,7 @@ _REQUIRED_COLUMNS = (
 )
 _RUN_INFO_KEYS = (
     "sim_s", "wall_s", "rtf", "transport", "deadline_misses", "interlock_trips", "rejected_messages",
+    "partial", "cycles_done", "error",
 )
 _GROUP_METRICS = ("mean_mm", "sigma3_mm", "area_sigma3_pct")
 
@@ -842,6 +843,27 @@ def _csv_field(value: Any) -> str:
     return str(value)
 
 
+def write_report_json(
+    out_dir: str | Path,
+    cycles: Mapping[str, np.ndarray],
+    scenario: Scenario | Mapping[str, Any],
+    run_info: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Compute the report and replace ``report.json`` atomically (a reader never sees half a file).
+
+    Batch runs call this every hundred cycles with ``run_info["partial"]`` set, so
+    that a run killed midway leaves a readable report of what it did.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = compute_report(cycles, scenario, run_info)
+    text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False)
+    tmp = out_dir / "report.json.tmp"
+    tmp.write_text(text + "\n", encoding="utf-8")
+    tmp.replace(out_dir / "report.json")
+    return report
+
+
 def write_outputs(
     out_dir: str | Path,
     cycles: Mapping[str, np.ndarray],
@@ -863,10 +885,7 @@ def write_outputs(
         The report.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    report = compute_report(cycles, scenario, run_info)
-    text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False)
-    (out_dir / "report.json").write_text(text + "\n", encoding="utf-8")
+    report = write_report_json(out_dir, cycles, scenario, run_info)
     write_summary(report, out_dir / "summary.md")
     write_plots(cycles, report, out_dir)
     write_cycles_csv(cycles, out_dir / "cycles.csv")

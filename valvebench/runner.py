@@ -132,7 +132,9 @@ class LockstepError(RuntimeError):
 
 
 def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
-               frame_ticks: int | None = None, tracer: Tracer = NULL_TRACER) -> RunResult:
+               frame_ticks: int | None = None, tracer: Tracer = NULL_TRACER,
+               checkpoint: Callable[[dict[str, np.ndarray], float], None] | None = None,
+               checkpoint_every: int = 100) -> RunResult:
     """Run ``scenario`` (every group) with the cores in this process.
 
     ``frame_ticks`` overrides the scenario's frame size; results do not depend
@@ -140,6 +142,8 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
     ``tracer`` receives every message as it flows (``valvebench.rerun_adapter``),
     each group announced by ``tracer.begin_run``; it never changes the results,
     and the default `NULL_TRACER` does nothing. The caller closes it.
+    ``checkpoint(columns, sim_s)`` is called with everything so far every
+    ``checkpoint_every`` cycles, so that a run killed midway leaves a report.
     """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
@@ -152,9 +156,12 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
         log = CycleLog(group=g)
         done_before = g * scenario.cycles
 
-        def progress(done: int) -> None:
+        def progress(done: int, log: CycleLog = log) -> None:
             if on_cycle is not None:
                 on_cycle(done_before + done, total)
+            if checkpoint is not None and done % checkpoint_every == 0 and done < scenario.cycles:
+                so_far = [*columns, log.columns(done)]
+                checkpoint({k: np.concatenate([c[k] for c in so_far]) for k in CYCLE_COLUMNS}, sim_s + log.sim_s())
 
         tracer.begin_run(f"group {g}, seed {scenario.seed + g}")
         run_cores(cores, log, scenario.cycles, frame_ticks or scenario.frame_ticks, progress, tracer)
