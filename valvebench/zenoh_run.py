@@ -9,6 +9,7 @@ that dies ends the run with ``BenchFailure`` and what was collected so far.
 
 from __future__ import annotations
 
+import itertools
 import os
 import queue
 import signal
@@ -24,6 +25,7 @@ from common.zenoh_conf import ZenohOptions, loopback_endpoint
 from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
+_RUN_NUMBER = itertools.count()
 REALTIME_CPUS = {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1}
 """Realtime pinning: the plant on one core, CPU2 and CPU1 together on another, so the
 estimate hand-off between them is a same-core wake-up (~50 µs) rather than a cross-core one."""
@@ -196,7 +198,7 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
 
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
-    bench_id = bench_id or f"run{os.getpid()}"
+    bench_id = bench_id or f"run{os.getpid()}n{next(_RUN_NUMBER)}"
     columns, sim_s = [], 0.0
     t0 = time.perf_counter()
     for g in range(groups):

@@ -88,6 +88,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         except queue.Empty:
             return got
 
+    log.info("%s plant up; waiting for %s", settings.mode, ", ".join(settings.participants))
     if settings.mode == "lockstep":
         # the run starts when the controllers are up and the first edges are in
         _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
@@ -144,6 +145,8 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
             next_stats = now + int(settings.stats_period_s * 1e9)
             _publish_stats(bus, stats, core, now - t_start, epoch_wall, settings.mode)
     _publish_stats(bus, stats, core, clock.now_ns() - t_start, epoch_wall, settings.mode)
+    log.info("stopped at tick %d (cycle %d): %s", core.tick, core.cycle,
+             "stop requested" if stop.is_set() else "max cycles reached")
 
 
 def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_wall: int, mode: str) -> None:

@@ -1,0 +1,100 @@
+"""How the closed loop degrades with link faults: the table in docs/reliability.md.
+
+    python benchmarks/link_faults.py [--seconds 10]
+
+One realtime bench at 5000 r/min (paper-cl-5000, 9 mm), link faults set one at
+a time from the operator's side; for each: lift error of the valid closed-loop
+events, share of events lost (not scheduled or not measured) and deadline misses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import time
+
+import numpy as np
+
+from common.messages import EventCommand, EventEstimates
+from valvebench.operator import gather_status, open_operator, send_request
+from valvebench.zenoh_run import free_ports, start_bench
+
+SETTINGS = [
+    ("none", None, 0.0),
+    ("estimates +2 ms", "link_delay_ms:estimates", 2.0),
+    ("estimates +5 ms", "link_delay_ms:estimates", 5.0),
+    ("estimates +10 ms", "link_delay_ms:estimates", 10.0),
+    ("estimates +15 ms", "link_delay_ms:estimates", 15.0),
+    ("command +5 ms", "link_delay_ms:command", 5.0),
+    ("estimates jitter 3 ms", "link_jitter_ms:estimates", 3.0),
+    ("estimates drop 5 %", "link_drop:estimates", 0.05),
+    ("estimates drop 20 %", "link_drop:estimates", 0.20),
+    ("command drop 5 %", "link_drop:command", 0.05),
+    ("schedule drop 5 %", "link_drop:schedule", 0.05),
+    ("frame drop 1 %", "link_drop:frame", 0.01),
+]
+
+
+def measure(bus, seconds: float) -> dict:
+    estimates: dict[int, EventEstimates] = {}
+    commands: dict[int, EventCommand] = {}
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            _, msg = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if isinstance(msg, EventEstimates):
+            estimates[msg.cycle] = msg
+        elif isinstance(msg, EventCommand):
+            commands[msg.cycle] = msg
+    cycles = sorted(estimates)
+    errors = [abs(estimates[c].lift_m - commands[c].ref_lift_m) * 1e3 for c in cycles
+              if estimates[c].valid and c in commands and commands[c].closed_loop
+              and math.isfinite(commands[c].ref_lift_m)]
+    lost = sum(1 for c in cycles if not estimates[c].valid)
+    e = np.array(errors) if errors else np.array([math.nan])
+    return {"events": len(cycles), "lost_pct": 100.0 * lost / max(len(cycles), 1),
+            "max_abs_error_mm": float(np.max(e)), "sigma3_mm": float(3 * np.std(e, ddof=1)) if len(e) > 1 else None}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    bench = start_bench(["--scenario", "paper-cl-5000"], "links", "realtime", 25, ports=free_ports(3))
+    bus = open_operator("links", bench.endpoints)
+    rows = []
+    try:
+        measure(bus, 6.0)  # start-up and identification
+        for label, quantity, value in SETTINGS:
+            misses0 = gather_status(bus, 1.2)["stats"].get("plant", {}).get("counters", {}).get("late_edges", 0)
+            if quantity:
+                send_request(bus, quantity, value, 0.0, False)
+            row = {"fault": label, **measure(bus, args.seconds)}
+            misses1 = gather_status(bus, 1.2)["stats"].get("plant", {}).get("counters", {}).get("late_edges", 0)
+            row["deadline_misses"] = misses1 - misses0
+            if quantity:
+                send_request(bus, quantity, 0.0, 0.0, True)
+            measure(bus, 1.0)
+            rows.append(row)
+            print(json.dumps(row))
+    finally:
+        bus.close()
+        bench.stop()
+    print("\n| link fault | events | events lost % | deadline misses | max abs error mm | lift 3σ mm |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        s3 = "–" if r["sigma3_mm"] is None else f"{r['sigma3_mm']:.2f}"
+        print(f"| {r['fault']} | {r['events']} | {r['lost_pct']:.1f} | {r['deadline_misses']} | "
+              f"{r['max_abs_error_mm']:.2f} | {s3} |")
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(rows, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
