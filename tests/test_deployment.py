@@ -142,7 +142,8 @@ def test_lockstep_across_hosts_through_a_router_equals_in_process(hosts, tmp_pat
     common = ["--bench-id", "hosts", "--mode", "lockstep", "--zenoh-mode", "client", *arg, "--seed",
               str(scenario.seed), "--cycles", str(scenario.cycles)]
     for (name, module), ns in zip(SERVICE_MODULES.items(), ("vbp", "vbc2", "vbc1")):
-        spawn(name, ns, ["-m", module, *common, "--connect", f"tcp/{hosts[ns]}:7447"])
+        wait = ["--wait-for", "runner"] if name == "plant" else []  # start once the runner listens
+        spawn(name, ns, ["-m", module, *common, *wait, "--connect", f"tcp/{hosts[ns]}:7447"])
 
     # the runner is a fifth host: enter its namespace for the session's sockets
     runner = subprocess.run(
@@ -167,10 +168,9 @@ import numpy as np
 from common.bus import ZenohBus
 from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog
-from valvebench.zenoh_run import Bench, collect
+from valvebench.zenoh_run import Bench, collect, join_as_listener
 bus = ZenohBus.open(ZenohOptions(mode="client", connect=("{endpoint}",)), "hosts", "runner")
-for topic in ("estimates", "command", "truth"):
-    bus.subscribe(topic)
+join_as_listener(bus, ("estimates", "command", "truth"))
 log = CycleLog()
 collect(bus, log, {cycles}, Bench())
 bus.close()

@@ -183,13 +183,13 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
     try:
         time.sleep(6.0)
         children = _children_of(up.pid)
-        assert len(children) == 3
+        assert len(children) == 4  # plant, cpu2, cpu1 and the viewer bridge
         connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
         status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest", "--json",
                                  *connect], capture_output=True, text=True, timeout=60)
         assert status.returncode == 0, status.stderr
         st = json.loads(status.stdout)
-        assert set(st["alive"]) == {"plant", "cpu2", "cpu1"}
+        assert set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
         up.send_signal(how)

@@ -31,6 +31,8 @@ REALTIME_CPUS = {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n
 estimate hand-off between them is a same-core wake-up (~50 µs) rather than a cross-core one."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
+FINISHED_QUIET_S = 3.0
+"""After a service finished, what is still in flight arrives within this long."""
 
 
 class BenchFailure(RuntimeError):
@@ -75,7 +77,12 @@ class Bench:
                 p.wait()
 
     def dead(self) -> list[str]:
+        """Services that exited (for any reason)."""
         return [name for name, p in self.processes.items() if p.poll() is not None]
+
+    def failed(self) -> list[str]:
+        """Services that exited with an error (a plant that finished its cycles exits 0)."""
+        return [name for name, p in self.processes.items() if p.poll() not in (None, 0)]
 
     def restart(self, name: str) -> None:
         """Start service ``name`` again with the arguments it had (fault tests)."""
@@ -139,6 +146,32 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
                                                  preexec_fn=_die_with_parent)
 
 
+SETTLE_S = 0.3
+"""After the links are up, time for the subscriptions to reach every publisher."""
+
+
+def join_as_listener(bus, topic_names: tuple[str, ...], bench: Bench | None = None, timeout_s: float = 60.0) -> None:
+    """Subscribe, and declare liveliness only once every service is reachable.
+
+    A peer session's links come up in the background after ``open()``; the
+    lockstep plant starts when this session's token appears, so the token is
+    declared only after the three services' tokens were seen (their links are
+    up) and the subscriptions have had time to propagate.
+    """
+    bus.watch_alive()
+    for topic in topic_names:
+        bus.subscribe(topic)
+    deadline = time.monotonic() + timeout_s
+    while not {"plant", "cpu2", "cpu1"} <= bus.alive():
+        if bench is not None and bench.failed():
+            raise BenchFailure(f"service(s) {', '.join(bench.failed())} exited at start-up", CycleLog())
+        if time.monotonic() > deadline:
+            raise BenchFailure(f"services not up after {timeout_s:.0f} s: {sorted(bus.alive())}", CycleLog())
+        time.sleep(0.02)
+    time.sleep(SETTLE_S)
+    bus.declare_alive()
+
+
 def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> None:
     """Fill ``log`` from the bus until cycle ``n_cycles − 1`` is reported with its truth."""
     last_news = time.monotonic()
@@ -148,10 +181,13 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
             last_news = time.monotonic()
         except queue.Empty:
             topic, msg = None, None
-            dead = bench.dead()
-            if dead:
-                raise BenchFailure(f"service(s) {', '.join(dead)} exited during the run", log)
-            if time.monotonic() - last_news > QUIET_S:
+            failed = bench.failed()
+            if failed:
+                raise BenchFailure(f"service(s) {', '.join(failed)} exited during the run", log)
+            quiet = time.monotonic() - last_news
+            if bench.dead() and quiet > FINISHED_QUIET_S:
+                raise BenchFailure(f"service(s) {', '.join(bench.dead())} finished but the run is incomplete", log)
+            if quiet > QUIET_S:
                 raise BenchFailure(f"no message for {QUIET_S:.0f} s: the bench stalled", log)
         if isinstance(msg, EventEstimates):
             log.estimates[msg.cycle] = msg
@@ -173,16 +209,15 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
     from common.bus import ZenohBus
 
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
+    # the plant also waits for this runner, so that nothing is sent before it listens
     bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
-                        credentials=credentials)
+                        credentials=credentials, extra={"plant": ["--wait-for", "runner"]})
     log = CycleLog(group=group)
     opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints,
                         user="runner" if credentials else None, password=(credentials or {}).get("runner"))
     bus = ZenohBus.open(opts, bench_id, "runner")
     try:
-        for topic in ("estimates", "command", "truth"):
-            bus.subscribe(topic)
-        bus.declare_alive()
+        join_as_listener(bus, ("estimates", "command", "truth"), bench)
         collect(bus, log, scenario.cycles, bench, on_cycle)
     finally:
         bus.close()
@@ -215,4 +250,4 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
     return RunResult(merged, sim_s, wall)
 
 
-__all__ = ["BenchFailure", "Bench", "collect", "free_ports", "run_group", "run_zenoh", "start_bench"]
+__all__ = ["BenchFailure", "Bench", "collect", "free_ports", "join_as_listener", "run_group", "run_zenoh", "start_bench"]
