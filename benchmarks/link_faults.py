@@ -12,13 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import queue
-import time
 
 import numpy as np
 
-from common.messages import EventCommand, EventEstimates
-from valvebench.operator import gather_status, open_operator, send_request
+from valvebench.operator import collect_events, gather_status, open_operator, send_request
 from valvebench.zenoh_run import free_ports, start_bench
 
 SETTINGS = [
@@ -38,23 +35,11 @@ SETTINGS = [
 
 
 def measure(bus, seconds: float) -> dict:
-    estimates: dict[int, EventEstimates] = {}
-    commands: dict[int, EventCommand] = {}
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        try:
-            _, msg = bus.inbox.get(timeout=0.05)
-        except queue.Empty:
-            continue
-        if isinstance(msg, EventEstimates):
-            estimates[msg.cycle] = msg
-        elif isinstance(msg, EventCommand):
-            commands[msg.cycle] = msg
-    cycles = sorted(estimates)
-    errors = [abs(estimates[c].lift_m - commands[c].ref_lift_m) * 1e3 for c in cycles
-              if estimates[c].valid and c in commands and commands[c].closed_loop
-              and math.isfinite(commands[c].ref_lift_m)]
-    lost = sum(1 for c in cycles if not estimates[c].valid)
+    events = collect_events(bus, seconds)
+    errors = [abs(est.lift_m - cmd.ref_lift_m) * 1e3 for est, cmd in events
+              if est.valid and cmd is not None and cmd.closed_loop and math.isfinite(cmd.ref_lift_m)]
+    lost = sum(1 for est, _ in events if not est.valid)
+    cycles = events
     e = np.array(errors) if errors else np.array([math.nan])
     return {"events": len(cycles), "lost_pct": 100.0 * lost / max(len(cycles), 1),
             "max_abs_error_mm": float(np.max(e)), "sigma3_mm": float(3 * np.std(e, ddof=1)) if len(e) > 1 else None}

@@ -48,7 +48,7 @@ def main() -> None:
         a3 = ", ".join(f"{g['area_sigma3_pct']:.1f}" for g in groups)
         print(f"\n{name}: mean mm [{means}]; 3σ mm [{s3}]; area 3σ % [{a3}]")
     w = reports["warmup"][1]
-    print(f"\nwarmup: " + "; ".join(f"{lv['ref_mm']} mm max ss error {lv['max_ss_abs_error_mm']:.3f}" for lv in w["levels"]))
+    print("\nwarmup: " + "; ".join(f"{lv['ref_mm']} mm max ss error {lv['max_ss_abs_error_mm']:.3f}" for lv in w["levels"]))
 
 
 if __name__ == "__main__":

@@ -103,3 +103,31 @@ def load_scenario_or_exit(name: str, seed: int | None, cycles: int | None):
         return load_scenario(name).with_overrides(seed=seed, cycles=cycles)
     except (ScenarioError, FileNotFoundError) as exc:
         raise click.UsageError(str(exc)) from exc
+
+
+class ServiceContext:
+    """What a service program has once its options are parsed: scenario, bus, stop event."""
+
+    def __init__(self, service: str, options: dict, subscriptions: tuple[str, ...], watch_alive: bool,
+                 warm_up: Callable[[], None]) -> None:
+        from common.bus import ZenohBus
+
+        self.log = setup_logging(options["log_level"], service)
+        self.mode = options["mode"]
+        self.scenario = load_scenario_or_exit(options["scenario"], options["seed"], options["cycles"])
+        pin_cpus(options["cpus"])
+        self.stop = stop_on_signals()
+        warm_up()  # compile or load the numeric kernels before the loop must keep up
+        self.bus = ZenohBus.open(zenoh_options(options["zenoh_mode"], options["connect"], options["listen"],
+                                               options["user"], options["password"]), options["bench_id"], service)
+        for topic in subscriptions:
+            self.bus.subscribe(topic)
+        if watch_alive:
+            self.bus.watch_alive()
+        self.bus.declare_alive()
+
+    def __enter__(self) -> "ServiceContext":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bus.close()

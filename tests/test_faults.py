@@ -6,44 +6,20 @@ closed-loop accuracy within a bounded number of cycles.
 from __future__ import annotations
 
 import math
-import queue
 import signal
-import time
 from pathlib import Path
 
 import pytest
 
 import numpy as np
 
-from common.messages import EventCommand, EventEstimates, Frame, Header, SolenoidSchedule
+from common.messages import EventCommand, EventEstimates, Header, SolenoidSchedule
 from services.plant_bench.core import PlantConfig, PlantCore
-from valvebench.operator import gather_status, open_operator
+from valvebench.operator import collect_events, gather_status, open_operator
 from valvebench.zenoh_run import start_bench
 
 RECOVERY_BOUND_CYCLES = 30
 """Cycles from the restarted service's first event to five in a row within 0.5 mm."""
-
-
-def _events(bus, seconds: float, lifts: list[float] | None = None) -> list[tuple[EventEstimates, EventCommand | None]]:
-    """(estimates, the command answering them) seen on the bus for ``seconds``.
-
-    With ``lifts``, the highest lift of each frame is appended to it.
-    """
-    estimates: dict[int, EventEstimates] = {}
-    commands: dict[int, EventCommand] = {}
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        try:
-            topic, msg = bus.inbox.get(timeout=0.05)
-        except queue.Empty:
-            continue
-        if isinstance(msg, EventEstimates):
-            estimates[msg.cycle] = msg
-        elif isinstance(msg, EventCommand):
-            commands[msg.cycle] = msg
-        elif isinstance(msg, Frame) and lifts is not None:
-            lifts.append(float(msg.lift_m.max()))
-    return [(estimates[c], commands.get(c)) for c in sorted(estimates)]
 
 
 def _within(est: EventEstimates, cmd: EventCommand | None) -> bool:
@@ -68,13 +44,13 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
     bench = start_bench(["--scenario", "paper-cl-5000"], f"kill{victim}", "realtime", 25, log_dir=str(tmp_path))
     bus = open_operator(f"kill{victim}", bench.endpoints)
     try:
-        before = _events(bus, 9.0)  # start-up, identification (60 cycles at 5000 r/min), closed loop
+        before = collect_events(bus, 9.0)  # start-up, identification (60 cycles at 5000 r/min), closed loop
         assert sum(_within(*e) for e in before[-20:]) >= 18, [(e.cycle, e.valid, e.lift_m, c and c.closed_loop) for e, c in before[-5:]]
         bench.processes[victim].send_signal(signal.SIGKILL)
         bench.processes[victim].wait(timeout=10)
         bus.subscribe("frame")
         lifts: list[float] = []
-        during = _events(bus, 1.5, lifts)
+        during = collect_events(bus, 1.5, lifts)
         others = [n for n in bench.processes if n != victim]
         assert not [n for n in others if bench.processes[n].poll() is not None], "a survivor died"
         status = gather_status(bus, 1.5)
@@ -86,7 +62,7 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
             # CPU2 goes on reporting every cycle (as incomplete: nothing was scheduled)
             assert during and not during[-1][0].valid
         bench.restart(victim)
-        after = _events(bus, 8.0)
+        after = collect_events(bus, 8.0)
         recovered = cycles_to_recover(after)
         assert recovered is not None and recovered <= RECOVERY_BOUND_CYCLES, (recovered, len(after))
         print(f"\n{victim}: closed-loop accuracy back {recovered} cycles after the restart's first event")

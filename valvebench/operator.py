@@ -75,6 +75,31 @@ def gather_status(bus, wait_s: float = 1.5) -> dict:
     return out
 
 
+def collect_events(bus, seconds: float, lifts: list[float] | None = None) -> list[tuple[EventEstimates,
+                                                                                     EventCommand | None]]:
+    """(estimates, the command for the same cycle) seen on the bus for ``seconds``, by cycle.
+
+    With ``lifts`` (and a frame subscription), each frame's highest lift is appended to it.
+    """
+    from common.messages import Frame
+
+    estimates: dict[int, EventEstimates] = {}
+    commands: dict[int, EventCommand] = {}
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            _, msg = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if isinstance(msg, EventEstimates):
+            estimates[msg.cycle] = msg
+        elif isinstance(msg, EventCommand):
+            commands[msg.cycle] = msg
+        elif isinstance(msg, Frame) and lifts is not None:
+            lifts.append(float(msg.lift_m.max()))
+    return [(estimates[c], commands.get(c)) for c in sorted(estimates)]
+
+
 def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0) -> list[Ack]:
     """Publish an injection or set-point and return the acknowledgements that answer it."""
     seq = int(time.time_ns() % (1 << 62))

@@ -177,10 +177,10 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
     last_news = time.monotonic()
     while True:
         try:
-            topic, msg = bus.inbox.get(timeout=0.2)
+            _, msg = bus.inbox.get(timeout=0.2)
             last_news = time.monotonic()
         except queue.Empty:
-            topic, msg = None, None
+            msg = None
             failed = bench.failed()
             if failed:
                 raise BenchFailure(f"service(s) {', '.join(failed)} exited during the run", log)

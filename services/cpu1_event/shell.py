@@ -43,9 +43,9 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             bus.publish("command", core.start())
             next_start = now + int(START_REPEAT_S * 1e9)
         try:
-            topic, msg = bus.inbox.get(timeout=0.02)
+            _, msg = bus.inbox.get(timeout=0.02)
         except queue.Empty:
-            topic, msg = None, None
+            msg = None
         if isinstance(msg, EventEstimates):
             arrived = clock.wall_ns()
             if msg.header.wall_ns and started:

@@ -18,14 +18,14 @@ arrival times, so results do not depend on the frame size or the transport.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from common.messages import EventCommand, EventEstimates, Frame, Header, SolenoidSchedule
 from common.params import NominalModel
 from common.scenario import Scenario
-from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, deg_per_tick, ticks_to_reach
+from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, ticks_to_reach
 from services.cpu2_fast import mras
 from services.cpu2_fast.delays import detect_delays
 

@@ -32,9 +32,9 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
     next_stats = clock.now_ns() + int(stats_period_s * 1e9)
     while not stop.is_set():
         try:
-            topic, msg = bus.inbox.get(timeout=0.05)
+            _, msg = bus.inbox.get(timeout=0.05)
         except queue.Empty:
-            topic, msg = None, None
+            msg = None
         if isinstance(msg, Frame):
             arrived = clock.wall_ns()
             if msg.header.wall_ns:

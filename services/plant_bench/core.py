@@ -20,7 +20,7 @@ import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams
-from common.scenario import Scenario
+from common.scenario import DISTURBANCE_BOUNDS, Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick, ticks_to_reach
 from services.plant_bench import physics
 from services.plant_bench.coils import CoilActivation, coil_current
@@ -53,16 +53,7 @@ class PlantConfig:
     """Safety interlock: solenoid 1 is forced off after this share of a cycle."""
 
 
-QUANTITIES: dict[str, tuple[float, float]] = {
-    "oil_temp_c": (-30.0, 150.0),
-    "supply_pressure_kpa": (100.0, 900.0),
-    "oil_pressure_kpa": (100.0, 1000.0),
-    "rpm": (500.0, 7000.0),
-    "delay1_offset_ms": (-2.0, 2.0),
-    "delay2_offset_ms": (-2.0, 2.0),
-    "lift_sensor_offset_mm": (-2.0, 2.0),
-    "lift_sensor_dropout": (0.0, 1.0),
-}
+QUANTITIES: dict[str, tuple[float, float]] = dict(DISTURBANCE_BOUNDS)
 """Quantities the plant accepts as injections, with their bounds."""
 
 
@@ -129,16 +120,7 @@ class PlantCore:
         seeds = np.random.SeedSequence([cfg.seed, 2]).spawn(4)
         self._sensor_rng = [np.random.Generator(np.random.PCG64(s)) for s in seeds]
         self._seq = {"frame": 0, "truth": 0}
-        self.values = {
-            "oil_temp_c": cfg.oil_temp_c,
-            "supply_pressure_kpa": cfg.actuator.supply_pressure_pa / 1e3,
-            "oil_pressure_kpa": cfg.actuator.oil_pressure_pa / 1e3,
-            "rpm": cfg.rpm,
-            "delay1_offset_ms": 0.0,
-            "delay2_offset_ms": 0.0,
-            "lift_sensor_offset_mm": 0.0,
-            "lift_sensor_dropout": 0.0,
-        }
+        self.values = self._defaults()
         self._ramps: dict[str, _Ramp] = {}
         self._pending: list[tuple[float | None, int | None, Injection]] = []
         self.rpm = cfg.rpm
