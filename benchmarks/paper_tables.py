@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 SCENARIOS = ["paper-steps-1200", "paper-steps-5000", "paper-ol-1200", "paper-ol-5000", "paper-ol-3mm",
-             "paper-cl-1200", "paper-cl-5000", "warmup"]
+             "paper-cl-1200", "paper-cl-5000", "warmup", "oil-ramp", "oil-ramp-open"]
 
 
 def main() -> None:
@@ -25,7 +25,7 @@ def main() -> None:
     for name in SCENARIOS:
         out = Path(args.out) / name
         code = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", name, "--out", str(out),
-                               "--no-progress"], capture_output=True, text=True).returncode
+                               "--no-progress", "--no-rrd"], capture_output=True, text=True).returncode
         reports[name] = (code, json.loads((out / "report.json").read_text()))
     print("| scenario | passed | sim s | wall s | RTF |")
     print("|---|---|---|---|---|")
@@ -47,8 +47,11 @@ def main() -> None:
         s3 = ", ".join(f"{g['sigma3_mm']:.2f}" for g in groups)
         a3 = ", ".join(f"{g['area_sigma3_pct']:.1f}" for g in groups)
         print(f"\n{name}: mean mm [{means}]; 3σ mm [{s3}]; area 3σ % [{a3}]")
-    w = reports["warmup"][1]
-    print("\nwarmup: " + "; ".join(f"{lv['ref_mm']} mm max ss error {lv['max_ss_abs_error_mm']:.3f}" for lv in w["levels"]))
+    for name in ("warmup", "oil-ramp"):
+        w = reports[name][1]
+        print(f"\n{name}: " + "; ".join(f"{lv['ref_mm']} mm max ss error {lv['max_ss_abs_error_mm']:.3f}"
+                                        for lv in w["levels"]))
+    print(f"\noil-ramp-open: mean lift over the hot end {reports['oil-ramp-open'][1]['groups'][0]['mean_mm']:.2f} mm")
 
 
 if __name__ == "__main__":

@@ -345,3 +345,16 @@ def test_truth_of_a_late_published_event_carries_its_own_conditions():
     truth0 = next(t for t in late if t.cycle == 0)
     assert truth0.lift_m == 0.0 and truth0.zeta_open == pytest.approx(ACTUATOR.zeta_open)
     assert truth0.oil_temp_c == 40.0
+
+
+def test_solenoid_1_outside_the_crank_window_is_refused_and_counted():
+    plant = PlantCore(PlantConfig(noise=False))  # 1200 r/min: 0.288 deg per tick; window 0..360 deg
+    outside = int(400 / 0.288)  # 400 deg into cycle 0
+    plant.apply_schedule(_schedule([outside, outside + 125, outside + 400, outside + 225], [1, 2, 1, 2],
+                                   [1, 1, 0, 0]))
+    assert plant.interlock_trips == 1
+    frame, truths = plant.step(2500)
+    assert not frame.coil1_a.any() and frame.lift_m.max() == 0.0
+    plant.apply_schedule(_schedule([2510, 2635, 3135, 2735], [1, 2, 1, 2], [1, 1, 0, 0]))  # 2.9 deg: inside
+    frame, truths = plant.step(2500)
+    assert plant.interlock_trips == 1 and frame.lift_m.max() > 8e-3

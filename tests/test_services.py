@@ -123,35 +123,48 @@ def _garbage(bench_id: str, rng: np.random.Generator) -> list[tuple[str, bytes]]
 
 
 def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path: Path) -> None:
-    from valvebench.operator import gather_status, open_operator
+    from valvebench.operator import collect_events, gather_status, open_operator
 
-    bench = start_bench(["--scenario", "paper-cl-1200"], "fuzz", "realtime", 25, log_dir=str(tmp_path))
+    bench = start_bench(["--scenario", "paper-cl-5000"], "fuzz", "realtime", 25, log_dir=str(tmp_path))
     op = open_operator("fuzz", bench.endpoints)
     fuzz = ZenohBus.open(ZenohOptions(connect=bench.endpoints), "fuzz", "operator")
     rng = np.random.default_rng(7)
-    try:
-        time.sleep(4.0)  # warm-up: services up, bench synchronised
-        before = gather_status(op, 1.5)
-        sent = 0
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end:
+    sent = [0]
+    flooding = threading.Event()
+
+    def flood() -> None:
+        while flooding.is_set():
             for key, data in _garbage("fuzz", rng):
                 fuzz.publish_raw(key, data)
-                sent += 1
+                sent[0] += 1
+
+    try:
+        time.sleep(6.0)  # warm-up: services up, identified, closed loop at 9 mm
+        before = gather_status(op, 1.5)
+        flooding.set()
+        worker = threading.Thread(target=flood)
+        worker.start()
+        during = collect_events(op, 4.0)
+        flooding.clear()
+        worker.join()
         time.sleep(0.5)
         after = gather_status(op, 2.5)
     finally:
+        flooding.clear()
         fuzz.close()
         op.close()
         alive_processes = [name for name, p in bench.processes.items() if p.poll() is None]
         bench.stop()
-    assert sent > 1000
+    assert sent[0] > 1000
     assert alive_processes == ["plant", "cpu2", "cpu1"]
     assert set(after["alive"]) >= {"plant", "cpu2", "cpu1"}
     for service in ("plant", "cpu2", "cpu1"):
         assert after["stats"][service]["counters"]["rejected"] > 0, service
-    # the control loop went on: events kept coming while the garbage flowed
-    assert after["stats"]["cpu1"]["counters"]["events"] > before["stats"]["cpu1"]["counters"]["events"] + 20
+    # the control loop went on, unaffected: events kept coming, within the steady-state bound
+    assert after["stats"]["cpu1"]["counters"]["events"] > before["stats"]["cpu1"]["counters"]["events"] + 50
+    errors = [abs(est.lift_m - cmd.ref_lift_m) for est, cmd in during
+              if est.valid and cmd is not None and cmd.closed_loop]
+    assert len(errors) > 50 and max(errors) < 0.8e-3  # the paper's bound at 9 mm, 5000 r/min
     for name in ("plant", "cpu2", "cpu1"):
         assert "Traceback" not in (tmp_path / f"{name}.log").read_text(), name
 

@@ -77,11 +77,11 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     def execute(on_cycle=None):
         if transport == "inproc":
             if not record:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500, checkpoint=checkpoint)
+                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, checkpoint=checkpoint)
             from valvebench.rerun_adapter import RerunTracer
 
             with RerunTracer(sc.name, out / "recording.rrd") as tracer:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks or 2500, tracer=tracer,
+                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, tracer=tracer,
                                   checkpoint=checkpoint)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 

@@ -24,6 +24,9 @@ from services.cpu2_fast.core import Cpu2Core, cpu2_from_scenario
 from services.plant_bench.core import PlantCore, plant_from_scenario
 from valvebench.rerun_adapter import NULL_TRACER, Tracer
 
+INPROC_FRAME_TICKS = 2500
+"""Default frame size in process: 100 ms, one or two frames per engine cycle."""
+
 CYCLE_COLUMNS = (
     "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "true_lift_mm", "area_mm_ms", "true_area_mm_ms",
     "lag_ms", "lag_ff_ms", "lag_p_ms", "lag_i_ms", "error_mm", "zeta_o_hat", "zeta_c_hat", "zeta_o_true",
@@ -137,8 +140,9 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
                checkpoint_every: int = 100) -> RunResult:
     """Run ``scenario`` (every group) with the cores in this process.
 
-    ``frame_ticks`` overrides the scenario's frame size; results do not depend
-    on it (a test checks), so batch runs may use large frames for speed.
+    ``frame_ticks``: plant frame size, by default ``INPROC_FRAME_TICKS`` (100 ms);
+    results do not depend on it (a test checks), so in process large frames
+    save the per-frame overhead. The scenario's ``frame_ticks`` is for Zenoh.
     ``tracer`` receives every message as it flows (``valvebench.rerun_adapter``),
     each group announced by ``tracer.begin_run``; it never changes the results,
     and the default `NULL_TRACER` does nothing. The caller closes it.
@@ -164,7 +168,7 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
                 checkpoint({k: np.concatenate([c[k] for c in so_far]) for k in CYCLE_COLUMNS}, sim_s + log.sim_s())
 
         tracer.begin_run(f"group {g}, seed {scenario.seed + g}")
-        run_cores(cores, log, scenario.cycles, frame_ticks or scenario.frame_ticks, progress, tracer)
+        run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
         columns.append(log.columns(scenario.cycles))
         sim_s += log.sim_s()
         misses += cores.plant.late_edges

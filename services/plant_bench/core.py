@@ -51,6 +51,9 @@ class PlantConfig:
     max_sol1_on_s: float = 0.06
     max_sol1_on_fraction: float = 0.6
     """Safety interlock: solenoid 1 is forced off after this share of a cycle."""
+    open_window_deg: tuple[float, float] = (0.0, 360.0)
+    """Safety interlock: solenoid 1 may be switched on only in this crank window of the
+    cycle (an intake valve opening near compression or combustion would hit the piston)."""
 
 
 QUANTITIES: dict[str, tuple[float, float]] = dict(DISTURBANCE_BOUNDS)
@@ -148,6 +151,11 @@ class PlantCore:
         if ticks and min(ticks) < self.tick:
             self.late_edges += 1
             return
+        lo, hi = self.config.open_window_deg
+        for tick, channel, level in zip(ticks, msg.channel.tolist(), msg.level.tolist()):
+            if channel == 1 and level == 1 and not lo <= self.crank_angle_at(tick) < hi:
+                self.interlock_trips += 1  # refused whole: the valve stays shut
+                return
         for tick, channel, level in zip(ticks, msg.channel.tolist(), msg.level.tolist()):
             if channel not in (1, 2) or level not in (0, 1):
                 self.rejected_commands += 1
@@ -172,6 +180,10 @@ class PlantCore:
         self._pending.append((at_s, at_cycle, msg))
         what = "clear" if msg.clear else f"{msg.value:g}" + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else "")
         return f"{msg.quantity} -> {what} from the next cycle start after t={self.tick * TICK_S:.3f} s"
+
+    def crank_angle_at(self, tick: int) -> float:
+        """Crank angle in its cycle (0 ≤ θ < 720) at ``tick``, at the present engine speed."""
+        return (self._crank_deg0 + (tick - self._crank_tick0) * deg_per_tick(self.rpm)) % DEG_PER_CYCLE
 
     def watchdog_off(self) -> bool:
         """Solenoids off now and pending edges dropped (the controllers went quiet).
