@@ -89,6 +89,7 @@ class Cpu2Core:
         """Forget every sample, plan and estimate; idempotent."""
         self._ring_reset()
         self._last_tick = -1
+        self._gaps: list[tuple[int, int]] = []
         self.restarts = 0
         self._ref_tick = 0
         self._ref_crank_abs = 0.0
@@ -108,6 +109,10 @@ class Cpu2Core:
         self.rejected_commands = 0
 
     # -- commands from CPU1 -------------------------------------------------
+
+    def _has_gap(self, first_tick: int, last_tick: int) -> bool:
+        """True if samples between the two ticks were lost with a frame."""
+        return any(a <= last_tick and b >= first_tick for a, b in self._gaps)
 
     def _ring_reset(self) -> None:
         self._lift = np.zeros(RING_TICKS)
@@ -168,6 +173,7 @@ class Cpu2Core:
         """
         self._ring_reset()
         self._last_tick = -1
+        self._gaps.clear()
         self._plans.clear()
         self._opening = None
         self._report_cycle = None
@@ -177,6 +183,10 @@ class Cpu2Core:
         if frame.tick0 <= self._last_tick:
             self.restarts += 1
             self.restart_timeline()
+        elif self._last_tick >= 0 and frame.tick0 > self._last_tick + 1:
+            # a frame was lost: the ring holds stale samples for those ticks
+            self._gaps.append((self._last_tick + 1, frame.tick0 - 1))
+            del self._gaps[:-16]
         if self._report_cycle is None:
             self._report_cycle = frame.cycle0
         n = frame.n_ticks
@@ -206,10 +216,15 @@ class Cpu2Core:
         timeout_tick = self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self.config.timeout_deg, self._rpm)
         if plan is not None and self._last_tick >= plan.t1_tick:
             if self._opening is None and self._last_tick >= self._opening_ready_tick(plan):
+                if self._has_gap(plan.t1_tick, self._opening_ready_tick(plan)):
+                    return self._finish(plan, None)  # samples lost: measure nothing from this event
                 self._opening = self._analyse_opening(plan)
+                if self._opening.peak < MIN_LIFT_M:
+                    # the valve never opened (e.g. its schedule was lost): say so now, not at 690°
+                    return self._finish(plan, None)
             end = self._find_window_end(plan)
             if end is not None and end <= timeout_tick and self._opening is not None:
-                return self._finish(plan, end)
+                return self._finish(plan, None if self._has_gap(plan.t1_tick, end) else end)
         if self._last_tick >= timeout_tick or (plan is None and self._last_tick >= self.cycle_start_tick(cycle)):
             # nothing was scheduled for this cycle: say so at once, leaving CPU1 a whole
             # cycle to command the next one (a bench joining or recovering starts here)
