@@ -388,6 +388,7 @@ def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
 
 
 def warm_up() -> None:
-    """Load the compiled COM kernels before the loop must keep up."""
+    """Load the compiled kernels (COM, delay detection) before the loop must keep up."""
     y = np.empty(8)
     mras.window_step(1.5, 651.0, y, 0.005, 0.0, 0.02, 0.003, 0.0, TICK_S)
+    detect_delays(np.zeros(64), TICK_S)

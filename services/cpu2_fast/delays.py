@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 LEFT_SAMPLES = 3
@@ -24,29 +25,66 @@ FALL_MARGIN_A = 0.01
 """…by this much (2.5 σ of the plant's current noise)."""
 
 
-def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """Least-squares slope and intercept of y against x."""
-    xm, ym = x.mean(), y.mean()
-    dx = x - xm
-    slope = float(np.dot(dx, y - ym) / np.dot(dx, dx))
-    return slope, float(ym - slope * xm)
+@numba.njit(cache=True)
+def _kink_index(i, k):
+    """Fractional sample index of the kink at the highest sample k (k itself if none).
 
-
-def _kink_time(i: np.ndarray, k: int, dt_s: float) -> float:
-    """Time of the kink at the highest sample k: intersection of the side lines."""
+    Least-squares lines through LEFT_SAMPLES samples before k and RIGHT_SAMPLES
+    after it, intersected.
+    """
     lo, hi = k - LEFT_SAMPLES, k + 1 + RIGHT_SAMPLES
     if lo < 0 or hi > i.shape[0]:
-        return k * dt_s
-    left = np.arange(lo, k, dtype=float)
-    right = np.arange(k + 1, hi, dtype=float)
-    a1, b1 = _line(left, i[lo:k])
-    a2, b2 = _line(right, i[k + 1 : hi])
-    if a1 - a2 < 1e-12:  # not a peak: the left side must rise faster than the right
-        return k * dt_s
-    k_star = (b2 - b1) / (a1 - a2)
+        return float(k)
+    slopes = np.empty(2)
+    offsets = np.empty(2)
+    for side in range(2):
+        first, count = (lo, LEFT_SAMPLES) if side == 0 else (k + 1, RIGHT_SAMPLES)
+        xm = first + (count - 1) / 2.0
+        ym = 0.0
+        for j in range(count):
+            ym += i[first + j]
+        ym /= count
+        sxy = 0.0
+        sxx = 0.0
+        for j in range(count):
+            dx = first + j - xm
+            sxy += dx * (i[first + j] - ym)
+            sxx += dx * dx
+        slopes[side] = sxy / sxx
+        offsets[side] = ym - slopes[side] * xm
+    if slopes[0] - slopes[1] < 1e-12:  # not a peak: the left side must rise faster than the right
+        return float(k)
+    k_star = (offsets[1] - offsets[0]) / (slopes[0] - slopes[1])
     if not (k - 1.0 <= k_star <= k + 1.0):
-        return k * dt_s
-    return float(k_star) * dt_s
+        return float(k)
+    return k_star
+
+
+@numba.njit(cache=True)
+def _peaks(i):
+    """(first-peak index or −1, second-peak index or −1) of a coil trace."""
+    n = i.shape[0]
+    k2 = 0
+    for k in range(n):
+        if i[k] > i[k2]:
+            k2 = k
+    if i[k2] < 0.5:
+        return -1, -1
+    ka = -1
+    for k in range(k2):
+        if i[k] > 0.5 * i[k2]:
+            ka = k
+            break
+    if ka < 0:
+        return -1, k2
+    for k in range(ka, k2 + 1 - FALL_SAMPLES):
+        ahead = i[k + 1]
+        for j in range(2, FALL_SAMPLES + 1):
+            if i[k + j] > ahead:
+                ahead = i[k + j]
+        if i[k] > ahead + FALL_MARGIN_A:
+            return k, k2
+    return -1, k2
 
 
 def detect_delays(current_a: np.ndarray, dt_s: float) -> tuple[float, float]:
@@ -54,23 +92,11 @@ def detect_delays(current_a: np.ndarray, dt_s: float) -> tuple[float, float]:
 
     Returns NaNs when the trace shows no two-peak signature (coil open, too short).
     """
-    i = np.asarray(current_a, dtype=float)
+    i = np.ascontiguousarray(current_a, dtype=np.float64)
     if i.shape[0] < 4 * LEFT_SAMPLES or not np.all(np.isfinite(i)):
         return math.nan, math.nan
-    k2 = int(np.argmax(i))
-    if i[k2] < 0.5:
+    k1, k2 = _peaks(i)
+    if k2 < 0:
         return math.nan, math.nan
-    delta = _kink_time(i, k2, dt_s)
-    above = np.nonzero(i[:k2] > 0.5 * i[k2])[0]
-    if above.shape[0] == 0:
-        return math.nan, delta
-    ka = int(above[0])
-    seg = i[ka : k2 + 1]
-    n = seg.shape[0] - FALL_SAMPLES
-    if n <= 0:
-        return math.nan, delta
-    ahead = np.max(np.lib.stride_tricks.sliding_window_view(seg[1:], FALL_SAMPLES)[:n], axis=1)
-    falls = np.nonzero(seg[:n] > ahead + FALL_MARGIN_A)[0]
-    if falls.shape[0] == 0:
-        return math.nan, delta
-    return _kink_time(i, ka + int(falls[0]), dt_s), delta
+    delta = _kink_index(i, k2) * dt_s
+    return (math.nan if k1 < 0 else _kink_index(i, k1) * dt_s), delta
