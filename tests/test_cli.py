@@ -91,61 +91,59 @@ def test_sweep_json_has_the_documented_fields_and_the_model_table() -> None:
     assert rows[0]["lift_mm"] == pytest.approx(2.94, abs=0.15)
 
 
-def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(tmp_path: Path) -> None:
+@pytest.fixture
+def live_bench(tmp_path: Path, request):
+    """``valvebench up`` at 5000 r/min in realtime; yields the CLI arguments that reach it."""
     base = free_ports(1)[0]
-    connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
-    bench_args = ["--bench-id", "clitest"]
-    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *bench_args, "--port-base", str(base),
-                           "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
+    bench_id = request.node.name.replace("[", "").replace("]", "")[:24].replace("test_", "")
+    args = ["--bench-id", "".join(c for c in bench_id if c.isalnum())[:24]]
+    args += [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *args[:2], "--port-base", str(base),
+                           "--logs", str(tmp_path), "--scenario", "paper-cl-5000", "--no-viewer"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(6.0)
     try:
-        time.sleep(6.0)
-        oil = cli("inject", "oil-temp", "90", "--ramp", "30s", *bench_args, *connect)
-        assert oil.returncode == 0, oil.stdout + oil.stderr
-        assert "plant: applied" in oil.stdout and "oil_temp_c -> 90 over 30 s" in oil.stdout
-        lift = cli("set", "lift", "7.0", *bench_args, *connect)
-        assert lift.returncode == 0, lift.stdout + lift.stderr
-        assert "cpu1: applied" in lift.stdout and "lift_mm = 7" in lift.stdout
-        time.sleep(2.5)
-        st = json.loads(cli("status", "--json", *bench_args, *connect).stdout)
-        injections = st["stats"]["plant"]["values"]["injections"]
-        assert injections["oil_temp_c"]["state"] == "ramping" and injections["oil_temp_c"]["target"] == 90.0
-        assert 40.0 < st["stats"]["plant"]["values"]["oil_temp_c"] < 90.0
-        assert st["stats"]["cpu1"]["values"]["setpoints"] == {"lift_mm": 7.0}
-        assert st["stats"]["cpu1"]["values"]["ref_mm"] == pytest.approx(7.0)
-        cleared = cli("set", "lift", "--clear", *bench_args, *connect)
-        assert cleared.returncode == 0 and "back to the scenario" in cleared.stdout
-        time.sleep(1.5)
-        st = json.loads(cli("status", "--json", *bench_args, *connect).stdout)
-        assert st["stats"]["cpu1"]["values"]["setpoints"] == {}
+        yield args
     finally:
         up.send_signal(signal.SIGTERM)
         up.wait(timeout=30)
 
 
-def test_link_faults_are_applied_by_the_publisher_and_show_in_status(tmp_path: Path) -> None:
-    base = free_ports(1)[0]
-    connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
-    bench_args = ["--bench-id", "linktest"]
-    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *bench_args, "--port-base", str(base),
-                           "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        time.sleep(6.0)
-        delay = cli("inject", "link-delay", "20", "--topic", "estimates", *bench_args, *connect)
-        assert delay.returncode == 0, delay.stdout + delay.stderr
-        assert delay.stdout.startswith("cpu2: applied") and "link_delay_ms = 20 on estimates" in delay.stdout
-        bad = cli("inject", "link-delay", "20", "--topic", "bogus", *bench_args, *connect)
-        assert bad.returncode == 2 and "needs a topic" in bad.stderr
-        time.sleep(2.5)
-        st = json.loads(cli("status", "--json", *bench_args, *connect).stdout)
-        assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_ms": 20.0}}
-        assert st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0
-        cleared = cli("inject", "link-delay", "--clear", "--topic", "estimates", *bench_args, *connect)
-        assert cleared.returncode == 0 and "cleared on estimates" in cleared.stdout
-    finally:
-        up.send_signal(signal.SIGTERM)
-        up.wait(timeout=30)
+def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(live_bench) -> None:
+    bench = live_bench  # CLI arguments that name the bench and reach it
+    oil = cli("inject", "oil-temp", "90", "--ramp", "30s", *bench)
+    assert oil.returncode == 0, oil.stdout + oil.stderr
+    assert "plant: applied" in oil.stdout and "oil_temp_c -> 90 over 30 s" in oil.stdout
+    lift = cli("set", "lift", "7.0", *bench)
+    assert lift.returncode == 0, lift.stdout + lift.stderr
+    assert "cpu1: applied" in lift.stdout and "lift_mm = 7" in lift.stdout
+    time.sleep(2.5)
+    st = json.loads(cli("status", "--json", *bench).stdout)
+    injections = st["stats"]["plant"]["values"]["injections"]
+    assert injections["oil_temp_c"]["state"] == "ramping" and injections["oil_temp_c"]["target"] == 90.0
+    assert 40.0 < st["stats"]["plant"]["values"]["oil_temp_c"] < 90.0
+    assert st["stats"]["cpu1"]["values"]["setpoints"] == {"lift_mm": 7.0}
+    assert st["stats"]["cpu1"]["values"]["ref_mm"] == pytest.approx(7.0)
+    cleared = cli("set", "lift", "--clear", *bench)
+    assert cleared.returncode == 0 and "back to the scenario" in cleared.stdout
+    time.sleep(1.5)
+    st = json.loads(cli("status", "--json", *bench).stdout)
+    assert st["stats"]["cpu1"]["values"]["setpoints"] == {}
+
+
+def test_link_faults_are_applied_by_the_publisher_and_show_in_status(live_bench) -> None:
+    bench = live_bench  # CLI arguments that name the bench and reach it
+    delay = cli("inject", "link-delay", "20", "--topic", "estimates", *bench)
+    assert delay.returncode == 0, delay.stdout + delay.stderr
+    assert delay.stdout.startswith("cpu2: applied") and "link_delay_ms = 20 on estimates" in delay.stdout
+    bad = cli("inject", "link-delay", "20", "--topic", "bogus", *bench)
+    assert bad.returncode == 2 and "needs a topic" in bad.stderr
+    time.sleep(2.5)
+    st = json.loads(cli("status", "--json", *bench).stdout)
+    assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_ms": 20.0}}
+    assert st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0
+    cleared = cli("inject", "link-delay", "--clear", "--topic", "estimates", *bench)
+    assert cleared.returncode == 0 and "cleared on estimates" in cleared.stdout
 
 
 @pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])

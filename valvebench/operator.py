@@ -49,16 +49,21 @@ def open_operator(bench_id: str, connect: tuple[str, ...]):
     return bus
 
 
+def _drain(bus, seconds: float):
+    """Yield (topic, message) from the bus for ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            yield bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+
+
 def gather_status(bus, wait_s: float = 1.5) -> dict:
     """Live services and their latest statistics, listening for ``wait_s``."""
     stats: dict[str, dict] = {}
     last: dict[str, object] = {}
-    deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline:
-        try:
-            topic, msg = bus.inbox.get(timeout=0.05)
-        except queue.Empty:
-            continue
+    for topic, msg in _drain(bus, wait_s):
         if topic == "stats" and isinstance(msg, dict) and isinstance(msg.get("service"), str):
             stats[msg["service"]] = msg
         elif isinstance(msg, (EventEstimates, EventCommand)):
@@ -85,12 +90,7 @@ def collect_events(bus, seconds: float, lifts: list[float] | None = None) -> lis
 
     estimates: dict[int, EventEstimates] = {}
     commands: dict[int, EventCommand] = {}
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        try:
-            _, msg = bus.inbox.get(timeout=0.05)
-        except queue.Empty:
-            continue
+    for _, msg in _drain(bus, seconds):
         if isinstance(msg, EventEstimates):
             estimates[msg.cycle] = msg
         elif isinstance(msg, EventCommand):
