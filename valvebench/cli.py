@@ -62,8 +62,11 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     out.mkdir(parents=True, exist_ok=True)
     import signal as signal_mod
 
+    def interrupt(signum, frame) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
     # SIGTERM ends the run like Ctrl-C: the recording is closed, the last checkpoint stays
-    signal_mod.signal(signal_mod.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    signal_mod.signal(signal_mod.SIGTERM, interrupt)
 
     def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
         return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
