@@ -154,6 +154,11 @@ def test_frames_are_recorded_at_full_rate_on_both_timelines(recorded):
     assert -0.1 < lift_mm.min() and 8.0 < lift_mm.max() < 12.0  # sensor noise about the seat, 9 mm reference
     for entity in ("plant/frame/coil1", "plant/frame/coil2", "plant/frame/supply"):
         assert len(rec.scalars(entity)[2]) == n, entity
+    # the crank-angle timeline: absolute 1/3 degrees, never decreasing, one cycle = 2160 steps
+    crank = rec.column("plant/frame/lift", "crank_third_deg").to_numpy()[np.argsort(t_ns, kind="stable")]
+    assert np.all(np.diff(crank) >= 0) and crank[-1] - crank[0] > 2160 * (CYCLES - 2)
+    assert np.array_equal(crank, np.rint((cycle * 720.0 + crank_deg) * 3.0).astype(np.int64))
+    assert crank[wraps[0]] == 2160
 
 
 def test_reference_steps_at_cycle_60_and_edges_alternate(recorded):

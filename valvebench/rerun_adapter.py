@@ -12,10 +12,10 @@ the ``stats`` topic. `RerunTracer` turns them into
 - entities that mirror the topics (``plant/frame/lift``, ``cpu2/estimates/zeta_close_hat``,
   ``plant/truth/oil_temp``, ``cpu1/command/lag/integral``, ``operator/injection``,
   ``stats/cpu2/latency/frame_exec``, …; docs/viewer.md lists them with their units);
-- two timelines: ``sim_time`` (a duration, simulated seconds of the 40 µs tick grid)
-  and ``cycle`` (a sequence, the engine cycle). The crank angle is a value series
-  (``plant/frame/crank``), not a timeline: samples of different cycles would share
-  its values and their lines would run back and forth;
+- timelines: ``sim_time`` (a duration, simulated seconds of the 40 µs tick grid),
+  ``cycle`` (a sequence, the engine cycle) and, for the 40 µs samples,
+  ``crank_third_deg`` (the absolute crank angle since the start in 1/3°, so that it only
+  grows; the angle within the cycle is the value series ``plant/frame/crank``);
 - a blueprint (`blueprint`) and static series styles, sent once.
 
 Frames (40 µs samples) and per-event values are buffered and sent in columns
@@ -58,6 +58,10 @@ APPLICATION_ID = "valvebench"
 SIM_TIME = "sim_time"
 """Timeline of simulated time (duration, seconds of the 40 µs grid)."""
 CYCLE = "cycle"
+CRANK = "crank_third_deg"
+"""Timeline of the 40 µs samples in crank angle: absolute since the start, in 1/3° (CPU1's
+output resolution), so that it only grows; crank angle in the cycle is the series
+``plant/frame/crank``."""
 """Timeline of the engine cycle (sequence)."""
 
 FRAME_ROOT = TOPICS["frame"].suffix
@@ -670,8 +674,10 @@ class RerunTracer:
             self._pending_ticks = 0
             for stream in self._streams:
                 keep = slice(None) if stream.every_n == 1 else ticks % stream.every_n == 0
+                crank_abs = np.rint((cycles[keep] * 720.0 + values[-1][keep]) * 3.0).astype(np.int64)
                 indexes = [rr.TimeColumn(SIM_TIME, duration=(ticks[keep] * TICK_NS).astype("timedelta64[ns]")),
-                           rr.TimeColumn(CYCLE, sequence=cycles[keep])]
+                           rr.TimeColumn(CYCLE, sequence=cycles[keep]),
+                           rr.TimeColumn(CRANK, sequence=crank_abs)]
                 for entity, column in zip(_FRAME_SERIES, values):
                     stream.rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=column[keep]))
         if self._rows:
