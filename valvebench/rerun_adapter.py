@@ -15,7 +15,7 @@ the ``stats`` topic. `RerunTracer` turns them into
 - timelines: ``sim_time`` (a duration, simulated seconds of the 40 µs tick grid),
   ``cycle`` (a sequence, the engine cycle) and, for the 40 µs samples,
   ``crank_third_deg`` (the absolute crank angle since the start in 1/3°, so that it only
-  grows; the angle within the cycle is the value series ``plant/frame/crank``);
+  never goes back; the angle within the cycle is the value series ``plant/frame/crank``);
 - a blueprint (`blueprint`) and static series styles, sent once.
 
 Frames (40 µs samples) and per-event values are buffered and sent in columns
