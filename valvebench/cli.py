@@ -17,6 +17,13 @@ import click
 from common.scenario import ScenarioError, builtin_names, load_scenario
 
 
+def _scenario_argument(sc) -> str:
+    """How a child service names the scenario: the built-in's name, or the file's absolute path."""
+    if sc.source.startswith("<builtin:"):
+        return sc.source[len("<builtin:"):-1]
+    return str(Path(sc.source).resolve())
+
+
 def _fail_input(message: str) -> None:
     click.echo(f"error: {message}", err=True)
     sys.exit(2)
@@ -88,7 +95,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
                                   checkpoint=checkpoint)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 
-        source = sc.source[len("<builtin:"):-1] if sc.source.startswith("<builtin:") else str(Path(sc.source).resolve())
+        source = _scenario_argument(sc)
         try:
             return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or 250, router=router,
                              log_dir=str(out), on_cycle=on_cycle)
@@ -205,7 +212,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
         sc = load_scenario(scenario)
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
-    source = sc.source[len("<builtin:"):-1] if sc.source.startswith("<builtin:") else str(Path(sc.source).resolve())
+    source = _scenario_argument(sc)
     log_dir.mkdir(parents=True, exist_ok=True)
     stopping = {"now": False}
 
