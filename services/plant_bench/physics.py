@@ -114,142 +114,158 @@ def new_events() -> np.ndarray:
     return np.full(EVENT_SIZE, np.inf)
 
 
-def _build(decorate):
-    """Define the kernel with ``decorate`` (numba.njit, or identity for the reference)."""
+_INTERPRETED = globals().get("_INTERPRETED", False)
+"""True in the interpreted copy of this module that ``advance_reference`` comes from."""
+_kernel = (lambda f: f) if _INTERPRETED else numba.njit(cache=True, fastmath=False)
+"""The kernels are module-level functions, so numba's on-disk cache is reused by every
+process (kernels built in a closure were keyed by their dispatchers and compiled anew,
+~1.1 s, at every start)."""
 
-    @decorate
-    def pressure(pa0, t, air_on, prm):
-        """Closed-form first-order charge/exhaust of the cylinder after time t."""
-        if air_on:
-            return prm[P_PS] + (pa0 - prm[P_PS]) * math.exp(-t / prm[P_TAU_C])
-        return pa0 * math.exp(-t / prm[P_TAU_E])
 
-    @decorate
-    def accel(x, v, pa, stage, x_lock, p0, prm):
-        """ẍ from the force balance of the current stage."""
-        f = prm[P_A] * pa - prm[P_F0] - prm[P_K] * x - prm[P_FC] * math.tanh(v / prm[P_VEPS])
-        if stage == LATCHED:
-            dv = prm[P_AC] * (x_lock - x)
-            if dv < 0.0:
-                dv = 0.0
-            gap = prm[P_V0] - dv
-            if gap < 0.05 * prm[P_V0]:
-                gap = 0.05 * prm[P_V0]
-            f += prm[P_AC] * p0 * (prm[P_V0] / gap) ** prm[P_N] - prm[P_CD] * v
-        elif stage == CLOSING:
-            f += prm[P_AC] * prm[P_POIL] - prm[P_CC] * v
-            if v < 0.0:
-                # oil leaves the cap chamber through the orifice over the whole
-                # return; the damper spear narrows it below x_h
-                xf = x if x > 0.0 else 0.0
-                if xf > prm[P_XH]:
-                    xf = prm[P_XH]
-                af = prm[P_AFMIN] + (prm[P_AF0] - prm[P_AFMIN]) * xf / prm[P_XH]
-                dp = prm[P_RHO] * prm[P_AC] ** 2 * v * v / (2.0 * prm[P_CDIS] ** 2 * af * af)
-                f += prm[P_AC] * dp
-        else:
-            f += prm[P_AC] * prm[P_POIL] - prm[P_CO] * v
-        return f / prm[P_M]
+@_kernel
+def pressure(pa0, t, air_on, prm):
+    """Closed-form first-order charge/exhaust of the cylinder after time t."""
+    if air_on:
+        return prm[P_PS] + (pa0 - prm[P_PS]) * math.exp(-t / prm[P_TAU_C])
+    return pa0 * math.exp(-t / prm[P_TAU_E])
 
-    @decorate
-    def substep(s, prm, t, h, air_on, rec):
-        """Advance the state by h from time t with no event inside (t, t+h)."""
-        pa0 = s[S_PA]
-        pa_end = pressure(pa0, h, air_on, prm)
-        if s[S_SEATED] > 0.0:
-            net = prm[P_A] * pa0 + prm[P_AC] * prm[P_POIL] - prm[P_F0]
-            if net <= prm[P_FC]:
-                s[S_PA] = pa_end
-                return
-            s[S_SEATED] = 0.0
-        x, v = s[S_X], s[S_V]
-        stage, x_lock, p0 = s[S_STAGE], s[S_XLOCK], s[S_P0]
-        pa_mid = pressure(pa0, 0.5 * h, air_on, prm)
-        a1 = accel(x, v, pa0, stage, x_lock, p0, prm)
-        x2, v2 = x + 0.5 * h * v, v + 0.5 * h * a1
-        a2 = accel(x2, v2, pa_mid, stage, x_lock, p0, prm)
-        x3, v3 = x + 0.5 * h * v2, v + 0.5 * h * a2
-        a3 = accel(x3, v3, pa_mid, stage, x_lock, p0, prm)
-        x4, v4 = x + h * v3, v + h * a3
-        a4 = accel(x4, v4, pa_end, stage, x_lock, p0, prm)
-        xn = x + h * (v + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
-        vn = v + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-        t_end = t + h
-        if xn > prm[P_XSTOP]:
-            xn = prm[P_XSTOP]
-            if vn > 0.0:
-                vn = 0.0
-        seated = False
-        if xn <= 0.0:
-            frac = x / (x - xn) if x > xn else 1.0
-            if stage == CLOSING and rec[R_OPENED] > 0.0 and math.isnan(rec[R_SEAT_T]):
-                rec[R_SEAT_T] = t + frac * h
-                rec[R_SEAT_V] = -(v + frac * (vn - v))
-            xn, vn, seated = 0.0, 0.0, True
-        # truth record
-        rec[R_AREA] += 0.5 * (x + xn) * h
-        thr = prm[P_XOPEN]
-        if x <= thr < xn and math.isnan(rec[R_OPEN_T]):
-            rec[R_OPEN_T] = t + h * (thr - x) / (xn - x)
-            rec[R_OPENED] = 1.0
-        if stage != CLOSING and xn > rec[R_PEAK_X]:
-            rec[R_PEAK_X] = xn
-            rec[R_PEAK_T] = t_end
-        if stage == CLOSING and x >= prm[P_XH] > xn and math.isnan(rec[R_DAMPER_T]):
-            rec[R_DAMPER_T] = t + h * (x - prm[P_XH]) / (x - xn)
-        # latch: the valve stops opening once the air force is gone (a velocity
-        # reversal, or resting at the stroke stop where the velocity was clamped)
-        if stage == OPENING and not air_on and vn <= 0.0 and xn > 0.0:
-            s[S_STAGE] = LATCHED
-            s[S_XLOCK] = xn
-            s[S_P0] = prm[P_POIL]
-            rec[R_LATCH_T] = t_end
-        elif stage == LATCHED and xn > x_lock:
-            s[S_XLOCK] = xn
-        s[S_X], s[S_V], s[S_PA] = xn, vn, pa_end
-        s[S_SEATED] = 1.0 if seated else 0.0
+@_kernel
+def accel(x, v, pa, stage, x_lock, p0, prm):
+    """ẍ from the force balance of the current stage."""
+    f = prm[P_A] * pa - prm[P_F0] - prm[P_K] * x - prm[P_FC] * math.tanh(v / prm[P_VEPS])
+    if stage == LATCHED:
+        dv = prm[P_AC] * (x_lock - x)
+        if dv < 0.0:
+            dv = 0.0
+        gap = prm[P_V0] - dv
+        if gap < 0.05 * prm[P_V0]:
+            gap = 0.05 * prm[P_V0]
+        f += prm[P_AC] * p0 * (prm[P_V0] / gap) ** prm[P_N] - prm[P_CD] * v
+    elif stage == CLOSING:
+        f += prm[P_AC] * prm[P_POIL] - prm[P_CC] * v
+        if v < 0.0:
+            # oil leaves the cap chamber through the orifice over the whole
+            # return; the damper spear narrows it below x_h
+            xf = x if x > 0.0 else 0.0
+            if xf > prm[P_XH]:
+                xf = prm[P_XH]
+            af = prm[P_AFMIN] + (prm[P_AF0] - prm[P_AFMIN]) * xf / prm[P_XH]
+            dp = prm[P_RHO] * prm[P_AC] ** 2 * v * v / (2.0 * prm[P_CDIS] ** 2 * af * af)
+            f += prm[P_AC] * dp
+    else:
+        f += prm[P_AC] * prm[P_POIL] - prm[P_CO] * v
+    return f / prm[P_M]
 
-    @decorate
-    def advance(s, prm, ev, rec, tick0, n_ticks, dt, n_sub, out_x):
-        """Integrate n_ticks ticks of length dt from tick ``tick0`` (run time tick0·dt).
+@_kernel
+def substep(s, prm, t, h, air_on, rec):
+    """Advance the state by h from time t with no event inside (t, t+h)."""
+    pa0 = s[S_PA]
+    pa_end = pressure(pa0, h, air_on, prm)
+    if s[S_SEATED] > 0.0:
+        net = prm[P_A] * pa0 + prm[P_AC] * prm[P_POIL] - prm[P_F0]
+        if net <= prm[P_FC]:
+            s[S_PA] = pa_end
+            return
+        s[S_SEATED] = 0.0
+    x, v = s[S_X], s[S_V]
+    stage, x_lock, p0 = s[S_STAGE], s[S_XLOCK], s[S_P0]
+    pa_mid = pressure(pa0, 0.5 * h, air_on, prm)
+    a1 = accel(x, v, pa0, stage, x_lock, p0, prm)
+    x2, v2 = x + 0.5 * h * v, v + 0.5 * h * a1
+    a2 = accel(x2, v2, pa_mid, stage, x_lock, p0, prm)
+    x3, v3 = x + 0.5 * h * v2, v + 0.5 * h * a2
+    a3 = accel(x3, v3, pa_mid, stage, x_lock, p0, prm)
+    x4, v4 = x + h * v3, v + h * a3
+    a4 = accel(x4, v4, pa_end, stage, x_lock, p0, prm)
+    xn = x + h * (v + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
+    vn = v + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
+    t_end = t + h
+    if xn > prm[P_XSTOP]:
+        xn = prm[P_XSTOP]
+        if vn > 0.0:
+            vn = 0.0
+    seated = False
+    if xn <= 0.0:
+        frac = x / (x - xn) if x > xn else 1.0
+        if stage == CLOSING and rec[R_OPENED] > 0.0 and math.isnan(rec[R_SEAT_T]):
+            rec[R_SEAT_T] = t + frac * h
+            rec[R_SEAT_V] = -(v + frac * (vn - v))
+        xn, vn, seated = 0.0, 0.0, True
+    # truth record
+    rec[R_AREA] += 0.5 * (x + xn) * h
+    thr = prm[P_XOPEN]
+    if x <= thr < xn and math.isnan(rec[R_OPEN_T]):
+        rec[R_OPEN_T] = t + h * (thr - x) / (xn - x)
+        rec[R_OPENED] = 1.0
+    if stage != CLOSING and xn > rec[R_PEAK_X]:
+        rec[R_PEAK_X] = xn
+        rec[R_PEAK_T] = t_end
+    if stage == CLOSING and x >= prm[P_XH] > xn and math.isnan(rec[R_DAMPER_T]):
+        rec[R_DAMPER_T] = t + h * (x - prm[P_XH]) / (x - xn)
+    # latch: the valve stops opening once the air force is gone (a velocity
+    # reversal, or resting at the stroke stop where the velocity was clamped)
+    if stage == OPENING and not air_on and vn <= 0.0 and xn > 0.0:
+        s[S_STAGE] = LATCHED
+        s[S_XLOCK] = xn
+        s[S_P0] = prm[P_POIL]
+        rec[R_LATCH_T] = t_end
+    elif stage == LATCHED and xn > x_lock:
+        s[S_XLOCK] = xn
+    s[S_X], s[S_V], s[S_PA] = xn, vn, pa_end
+    s[S_SEATED] = 1.0 if seated else 0.0
 
-        ``out_x[j]`` receives the displacement at the start of tick j. Stage
-        changes happen exactly at the event times in ``ev``. Times are formed
-        from whole tick numbers so that any split into frames gives the same bits.
-        """
-        h_max = dt / n_sub
-        for j in range(n_ticks):
-            out_x[j] = s[S_X]
-            t = (tick0 + j) * dt
-            t_stop = (tick0 + j + 1) * dt
-            while t < t_stop - 1e-15:
-                # stage changes due at t
-                if t >= ev[E_AIR_ON] and s[S_STAGE] == CLOSING and t < ev[E_RELEASE] and rec[R_OPENED] == 0.0 and math.isnan(rec[R_LATCH_T]):
-                    s[S_STAGE] = OPENING
-                if t >= ev[E_RELEASE] and s[S_STAGE] != CLOSING:
-                    s[S_STAGE] = CLOSING
-                air_on = ev[E_AIR_ON] <= t < ev[E_AIR_OFF]
-                t_next = t_stop
-                for k in range(EVENT_SIZE):
-                    if t < ev[k] < t_next:
-                        t_next = ev[k]
-                if s[S_SEATED] > 0.0 and not air_on and s[S_PA] * prm[P_A] + prm[P_AC] * prm[P_POIL] - prm[P_F0] <= prm[P_FC]:
-                    # at rest on the seat with no air coming: closed form for the pressure
-                    s[S_PA] = pressure(s[S_PA], t_next - t, False, prm)
-                    t = t_next
-                    continue
-                n = int(math.ceil((t_next - t) / h_max - 1e-9))
-                if n < 1:
-                    n = 1
-                h = (t_next - t) / n
-                for _ in range(n):
-                    substep(s, prm, t, h, air_on, rec)
-                    t += h
+@_kernel
+def advance(s, prm, ev, rec, tick0, n_ticks, dt, n_sub, out_x):
+    """Integrate n_ticks ticks of length dt from tick ``tick0`` (run time tick0·dt).
+
+    ``out_x[j]`` receives the displacement at the start of tick j. Stage
+    changes happen exactly at the event times in ``ev``. Times are formed
+    from whole tick numbers so that any split into frames gives the same bits.
+    """
+    h_max = dt / n_sub
+    for j in range(n_ticks):
+        out_x[j] = s[S_X]
+        t = (tick0 + j) * dt
+        t_stop = (tick0 + j + 1) * dt
+        while t < t_stop - 1e-15:
+            # stage changes due at t
+            if t >= ev[E_AIR_ON] and s[S_STAGE] == CLOSING and t < ev[E_RELEASE] and rec[R_OPENED] == 0.0 and math.isnan(rec[R_LATCH_T]):
+                s[S_STAGE] = OPENING
+            if t >= ev[E_RELEASE] and s[S_STAGE] != CLOSING:
+                s[S_STAGE] = CLOSING
+            air_on = ev[E_AIR_ON] <= t < ev[E_AIR_OFF]
+            t_next = t_stop
+            for k in range(EVENT_SIZE):
+                if t < ev[k] < t_next:
+                    t_next = ev[k]
+            if s[S_SEATED] > 0.0 and not air_on and s[S_PA] * prm[P_A] + prm[P_AC] * prm[P_POIL] - prm[P_F0] <= prm[P_FC]:
+                # at rest on the seat with no air coming: closed form for the pressure
+                s[S_PA] = pressure(s[S_PA], t_next - t, False, prm)
                 t = t_next
+                continue
+            n = int(math.ceil((t_next - t) / h_max - 1e-9))
+            if n < 1:
+                n = 1
+            h = (t_next - t) / n
+            for _ in range(n):
+                substep(s, prm, t, h, air_on, rec)
+                t += h
+            t = t_next
 
-    return advance
+
+def _interpreted_copy():
+    """This module's source executed again with the kernels left as plain Python."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(__name__ + "_interpreted", __file__)
+    module = importlib.util.module_from_spec(spec)
+    module._INTERPRETED = True
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
-advance = _build(numba.njit(cache=True, fastmath=False))
-advance_reference = _build(lambda f: f)
-"""The same equations, interpreted: the fine-step oracle (use n_sub ≥ 40)."""
+if not _INTERPRETED:
+    advance_reference = _interpreted_copy().advance
+    """The same equations, interpreted: the fine-step oracle (use n_sub ≥ 40)."""
