@@ -20,7 +20,8 @@ from common.messages import EventCommand, Header
 from common.params import ActuatorParams
 from common.timebase import DEG_PER_CYCLE, TICK_S, quantise_deg, ticks_to_reach
 from services.cpu2_fast import mras
-from services.cpu2_fast.core import COIL1_WINDOW_S, SOL2_HOLD_S, Cpu2Config, Cpu2Core, release_time
+from services.cpu2_fast.core import COIL1_WINDOW_S, SOL2_HOLD_S, Cpu2Config, Cpu2Core
+from services.cpu2_fast.windows import release_time
 from services.cpu2_fast.delays import detect_delays
 from services.plant_bench.coils import CoilActivation, coil_current
 from services.plant_bench.core import CURRENT_NOISE_A, PlantConfig, PlantCore
@@ -353,3 +354,66 @@ def test_release_time_is_nan_without_a_fall():
     plateau = np.full(400, 9e-3) - np.linspace(0.0, 100e-6, 400)  # sag only
     assert math.isnan(release_time(plateau, 0, WN * WN * (9e-3 - X_E0), DT))
     assert math.isnan(release_time(plateau[:5], 0, 1.0, DT))
+
+
+# -- compiled window numerics ---------------------------------------------------------------
+
+
+def _lift_event(n: int, peak_k: int, peak_m: float) -> np.ndarray:
+    """A rise to ``peak_m`` at sample ``peak_k`` and a fall back to the seat (quantised)."""
+    k = np.arange(n)
+    x = np.where(k <= peak_k, peak_m * np.sin(0.5 * np.pi * k / peak_k), peak_m * np.cos(0.5 * np.pi * (k - peak_k) / (n - peak_k)))
+    return np.round(np.clip(x, 0.0, None) / 15e-6) * 15e-6
+
+
+@settings(max_examples=60, deadline=None)
+@given(peak_k=st.integers(20, 200), peak_mm=st.floats(0.2, 10.0), t5=st.integers(0, 300),
+       start=st.integers(0, (1 << 10) - 1), cuts=st.lists(st.integers(1, 400), max_size=12))
+def test_window_end_scanned_frame_by_frame_is_found_at_the_same_tick_as_in_one_scan(peak_k, peak_mm, t5, start, cuts):
+    """The incremental search (one call per frame, across the ring's wrap) equals a scan from t1."""
+    from services.cpu2_fast.windows import ring_write, scan_window_end
+
+    lift = _lift_event(400, peak_k, peak_mm * 1e-3)
+    ring = np.zeros(1 << 10)
+    ring_write(ring, start, lift)
+    running = np.maximum.accumulate(lift)
+    hit = np.nonzero((np.arange(400) >= t5) & (running >= 0.3e-3) & (lift < np.minimum(NOMINAL.damper_height_m, 0.5 * running)))[0]
+    expected = start + int(hit[0]) if hit.shape[0] else -1
+    found, first, run_max = -1, start, -math.inf
+    for last in sorted({*(start + c - 1 for c in cuts if c < 400), start + 399}):
+        found, run_max = scan_window_end(ring, first, last, start + t5, run_max, NOMINAL.damper_height_m, 0.3e-3)
+        if found >= 0:
+            break
+        first = last + 1
+    assert found == expected
+
+
+def test_ring_window_reads_back_what_ring_write_stored_across_the_wrap():
+    from services.cpu2_fast.windows import ring_window, ring_write
+
+    ring = np.zeros(16)
+    values = np.arange(10.0)
+    ring_write(ring, 12, values)  # ticks 12 … 21 land at 12…15, 0…5
+    assert np.array_equal(ring_window(ring, 12, 21), values)
+    assert np.array_equal(ring_window(ring, 14, 17), values[2:6])
+    assert np.array_equal(ring[:6], values[4:])
+
+
+@pytest.mark.parametrize("rising", [True, False])
+def test_crossing_time_interpolates_between_the_samples_that_straddle_the_level(rising):
+    from services.cpu2_fast.windows import crossing_time
+
+    x = np.linspace(0.0, 1.0, 11) if rising else np.linspace(1.0, 0.0, 11)
+    k_cross = 3.5 if rising else 6.5  # 0.35 lies half-way between samples 3 and 4 (6 and 7 falling)
+    assert crossing_time(x, 0.35, rising, 0, DT) == pytest.approx(k_cross * DT)
+    assert math.isnan(crossing_time(x, 2.0 if rising else -1.0, rising, 0, DT))  # never crosses
+    assert math.isnan(crossing_time(x, 0.35, rising, int(k_cross) + 1, DT))  # already past it at the start
+
+
+def test_positive_area_and_interpolate_agree_with_numpy():
+    from services.cpu2_fast.windows import interpolate, positive_area
+
+    x = np.sin(np.linspace(-1.0, 4.0, 57))
+    assert positive_area(x, DT) == pytest.approx(float(np.sum(np.clip(x, 0.0, None))) * DT, rel=1e-14)
+    for k in (0.0, 3.25, 55.9, 56.0):
+        assert interpolate(x, k) == pytest.approx(float(np.interp(k, np.arange(57), x)), rel=1e-14, abs=1e-15)

@@ -26,7 +26,7 @@ from common.messages import EventCommand, EventEstimates, Frame, Header, Solenoi
 from common.params import NominalModel
 from common.scenario import Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, ticks_to_reach
-from services.cpu2_fast import mras
+from services.cpu2_fast import mras, windows
 from services.cpu2_fast.delays import detect_delays
 
 RING_TICKS = 1 << 14
@@ -36,12 +36,6 @@ PEAK_WINDOW_TICKS = int(round(4e-3 / TICK_S))
 """The peak lift is sought up to 4 ms after solenoid 2 (the air force is gone ~1 ms after it)."""
 SOL2_HOLD_S = 4e-3
 """Solenoid 2 is released this long after it was turned on."""
-RELEASE_SPAN = 8
-"""Samples over which the free fall after the latch release is told from the sag."""
-RELEASE_DROP_MIN_M = 90e-6
-"""Least drop over RELEASE_SPAN samples taken for the free fall (the latch sag stays below it)."""
-FALL_THRESHOLD_M = 40e-6
-"""Drop below the pre-release level that dates the release."""
 MIN_LIFT_M = 0.3e-3
 
 
@@ -98,6 +92,8 @@ class Cpu2Core:
         self._report_cycle: int | None = None
         """Next cycle to report; set from the first frame seen."""
         self._opening: _Opening | None = None
+        self._end_scan: tuple[_Plan, int, float] | None = None
+        """(plan, next tick to scan, running maximum) of the search for the window end."""
         self.zeta_open = mras.MrasState()
         self.zeta_close = mras.MrasState()
         nominal = self.config.nominal
@@ -176,6 +172,7 @@ class Cpu2Core:
         self._gaps.clear()
         self._plans.clear()
         self._opening = None
+        self._end_scan = None
         self._report_cycle = None
 
     def on_frame(self, frame: Frame) -> list[EventEstimates]:
@@ -190,12 +187,10 @@ class Cpu2Core:
         if self._report_cycle is None:
             self._report_cycle = frame.cycle0
         n = frame.n_ticks
-        ticks = np.arange(frame.tick0, frame.tick0 + n)
-        idx = ticks % RING_TICKS
-        self._lift[idx] = frame.lift_m
-        self._coil1[idx] = frame.coil1_a
-        self._coil2[idx] = frame.coil2_a
-        self._supply[idx] = frame.supply_pa
+        windows.ring_write(self._lift, frame.tick0, frame.lift_m)
+        windows.ring_write(self._coil1, frame.tick0, frame.coil1_a)
+        windows.ring_write(self._coil2, frame.tick0, frame.coil2_a)
+        windows.ring_write(self._supply, frame.tick0, frame.supply_pa)
         self._last_tick = frame.tick0 + n - 1
         self._rpm = frame.rpm
         self._ref_tick = frame.tick0
@@ -232,18 +227,23 @@ class Cpu2Core:
         return None
 
     def _find_window_end(self, plan: _Plan) -> int | None:
-        """First tick after the peak where the lift falls through the closing threshold."""
-        if self._last_tick < plan.t5_tick:
+        """First tick after t5 where the lift falls through the closing threshold.
+
+        Each call scans only the samples that arrived since the last one.
+        """
+        scan = self._end_scan
+        if scan is None or scan[0] is not plan:
+            scan = (plan, plan.t1_tick, -math.inf)
+        _, first, running = scan
+        if self._last_tick < first:
             return None
-        ticks = np.arange(plan.t1_tick, self._last_tick + 1)
-        lift = self._lift[ticks % RING_TICKS]
-        running = np.maximum.accumulate(lift)
-        threshold = np.minimum(self.config.nominal.damper_height_m, 0.5 * running)
-        hit = np.nonzero((ticks >= plan.t5_tick) & (running >= MIN_LIFT_M) & (lift < threshold))[0]
-        return int(ticks[hit[0]]) if hit.shape[0] else None
+        end, running = windows.scan_window_end(self._lift, first, self._last_tick, plan.t5_tick, running,
+                                               self.config.nominal.damper_height_m, MIN_LIFT_M)
+        self._end_scan = (plan, self._last_tick + 1, running)
+        return int(end) if end >= 0 else None
 
     def _window(self, ring: np.ndarray, first: int, last: int) -> np.ndarray:
-        return ring[np.arange(first, last + 1) % RING_TICKS]
+        return windows.ring_window(ring, first, last)
 
     def _finish(self, plan: _Plan | None, end_tick: int | None) -> EventEstimates:
         """Analyse the event (if it completed) and build its estimates message."""
@@ -251,6 +251,7 @@ class Cpu2Core:
         self._report_cycle += 1
         self._plans.pop(cycle, None)
         opening, self._opening = self._opening, None
+        self._end_scan = None
         lift_m = area = open_s = close_s = supply = math.nan
         valid = plan is not None and end_tick is not None and opening is not None
         if valid:
@@ -318,7 +319,7 @@ class Cpu2Core:
             step = mras.window_step(self.zeta_open.zeta, wn, lift[k2:k_peak + 1] - x_e0, -x_e0, 0.0, x_ss - x_e0,
                                     pulse_s, k2 * dt - t2_rel, dt)
             self.zeta_open = mras.update(self.zeta_open, step)
-        open_s = _crossing_time(lift, nominal.open_threshold_m, rising=True)
+        open_s = windows.crossing_time(lift, nominal.open_threshold_m, True, 0, dt)
         return _Opening(plan.cycle, k_peak, peak, supply, open_s)
 
     def _analyse_closing(self, plan: _Plan, opening: _Opening, end_tick: int) -> tuple[float, float]:
@@ -331,55 +332,18 @@ class Cpu2Core:
         lift = self._window(self._lift, t1, end_tick)
         k_peak = opening.k_peak
         k5 = plan.t5_tick - t1
-        t6_rel = release_time(lift, max(k5, k_peak), wn * wn * (opening.peak - x_e0), dt)
+        t6_rel = windows.release_time(lift, max(k5, k_peak), wn * wn * (opening.peak - x_e0), dt)
         k_end = lift.shape[0] - 1
         if math.isfinite(t6_rel):
             self.delta1_off_hat_s = t6_rel - k5 * dt
             k6 = int(math.ceil(t6_rel / dt))
             if k_end > k6 + 2:
-                x6 = float(np.interp(t6_rel / dt, np.arange(lift.shape[0]), lift))
+                x6 = windows.interpolate(lift, t6_rel / dt)
                 step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, x6 - x_e0, 0.0,
                                         0.0, 0.0, k6 * dt - t6_rel, dt)
                 self.zeta_close = mras.update(self.zeta_close, step)
-        close_s = _crossing_time(lift, nominal.damper_height_m, rising=False, start=k_peak)
-        area = float(np.sum(np.clip(lift, 0.0, None))) * dt
-        return close_s, area
-
-
-def release_time(lift: np.ndarray, k_from: int, accel_m_s2: float, dt_s: float) -> float:
-    """Time (from sample 0) the valve left its dwell: t6, for δ̂1,off [P].
-
-    The free fall after the release is told from the latch's slow sag by its
-    drop over RELEASE_SPAN samples: more than 60 % of what a fall from rest at
-    ``accel_m_s2`` covers in that span, and at least RELEASE_DROP_MIN_M. It is
-    dated from the first sample FALL_THRESHOLD_M below the level just before
-    the span, less the time a fall from rest takes to drop that far.
-    """
-    m = RELEASE_SPAN
-    seg = lift[k_from:]
-    if seg.shape[0] <= m or accel_m_s2 <= 0.0:
-        return math.nan
-    span_drop = max(0.6 * 0.5 * accel_m_s2 * (m * dt_s) ** 2, RELEASE_DROP_MIN_M)
-    drop = seg[:-m] - seg[m:]
-    hit = np.nonzero(drop > span_drop)[0]
-    if hit.shape[0] == 0:
-        return math.nan
-    k0 = k_from + int(hit[0])
-    level = float(np.max(lift[max(k_from, k0 - 2) : k0 + 1]))
-    fallen = np.nonzero(level - lift[k0 : k0 + m + 1] > FALL_THRESHOLD_M)[0]
-    kc = k0 + int(fallen[0])
-    return kc * dt_s - math.sqrt(2.0 * (level - float(lift[kc])) / accel_m_s2)
-
-
-def _crossing_time(x: np.ndarray, level: float, rising: bool, start: int = 0) -> float:
-    """Interpolated time (from sample 0) of the first crossing of ``level`` after ``start``."""
-    seg = x[start:]
-    hit = np.nonzero(seg > level if rising else seg < level)[0]
-    if hit.shape[0] == 0 or hit[0] == 0:
-        return math.nan
-    k = start + int(hit[0])
-    frac = (level - x[k - 1]) / (x[k] - x[k - 1]) if x[k] != x[k - 1] else 0.0
-    return (k - 1 + frac) * TICK_S
+        close_s = windows.crossing_time(lift, nominal.damper_height_m, False, k_peak, dt)
+        return close_s, windows.positive_area(lift, dt)
 
 
 def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
@@ -392,3 +356,4 @@ def warm_up() -> None:
     y = np.empty(8)
     mras.window_step(1.5, 651.0, y, 0.005, 0.0, 0.02, 0.003, 0.0, TICK_S)
     detect_delays(np.zeros(64), TICK_S)
+    windows.warm_up()
