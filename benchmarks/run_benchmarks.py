@@ -92,12 +92,15 @@ def bench_realtime(args) -> dict:
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports)
-    bus = open_operator("rtbench", bench.endpoints)
     try:
+        # nothing else listens meanwhile: the figures are the three services' own
         time.sleep(args.duration)
-        status = gather_status(bus, 2.5)
+        bus = open_operator("rtbench", bench.endpoints)
+        try:
+            status = gather_status(bus, 2.5)
+        finally:
+            bus.close()
     finally:
-        bus.close()
         bench.stop()
     stats = status["stats"]
     return {

@@ -7,9 +7,14 @@ Two implementations with one interface:
   it runs the very same encode/decode, so a payload Zenoh would refuse is
   refused here too.
 
-Incoming messages are decoded on the transport's thread and queued on
-``inbox`` as ``(topic_name, message)``; the service loop reads the queue, so
-callbacks stay short and never block. Undecodable payloads are counted in
+Incoming messages are decoded on the transport's own receiving thread (no
+hand-off to a Python thread first), stamped with their arrival time
+(``header.rx_wall_ns``) and queued on ``inbox`` as ``(topic_name, message)``
+for the service loop. A topic subscribed with ``on_message`` is handed to that
+function on the receiving thread instead, with no queue in between: the
+control path's estimates and frames take it, so that no thread wake-up lies
+between a message's arrival and the work it triggers (the handler must be
+short and take the service's lock). Undecodable payloads are counted in
 ``rejects`` and dropped; the service goes on.
 """
 
@@ -18,6 +23,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 
 import msgpack
@@ -53,7 +59,8 @@ class _BusBase:
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
 
-    def _deliver(self, topic_name: str, data: bytes) -> None:
+    def _deliver(self, topic_name: str, data: bytes, on_message: Callable[[object], None] | None = None) -> None:
+        rx_wall_ns = time.time_ns()
         topic = topics.TOPICS[topic_name]
         if topic.message_type is None:
             value = _decode_map(data)
@@ -63,8 +70,21 @@ class _BusBase:
             self.inbox.put((topic_name, value))
             return
         msg = self.rejects.decode(data, topic.message_type)
-        if msg is not None:
+        if msg is None:
+            return
+        msg.header.rx_wall_ns = rx_wall_ns
+        if on_message is None:
             self.inbox.put((topic_name, msg))
+        else:
+            on_message(msg)
+
+    def join(self, topic_names: tuple[str, ...],
+             on_message: dict[str, Callable[[object], None]] | None = None) -> None:
+        """Subscribe to ``topic_names`` (to ``on_message[topic]`` where given, else to the
+        inbox), then declare this service's liveliness: a service is seen only once it listens."""
+        for topic in topic_names:
+            self.subscribe(topic, (on_message or {}).get(topic))
+        self.declare_alive()
 
     def _reject_map(self) -> None:
         self.rejects.by_reason["map: not_a_map"] = self.rejects.by_reason.get("map: not_a_map", 0) + 1
@@ -139,13 +159,18 @@ class ZenohBus(_BusBase):
         """Publish bytes on any key (tests and fault injection only)."""
         self._session.put(key_expr, data)
 
-    def subscribe(self, topic_name: str) -> None:
-        """Queue every valid message of ``topic_name`` on ``inbox``."""
+    def subscribe(self, topic_name: str, on_message: Callable[[object], None] | None = None) -> None:
+        """Queue every valid message of ``topic_name`` on ``inbox``, or hand it to ``on_message``."""
+        import zenoh
+
         topic = topics.TOPICS[topic_name]
         service = topics.ANY_SERVICE if topic.per_service else None
         k = topics.key(self.bench_id, topic_name, service)
-        self._subscribers.append(
-            self._session.declare_subscriber(k, lambda sample: self._deliver(topic_name, sample.payload.to_bytes())))
+        # indirect=False: the callback runs on Zenoh's receiving thread, not on a Python
+        # thread of its own woken for it (a wake-up costs ~0.1 ms on a busy 2-vCPU machine)
+        callback = zenoh.handlers.Callback(
+            lambda sample: self._deliver(topic_name, sample.payload.to_bytes(), on_message), indirect=False)
+        self._subscribers.append(self._session.declare_subscriber(k, callback))
 
     def declare_alive(self) -> None:
         """Declare this service's liveliness token."""
@@ -185,7 +210,7 @@ class LocalNetwork:
     """An in-memory hub joining ``LocalBus`` endpoints (tests of the shells)."""
 
     def __init__(self) -> None:
-        self._subscribers: dict[str, list["LocalBus"]] = {}
+        self._subscribers: dict[str, list[tuple["LocalBus", Callable[[object], None] | None]]] = {}
         self._members: list["LocalBus"] = []
 
     def bus(self, bench_id: str, service: str) -> "LocalBus":
@@ -194,8 +219,8 @@ class LocalNetwork:
         return b
 
     def _route(self, topic_name: str, data: bytes) -> None:
-        for b in self._subscribers.get(topic_name, []):
-            b._deliver(topic_name, data)
+        for b, on_message in self._subscribers.get(topic_name, []):
+            b._deliver(topic_name, data, on_message)
 
     def _liveliness(self, service: str, up: bool) -> None:
         for b in self._members:
@@ -219,8 +244,8 @@ class LocalBus(_BusBase):
     def publish_raw_topic(self, topic_name: str, data: bytes) -> None:
         self._network._route(topic_name, data)
 
-    def subscribe(self, topic_name: str) -> None:
-        self._network._subscribers.setdefault(topic_name, []).append(self)
+    def subscribe(self, topic_name: str, on_message: Callable[[object], None] | None = None) -> None:
+        self._network._subscribers.setdefault(topic_name, []).append((self, on_message))
 
     def declare_alive(self) -> None:
         self._network._liveliness(self.service, True)

@@ -228,7 +228,7 @@ def _field_specs(cls: type) -> tuple[FieldSpec, ...]:
     constraints = _CONSTRAINTS.get(cls, {})
     specs = []
     for dataclass_field in dataclasses.fields(cls):
-        if dataclass_field.name == "header":
+        if dataclass_field.name == "header" or not dataclass_field.metadata.get("wire", True):
             continue
         annotation = hints[dataclass_field.name]
         if annotation not in _KIND_OF_ANNOTATION:

@@ -29,6 +29,9 @@ class Header:
     wall_ns: int = 0
     """Realtime latency stamp: the sender's wall clock (ns since the epoch) when the
     data it answers arrived; 0 in lockstep and in process. Never used by control."""
+    rx_wall_ns: int = field(default=0, compare=False, metadata={"wire": False})
+    """Wall clock (ns since the epoch) at which the receiving bus got the payload;
+    set by the receiver, never sent (0 for a message that did not travel)."""
 
 
 @dataclass

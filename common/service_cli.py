@@ -8,6 +8,7 @@ in each shell does the work (STYLE.md §5).
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import threading
@@ -108,8 +109,7 @@ def load_scenario_or_exit(name: str, seed: int | None, cycles: int | None):
 class ServiceContext:
     """What a service program has once its options are parsed: scenario, bus, stop event."""
 
-    def __init__(self, service: str, options: dict, subscriptions: tuple[str, ...], watch_alive: bool,
-                 warm_up: Callable[[], None]) -> None:
+    def __init__(self, service: str, options: dict, watch_alive: bool, warm_up: Callable[[], None]) -> None:
         from common.bus import ZenohBus
 
         self.log = setup_logging(options["log_level"], service)
@@ -120,11 +120,13 @@ class ServiceContext:
         warm_up()  # compile or load the numeric kernels before the loop must keep up
         self.bus = ZenohBus.open(zenoh_options(options["zenoh_mode"], options["connect"], options["listen"],
                                                options["user"], options["password"]), options["bench_id"], service)
-        for topic in subscriptions:
-            self.bus.subscribe(topic)
         if watch_alive:
             self.bus.watch_alive()
-        self.bus.declare_alive()
+        # what was built up to here lives as long as the service: keep the cyclic garbage
+        # collector from walking it again (a full collection costs milliseconds)
+        gc.collect()
+        gc.freeze()
+        # the shell's run() subscribes and then declares liveliness (bus.join)
 
     def __enter__(self) -> "ServiceContext":
         return self

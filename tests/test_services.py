@@ -253,3 +253,39 @@ def _no_stray_services():
                 os.kill(int(pid), signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_the_bus_stamps_arrival_hands_handled_topics_over_directly_and_never_sends_the_stamp() -> None:
+    """``on_message`` topics skip the inbox; every message carries its arrival wall time."""
+    from common.codec import decode
+
+    est_payload = encode(EventCommand(header=Header(seq=1, sender="cpu1", rx_wall_ns=123), cycle=4, sol1_on_deg=10.0,
+                                      lag_s=5e-3, sol1_off_deg=300.0, closed_loop=True, ref_lift_m=8e-3,
+                                      lift_error_m=0.0, lag_ff_s=5e-3, lag_p_s=0.0, lag_i_s=0.0))
+    assert b"rx_wall_ns" not in est_payload and decode(est_payload).header.rx_wall_ns == 0
+    port = free_ports(1)[0]
+    listener = ZenohBus.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "bustest", "cpu2")
+    talker = ZenohBus.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), "bustest", "cpu1")
+    handled: list[tuple[EventCommand, int]] = []
+    try:
+        listener.join(("command", "injection"), {"command": lambda m: handled.append((m, threading.get_ident()))})
+        sent_after = time.time_ns()
+        deadline = time.monotonic() + 10.0
+        while not handled and time.monotonic() < deadline:
+            talker.publish("command", decode(est_payload))
+            talker.publish("injection", Injection(header=Header(seq=1, sender="operator"), quantity="oil_temp_c",
+                                                  value=40.0, ramp_s=0.0, clear=False))
+            time.sleep(0.05)
+        time.sleep(0.2)
+        assert handled, "the handler never ran"
+        msg, thread = handled[0]
+        assert msg.cycle == 4 and sent_after <= msg.header.rx_wall_ns <= time.time_ns()
+        assert thread != threading.get_ident()  # run on the bus's receiving thread
+        queued = []
+        while not listener.inbox.empty():
+            queued.append(listener.inbox.get_nowait())
+        assert queued and {topic for topic, _ in queued} == {"injection"}  # commands never queued
+        assert all(m.header.rx_wall_ns >= sent_after for _, m in queued)
+    finally:
+        talker.close()
+        listener.close()

@@ -15,7 +15,7 @@ from services.cpu1_event.core import cpu1_from_scenario, warm_up
 @service_options
 def main(**options) -> None:
     """CPU1: once-per-event feedforward + PI, crank-synchronised commands."""
-    with ServiceContext("cpu1", options, shell.subscriptions(), True, warm_up) as ctx:
+    with ServiceContext("cpu1", options, True, warm_up) as ctx:
         shell.run(ctx.bus, MonotonicClock(), cpu1_from_scenario(ctx.scenario, ActuatorParams().nominal()), ctx.stop,
                   open_the_run=ctx.mode == "lockstep")
 

@@ -1,5 +1,9 @@
 """The CPU1 service's shell: estimates in, one command per event out.
 
+Estimates are handled the moment the bus receives them, on its receiving
+thread and under the shell's lock, so the command leaves with no thread
+hand-off in between; the loop answers set-points and publishes statistics.
+
 In lockstep CPU1 opens the run: it repeats its command for cycle 0 until the
 first estimates arrive (a publication before CPU2's subscription is routed
 would be lost; CPU2 drops the repeats). In realtime the plant runs on its own
@@ -30,60 +34,82 @@ def subscriptions() -> tuple[str, ...]:
     return ("estimates", "injection")
 
 
+class _Handlers:
+    """What CPU1 does with the estimates of an event; called on the bus's receiving thread."""
+
+    def __init__(self, bus, clock: MonotonicClock, core: Cpu1Core, stats: LoopStats, started: bool) -> None:
+        self.bus, self.clock, self.core, self.stats = bus, clock, core, stats
+        self.lock = threading.Lock()
+        self.started = started
+
+    def on_estimates(self, msg: EventEstimates) -> None:
+        clock, core, stats = self.clock, self.core, self.stats
+        with self.lock:
+            if msg.header.wall_ns and self.started:
+                # from the closing-window frame reaching CPU2 to these estimates reaching CPU1
+                arrived = msg.header.rx_wall_ns or clock.wall_ns()
+                stats.latency("estimate_latency", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+            self.started = True
+            t0 = clock.now_ns()
+            cmd = core.on_estimates(msg)
+            self.bus.publish("command", cmd)
+            stats.latency("event_exec", (clock.now_ns() - t0) * 1e-9)
+            stats.count("events")
+            stats.count("invalid_events", 0 if msg.valid else 1)
+            stats.values.update({"degraded": core.degraded, "cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3,
+                                 "ref_mm": cmd.ref_lift_m * 1e3, "closed_loop": cmd.closed_loop,
+                                 "zeta_open_hat": msg.zeta_open_hat, "zeta_close_hat": msg.zeta_close_hat,
+                                 "lag_ms": cmd.lag_s * 1e3})
+
+
 def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats_period_s: float = 1.0,
         wait_for: tuple[str, ...] = ("cpu2", "plant"), open_the_run: bool = True) -> None:
-    """The CPU1 loop; returns when ``stop`` is set. ``open_the_run``: lockstep start-up."""
+    """The CPU1 loop; joins the bus and returns when ``stop`` is set. ``open_the_run``: lockstep start-up."""
     stats = LoopStats("cpu1")
-    started = not open_the_run
+    handlers = _Handlers(bus, clock, core, stats, started=not open_the_run)
+    bus.join(subscriptions(), {"estimates": handlers.on_estimates})
     next_start = clock.now_ns()
     next_stats = clock.now_ns() + int(stats_period_s * 1e9)
     while not stop.is_set():
         now = clock.now_ns()
-        if not started and now >= next_start and all(s in bus.alive() for s in wait_for):
-            bus.publish("command", core.start())
+        if now >= next_start and all(s in bus.alive() for s in wait_for):
+            with handlers.lock:
+                start = None if handlers.started else core.start()
+            if start is not None:
+                bus.publish("command", start)
             next_start = now + int(START_REPEAT_S * 1e9)
         try:
             _, msg = bus.inbox.get(timeout=0.02)
         except queue.Empty:
             msg = None
-        if isinstance(msg, EventEstimates):
-            arrived = clock.wall_ns()
-            if msg.header.wall_ns and started:
-                stats.latency("estimate_latency", max(arrived - msg.header.wall_ns, 0) * 1e-9)
-            started = True
-            t0 = clock.now_ns()
-            cmd = core.on_estimates(msg)
-            bus.publish("command", cmd)
-            stats.latency("event_exec", (clock.now_ns() - t0) * 1e-9)
-            stats.count("events")
-            stats.count("invalid_events", 0 if msg.valid else 1)
-            stats.values.update({"degraded": core.degraded, "cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3, "ref_mm": cmd.ref_lift_m * 1e3,
-                                 "closed_loop": cmd.closed_loop, "zeta_open_hat": msg.zeta_open_hat,
-                                 "zeta_close_hat": msg.zeta_close_hat, "lag_ms": cmd.lag_s * 1e3})
-        elif isinstance(msg, Injection) and msg.quantity.startswith("link_"):
+        if isinstance(msg, Injection) and msg.quantity.startswith("link_"):
             ack = answer_link_injection(bus, msg)
             if ack is not None:
                 bus.publish("ack", ack)
         elif isinstance(msg, Injection) and msg.quantity in SETPOINT_QUANTITIES:
             try:
-                if msg.clear:
-                    core.clear_reference(msg.quantity)
-                    detail = f"{msg.quantity} back to the scenario's schedule"
-                else:
-                    core.set_reference(msg.quantity, msg.value)
-                    detail = f"{msg.quantity} = {msg.value:g} from the next event (after cycle {core.last_cycle})"
+                with handlers.lock:
+                    if msg.clear:
+                        core.clear_reference(msg.quantity)
+                        detail = f"{msg.quantity} back to the scenario's schedule"
+                    else:
+                        core.set_reference(msg.quantity, msg.value)
+                        detail = f"{msg.quantity} = {msg.value:g} from the next event (after cycle {core.last_cycle})"
+                    stats.count("setpoints")
                 accepted = True
-                stats.count("setpoints")
             except ValueError as exc:
                 detail, accepted = str(exc), False
-                stats.count("setpoints_refused")
+                with handlers.lock:
+                    stats.count("setpoints_refused")
             log.info("set-point %s: %s", "applied" if accepted else "refused", detail)
             bus.publish("ack", Ack(header=Header(sender="cpu1"), request_seq=msg.header.seq,
                                    request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
                                    detail=detail))
         if now >= next_stats:
             next_stats = now + int(stats_period_s * 1e9)
-            stats.values["setpoints"] = core.setpoints
-            stats.values["link_faults"] = bus.faults.active()
-            stats.counters["rejected"] = bus.rejects.total
-            bus.publish_map("stats", stats.snapshot())
+            with handlers.lock:
+                stats.values["setpoints"] = core.setpoints
+                stats.values["link_faults"] = bus.faults.active()
+                stats.counters["rejected"] = bus.rejects.total
+                snapshot = stats.snapshot()
+            bus.publish_map("stats", snapshot)

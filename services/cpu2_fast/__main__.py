@@ -15,7 +15,7 @@ from services.cpu2_fast.core import cpu2_from_scenario, warm_up
 @service_options
 def main(**options) -> None:
     """CPU2: the 40 µs loop (MRAS, delay detection, solenoid edges)."""
-    with ServiceContext("cpu2", options, shell.subscriptions(), False, warm_up) as ctx:
+    with ServiceContext("cpu2", options, False, warm_up) as ctx:
         shell.run(ctx.bus, MonotonicClock(), cpu2_from_scenario(ctx.scenario, ActuatorParams().nominal()), ctx.stop)
 
 

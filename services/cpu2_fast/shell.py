@@ -1,9 +1,15 @@
 """The CPU2 service's shell: frames in, estimates out; commands in, edges out.
 
+Frames and commands are handled the moment the bus receives them, on its
+receiving thread (``bus.subscribe(..., on_message=...)``), under the shell's
+lock: the estimates of an event leave within the handling of the frame that
+ends its closing window, with no thread hand-off in between. The loop itself
+answers injections and publishes the statistics once a second.
+
 Frames are checked by sequence number (lost or out-of-order frames are
 counted); every estimate carries, as its latency stamp, the wall time its
-closing-window frame arrived, so CPU1 can measure CPU2's compute plus the link
-against the paper's 1 ms budget.
+closing-window frame reached this process, so CPU1 can measure CPU2's compute
+plus the link against the paper's 1 ms budget.
 """
 
 from __future__ import annotations
@@ -24,32 +30,34 @@ def subscriptions() -> tuple[str, ...]:
     return ("frame", "command", "injection")
 
 
-def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
-    """The CPU2 loop; returns when ``stop`` is set."""
-    stats = LoopStats("cpu2")
-    last_seq: int | None = None
-    scheduled: set[int] = set()
-    next_stats = clock.now_ns() + int(stats_period_s * 1e9)
-    while not stop.is_set():
-        try:
-            _, msg = bus.inbox.get(timeout=0.05)
-        except queue.Empty:
-            msg = None
-        if isinstance(msg, Frame):
-            arrived = clock.wall_ns()
+class _Handlers:
+    """What CPU2 does with a frame or a command; called on the bus's receiving threads."""
+
+    def __init__(self, bus, clock: MonotonicClock, core: Cpu2Core, stats: LoopStats) -> None:
+        self.bus, self.clock, self.core, self.stats = bus, clock, core, stats
+        self.lock = threading.Lock()
+        self.last_seq: int | None = None
+        self.scheduled: set[int] = set()
+
+    def on_frame(self, msg: Frame) -> None:
+        bus, clock, core, stats = self.bus, self.clock, self.core, self.stats
+        with self.lock:
+            arrived = msg.header.rx_wall_ns or clock.wall_ns()
             if msg.header.wall_ns:
                 stats.latency("frame_transport", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+            last_seq = self.last_seq
             if last_seq is not None and msg.header.seq != last_seq + 1:
                 stats.count("frames_lost" if msg.header.seq > last_seq + 1 else "frames_out_of_order",
                             abs(msg.header.seq - last_seq - 1) or 1)
-            last_seq = msg.header.seq
+            self.last_seq = msg.header.seq
             t0 = clock.now_ns()
             restarts = core.restarts
             estimates = core.on_frame(msg)
             if core.restarts != restarts:  # the plant restarted: its cycles count from 0 again
-                scheduled.clear()
-                last_seq = msg.header.seq
+                self.scheduled.clear()
                 stats.count("plant_restarts")
+            if estimates:
+                stats.latency("estimate_core", (clock.now_ns() - t0) * 1e-9)
             for est in estimates:
                 est.header.wall_ns = arrived
                 bus.publish("estimates", est)
@@ -57,25 +65,42 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
                 stats.count("estimates")
             stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("frames")
-        elif isinstance(msg, Injection):
-            ack = answer_link_injection(bus, msg, max(core.last_tick, 0) * TICK_NS)
+
+    def on_command(self, msg: EventCommand) -> None:
+        with self.lock:
+            if msg.cycle in self.scheduled:  # CPU1 repeats its first command until it is heard
+                self.stats.count("duplicate_commands")
+                return
+            self.scheduled.add(msg.cycle)
+            self.scheduled.discard(msg.cycle - 64)
+            self.bus.publish("schedule", self.core.on_command(msg))
+            self.stats.count("schedules")
+
+
+def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
+    """The CPU2 loop; joins the bus (`subscriptions`) and returns when ``stop`` is set."""
+    stats = LoopStats("cpu2")
+    handlers = _Handlers(bus, clock, core, stats)
+    bus.join(subscriptions(), {"frame": handlers.on_frame, "command": handlers.on_command})
+    next_stats = clock.now_ns() + int(stats_period_s * 1e9)
+    while not stop.is_set():
+        try:
+            _, msg = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            msg = None
+        if isinstance(msg, Injection):
+            with handlers.lock:
+                ack = answer_link_injection(bus, msg, max(core.last_tick, 0) * TICK_NS)
             if ack is not None:
                 bus.publish("ack", ack)
-        elif isinstance(msg, EventCommand):
-            if msg.cycle in scheduled:  # CPU1 repeats its first command until it is heard
-                stats.count("duplicate_commands")
-            else:
-                scheduled.add(msg.cycle)
-                scheduled.discard(msg.cycle - 64)
-                sched = core.on_command(msg)
-                bus.publish("schedule", sched)
-                stats.count("schedules")
         now = clock.now_ns()
         if now >= next_stats:
             next_stats = now + int(stats_period_s * 1e9)
-            stats.values.update({"zeta_open_hat": core.zeta_open.zeta, "zeta_close_hat": core.zeta_close.zeta,
-                                 "converged": core.zeta_open.converged and core.zeta_close.converged,
-                                 "rejected_commands": core.rejected_commands,
-                                 "link_faults": bus.faults.active()})
-            stats.counters["rejected"] = bus.rejects.total
-            bus.publish_map("stats", stats.snapshot())
+            with handlers.lock:
+                stats.values.update({"zeta_open_hat": core.zeta_open.zeta, "zeta_close_hat": core.zeta_close.zeta,
+                                     "converged": core.zeta_open.converged and core.zeta_close.converged,
+                                     "rejected_commands": core.rejected_commands,
+                                     "link_faults": bus.faults.active()})
+                stats.counters["rejected"] = bus.rejects.total
+                snapshot = stats.snapshot()
+            bus.publish_map("stats", snapshot)

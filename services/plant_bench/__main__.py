@@ -20,7 +20,7 @@ from services.plant_bench.core import plant_from_scenario, warm_up
               help="Also wait for these services before the run starts (lockstep batch runs wait for the runner).")
 def main(frame_ticks: int, wait_for: tuple[str, ...], **options) -> None:
     """The EPVA plant: physics, sensors, crank; the bench's time master."""
-    with ServiceContext("plant", options, shell.subscriptions(), True, warm_up) as ctx:
+    with ServiceContext("plant", options, True, warm_up) as ctx:
         sc = ctx.scenario
         settings = shell.PlantShellSettings(mode=ctx.mode, frame_ticks=frame_ticks,
                                             participants=("cpu2", "cpu1", *wait_for),

@@ -44,6 +44,7 @@ class PlantShellSettings:
 
 def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSettings, stop: threading.Event) -> None:
     """The plant loop; returns when ``stop`` is set or ``max_cycles`` are done."""
+    bus.join(subscriptions())
     stats = LoopStats("plant")
     horizon = 0
     t_start = clock.now_ns()
