@@ -111,6 +111,8 @@ def bench_realtime(args) -> dict:
         "estimate_latency_ms": stats.get("cpu1", {}).get("latency", {}).get("estimate_latency"),
         "estimate_compute_ms": stats.get("cpu2", {}).get("latency", {}).get("estimate_compute"),
         "frame_lateness_ms": stats.get("plant", {}).get("latency", {}).get("frame_lateness"),
+        "plant_overruns": stats.get("plant", {}).get("counters", {}).get("overruns", 0),
+        "plant_slipped_ms": stats.get("plant", {}).get("values", {}).get("slipped_ms", 0.0),
         "frame_transport_ms": stats.get("cpu2", {}).get("latency", {}).get("frame_transport"),
         "frames_lost": stats.get("cpu2", {}).get("counters", {}).get("frames_lost", 0),
         "alive": status["alive"],

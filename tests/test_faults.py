@@ -85,3 +85,51 @@ def test_the_plant_watchdog_switches_off_a_solenoid_left_on_and_the_valve_closes
     assert frame.lift_m[-1] == 0.0 and truths and truths[0].seat_s < 0.1
     assert plant.watchdog_off() is False  # nothing left to switch off: not counted again
     assert plant.watchdog_trips == 1
+
+
+class _StallingClock:
+    """Simulated wall time: sleeping jumps to the due time; one frame is stalled ``stall_ns``."""
+
+    def __init__(self, stall_at_call: int, stall_ns: int) -> None:
+        self.t = 10**9
+        self.calls = 0
+        self.stall_at_call, self.stall_ns = stall_at_call, stall_ns
+
+    def now_ns(self) -> int:
+        return self.t
+
+    def wall_ns(self) -> int:
+        return self.t
+
+    def sleep_until(self, t_ns: int) -> None:
+        self.calls += 1
+        self.t = max(self.t, t_ns) + (self.stall_ns if self.calls == self.stall_at_call else 0)
+
+
+@pytest.mark.parametrize("stall_ms", [2, 50])
+def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: int) -> None:
+    """Up to max_catch_up_s the plant catches up; a longer stall is an overrun and time slips."""
+    import threading
+
+    from common.bus import LocalNetwork
+    from services.plant_bench import shell
+
+    network = LocalNetwork()
+    bus, listener = network.bus("t", "plant"), network.bus("t", "operator")
+    listener.subscribe("stats")
+    clock = _StallingClock(stall_at_call=30, stall_ns=stall_ms * 10**6)
+    settings = shell.PlantShellSettings(mode="realtime", participants=(), max_cycles=3, stats_period_s=3600.0)
+    plant = PlantCore(PlantConfig(rpm=5000.0))
+    shell.run(bus, clock, plant, settings, threading.Event())
+    last = None
+    while not listener.inbox.empty():
+        last = listener.inbox.get_nowait()[1]
+    wall_s = (clock.t - 10**9) * 1e-9
+    sim_s = plant.tick * 40e-6
+    if stall_ms < settings.max_catch_up_s * 1e3:
+        assert "overruns" not in last["counters"] and wall_s == pytest.approx(sim_s, abs=1e-3)
+    else:
+        assert last["counters"]["overruns"] == 1
+        assert last["values"]["slipped_ms"] == pytest.approx(stall_ms, abs=1.0)
+        assert wall_s == pytest.approx(sim_s + stall_ms * 1e-3, abs=1e-3)
+    assert last["latency"]["frame_lateness"]["max_ms"] == pytest.approx(stall_ms, abs=1.0)

@@ -4,6 +4,11 @@ Lockstep: the plant never simulates a tick at or past the horizon CPU2 has
 granted; while it waits it watches the controllers' liveliness, and a lost
 participant ends the run with ``ParticipantLost``. Realtime: frames are paced
 by the wall clock; an edge that arrives after its tick is a deadline miss.
+A plant that falls more than ``max_catch_up_s`` behind the wall clock (the
+machine stalled it) does not burst frames to catch up, which would squeeze
+simulated time under the controllers and blame them for its own stall: it
+slips its epoch, counting an ``overrun`` and the slipped time, as a real-time
+simulator reports an overrun rather than compressing physics.
 """
 
 from __future__ import annotations
@@ -37,7 +42,9 @@ class PlantShellSettings:
     start_timeout_s: float = 30.0
     stats_period_s: float = 1.0
     watchdog_cycles: float = 1.5
-    """Realtime: with no schedule for this many engine cycles the solenoids are switched off."""
+    """Realtime: with no schedule for this many engine cycles (simulated) the solenoids are switched off."""
+    max_catch_up_s: float = 4e-3
+    """Realtime: lateness the plant makes up by running frames back to back; beyond it, it slips."""
     max_cycles: int | None = None
     """Stop after this many engine cycles (None: run until stopped)."""
 
@@ -51,16 +58,19 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
     epoch_wall = clock.wall_ns()
     next_stats = t_start + int(settings.stats_period_s * 1e9)
     missing_since: int | None = None
-    last_schedule_ns = t_start
+    last_schedule_tick = 0
 
     def handle(topic: str, msg) -> None:
         nonlocal horizon
-        nonlocal last_schedule_ns
+        nonlocal last_schedule_tick
         if topic == "schedule" and isinstance(msg, SolenoidSchedule):
-            last_schedule_ns = clock.now_ns()
+            last_schedule_tick = core.tick
             before = core.late_edges
             core.apply_schedule(msg)
-            stats.count("late_edges", core.late_edges - before)
+            if core.late_edges != before:
+                stats.count("late_edges", core.late_edges - before)
+                log.warning("deadline miss: the schedule of cycle %d came %.2f ms (simulated) after its first edge",
+                            msg.cycle, (core.tick - int(msg.edge_tick.min())) * TICK_NS * 1e-6)
             horizon = max(horizon, msg.horizon_tick)
         elif topic == "injection" and isinstance(msg, Injection) and msg.quantity.startswith("link_"):
             ack = answer_link_injection(bus, msg, core.tick * TICK_NS)
@@ -102,8 +112,9 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         except ParticipantLost as exc:
             log.warning("%s; running without them", exc)
     t_start = clock.now_ns()
-    last_schedule_ns = t_start
+    last_schedule_tick = core.tick
     epoch_wall = clock.wall_ns()
+    slipped_ns = 0
     while not stop.is_set():
         drain()
         if settings.max_cycles is not None and core.cycle >= settings.max_cycles:
@@ -125,14 +136,20 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                 continue
         else:
             n = settings.frame_ticks
-            if clock.now_ns() - last_schedule_ns > settings.watchdog_cycles * cycle_period_s(core.rpm) * 1e9:
+            if (core.tick - last_schedule_tick) * TICK_NS > settings.watchdog_cycles * cycle_period_s(core.rpm) * 1e9:
                 if core.watchdog_off():  # CPU2 went quiet: shut the valve, forget stale edges
                     stats.count("watchdog_trips")
                     log.warning("watchdog: no solenoid schedule for %.1f cycles; solenoids off",
                                 settings.watchdog_cycles)
-            due = t_start + (core.tick + n) * TICK_NS
+            due = t_start + slipped_ns + (core.tick + n) * TICK_NS
             clock.sleep_until(due)
-            stats.latency("frame_lateness", max(clock.now_ns() - due, 0) * 1e-9)
+            late = clock.now_ns() - due
+            stats.latency("frame_lateness", max(late, 0) * 1e-9)
+            if late > settings.max_catch_up_s * 1e9:
+                slipped_ns += late
+                stats.count("overruns")
+                stats.values["slipped_ms"] = slipped_ns * 1e-6
+                log.warning("overrun: the plant was stalled %.1f ms; it slips rather than catch up", late * 1e-6)
         t0 = clock.now_ns()
         frame, truths = core.step(n)
         frame.header.wall_ns = clock.wall_ns()
