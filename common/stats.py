@@ -1,49 +1,82 @@
 """Loop statistics every service publishes once a second (STYLE.md §11).
 
-Latencies and execution times are kept in a bounded window and summarised as
-p50/p99/max; counters (misses, drops, rejects) only grow.
+Latencies and execution times are counted in a fixed histogram from the
+service's start, so p50/p99/max cover the whole run (a five-minute benchmark
+is five minutes, not its last few seconds) and both adding a sample and
+summarising cost microseconds: the summary is taken inside the realtime
+loops. Counters (misses, drops, rejects) only grow.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import math
 
 import numpy as np
 
-WINDOW = 20000
+_FINE_US, _FINE_STEP_US = 2_000, 1
+_MID_US, _MID_STEP_US = 100_000, 50
+_COARSE_US, _COARSE_STEP_US = 10_000_000, 10_000
+_N_FINE = _FINE_US // _FINE_STEP_US
+_N_MID = (_MID_US - _FINE_US) // _MID_STEP_US
+_N_COARSE = (_COARSE_US - _MID_US) // _COARSE_STEP_US
+N_BINS = _N_FINE + _N_MID + _N_COARSE + 1
+"""1 µs bins up to 2 ms, 50 µs bins up to 100 ms, 10 ms bins up to 10 s, one bin beyond."""
+
+_UPPER_EDGE_MS = np.concatenate((
+    (np.arange(_N_FINE) + 1) * _FINE_STEP_US,
+    _FINE_US + (np.arange(_N_MID) + 1) * _MID_STEP_US,
+    _MID_US + (np.arange(_N_COARSE) + 1) * _COARSE_STEP_US,
+    [math.inf],
+)) * 1e-3
 
 
-class LatencyWindow:
-    """The last WINDOW samples of one latency, in seconds."""
+class LatencyHistogram:
+    """Every sample of one latency since start, in seconds, binned (1 µs resolution below 2 ms)."""
 
     def __init__(self) -> None:
-        self._values: deque[float] = deque(maxlen=WINDOW)
+        self._counts = np.zeros(N_BINS, dtype=np.int64)
         self.count = 0
+        self.max_s = 0.0
 
     def add(self, seconds: float) -> None:
-        self._values.append(seconds)
+        us = seconds * 1e6
+        if us < _FINE_US:
+            k = int(us) // _FINE_STEP_US if us > 0 else 0
+        elif us < _MID_US:
+            k = _N_FINE + int(us - _FINE_US) // _MID_STEP_US
+        elif us < _COARSE_US:
+            k = _N_FINE + _N_MID + int(us - _MID_US) // _COARSE_STEP_US
+        else:
+            k = N_BINS - 1
+        self._counts[k] += 1
         self.count += 1
+        if seconds > self.max_s:
+            self.max_s = seconds
 
-    def summary(self) -> dict[str, float | int]:
-        """``{"n", "p50_ms", "p99_ms", "max_ms"}`` over the window (n counts every sample)."""
-        if not self._values:
-            return {"n": self.count, "p50_ms": None, "p99_ms": None, "max_ms": None}
-        v = np.fromiter(self._values, dtype=float) * 1e3
-        return {"n": self.count, "p50_ms": float(np.percentile(v, 50)), "p99_ms": float(np.percentile(v, 99)),
-                "max_ms": float(v.max())}
+    def percentile_ms(self, q: float) -> float:
+        """Upper edge of the bin that holds the ``q`` quantile (0 < q ≤ 1): a bound, never an underestimate."""
+        k = int(np.searchsorted(np.cumsum(self._counts), q * self.count))
+        return min(float(_UPPER_EDGE_MS[k]), self.max_s * 1e3)
+
+    def summary(self) -> dict[str, float | int | None]:
+        """``{"n", "p50_ms", "p99_ms", "max_ms"}`` over every sample so far."""
+        if not self.count:
+            return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+        return {"n": self.count, "p50_ms": self.percentile_ms(0.5), "p99_ms": self.percentile_ms(0.99),
+                "max_ms": self.max_s * 1e3}
 
 
 class LoopStats:
-    """Named latency windows and counters of one service loop."""
+    """Named latency histograms and counters of one service loop."""
 
     def __init__(self, service: str) -> None:
         self.service = service
-        self.latencies: dict[str, LatencyWindow] = {}
+        self.latencies: dict[str, LatencyHistogram] = {}
         self.counters: dict[str, int] = {}
         self.values: dict[str, float | int | str | None] = {}
 
     def latency(self, name: str, seconds: float) -> None:
-        self.latencies.setdefault(name, LatencyWindow()).add(seconds)
+        self.latencies.setdefault(name, LatencyHistogram()).add(seconds)
 
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
