@@ -9,7 +9,7 @@ until five events in a row move ζ̂ by less than 0.01, then low (0.03) [P].
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -61,5 +61,5 @@ def update(state: MrasState, step: float) -> MrasState:
     delta = gain * step
     zeta = min(max(state.zeta + delta, ZETA_BOUNDS[0]), ZETA_BOUNDS[1])
     small = state.small_steps + 1 if abs(delta) < CONVERGED_STEP else 0
-    return replace(state, zeta=zeta, small_steps=small, converged=state.converged or small >= CONVERGED_EVENTS,
-                   events=state.events + 1)
+    return MrasState(zeta=zeta, small_steps=small, converged=state.converged or small >= CONVERGED_EVENTS,
+                     events=state.events + 1)
