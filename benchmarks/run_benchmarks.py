@@ -82,6 +82,15 @@ def bench_zenoh(args) -> dict:
     return out
 
 
+def steal_s() -> float | None:
+    """CPU time the hypervisor took from this VM's vCPUs so far (/proc/stat 'steal'), in seconds."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def bench_realtime(args) -> dict:
     """A realtime bench for ``duration`` seconds; the services' own statistics at the end."""
     from valvebench.operator import gather_status, open_operator
@@ -91,6 +100,7 @@ def bench_realtime(args) -> dict:
     ports = free_ports(3)
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
+    stolen_before = steal_s()
     bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports)
     try:
         # nothing else listens meanwhile: the figures are the three services' own
@@ -116,6 +126,7 @@ def bench_realtime(args) -> dict:
         "frame_transport_ms": stats.get("cpu2", {}).get("latency", {}).get("frame_transport"),
         "frames_lost": stats.get("cpu2", {}).get("counters", {}).get("frames_lost", 0),
         "alive": status["alive"],
+        "host_steal_s": None if stolen_before is None else round(steal_s() - stolen_before, 2),
     }
 
 

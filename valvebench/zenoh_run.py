@@ -1,7 +1,10 @@
 """Batch runs over Zenoh: the three services as processes, the runner listening.
 
 The runner starts plant, CPU2 and CPU1 as child processes on loopback with
-explicit endpoints (or joins a router), collects commands, estimates and
+explicit endpoints (or joins a router): each service listens on a TCP port
+(for the operator, the viewer and the runner) and on a Unix socket in a
+directory of the bench's own, and the services link to one another through
+the sockets (a quarter less latency per hop than loopback TCP here), collects commands, estimates and
 ground truth from the bus into the same per-cycle log as the in-process
 transport, and stops the children when the last cycle is reported. A child
 that dies ends the run with ``BenchFailure`` and what was collected so far.
@@ -12,10 +15,12 @@ from __future__ import annotations
 import itertools
 import os
 import queue
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -62,6 +67,8 @@ class Bench:
 
     processes: dict[str, subprocess.Popen] = field(default_factory=dict)
     endpoints: tuple[str, ...] = ()
+    socket_dir: str | None = None
+    """Where the services' Unix sockets live (peer-to-peer benches); removed by `stop`."""
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGTERM every child, then SIGKILL what is left after ``timeout_s``."""
@@ -75,6 +82,8 @@ class Bench:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        if self.socket_dir is not None:
+            shutil.rmtree(self.socket_dir, ignore_errors=True)
 
     def dead(self) -> list[str]:
         """Services that exited (for any reason)."""
@@ -110,12 +119,14 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
     bench = Bench()
     if router is None:
         listens = [loopback_endpoint(p) for p in (ports or free_ports(len(SERVICES)))]
+        bench.socket_dir = tempfile.mkdtemp(prefix="valvebench-")
+        sockets = [f"unixsock-stream/{bench.socket_dir}/{name}.sock" for name, _ in SERVICES]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for i, (name, module) in enumerate(SERVICES):
         args = [sys.executable, "-m", module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
         if router is None:
-            args += ["--listen", listens[i]]
-            for ep in listens[:i]:
+            args += ["--listen", listens[i], "--listen", sockets[i]]
+            for ep in sockets[:i]:
                 args += ["--connect", ep]
         else:
             args += ["--zenoh-mode", "client", "--connect", router]
