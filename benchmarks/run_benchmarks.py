@@ -137,7 +137,7 @@ def main() -> None:
     p.add_argument("--reference-cycles", type=int, default=5)
     p = sub.add_parser("zenoh")
     p.add_argument("--cycles", type=int, default=None)
-    p.add_argument("--frame-ticks", type=int, nargs="+", default=[250, 25])
+    p.add_argument("--frame-ticks", type=int, nargs="+", default=[2500, 250, 25])
     p = sub.add_parser("realtime")
     p.add_argument("--rpm", type=int, choices=[1200, 5000], default=5000)
     p.add_argument("--duration", type=float, default=300.0)

@@ -44,7 +44,7 @@ def main() -> None:
 @click.option("--transport", type=click.Choice(["inproc", "zenoh"]), default="inproc", show_default=True,
               help="inproc: the three cores in this process; zenoh: three service processes in lockstep.")
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
-              help="Ticks per plant frame (default 2500 in process, 250 over Zenoh; results do not depend on it).")
+              help="Ticks per plant frame (default 2500, 100 ms; results do not depend on it).")
 @click.option("--router", default=None, help="With --transport zenoh: join this router instead of peer-to-peer.")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
               help="Write recording.rrd (full-rate traces, about 2.6 MB per simulated second) in process.")
@@ -59,7 +59,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
     from valvebench import report as report_mod
-    from valvebench.runner import run_inproc, software_versions, warm_up
+    from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
 
     t0 = time.perf_counter()
     if transport == "inproc":
@@ -97,7 +97,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
         source = _scenario_argument(sc)
         try:
-            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or 250, router=router,
+            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or INPROC_FRAME_TICKS, router=router,
                              log_dir=str(out), on_cycle=on_cycle)
         except BenchFailure as exc:
             n = max(exc.log.estimates, default=-1) + 1

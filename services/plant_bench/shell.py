@@ -122,7 +122,10 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         if settings.mode == "lockstep":
             n = min(settings.frame_ticks, horizon - core.tick)
             if n <= 0:
-                if not drain(block_s=0.05):
+                waited = clock.now_ns()
+                got = drain(block_s=0.05)
+                stats.latency("horizon_wait", (clock.now_ns() - waited) * 1e-9)
+                if not got:
                     missing = [p for p in settings.participants if p not in bus.alive()]
                     now = clock.now_ns()
                     if missing:
