@@ -121,6 +121,8 @@ def bench_realtime(args) -> dict:
         "estimate_latency_ms": stats.get("cpu1", {}).get("latency", {}).get("estimate_latency"),
         "estimate_compute_ms": stats.get("cpu2", {}).get("latency", {}).get("estimate_compute"),
         "frame_lateness_ms": stats.get("plant", {}).get("latency", {}).get("frame_lateness"),
+        "schedule_margin_min_ms": stats.get("plant", {}).get("values", {}).get("schedule_margin_min_ms"),
+        "schedule_margin_ms": stats.get("plant", {}).get("latency", {}).get("schedule_margin"),
         "plant_overruns": stats.get("plant", {}).get("counters", {}).get("overruns", 0),
         "plant_slipped_ms": stats.get("plant", {}).get("values", {}).get("slipped_ms", 0.0),
         "frame_transport_ms": stats.get("cpu2", {}).get("latency", {}).get("frame_transport"),

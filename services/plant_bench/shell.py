@@ -65,6 +65,12 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         nonlocal last_schedule_tick
         if topic == "schedule" and isinstance(msg, SolenoidSchedule):
             last_schedule_tick = core.tick
+            if msg.edge_tick.shape[0]:
+                # simulated time to spare before the schedule's first edge (negative: a miss)
+                margin_ms = (int(msg.edge_tick.min()) - core.tick) * TICK_NS * 1e-6
+                stats.latency("schedule_margin", max(margin_ms, 0.0) * 1e-3)
+                low = stats.values.get("schedule_margin_min_ms")
+                stats.values["schedule_margin_min_ms"] = margin_ms if low is None else min(low, margin_ms)
             before = core.late_edges
             core.apply_schedule(msg)
             if core.late_edges != before:
