@@ -27,16 +27,28 @@ services:
     <<: *service
     entrypoint: ["python", "-m", "services.plant_bench"]
     command: []
+    cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
+    environment:
+      <<: *env
+      VALVEBENCH_RT_PRIORITY: "10"
 
   cpu2:
     <<: *service
     entrypoint: ["python", "-m", "services.cpu2_fast"]
     command: []
+    cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
+    environment:
+      <<: *env
+      VALVEBENCH_RT_PRIORITY: "20"
 
   cpu1:
     <<: *service
     entrypoint: ["python", "-m", "services.cpu1_event"]
     command: []
+    cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
+    environment:
+      <<: *env
+      VALVEBENCH_RT_PRIORITY: "30"
 
   # the Rerun web viewer: open http://localhost:9090 (ports published 1:1, the viewer's address uses localhost)
   viewer:

@@ -44,6 +44,9 @@ def service_options(func: Callable) -> Callable:
         click.option("--cpus", default=None, envvar="VALVEBENCH_CPUS",
                      help="Pin the process to these CPUs (e.g. 1 or 0,1): realtime deployments keep CPU2 and CPU1 "
                           "on one core so the estimate hand-off does not wait for a wake-up on the other."),
+        click.option("--rt-priority", type=click.IntRange(1, 99), default=None, envvar="VALVEBENCH_RT_PRIORITY",
+                     help="Run under SCHED_FIFO at this priority (needs CAP_SYS_NICE; without it the service "
+                          "warns and runs normally). Realtime benches give CPU1 > CPU2 > plant."),
         click.option("--log-level", type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"]), default="INFO",
                      show_default=True),
     ]
@@ -91,6 +94,24 @@ def pin_cpus(cpus: str | None) -> None:
         raise click.BadParameter(f"--cpus {cpus!r}: {exc}") from exc
 
 
+def set_realtime_priority(priority: int | None, log: logging.Logger) -> bool:
+    """Put this process under SCHED_FIFO at ``priority`` before any thread starts (they inherit it).
+
+    Returns False, with a warning, where the system refuses (no CAP_SYS_NICE): the
+    service then runs under the normal scheduler.
+    """
+    if priority is None:
+        return False
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        log.warning("running without real-time priority (SCHED_FIFO %d refused: %s)", priority, exc)
+        return False
+    return True
+
+
 def setup_logging(level: str, service: str) -> logging.Logger:
     logging.basicConfig(level=getattr(logging, level), format=f"%(asctime)s {service} %(levelname)s %(message)s")
     return logging.getLogger(service)
@@ -118,6 +139,8 @@ class ServiceContext:
         pin_cpus(options["cpus"])
         self.stop = stop_on_signals()
         warm_up()  # compile or load the numeric kernels before the loop must keep up
+        # after the warm-up (it is not real-time work), before Zenoh's threads start (they inherit it)
+        self.realtime_priority = set_realtime_priority(options["rt_priority"], self.log)
         self.bus = ZenohBus.open(zenoh_options(options["zenoh_mode"], options["connect"], options["listen"],
                                                options["user"], options["password"]), options["bench_id"], service)
         if watch_alive:

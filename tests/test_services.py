@@ -289,3 +289,45 @@ def test_the_bus_stamps_arrival_hands_handled_topics_over_directly_and_never_sen
     finally:
         talker.close()
         listener.close()
+
+
+def test_a_realtime_bench_runs_cpu1_above_cpu2_above_the_plant_under_sched_fifo(tmp_path: Path) -> None:
+    """The main thread and Zenoh's runtime threads of each service carry its SCHED_FIFO priority.
+
+    (numpy's BLAS starts idle helper threads at import, before the priority is set.)
+    """
+    from valvebench.zenoh_run import REALTIME_PRIORITY
+
+    bench = start_bench(["--scenario", "paper-cl-5000"], "rtprio", "realtime", 25, log_dir=str(tmp_path))
+    try:
+        bus = ZenohBus.open(ZenohOptions(connect=bench.endpoints), "rtprio", "operator")
+        bus.watch_alive()
+        deadline = time.monotonic() + 30
+        while not {"plant", "cpu2", "cpu1"} <= bus.alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        bus.close()
+        for name, process in bench.processes.items():
+            task = Path(f"/proc/{process.pid}/task")
+            zenoh_threads = [int(t.name) for t in task.iterdir() if (t / "comm").read_text().strip() != "python"]
+            assert len(zenoh_threads) >= 3  # Zenoh's runtime: app, net, acc, rx, tx …
+            for tid in [process.pid, *zenoh_threads]:
+                assert os.sched_getscheduler(tid) == os.SCHED_FIFO, (name, tid)
+                assert os.sched_getparam(tid).sched_priority == REALTIME_PRIORITY[name], (name, tid)
+        assert REALTIME_PRIORITY["cpu1"] > REALTIME_PRIORITY["cpu2"] > REALTIME_PRIORITY["plant"]
+    finally:
+        bench.stop()
+
+
+def test_without_the_right_to_real_time_priority_a_service_warns_and_runs_normally(monkeypatch, caplog) -> None:
+    import logging
+
+    from common import service_cli
+
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    with caplog.at_level(logging.WARNING):
+        assert service_cli.set_realtime_priority(20, logging.getLogger("cpu2")) is False
+    assert "without real-time priority" in caplog.text
+    assert service_cli.set_realtime_priority(None, logging.getLogger("cpu2")) is False

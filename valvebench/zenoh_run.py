@@ -34,6 +34,10 @@ _RUN_NUMBER = itertools.count()
 REALTIME_CPUS = {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1}
 """Realtime pinning: the plant on one core, CPU2 and CPU1 together on another, so the
 estimate hand-off between them is a same-core wake-up (~50 µs) rather than a cross-core one."""
+REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
+"""Realtime SCHED_FIFO priorities (where permitted): CPU1 above CPU2 so that the estimates,
+once published, are taken at once rather than after CPU2's next frame; the plant above the
+rest of the machine so that its pacing holds."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
 FINISHED_QUIET_S = 3.0
@@ -134,6 +138,8 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             args += ["--frame-ticks", str(frame_ticks)]
         if mode == "realtime" and (os.cpu_count() or 1) >= 2:
             args += ["--cpus", str(REALTIME_CPUS[name](os.cpu_count()))]
+        if mode == "realtime":
+            args += ["--rt-priority", str(REALTIME_PRIORITY[name])]
         args += (extra or {}).get(name, [])
         if credentials is not None:
             env_name = dict(env, VALVEBENCH_USER=name, VALVEBENCH_PASSWORD=credentials[name])
