@@ -417,3 +417,23 @@ def test_positive_area_and_interpolate_agree_with_numpy():
     assert positive_area(x, DT) == pytest.approx(float(np.sum(np.clip(x, 0.0, None))) * DT, rel=1e-14)
     for k in (0.0, 3.25, 55.9, 56.0):
         assert interpolate(x, k) == pytest.approx(float(np.interp(k, np.arange(57), x)), rel=1e-14, abs=1e-15)
+
+
+def test_an_event_reported_without_measurements_says_why() -> None:
+    """A cycle with nothing scheduled is reported at once, invalid, with its reason."""
+    from common.messages import Frame
+
+    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
+    n = 25
+    zeros = np.zeros(n)
+    out = []
+    for k in range(40):  # 1 ms frames over 40 ms: cycle 0 (24 ms at 5000 r/min) ends unscheduled
+        tick0 = k * n
+        crank = (np.arange(tick0, tick0 + n) * DEG_PER_CYCLE / 600.0) % DEG_PER_CYCLE
+        out += core.on_frame(Frame(header=Header(seq=k), tick0=tick0, rpm=5000.0, cycle0=tick0 // 600,
+                                   lift_m=zeros, coil1_a=zeros, coil2_a=zeros, supply_pa=zeros + 6e5,
+                                   crank_deg=crank))
+        if out:
+            break
+    assert [e.cycle for e in out] == [0] and not out[0].valid
+    assert core.invalid_reasons == {0: "nothing scheduled"}

@@ -103,6 +103,8 @@ class Cpu2Core:
         self._x_e0 = nominal.x_e0_m
         self._seq = 0
         self.rejected_commands = 0
+        self.invalid_reasons: dict[int, str] = {}
+        """Why each event reported without measurements by the last ``on_frame`` was so, by cycle."""
 
     # -- commands from CPU1 -------------------------------------------------
 
@@ -196,6 +198,7 @@ class Cpu2Core:
         self._ref_tick = frame.tick0
         self._ref_crank_abs = float(frame.crank_deg[0]) + DEG_PER_CYCLE * frame.cycle0
         out: list[EventEstimates] = []
+        self.invalid_reasons = {}
         while True:
             est = self._scan(frame)
             if est is None:
@@ -212,18 +215,19 @@ class Cpu2Core:
         if plan is not None and self._last_tick >= plan.t1_tick:
             if self._opening is None and self._last_tick >= self._opening_ready_tick(plan):
                 if self._has_gap(plan.t1_tick, self._opening_ready_tick(plan)):
-                    return self._finish(plan, None)  # samples lost: measure nothing from this event
+                    return self._finish(plan, None, "samples lost")  # measure nothing from this event
                 self._opening = self._analyse_opening(plan)
                 if self._opening.peak < MIN_LIFT_M:
                     # the valve never opened (e.g. its schedule was lost): say so now, not at 690°
-                    return self._finish(plan, None)
+                    return self._finish(plan, None, "the valve never opened")
             end = self._find_window_end(plan)
             if end is not None and end <= timeout_tick and self._opening is not None:
-                return self._finish(plan, None if self._has_gap(plan.t1_tick, end) else end)
+                lost = self._has_gap(plan.t1_tick, end)
+                return self._finish(plan, None if lost else end, "samples lost" if lost else "")
         if self._last_tick >= timeout_tick or (plan is None and self._last_tick >= self.cycle_start_tick(cycle)):
             # nothing was scheduled for this cycle: say so at once, leaving CPU1 a whole
             # cycle to command the next one (a bench joining or recovering starts here)
-            return self._finish(plan, None)
+            return self._finish(plan, None, "nothing scheduled" if plan is None else "no window end by the timeout")
         return None
 
     def _find_window_end(self, plan: _Plan) -> int | None:
@@ -245,8 +249,12 @@ class Cpu2Core:
     def _window(self, ring: np.ndarray, first: int, last: int) -> np.ndarray:
         return windows.ring_window(ring, first, last)
 
-    def _finish(self, plan: _Plan | None, end_tick: int | None) -> EventEstimates:
-        """Analyse the event (if it completed) and build its estimates message."""
+    def _finish(self, plan: _Plan | None, end_tick: int | None, why_invalid: str = "") -> EventEstimates:
+        """Analyse the event (if it completed) and build its estimates message.
+
+        ``why_invalid`` says why an event without measurements is reported so
+        (kept in ``invalid_reasons`` for the shell's log; not on the wire).
+        """
         cycle = self._report_cycle
         self._report_cycle += 1
         self._plans.pop(cycle, None)
@@ -254,6 +262,8 @@ class Cpu2Core:
         self._end_scan = None
         lift_m = area = open_s = close_s = supply = math.nan
         valid = plan is not None and end_tick is not None and opening is not None
+        if not valid:
+            self.invalid_reasons[cycle] = why_invalid or "incomplete"
         if valid:
             close_s, area = self._analyse_closing(plan, opening, end_tick)
             lift_m, open_s, supply = opening.peak, opening.open_s, opening.supply_pa

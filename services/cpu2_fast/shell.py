@@ -14,6 +14,7 @@ plus the link against the paper's 1 ms budget.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 
@@ -23,6 +24,8 @@ from common.messages import EventCommand, Frame, Injection
 from common.stats import LoopStats
 from common.timebase import TICK_NS
 from services.cpu2_fast.core import Cpu2Core
+
+log = logging.getLogger("cpu2")
 
 
 def subscriptions() -> tuple[str, ...]:
@@ -63,6 +66,10 @@ class _Handlers:
                 bus.publish("estimates", est)
                 stats.latency("estimate_compute", (clock.wall_ns() - arrived) * 1e-9)
                 stats.count("estimates")
+            for est in estimates:  # after publishing: nothing here delays the estimates
+                if not est.valid:
+                    stats.count("invalid_events")
+                    log.info("cycle %d reported without measurements: %s", est.cycle, core.invalid_reasons.get(est.cycle, "?"))
             stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("frames")
 
