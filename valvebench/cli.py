@@ -47,7 +47,7 @@ def main() -> None:
               help="Ticks per plant frame (default 2500, 100 ms; results do not depend on it).")
 @click.option("--router", default=None, help="With --transport zenoh: join this router instead of peer-to-peer.")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
-              help="Write recording.rrd (full-rate traces, about 2.6 MB per simulated second) in process.")
+              help="Write recording.rrd (full-rate traces, about 3 MB per simulated second) in process.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, record: bool, progress: bool) -> None:
