@@ -14,7 +14,8 @@ for the service loop. A topic subscribed with ``on_message`` is handed to that
 function on the receiving thread instead, with no queue in between: the
 control path's estimates and frames take it, so that no thread wake-up lies
 between a message's arrival and the work it triggers (the handler must be
-short and take the service's lock). Undecodable payloads are counted in
+short and take the service's lock; one that raises is logged with its traceback and
+counted in ``handler_errors``, and the topic keeps flowing). Undecodable payloads are counted in
 ``rejects`` and dropped; the service goes on.
 """
 
@@ -56,6 +57,8 @@ class _BusBase:
         self.service = service
         self.inbox: queue.Queue = queue.Queue()
         self.rejects = RejectCounter(log)
+        self.handler_errors = 0
+        """Messages whose ``on_message`` handler raised (logged with the traceback)."""
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
 
@@ -75,8 +78,12 @@ class _BusBase:
         msg.header.rx_wall_ns = rx_wall_ns
         if on_message is None:
             self.inbox.put((topic_name, msg))
-        else:
+            return
+        try:
             on_message(msg)
+        except Exception:  # noqa: BLE001 - a handler's bug must not silence the topic
+            self.handler_errors += 1
+            log.exception("%s: the handler of a %s message failed; the service goes on", self.service, topic_name)
 
     def join(self, topic_names: tuple[str, ...],
              on_message: dict[str, Callable[[object], None]] | None = None) -> None:

@@ -331,3 +331,27 @@ def test_without_the_right_to_real_time_priority_a_service_warns_and_runs_normal
         assert service_cli.set_realtime_priority(20, logging.getLogger("cpu2")) is False
     assert "without real-time priority" in caplog.text
     assert service_cli.set_realtime_priority(None, logging.getLogger("cpu2")) is False
+
+
+def test_a_handler_that_raises_is_logged_and_counted_and_the_topic_keeps_flowing(caplog) -> None:
+    import logging
+
+    from common.bus import LocalNetwork
+
+    network = LocalNetwork()
+    cpu2, cpu1 = network.bus("t", "cpu2"), network.bus("t", "cpu1")
+    seen: list[int] = []
+
+    def handler(msg) -> None:
+        seen.append(msg.cycle)
+        if msg.cycle == 1:
+            raise RuntimeError("a bug in the handler")
+
+    cpu2.join(("command",), {"command": handler})
+    with caplog.at_level(logging.ERROR):
+        for cycle in range(3):
+            cpu1.publish("command", EventCommand(header=Header(seq=cycle, sender="cpu1"), cycle=cycle, sol1_on_deg=10.0,
+                                                 lag_s=5e-3, sol1_off_deg=300.0, closed_loop=True, ref_lift_m=8e-3,
+                                                 lift_error_m=0.0, lag_ff_s=5e-3, lag_p_s=0.0, lag_i_s=0.0))
+    assert seen == [0, 1, 2] and cpu2.handler_errors == 1
+    assert "the handler of a command message failed" in caplog.text and "a bug in the handler" in caplog.text

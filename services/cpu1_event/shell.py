@@ -111,5 +111,6 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
                 stats.values["setpoints"] = core.setpoints
                 stats.values["link_faults"] = bus.faults.active()
                 stats.counters["rejected"] = bus.rejects.total
+                stats.counters["handler_errors"] = bus.handler_errors
                 snapshot = stats.snapshot()
             bus.publish_map("stats", snapshot)

@@ -109,5 +109,6 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
                                      "rejected_commands": core.rejected_commands,
                                      "link_faults": bus.faults.active()})
                 stats.counters["rejected"] = bus.rejects.total
+                stats.counters["handler_errors"] = bus.handler_errors
                 snapshot = stats.snapshot()
             bus.publish_map("stats", snapshot)
