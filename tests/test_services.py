@@ -355,3 +355,15 @@ def test_a_handler_that_raises_is_logged_and_counted_and_the_topic_keeps_flowing
                                                  lift_error_m=0.0, lag_ff_s=5e-3, lag_p_s=0.0, lag_i_s=0.0))
     assert seen == [0, 1, 2] and cpu2.handler_errors == 1
     assert "the handler of a command message failed" in caplog.text and "a bug in the handler" in caplog.text
+
+
+def test_socket_directories_of_dead_benches_are_swept_and_live_ones_kept(tmp_path: Path) -> None:
+    from valvebench.zenoh_run import sweep_socket_dirs
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    for name in (f"valvebench-{dead.pid}-abc", f"valvebench-{os.getpid()}-def", "valvebench-x-1", "other"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "plant.sock").touch()
+    assert sweep_socket_dirs(str(tmp_path)) == [f"valvebench-{dead.pid}-abc"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f"valvebench-{os.getpid()}-def", "valvebench-x-1", "other"])

@@ -105,6 +105,27 @@ class Bench:
                                                 preexec_fn=_die_with_parent)
 
 
+SOCKET_DIR_PREFIX = "valvebench-"
+
+
+def sweep_socket_dirs(root: str | None = None) -> list[str]:
+    """Remove the socket directories of benches whose starting process is gone (killed -9).
+
+    A directory is named ``valvebench-<pid>-…`` after the process that started
+    the bench; `Bench.stop` removes it, this sweeps what a killed one left.
+    Returns the directories removed.
+    """
+    root = root or tempfile.gettempdir()
+    removed = []
+    for name in os.listdir(root):
+        parts = name[len(SOCKET_DIR_PREFIX):].split("-", 1) if name.startswith(SOCKET_DIR_PREFIX) else []
+        if len(parts) != 2 or not parts[0].isdigit() or os.path.exists(f"/proc/{parts[0]}"):
+            continue
+        shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+        removed.append(name)
+    return removed
+
+
 def _die_with_parent() -> None:
     """Child side of fork: get SIGTERM if the parent dies, so no service is orphaned."""
     import ctypes
@@ -123,7 +144,8 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
     bench = Bench()
     if router is None:
         listens = [loopback_endpoint(p) for p in (ports or free_ports(len(SERVICES)))]
-        bench.socket_dir = tempfile.mkdtemp(prefix="valvebench-")
+        sweep_socket_dirs()
+        bench.socket_dir = tempfile.mkdtemp(prefix=f"{SOCKET_DIR_PREFIX}{os.getpid()}-")
         sockets = [f"unixsock-stream/{bench.socket_dir}/{name}.sock" for name, _ in SERVICES]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for i, (name, module) in enumerate(SERVICES):
