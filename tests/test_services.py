@@ -298,6 +298,14 @@ def test_a_realtime_bench_runs_cpu1_above_cpu2_above_the_plant_under_sched_fifo(
     """
     from valvebench.zenoh_run import REALTIME_PRIORITY
 
+    probe = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"])
+    try:
+        os.sched_setscheduler(probe.pid, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        pytest.skip("this machine does not grant SCHED_FIFO (no CAP_SYS_NICE): the services run without it")
+    finally:
+        probe.kill()
+        probe.wait()
     bench = start_bench(["--scenario", "paper-cl-5000"], "rtprio", "realtime", 25, log_dir=str(tmp_path))
     try:
         bus = ZenohBus.open(ZenohOptions(connect=bench.endpoints), "rtprio", "operator")
