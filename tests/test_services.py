@@ -271,19 +271,18 @@ def test_the_bus_stamps_arrival_hands_handled_topics_over_directly_and_never_sen
         listener.join(("command", "injection"), {"command": lambda m: handled.append((m, threading.get_ident()))})
         sent_after = time.time_ns()
         deadline = time.monotonic() + 10.0
-        while not handled and time.monotonic() < deadline:
+        queued: list = []
+        while not (handled and queued) and time.monotonic() < deadline:  # until both routes are up
             talker.publish("command", decode(est_payload))
             talker.publish("injection", Injection(header=Header(seq=1, sender="operator"), quantity="oil_temp_c",
                                                   value=40.0, ramp_s=0.0, clear=False))
             time.sleep(0.05)
-        time.sleep(0.2)
+            while not listener.inbox.empty():
+                queued.append(listener.inbox.get_nowait())
         assert handled, "the handler never ran"
         msg, thread = handled[0]
         assert msg.cycle == 4 and sent_after <= msg.header.rx_wall_ns <= time.time_ns()
         assert thread != threading.get_ident()  # run on the bus's receiving thread
-        queued = []
-        while not listener.inbox.empty():
-            queued.append(listener.inbox.get_nowait())
         assert queued and {topic for topic, _ in queued} == {"injection"}  # commands never queued
         assert all(m.header.rx_wall_ns >= sent_after for _, m in queued)
     finally:
