@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from valvebench.operator import collect_events, gather_status, open_operator, send_request
+from valvebench.operator import collect_events, deadline_misses, gather_status, open_operator, send_request
 from valvebench.zenoh_run import free_ports, start_bench
 
 SETTINGS = [
@@ -56,11 +56,11 @@ def main() -> None:
     try:
         measure(bus, 6.0)  # start-up and identification
         for label, quantity, value in SETTINGS:
-            misses0 = gather_status(bus, 1.2)["stats"].get("plant", {}).get("counters", {}).get("late_edges", 0)
+            misses0 = sum(deadline_misses(gather_status(bus, 1.2)))
             if quantity:
                 send_request(bus, quantity, value, 0.0, False)
             row = {"fault": label, **measure(bus, args.seconds)}
-            misses1 = gather_status(bus, 1.2)["stats"].get("plant", {}).get("counters", {}).get("late_edges", 0)
+            misses1 = sum(deadline_misses(gather_status(bus, 1.2)))
             row["deadline_misses"] = misses1 - misses0
             if quantity:
                 send_request(bus, quantity, 0.0, 0.0, True)

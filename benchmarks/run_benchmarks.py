@@ -93,7 +93,7 @@ def steal_s() -> float | None:
 
 def bench_realtime(args) -> dict:
     """A realtime bench for ``duration`` seconds; the services' own statistics at the end."""
-    from valvebench.operator import gather_status, open_operator
+    from valvebench.operator import deadline_misses, gather_status, open_operator
     from valvebench.zenoh_run import free_ports, start_bench
 
     scenario = "paper-cl-5000" if args.rpm == 5000 else "paper-cl-1200"
@@ -113,9 +113,14 @@ def bench_realtime(args) -> dict:
     finally:
         bench.stop()
     stats = status["stats"]
+    late_edges, late_commands = deadline_misses(status)
     return {
         "benchmark": f"realtime {args.rpm} r/min for {args.duration} s", "machine": machine(),
-        "deadline_misses_late_edges": stats.get("plant", {}).get("counters", {}).get("late_edges", 0),
+        # a miss: a schedule that reached the plant after its first edge, or a command that reached
+        # CPU2 after its cycle began (refused: the cycle was already reported unscheduled)
+        "deadline_misses": late_edges + late_commands,
+        "late_edges": late_edges,
+        "late_commands": late_commands,
         "invalid_events": stats.get("cpu1", {}).get("counters", {}).get("invalid_events"),
         "events": stats.get("cpu1", {}).get("counters", {}).get("events"),
         "estimate_latency_ms": stats.get("cpu1", {}).get("latency", {}).get("estimate_latency"),

@@ -286,7 +286,7 @@ def test_senseless_command_is_refused_but_the_horizon_is_granted(bad):
     cpu2, _ = _cpu2_with_crank(1200.0)
     good = cpu2.on_command(_command(1))
     refused = cpu2.on_command(_command(2, **bad))
-    assert cpu2.rejected_commands == 1
+    assert cpu2.rejected_commands == 1 and cpu2.late_commands == 0
     assert refused.edge_tick.shape == (0,) and refused.channel.shape == (0,) and refused.level.shape == (0,)
     assert refused.horizon_tick == cpu2.cycle_start_tick(3)
     assert refused.horizon_tick > good.horizon_tick == cpu2.cycle_start_tick(2)
@@ -437,3 +437,18 @@ def test_an_event_reported_without_measurements_says_why() -> None:
             break
     assert [e.cycle for e in out] == [0] and not out[0].valid
     assert core.invalid_reasons == {0: "nothing scheduled"}
+
+
+def test_a_command_for_a_cycle_already_reported_is_a_late_command() -> None:
+    """Its cycle began unscheduled (reported invalid at once); the command is refused and counted late."""
+    from common.messages import Frame
+
+    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
+    zeros = np.zeros(25)
+    crank = np.arange(25) * DEG_PER_CYCLE / 600.0
+    reported = core.on_frame(Frame(header=Header(seq=0), tick0=0, rpm=5000.0, cycle0=0, lift_m=zeros, coil1_a=zeros,
+                                   coil2_a=zeros, supply_pa=zeros + 6e5, crank_deg=crank))
+    assert [e.cycle for e in reported] == [0]
+    refused = core.on_command(_command(0))
+    assert refused.edge_tick.shape == (0,) and core.late_commands == 1 and core.rejected_commands == 0
+    assert core.on_command(_command(1)).edge_tick.shape == (4,) and core.late_commands == 1

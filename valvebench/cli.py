@@ -256,7 +256,9 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
 def _status_line(st: dict) -> str:
     ev, cmd = st.get("last_event", {}), st.get("last_command", {})
     plant = st.get("stats", {}).get("plant", {}).get("values", {})
-    misses = st.get("stats", {}).get("plant", {}).get("counters", {}).get("late_edges", 0)
+    from valvebench.operator import deadline_misses
+
+    misses = sum(deadline_misses(st))
 
     def f(v, spec):
         return "–" if v is None else format(v, spec)

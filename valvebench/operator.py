@@ -59,6 +59,19 @@ def _drain(bus, seconds: float):
             continue
 
 
+def deadline_misses(status: dict) -> tuple[int, int]:
+    """(late edges, late commands) of a realtime bench from `gather_status`'s map.
+
+    A deadline miss is either: a schedule that reached the plant after its
+    first edge (the plant's ``late_edges``), or a command that reached CPU2
+    after its cycle began (CPU2's ``late_commands``: it had reported the cycle
+    unscheduled and refuses it).
+    """
+    stats = status.get("stats", {})
+    return (stats.get("plant", {}).get("counters", {}).get("late_edges", 0),
+            stats.get("cpu2", {}).get("counters", {}).get("late_commands", 0))
+
+
 def gather_status(bus, wait_s: float = 1.5) -> dict:
     """Live services and their latest statistics, listening for ``wait_s``."""
     stats: dict[str, dict] = {}

@@ -171,7 +171,7 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
         run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
         columns.append(log.columns(scenario.cycles))
         sim_s += log.sim_s()
-        misses += cores.plant.late_edges
+        misses += cores.plant.late_edges + cores.cpu2.late_commands
         trips += cores.plant.interlock_trips
         rejected += cores.plant.rejected_commands + cores.cpu2.rejected_commands
     wall = time.perf_counter() - t_wall

@@ -103,6 +103,8 @@ class Cpu2Core:
         self._x_e0 = nominal.x_e0_m
         self._seq = 0
         self.rejected_commands = 0
+        self.late_commands = 0
+        """Commands that came after their cycle began (CPU2 had reported it unscheduled): misses."""
         self.invalid_reasons: dict[int, str] = {}
         """Why each event reported without measurements by the last ``on_frame`` was so, by cycle."""
 
@@ -131,18 +133,23 @@ class Cpu2Core:
         """Solenoid edges for ``cmd``'s cycle, crank-synchronised on the 40 µs grid.
 
         A command that is not physically sensible (solenoid 1 off before
-        solenoid 2 on, angles outside the cycle), or for a cycle already
-        reported, is refused: the schedule then has no edges (the valve stays
-        shut) but still grants the horizon.
+        solenoid 2 on, angles outside the cycle: ``rejected_commands``), or for a
+        cycle already reported (it came after its cycle began: a deadline miss,
+        ``late_commands``), is refused: the schedule then has no edges (the valve
+        stays shut) but still grants the horizon.
         """
         self._seq += 1
         header = Header(seq=self._seq, t_ns=max(self._last_tick + 1, 0) * TICK_NS,
                         sample_t_ns=cmd.header.sample_t_ns, sender=self.sender)
         horizon = self.cycle_start_tick(cmd.cycle + 1)
         reported = self._report_cycle is not None and cmd.cycle < self._report_cycle
-        if reported or not (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
-                and 0.5e-3 <= cmd.lag_s <= 12e-3):
-            self.rejected_commands += 1
+        sensible = (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
+                    and 0.5e-3 <= cmd.lag_s <= 12e-3)
+        if reported or not sensible:
+            if reported:
+                self.late_commands += 1
+            else:
+                self.rejected_commands += 1
             empty = np.zeros(0, dtype=np.int64)
             return SolenoidSchedule(header=header, cycle=cmd.cycle, edge_tick=empty, channel=empty.astype(np.int8),
                                     level=empty.astype(np.int8), horizon_tick=horizon)

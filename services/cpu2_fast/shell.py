@@ -80,8 +80,12 @@ class _Handlers:
                 return
             self.scheduled.add(msg.cycle)
             self.scheduled.discard(msg.cycle - 64)
+            late = self.core.late_commands
             self.bus.publish("schedule", self.core.on_command(msg))
             self.stats.count("schedules")
+            if self.core.late_commands != late:
+                self.stats.count("late_commands")
+                log.warning("deadline miss: the command of cycle %d came after its cycle began", msg.cycle)
 
 
 def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
