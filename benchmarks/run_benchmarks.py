@@ -112,8 +112,12 @@ def bench_realtime(args) -> dict:
             bus.close()
     finally:
         bench.stop()
-    stats = status["stats"]
     late_edges, late_commands = deadline_misses(status)
+
+    def stat(service: str, kind: str, name: str, default=None):
+        """One figure of a service's statistics map (kind: counters, values or latency)."""
+        return status["stats"].get(service, {}).get(kind, {}).get(name, default)
+
     return {
         "benchmark": f"realtime {args.rpm} r/min for {args.duration} s", "machine": machine(),
         # a miss: a schedule that reached the plant after its first edge, or a command that reached
@@ -121,17 +125,17 @@ def bench_realtime(args) -> dict:
         "deadline_misses": late_edges + late_commands,
         "late_edges": late_edges,
         "late_commands": late_commands,
-        "invalid_events": stats.get("cpu1", {}).get("counters", {}).get("invalid_events"),
-        "events": stats.get("cpu1", {}).get("counters", {}).get("events"),
-        "estimate_latency_ms": stats.get("cpu1", {}).get("latency", {}).get("estimate_latency"),
-        "estimate_compute_ms": stats.get("cpu2", {}).get("latency", {}).get("estimate_compute"),
-        "frame_lateness_ms": stats.get("plant", {}).get("latency", {}).get("frame_lateness"),
-        "schedule_margin_min_ms": stats.get("plant", {}).get("values", {}).get("schedule_margin_min_ms"),
-        "schedule_margin_ms": stats.get("plant", {}).get("latency", {}).get("schedule_margin"),
-        "plant_overruns": stats.get("plant", {}).get("counters", {}).get("overruns", 0),
-        "plant_slipped_ms": stats.get("plant", {}).get("values", {}).get("slipped_ms", 0.0),
-        "frame_transport_ms": stats.get("cpu2", {}).get("latency", {}).get("frame_transport"),
-        "frames_lost": stats.get("cpu2", {}).get("counters", {}).get("frames_lost", 0),
+        "invalid_events": stat("cpu1", "counters", "invalid_events"),
+        "events": stat("cpu1", "counters", "events"),
+        "estimate_latency_ms": stat("cpu1", "latency", "estimate_latency"),
+        "estimate_compute_ms": stat("cpu2", "latency", "estimate_compute"),
+        "frame_lateness_ms": stat("plant", "latency", "frame_lateness"),
+        "schedule_margin_min_ms": stat("plant", "values", "schedule_margin_min_ms"),
+        "schedule_margin_ms": stat("plant", "latency", "schedule_margin"),
+        "plant_overruns": stat("plant", "counters", "overruns", 0),
+        "plant_slipped_ms": stat("plant", "values", "slipped_ms", 0.0),
+        "frame_transport_ms": stat("cpu2", "latency", "frame_transport"),
+        "frames_lost": stat("cpu2", "counters", "frames_lost", 0),
         "alive": status["alive"],
         "host_steal_s": None if stolen_before is None else round(steal_s() - stolen_before, 2),
     }

@@ -93,6 +93,14 @@ class _BusBase:
             self.subscribe(topic, (on_message or {}).get(topic))
         self.declare_alive()
 
+    def publish_stats(self, stats) -> None:
+        """Publish a loop's statistics (``common.stats.LoopStats``) with the bus's own:
+        payloads rejected, handler errors and the link faults set on this publisher."""
+        stats.counters["rejected"] = self.rejects.total
+        stats.counters["handler_errors"] = self.handler_errors
+        stats.values["link_faults"] = self.faults.active()
+        self.publish_map("stats", stats.snapshot())
+
     def _reject_map(self) -> None:
         self.rejects.by_reason["map: not_a_map"] = self.rejects.by_reason.get("map: not_a_map", 0) + 1
         self.rejects.total += 1

@@ -1,12 +1,13 @@
 """Batch runs over Zenoh: the three services as processes, the runner listening.
 
 The runner starts plant, CPU2 and CPU1 as child processes on loopback with
-explicit endpoints (or joins a router): each service listens on a TCP port
-(for the operator, the viewer and the runner) and on a Unix socket in a
-directory of the bench's own, and the services link to one another through
-the sockets (a quarter less latency per hop than loopback TCP here), collects commands, estimates and
+explicit endpoints (or joins a router), collects commands, estimates and
 ground truth from the bus into the same per-cycle log as the in-process
-transport, and stops the children when the last cycle is reported. A child
+transport, and stops the children when the last cycle is reported. On
+loopback each service listens on a TCP port (for the operator, the viewer and
+the runner) and on a Unix socket in a directory of the bench's own; the
+services link to one another through the sockets (a quarter less latency per
+hop than loopback TCP here). A child
 that dies ends the run with ``BenchFailure`` and what was collected so far.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 import itertools
 import os
 import queue
+import re
 import shutil
 import signal
 import socket
@@ -118,11 +120,10 @@ def sweep_socket_dirs(root: str | None = None) -> list[str]:
     root = root or tempfile.gettempdir()
     removed = []
     for name in os.listdir(root):
-        parts = name[len(SOCKET_DIR_PREFIX):].split("-", 1) if name.startswith(SOCKET_DIR_PREFIX) else []
-        if len(parts) != 2 or not parts[0].isdigit() or os.path.exists(f"/proc/{parts[0]}"):
-            continue
-        shutil.rmtree(os.path.join(root, name), ignore_errors=True)
-        removed.append(name)
+        owner = re.fullmatch(rf"{SOCKET_DIR_PREFIX}(\d+)-.+", name)
+        if owner and not os.path.exists(f"/proc/{owner[1]}"):
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+            removed.append(name)
     return removed
 
 

@@ -109,8 +109,4 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             next_stats = now + int(stats_period_s * 1e9)
             with handlers.lock:
                 stats.values["setpoints"] = core.setpoints
-                stats.values["link_faults"] = bus.faults.active()
-                stats.counters["rejected"] = bus.rejects.total
-                stats.counters["handler_errors"] = bus.handler_errors
-                snapshot = stats.snapshot()
-            bus.publish_map("stats", snapshot)
+                bus.publish_stats(stats)

@@ -253,9 +253,6 @@ class Cpu2Core:
         self._end_scan = (plan, self._last_tick + 1, running)
         return int(end) if end >= 0 else None
 
-    def _window(self, ring: np.ndarray, first: int, last: int) -> np.ndarray:
-        return windows.ring_window(ring, first, last)
-
     def _finish(self, plan: _Plan | None, end_tick: int | None, why_invalid: str = "") -> EventEstimates:
         """Analyse the event (if it completed) and build its estimates message.
 
@@ -317,18 +314,18 @@ class Cpu2Core:
         x_e0 = self._x_e0
         dt = TICK_S
         t1 = plan.t1_tick
-        lift = self._window(self._lift, t1, plan.t3_tick + PEAK_WINDOW_TICKS)
+        lift = windows.ring_window(self._lift, t1, plan.t3_tick + PEAK_WINDOW_TICKS)
         k_peak = int(np.argmax(lift))
         peak = float(lift[k_peak])
-        _, d1 = detect_delays(self._window(self._coil1, t1, t1 + self._coil1_ticks(plan) - 1), dt)
-        _, d2 = detect_delays(self._window(self._coil2, plan.t3_tick, plan.t3_tick + COIL2_TICKS - 1), dt)
+        _, d1 = detect_delays(windows.ring_window(self._coil1, t1, t1 + self._coil1_ticks(plan) - 1), dt)
+        _, d2 = detect_delays(windows.ring_window(self._coil2, plan.t3_tick, plan.t3_tick + COIL2_TICKS - 1), dt)
         if math.isfinite(d1):
             self.delta1_hat_s = d1
         if math.isfinite(d2):
             self.delta2_hat_s = d2
         t2_rel = self.delta1_hat_s
         k2 = int(math.ceil(t2_rel / dt))
-        supply = float(np.mean(self._window(self._supply, t1 + k2, t1 + max(k_peak, k2))))
+        supply = float(np.mean(windows.ring_window(self._supply, t1 + k2, t1 + max(k_peak, k2))))
         x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
                 - nominal.spring_preload_n) / nominal.spring_rate_n_m
         pulse_s = plan.lag_s + self.delta2_hat_s - self.delta1_hat_s
@@ -346,7 +343,7 @@ class Cpu2Core:
         x_e0 = self._x_e0
         dt = TICK_S
         t1 = plan.t1_tick
-        lift = self._window(self._lift, t1, end_tick)
+        lift = windows.ring_window(self._lift, t1, end_tick)
         k_peak = opening.k_peak
         k5 = plan.t5_tick - t1
         t6_rel = windows.release_time(lift, max(k5, k_peak), wn * wn * (opening.peak - x_e0), dt)

@@ -66,10 +66,8 @@ class _Handlers:
                 bus.publish("estimates", est)
                 stats.latency("estimate_compute", (clock.wall_ns() - arrived) * 1e-9)
                 stats.count("estimates")
-            for est in estimates:  # after publishing: nothing here delays the estimates
-                if not est.valid:
-                    stats.count("invalid_events")
-                    log.info("cycle %d reported without measurements: %s", est.cycle, core.invalid_reasons.get(est.cycle, "?"))
+                if not est.valid:  # logged once published: nothing here delays the estimates
+                    log.info("cycle %d reported without measurements: %s", est.cycle, core.invalid_reasons[est.cycle])
             stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("frames")
 
@@ -110,9 +108,5 @@ def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats
             with handlers.lock:
                 stats.values.update({"zeta_open_hat": core.zeta_open.zeta, "zeta_close_hat": core.zeta_close.zeta,
                                      "converged": core.zeta_open.converged and core.zeta_close.converged,
-                                     "rejected_commands": core.rejected_commands,
-                                     "link_faults": bus.faults.active()})
-                stats.counters["rejected"] = bus.rejects.total
-                stats.counters["handler_errors"] = bus.handler_errors
-                snapshot = stats.snapshot()
-            bus.publish_map("stats", snapshot)
+                                     "rejected_commands": core.rejected_commands})
+                bus.publish_stats(stats)

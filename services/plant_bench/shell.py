@@ -183,10 +183,8 @@ def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_w
         "rtf": sim_s / (wall_ns * 1e-9) if wall_ns > 0 else None, "epoch_wall_ns": epoch_wall,
         "oil_temp_c": core.values["oil_temp_c"], "rpm": core.rpm, "interlock_trips": core.interlock_trips, "watchdog_trips": core.watchdog_trips,
         "late_edges": core.late_edges, "rejected": bus.rejects.total, "injections": core.active_injections(),
-        "link_faults": bus.faults.active(),
     })
-    stats.counters["rejected"] = bus.rejects.total
-    bus.publish_map("stats", stats.snapshot())
+    bus.publish_stats(stats)
 
 
 def _wait_for(bus, services: tuple[str, ...], timeout_s: float, stop: threading.Event) -> None:
