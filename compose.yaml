@@ -28,8 +28,10 @@ services:
     entrypoint: ["python", "-m", "services.plant_bench"]
     command: []
     cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
+    devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting (VALVEBENCH_CPU_LATENCY_US)
     environment:
       <<: *env
+      VALVEBENCH_CPU_LATENCY_US: "0"
       VALVEBENCH_RT_PRIORITY: "10"
 
   cpu2:
@@ -37,8 +39,10 @@ services:
     entrypoint: ["python", "-m", "services.cpu2_fast"]
     command: []
     cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
+    devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting (VALVEBENCH_CPU_LATENCY_US)
     environment:
       <<: *env
+      VALVEBENCH_CPU_LATENCY_US: "0"
       VALVEBENCH_RT_PRIORITY: "20"
 
   cpu1:
@@ -46,8 +50,10 @@ services:
     entrypoint: ["python", "-m", "services.cpu1_event"]
     command: []
     cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
+    devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting (VALVEBENCH_CPU_LATENCY_US)
     environment:
       <<: *env
+      VALVEBENCH_CPU_LATENCY_US: "0"
       VALVEBENCH_RT_PRIORITY: "30"
 
   # the Rerun web viewer: open http://localhost:9090 (ports published 1:1, the viewer's address uses localhost)

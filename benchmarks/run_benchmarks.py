@@ -101,7 +101,8 @@ def bench_realtime(args) -> dict:
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     stolen_before = steal_s()
-    bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports)
+    bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports,
+                        poll_idle=not args.no_poll_idle)
     try:
         # nothing else listens meanwhile: the figures are the three services' own
         time.sleep(args.duration)
@@ -137,6 +138,7 @@ def bench_realtime(args) -> dict:
         "frame_transport_ms": stat("cpu2", "latency", "frame_transport"),
         "frames_lost": stat("cpu2", "counters", "frames_lost", 0),
         "alive": status["alive"],
+        "scheduling": {name: stats.get("values", {}).get("scheduling") for name, stats in status["stats"].items()},
         "host_steal_s": None if stolen_before is None else round(steal_s() - stolen_before, 2),
     }
 
@@ -153,6 +155,8 @@ def main() -> None:
     p.add_argument("--rpm", type=int, choices=[1200, 5000], default=5000)
     p.add_argument("--duration", type=float, default=300.0)
     p.add_argument("--log-dir", default="runs/benchmark-realtime")
+    p.add_argument("--no-poll-idle", action="store_true",
+                   help="Let idle cores halt (the kernel's default) instead of polling while the bench runs.")
     for p in sub.choices.values():
         p.add_argument("--out", default=None)
     args = parser.parse_args()

@@ -59,6 +59,8 @@ class _BusBase:
         self.rejects = RejectCounter(log)
         self.handler_errors = 0
         """Messages whose ``on_message`` handler raised (logged with the traceback)."""
+        self.scheduling: dict[str, object] = {}
+        """How the process is scheduled (real-time priority, CPU latency request), as set up."""
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
 
@@ -95,10 +97,12 @@ class _BusBase:
 
     def publish_stats(self, stats) -> None:
         """Publish a loop's statistics (``common.stats.LoopStats``) with the bus's own:
-        payloads rejected, handler errors and the link faults set on this publisher."""
+        payloads rejected, handler errors, the link faults set on this publisher, and
+        how the process is scheduled."""
         stats.counters["rejected"] = self.rejects.total
         stats.counters["handler_errors"] = self.handler_errors
         stats.values["link_faults"] = self.faults.active()
+        stats.values["scheduling"] = self.scheduling
         self.publish_map("stats", stats.snapshot())
 
     def _reject_map(self) -> None:

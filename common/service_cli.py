@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import signal
 import threading
 from collections.abc import Callable
@@ -47,6 +48,12 @@ def service_options(func: Callable) -> Callable:
         click.option("--rt-priority", type=click.IntRange(1, 99), default=None, envvar="VALVEBENCH_RT_PRIORITY",
                      help="Run under SCHED_FIFO at this priority (needs CAP_SYS_NICE; without it the service "
                           "warns and runs normally). Realtime benches give CPU1 > CPU2 > plant."),
+        click.option("--cpu-latency-us", type=click.IntRange(0, 10_000), default=None,
+                     envvar="VALVEBENCH_CPU_LATENCY_US",
+                     help="While the service runs, ask the kernel to keep CPU wake-up latency under this many µs "
+                          "(PM QoS, /dev/cpu_dma_latency; 0: idle cores poll instead of halting, which on a VM "
+                          "keeps the hypervisor from parking them). Needs write access to the device; without "
+                          "it the service warns and runs normally."),
         click.option("--log-level", type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"]), default="INFO",
                      show_default=True),
     ]
@@ -85,8 +92,6 @@ def pin_cpus(cpus: str | None) -> None:
     """Restrict this process to ``cpus`` ('1', '0,1'); bad lists are a usage error."""
     if not cpus:
         return
-    import os
-
     try:
         wanted = {int(c) for c in cpus.split(",") if c.strip()}
         os.sched_setaffinity(0, wanted)
@@ -102,14 +107,42 @@ def set_realtime_priority(priority: int | None, log: logging.Logger) -> bool:
     """
     if priority is None:
         return False
-    import os
-
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (PermissionError, OSError) as exc:
         log.warning("running without real-time priority (SCHED_FIFO %d refused: %s)", priority, exc)
         return False
     return True
+
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def request_cpu_latency(latency_us: int | None, log: logging.Logger, device: str = CPU_LATENCY_DEVICE) -> int | None:
+    """Hold a PM QoS request for CPU wake-up latency of at most ``latency_us``; the open descriptor.
+
+    The kernel keeps the request while the descriptor is open (it lapses when the
+    process exits, however it exits) and honours the smallest of all requests. With
+    0, an idle core polls rather than halts: on a virtual machine a halted vCPU must be
+    woken by the host, which here took up to ~10 ms a few times a minute, one core at a
+    time (docs/architecture.md). None, with a warning, where the device is not writable.
+    """
+    if latency_us is None:
+        return None
+    import struct
+
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        log.warning("running without a CPU latency request (%s: %s)", device, exc.strerror or exc)
+        return None
+    try:
+        os.write(fd, struct.pack("=i", latency_us))
+    except OSError as exc:
+        os.close(fd)
+        log.warning("running without a CPU latency request (%s refused %d µs: %s)", device, latency_us, exc)
+        return None
+    return fd
 
 
 def setup_logging(level: str, service: str) -> logging.Logger:
@@ -141,8 +174,14 @@ class ServiceContext:
         warm_up()  # compile or load the numeric kernels before the loop must keep up
         # after the warm-up (it is not real-time work), before Zenoh's threads start (they inherit it)
         self.realtime_priority = set_realtime_priority(options["rt_priority"], self.log)
+        self.cpu_latency_fd = request_cpu_latency(options["cpu_latency_us"], self.log)
         self.bus = ZenohBus.open(zenoh_options(options["zenoh_mode"], options["connect"], options["listen"],
                                                options["user"], options["password"]), options["bench_id"], service)
+        self.bus.scheduling = {
+            "cpus": sorted(os.sched_getaffinity(0)),
+            "rt_priority": options["rt_priority"] if self.realtime_priority else None,
+            "cpu_latency_us": options["cpu_latency_us"] if self.cpu_latency_fd is not None else None,
+        }
         if watch_alive:
             self.bus.watch_alive()
         # what was built up to here lives as long as the service: keep the cyclic garbage
@@ -156,3 +195,5 @@ class ServiceContext:
 
     def __exit__(self, *exc) -> None:
         self.bus.close()
+        if self.cpu_latency_fd is not None:
+            os.close(self.cpu_latency_fd)  # the request lapses with it

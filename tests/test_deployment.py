@@ -58,6 +58,10 @@ def test_compose_file_is_valid_and_wired_through_the_router() -> None:
         assert env["VALVEBENCH_CONNECT"] == "tcp/router:7447", "services reach the router by service name"
         assert "router" in svc["depends_on"]
         assert svc.get("init") is True
+        # realtime: SCHED_FIFO and the PM QoS device the services hold while they run
+        assert "SYS_NICE" in svc["cap_add"]
+        assert any(d.split(":")[0] == "/dev/cpu_dma_latency" for d in svc["devices"])
+        assert env["VALVEBENCH_CPU_LATENCY_US"] == "0"
 
 
 def test_compose_environment_is_understood_by_the_services() -> None:

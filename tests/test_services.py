@@ -325,6 +325,77 @@ def test_a_realtime_bench_runs_cpu1_above_cpu2_above_the_plant_under_sched_fifo(
         bench.stop()
 
 
+def _cpu_latency_request_us() -> int | None:
+    """The kernel's current aggregate CPU latency request (reading the device returns it)."""
+    import struct
+
+    try:
+        with open("/dev/cpu_dma_latency", "rb") as device:
+            return struct.unpack("=i", device.read(4))[0]
+    except OSError:
+        return None
+
+
+def _status_once_up(bench, bench_id: str, timeout_s: float = 30.0) -> dict:
+    """The bench's status once all three services have published their statistics."""
+    from valvebench.operator import gather_status, open_operator
+
+    bus = open_operator(bench_id, bench.endpoints)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            status = gather_status(bus, 1.2)
+            if {"plant", "cpu2", "cpu1"} <= set(status["stats"]) or time.monotonic() > deadline:
+                return status
+    finally:
+        bus.close()
+
+
+def test_a_realtime_bench_holds_idle_cores_polling_while_it_runs_and_lets_go_when_it_stops(tmp_path: Path) -> None:
+    """The PM QoS request is in force (the kernel reports 0 µs) only while the services run."""
+    before = _cpu_latency_request_us()
+    if before is None:
+        pytest.skip("/dev/cpu_dma_latency is not readable here (needs root; CI runs as root)")
+    assert before > 0, "another process already holds a zero-latency request: the test could not tell"
+    bench = start_bench(["--scenario", "paper-cl-5000"], "qos", "realtime", 25, log_dir=str(tmp_path))
+    try:
+        status = _status_once_up(bench, "qos")
+        assert _cpu_latency_request_us() == 0
+        for name in ("plant", "cpu2", "cpu1"):
+            assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] == 0, name
+    finally:
+        bench.stop()
+    assert _cpu_latency_request_us() == before
+    # a bench told not to poll leaves the kernel's default alone
+    bench = start_bench(["--scenario", "paper-cl-5000"], "qos2", "realtime", 25, log_dir=str(tmp_path),
+                        poll_idle=False)
+    try:
+        status = _status_once_up(bench, "qos2")
+        for name in ("plant", "cpu2", "cpu1"):
+            assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] is None, name
+        assert _cpu_latency_request_us() == before
+    finally:
+        bench.stop()
+
+
+def test_a_cpu_latency_request_writes_the_value_and_a_refusal_warns(tmp_path: Path, caplog) -> None:
+    import logging
+    import struct
+
+    from common import service_cli
+
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    fd = service_cli.request_cpu_latency(0, logging.getLogger("plant"), device=str(device))
+    assert fd is not None
+    os.close(fd)
+    assert struct.unpack("=i", device.read_bytes()) == (0,)
+    with caplog.at_level(logging.WARNING):
+        assert service_cli.request_cpu_latency(0, logging.getLogger("plant"), str(tmp_path / "absent")) is None
+    assert "without a CPU latency request" in caplog.text
+    assert service_cli.request_cpu_latency(None, logging.getLogger("plant"), str(device)) is None
+
+
 def test_without_the_right_to_real_time_priority_a_service_warns_and_runs_normally(monkeypatch, caplog) -> None:
     import logging
 

@@ -200,8 +200,12 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also record the bench to this .rrd file.")
 @click.option("--web-port", type=click.IntRange(1, 65534), default=9090, show_default=True)
+@click.option("--poll-idle/--no-poll-idle", default=True, show_default=True,
+              help="Realtime: while the bench runs, idle cores poll instead of halting (PM QoS; needs root). "
+                   "On a VM this keeps the host from waking the controllers' core late; it costs the cores' "
+                   "idle time.")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
-       rrd_path: Path | None, web_port: int) -> None:
+       rrd_path: Path | None, web_port: int, poll_idle: bool) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -221,7 +225,8 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
 
     signal_mod.signal(signal_mod.SIGTERM, on_term)
     ports = [port_base + i for i in range(3)]
-    bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports)
+    bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
+                        poll_idle=poll_idle)
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1 on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
     if viewer:

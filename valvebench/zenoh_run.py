@@ -40,6 +40,11 @@ REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
 """Realtime SCHED_FIFO priorities (where permitted): CPU1 above CPU2 so that the estimates,
 once published, are taken at once rather than after CPU2's next frame; the plant above the
 rest of the machine so that its pacing holds."""
+REALTIME_CPU_LATENCY_US = 0
+"""Realtime benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores
+poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~10 ms late
+by the host, one core at a time; that is what made a controller miss while the plant ran on.
+Polling took 5-minute runs at 5000 r/min from 0-4 misses to 0 (docs/architecture.md)."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
 FINISHED_QUIET_S = 3.0
@@ -140,8 +145,12 @@ def _die_with_parent() -> None:
 def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
                 router: str | None = None, log_dir: str | None = None,
                 extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
-                credentials: dict[str, str] | None = None) -> Bench:
-    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``."""
+                credentials: dict[str, str] | None = None, poll_idle: bool = True) -> Bench:
+    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``.
+
+    Realtime benches are pinned, run under SCHED_FIFO and (``poll_idle``) keep idle
+    cores polling, each where the system permits it.
+    """
     bench = Bench()
     if router is None:
         listens = [loopback_endpoint(p) for p in (ports or free_ports(len(SERVICES)))]
@@ -163,6 +172,8 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             args += ["--cpus", str(REALTIME_CPUS[name](os.cpu_count()))]
         if mode == "realtime":
             args += ["--rt-priority", str(REALTIME_PRIORITY[name])]
+            if poll_idle:
+                args += ["--cpu-latency-us", str(REALTIME_CPU_LATENCY_US)]
         args += (extra or {}).get(name, [])
         if credentials is not None:
             env_name = dict(env, VALVEBENCH_USER=name, VALVEBENCH_PASSWORD=credentials[name])
