@@ -37,6 +37,25 @@ log = logging.getLogger(__name__)
 
 MAX_MAP_BYTES = 65536
 
+_receiving_thread = threading.local()
+
+
+def keep_thread_state() -> None:
+    """Keep the Python state of the calling (transport-created) thread between callbacks.
+
+    Zenoh calls Python from threads of its own, through ``PyGILState_Ensure`` and
+    ``PyGILState_Release``: each callback created a fresh thread state and freed it after,
+    and with it the frame stack (mmap, page faults, munmap; about 1000 page faults a
+    second in CPU2 at 1 ms frames). One extra, never-released ``PyGILState_Ensure`` per
+    thread keeps the state, its frame stack and this thread-local alive. Idempotent.
+    """
+    if getattr(_receiving_thread, "kept", False):
+        return
+    import ctypes
+
+    ctypes.pythonapi.PyGILState_Ensure()
+    _receiving_thread.kept = True
+
 
 def _decode_map(data: bytes) -> dict | None:
     """A plain msgpack map (loop statistics), or None if it is not one."""
@@ -66,6 +85,7 @@ class _BusBase:
 
     def _deliver(self, topic_name: str, data: bytes, on_message: Callable[[object], None] | None = None) -> None:
         rx_wall_ns = time.time_ns()
+        keep_thread_state()
         topic = topics.TOPICS[topic_name]
         if topic.message_type is None:
             value = _decode_map(data)

@@ -290,6 +290,38 @@ def test_the_bus_stamps_arrival_hands_handled_topics_over_directly_and_never_sen
         listener.close()
 
 
+def test_zenoh_receiving_threads_keep_their_python_state_between_callbacks() -> None:
+    """A thread-local set in one callback is still there in the next on the same thread.
+
+    Without ``keep_thread_state`` every callback ran in a fresh Python thread state (and
+    allocated and freed a frame stack: ~1000 page faults a second in CPU2)."""
+    port = free_ports(1)[0]
+    listener = ZenohBus.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "tstate", "cpu2")
+    talker = ZenohBus.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), "tstate", "cpu1")
+    local = threading.local()
+    seen: list[bool] = []
+
+    def handler(msg) -> None:
+        seen.append(getattr(local, "visited", False))
+        local.visited = True
+
+    try:
+        listener.join(("command",), {"command": handler})
+        deadline = time.monotonic() + 10.0
+        while len(seen) < 50 and time.monotonic() < deadline:
+            talker.publish("command", EventCommand(header=Header(seq=len(seen), sender="cpu1"), cycle=1,
+                                                   sol1_on_deg=10.0, lag_s=5e-3, sol1_off_deg=300.0,
+                                                   closed_loop=True, ref_lift_m=8e-3, lift_error_m=0.0,
+                                                   lag_ff_s=5e-3, lag_p_s=0.0, lag_i_s=0.0))
+            time.sleep(0.005)
+        assert len(seen) >= 50
+        # the first callback on each receiving thread finds nothing; every later one finds its mark
+        assert seen.count(False) <= 4 and all(seen[-20:])
+    finally:
+        talker.close()
+        listener.close()
+
+
 def test_a_realtime_bench_runs_cpu1_above_cpu2_above_the_plant_under_sched_fifo(tmp_path: Path) -> None:
     """The main thread and Zenoh's runtime threads of each service carry its SCHED_FIFO priority.
 
