@@ -440,7 +440,7 @@ def test_an_event_reported_without_measurements_says_why() -> None:
 
 
 def test_a_command_for_a_cycle_already_reported_is_a_late_command() -> None:
-    """Its cycle began unscheduled (reported invalid at once); the command is refused and counted late."""
+    """Its cycle was reported unscheduled (no command by its start: none came before); the command is refused and counted late."""
     from common.messages import Frame
 
     core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
@@ -452,3 +452,42 @@ def test_a_command_for_a_cycle_already_reported_is_a_late_command() -> None:
     refused = core.on_command(_command(0))
     assert refused.edge_tick.shape == (0,) and core.late_commands == 1 and core.rejected_commands == 0
     assert core.on_command(_command(1)).edge_tick.shape == (4,) and core.late_commands == 1
+
+
+def test_a_command_is_due_by_its_first_edge_not_by_the_start_of_its_cycle() -> None:
+    """CPU2 waits for a cycle's command until its first edge would be due (at the last
+    command's solenoid-1 angle); a command that comes after its cycle began but before
+    its first edge still applies, one that comes after is a late command."""
+    from common.messages import Frame
+
+    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
+    zeros = np.zeros(25)
+    reported: dict[int, str] = {}
+    last_tick = [-1]
+
+    def run_to(tick: int) -> None:
+        """1 ms frames (25 ticks) up to ``tick``; a cycle is 600 ticks (24 ms) at 5000 r/min."""
+        while last_tick[0] < tick:
+            tick0 = last_tick[0] + 1
+            crank = (np.arange(tick0, tick0 + 25) * DEG_PER_CYCLE / 600.0) % DEG_PER_CYCLE
+            for est in core.on_frame(Frame(header=Header(seq=tick0 // 25), tick0=tick0, rpm=5000.0,
+                                           cycle0=tick0 // 600, lift_m=zeros, coil1_a=zeros, coil2_a=zeros,
+                                           supply_pa=zeros + 6e5, crank_deg=crank)):
+                reported[est.cycle] = core.invalid_reasons[est.cycle]
+            last_tick[0] = tick0 + 24
+
+    run_to(24)
+    assert reported == {0: "nothing scheduled"}  # no command yet: due at the cycle's start
+    assert core.on_command(_command(1, on_deg=180.0)).edge_tick[0] == 600 + 150  # 180° = 150 ticks
+    run_to(1299)  # cycle 2 began at 1200; its first edge is due at 1350 (180°, as the last command)
+    assert 2 not in reported
+    schedule = core.on_command(_command(2, on_deg=180.0))
+    assert list(schedule.edge_tick[:1]) == [1350] and core.late_commands == 0
+    run_to(1949)  # cycle 3: due at 1950
+    assert 3 not in reported
+    run_to(1974)
+    assert reported[3] == "nothing scheduled"
+    assert core.on_command(_command(3, on_deg=180.0)).edge_tick.shape == (0,) and core.late_commands == 1
+    run_to(2449)  # cycle 4 began at 2400: a command whose own first edge (30°: 2425) has passed is late
+    assert core.on_command(_command(4, on_deg=30.0)).edge_tick.shape == (0,) and core.late_commands == 2
+    assert core.rejected_commands == 0

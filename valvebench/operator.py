@@ -64,8 +64,8 @@ def deadline_misses(status: dict) -> tuple[int, int]:
 
     A deadline miss is either: a schedule that reached the plant after its
     first edge (the plant's ``late_edges``), or a command that reached CPU2
-    after its cycle began (CPU2's ``late_commands``: it had reported the cycle
-    unscheduled and refuses it).
+    too late to apply (CPU2's ``late_commands``: CPU2 had seen its first edge's
+    tick pass, or had reported its cycle unscheduled, and refuses it).
     """
     stats = status.get("stats", {})
     return (stats.get("plant", {}).get("counters", {}).get("late_edges", 0),

@@ -91,6 +91,9 @@ class Cpu2Core:
         self._plans: dict[int, _Plan] = {}
         self._report_cycle: int | None = None
         """Next cycle to report; set from the first frame seen."""
+        self._expected_on_deg = 0.0
+        """Solenoid-1 angle of the last command: where the next command's first edge is
+        expected, so how long CPU2 waits for it before reporting its cycle unscheduled."""
         self._opening: _Opening | None = None
         self._end_scan: tuple[_Plan, int, float] | None = None
         """(plan, next tick to scan, running maximum) of the search for the window end."""
@@ -104,7 +107,8 @@ class Cpu2Core:
         self._seq = 0
         self.rejected_commands = 0
         self.late_commands = 0
-        """Commands that came after their cycle began (CPU2 had reported it unscheduled): misses."""
+        """Commands that came too late to apply: their first edge's tick had passed, or CPU2
+        had reported their cycle unscheduled. Deadline misses."""
         self.invalid_reasons: dict[int, str] = {}
         """Why each event reported without measurements by the last ``on_frame`` was so, by cycle."""
 
@@ -133,28 +137,30 @@ class Cpu2Core:
         """Solenoid edges for ``cmd``'s cycle, crank-synchronised on the 40 µs grid.
 
         A command that is not physically sensible (solenoid 1 off before
-        solenoid 2 on, angles outside the cycle: ``rejected_commands``), or for a
-        cycle already reported (it came after its cycle began: a deadline miss,
-        ``late_commands``), is refused: the schedule then has no edges (the valve
-        stays shut) but still grants the horizon.
+        solenoid 2 on, angles outside the cycle: ``rejected_commands``), or that
+        came too late to apply (CPU2 has seen its first edge's tick pass, or has
+        reported its cycle unscheduled: a deadline miss, ``late_commands``), is
+        refused: the schedule then has no edges (the valve stays shut) but still
+        grants the horizon.
         """
         self._seq += 1
         header = Header(seq=self._seq, t_ns=max(self._last_tick + 1, 0) * TICK_NS,
                         sample_t_ns=cmd.header.sample_t_ns, sender=self.sender)
         horizon = self.cycle_start_tick(cmd.cycle + 1)
-        reported = self._report_cycle is not None and cmd.cycle < self._report_cycle
         sensible = (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
                     and 0.5e-3 <= cmd.lag_s <= 12e-3)
-        if reported or not sensible:
-            if reported:
-                self.late_commands += 1
-            else:
+        start = self.cycle_start_tick(cmd.cycle)
+        t1 = start + ticks_to_reach(0.0, cmd.sol1_on_deg, self._rpm) if sensible else start
+        late = (self._report_cycle is not None and cmd.cycle < self._report_cycle) or self._last_tick >= t1
+        if late or not sensible:
+            if not sensible:
                 self.rejected_commands += 1
+            else:
+                self.late_commands += 1
             empty = np.zeros(0, dtype=np.int64)
             return SolenoidSchedule(header=header, cycle=cmd.cycle, edge_tick=empty, channel=empty.astype(np.int8),
                                     level=empty.astype(np.int8), horizon_tick=horizon)
-        start = self.cycle_start_tick(cmd.cycle)
-        t1 = start + ticks_to_reach(0.0, cmd.sol1_on_deg, self._rpm)
+        self._expected_on_deg = cmd.sol1_on_deg
         t3 = t1 + int(round(cmd.lag_s / TICK_S))
         t5 = max(start + ticks_to_reach(0.0, cmd.sol1_off_deg, self._rpm), t3 + 1)
         t_release2 = t3 + int(round(SOL2_HOLD_S / TICK_S))
@@ -180,6 +186,7 @@ class Cpu2Core:
         self._last_tick = -1
         self._gaps.clear()
         self._plans.clear()
+        self._expected_on_deg = 0.0
         self._opening = None
         self._end_scan = None
         self._report_cycle = None
@@ -231,11 +238,16 @@ class Cpu2Core:
             if end is not None and end <= timeout_tick and self._opening is not None:
                 lost = self._has_gap(plan.t1_tick, end)
                 return self._finish(plan, None if lost else end, "samples lost" if lost else "")
-        if self._last_tick >= timeout_tick or (plan is None and self._last_tick >= self.cycle_start_tick(cycle)):
-            # nothing was scheduled for this cycle: say so at once, leaving CPU1 a whole
-            # cycle to command the next one (a bench joining or recovering starts here)
+        if self._last_tick >= timeout_tick or (plan is None and self._last_tick >= self._command_due_tick(cycle)):
+            # nothing was scheduled for this cycle by the time its first edge was due: say so
+            # at once, leaving CPU1 most of a cycle to command the next one (a bench joining or
+            # recovering starts here)
             return self._finish(plan, None, "nothing scheduled" if plan is None else "no window end by the timeout")
         return None
+
+    def _command_due_tick(self, cycle: int) -> int:
+        """Tick by which ``cycle``'s command is due: its first edge, at the last command's angle."""
+        return self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self._expected_on_deg, self._rpm)
 
     def _find_window_end(self, plan: _Plan) -> int | None:
         """First tick after t5 where the lift falls through the closing threshold.
