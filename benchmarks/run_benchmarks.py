@@ -122,7 +122,7 @@ def bench_realtime(args) -> dict:
     return {
         "benchmark": f"realtime {args.rpm} r/min for {args.duration} s", "machine": machine(),
         # a miss: a schedule that reached the plant after its first edge, or a command that reached
-        # CPU2 after its cycle began (refused: the cycle was already reported unscheduled)
+        # CPU2 after its first edge was due (refused)
         "deadline_misses": late_edges + late_commands,
         "late_edges": late_edges,
         "late_commands": late_commands,
@@ -136,6 +136,12 @@ def bench_realtime(args) -> dict:
         "plant_overruns": stat("plant", "counters", "overruns", 0),
         "plant_slipped_ms": stat("plant", "values", "slipped_ms", 0.0),
         "frame_transport_ms": stat("cpu2", "latency", "frame_transport"),
+        # the rest of the chain, estimates → command → schedule → applied by the plant
+        "cpu1_event_exec_ms": stat("cpu1", "latency", "event_exec"),
+        "command_transport_ms": stat("cpu2", "latency", "command_transport"),
+        "command_margin_ms": stat("cpu2", "latency", "command_margin"),
+        "schedule_transport_ms": stat("plant", "latency", "schedule_transport"),
+        "schedule_wait_ms": stat("plant", "latency", "schedule_wait"),
         "frames_lost": stat("cpu2", "counters", "frames_lost", 0),
         "alive": status["alive"],
         "scheduling": {name: stats.get("values", {}).get("scheduling") for name, stats in status["stats"].items()},

@@ -395,6 +395,14 @@ def test_a_realtime_bench_holds_idle_cores_polling_while_it_runs_and_lets_go_whe
         assert _cpu_latency_request_us() == 0
         for name in ("plant", "cpu2", "cpu1"):
             assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] == 0, name
+        # every link of the chain estimates → command → schedule → plant is timed
+        time.sleep(1.5)
+        latency = {name: stats["latency"] for name, stats in _status_once_up(bench, "qos")["stats"].items()}
+        for service, figure in (("cpu1", "estimate_latency"), ("cpu2", "command_transport"),
+                                ("cpu2", "command_margin"), ("plant", "schedule_transport"),
+                                ("plant", "schedule_wait")):
+            summary = latency[service][figure]
+            assert summary["n"] > 0 and 0.0 <= summary["p50_ms"] < 24.0, (service, figure, summary)
     finally:
         bench.stop()
     assert _cpu_latency_request_us() == before

@@ -52,6 +52,7 @@ class _Handlers:
             self.started = True
             t0 = clock.now_ns()
             cmd = core.on_estimates(msg)
+            cmd.header.wall_ns = clock.wall_ns()  # CPU2 measures the link from here
             self.bus.publish("command", cmd)
             stats.latency("event_exec", (clock.now_ns() - t0) * 1e-9)
             stats.count("events")

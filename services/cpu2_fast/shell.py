@@ -22,7 +22,7 @@ from common.clock import MonotonicClock
 from common.link_faults import answer_link_injection
 from common.messages import EventCommand, Frame, Injection
 from common.stats import LoopStats
-from common.timebase import TICK_NS
+from common.timebase import TICK_NS, TICK_S
 from services.cpu2_fast.core import Cpu2Core
 
 log = logging.getLogger("cpu2")
@@ -73,17 +73,24 @@ class _Handlers:
 
     def on_command(self, msg: EventCommand) -> None:
         with self.lock:
+            if msg.header.wall_ns:
+                arrived = msg.header.rx_wall_ns or self.clock.wall_ns()
+                self.stats.latency("command_transport", max(arrived - msg.header.wall_ns, 0) * 1e-9)
             if msg.cycle in self.scheduled:  # CPU1 repeats its first command until it is heard
                 self.stats.count("duplicate_commands")
                 return
             self.scheduled.add(msg.cycle)
             self.scheduled.discard(msg.cycle - 64)
             late = self.core.late_commands
-            self.bus.publish("schedule", self.core.on_command(msg))
+            schedule = self.core.on_command(msg)
+            schedule.header.wall_ns = self.clock.wall_ns()  # the plant measures the link from here
+            self.bus.publish("schedule", schedule)
             self.stats.count("schedules")
+            if schedule.edge_tick.size:  # how long before its first edge the command came (CPU2's view)
+                self.stats.latency("command_margin", (int(schedule.edge_tick[0]) - self.core.last_tick) * TICK_S)
             if self.core.late_commands != late:
                 self.stats.count("late_commands")
-                log.warning("deadline miss: the command of cycle %d came after its cycle began", msg.cycle)
+                log.warning("deadline miss: the command of cycle %d came too late to apply", msg.cycle)
 
 
 def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
