@@ -106,8 +106,8 @@ class _StallingClock:
         self.t = max(self.t, t_ns) + (self.stall_ns if self.calls == self.stall_at_call else 0)
 
 
-@pytest.mark.parametrize("stall_ms", [2, 50])
-def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: int) -> None:
+@pytest.mark.parametrize("stall_ms", [0.6, 2, 50])
+def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: float) -> None:
     """Up to max_catch_up_s the plant catches up; a longer stall is an overrun and time slips."""
     import threading
 
@@ -117,7 +117,7 @@ def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: in
     network = LocalNetwork()
     bus, listener = network.bus("t", "plant"), network.bus("t", "operator")
     listener.subscribe("stats")
-    clock = _StallingClock(stall_at_call=30, stall_ns=stall_ms * 10**6)
+    clock = _StallingClock(stall_at_call=30, stall_ns=int(stall_ms * 10**6))
     settings = shell.PlantShellSettings(mode="realtime", participants=(), max_cycles=3, stats_period_s=3600.0)
     plant = PlantCore(PlantConfig(rpm=5000.0))
     shell.run(bus, clock, plant, settings, threading.Event())

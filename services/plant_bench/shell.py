@@ -43,8 +43,10 @@ class PlantShellSettings:
     stats_period_s: float = 1.0
     watchdog_cycles: float = 1.5
     """Realtime: with no schedule for this many engine cycles (simulated) the solenoids are switched off."""
-    max_catch_up_s: float = 4e-3
-    """Realtime: lateness the plant makes up by running frames back to back; beyond it, it slips."""
+    max_catch_up_s: float = 1e-3
+    """Realtime: lateness the plant makes up by running frames back to back; beyond it, it slips.
+    One default frame: lateness past it means the machine was taken away (p99 0.13 ms
+    otherwise), and catching up would spend the controllers' margin on the plant's stall."""
     max_cycles: int | None = None
     """Stop after this many engine cycles (None: run until stopped)."""
 
