@@ -27,3 +27,19 @@ def test_no_samples_summarise_as_none() -> None:
     stats.latency("lat", 1e-3)
     stats.latencies["empty"] = type(stats.latencies["lat"])()
     assert stats.snapshot()["latency"]["empty"] == {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+
+
+def test_the_wakeup_stall_probe_tells_a_stall_of_one_core_from_a_stall_of_all() -> None:
+    """benchmarks/wakeup_stalls.py: only a stall over 5 ms with no overlapping stall elsewhere is 'alone'."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "wakeup_stalls.py"
+    spec = importlib.util.spec_from_file_location("wakeup_stalls", path)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    late = {0: [(1.000, 0.050), (2.000, 0.008), (3.000, 0.002)],  # (start s, length s)
+            1: [(1.010, 0.020), (5.000, 0.004)]}
+    out = probe.summary(late, 60.0)
+    assert out["cpu0"] == {"late_over_1ms_per_min": 3.0, "worst_ms": 50.0, "alone_over_5ms": 1, "alone_worst_ms": 8.0}
+    assert out["cpu1"] == {"late_over_1ms_per_min": 2.0, "worst_ms": 20.0, "alone_over_5ms": 0, "alone_worst_ms": 0.0}
