@@ -172,3 +172,22 @@ def test_a_killed_run_leaves_a_readable_partial_report_and_recording(tmp_path: P
     chunks = RrdReader(str(out / "recording.rrd")).stream().filter(content="/plant/frame/lift").to_chunks()
     samples = sum(chunk.to_record_batch().num_rows for chunk in chunks)
     assert samples > 0
+
+
+def test_the_live_status_line_keeps_what_a_short_window_missed() -> None:
+    """Statistics come once a second; a half-second window that misses one keeps the last."""
+    from valvebench.cli import _status_line
+    from valvebench.operator import carry_status
+
+    first = {"alive": ["cpu1", "cpu2", "plant"],
+             "stats": {"plant": {"values": {"oil_temp_c": 40.0}, "counters": {"late_edges": 1}},
+                       "cpu2": {"counters": {"late_commands": 2}}},
+             "last_event": {"cycle": 7, "lift_mm": 8.9, "zeta_open_hat": 1.1, "zeta_close_hat": 1.3},
+             "last_command": {"cycle": 8, "closed_loop": True, "ref_mm": 9.0}}
+    window = {"alive": ["cpu1", "cpu2", "plant"], "stats": {"cpu1": {"values": {}}},
+              "last_event": {"cycle": 8, "lift_mm": 9.1, "zeta_open_hat": 1.1, "zeta_close_hat": 1.3}}
+    shown = carry_status(carry_status(None, first), window)
+    line = _status_line(shown)
+    assert "cycle 8" in line and "lift 9.10 mm" in line and "ref 9.00 mm" in line
+    assert "oil 40.0 °C" in line and "misses 3" in line
+    assert _status_line(window).count("–") >= 2 and "misses 0" in _status_line(window)  # what it was before

@@ -209,7 +209,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
-    from valvebench.operator import gather_status, open_operator
+    from valvebench.operator import carry_status, gather_status, open_operator
     from valvebench.zenoh_run import start_bench
 
     try:
@@ -241,6 +241,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
             click.echo(f"Rerun web viewer: http://localhost:{web_port} (no display here)", err=True)
     bus = open_operator(bench_id, bench.endpoints)
     code = 0
+    shown = None
     try:
         while not stopping["now"]:
             dead = bench.dead()
@@ -248,7 +249,8 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
                 click.echo(f"\nerror: {', '.join(dead)} exited; see {log_dir}", err=True)
                 code = 1
                 break
-            click.echo("\r" + _status_line(gather_status(bus, 0.5)) + "   ", nl=False, err=True)
+            shown = carry_status(shown, gather_status(bus, 0.5))
+            click.echo("\r" + _status_line(shown) + "   ", nl=False, err=True)
     except KeyboardInterrupt:
         pass
     finally:

@@ -93,6 +93,23 @@ def gather_status(bus, wait_s: float = 1.5) -> dict:
     return out
 
 
+def carry_status(previous: dict | None, new: dict) -> dict:
+    """``new`` (a `gather_status` map) with what its short window missed taken from ``previous``.
+
+    Services publish their statistics once a second; a live status line that listens
+    for half a second sees each service every other time. Without this the line's oil
+    temperature and miss count flickered to "–" and 0 in between.
+    """
+    if previous is None:
+        return new
+    out = dict(new)
+    out["stats"] = {**previous.get("stats", {}), **new.get("stats", {})}
+    for key in ("last_event", "last_command"):
+        if key not in new and key in previous:
+            out[key] = previous[key]
+    return out
+
+
 def collect_events(bus, seconds: float, lifts: list[float] | None = None) -> list[tuple[EventEstimates,
                                                                                      EventCommand | None]]:
     """(estimates, the command for the same cycle) seen on the bus for ``seconds``, by cycle.
