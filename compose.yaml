@@ -14,6 +14,14 @@ x-service: &service
     VALVEBENCH_CONNECT: tcp/router:7447
     VALVEBENCH_SCENARIO: paper-steps-1200
 
+# what the three control services add for realtime (each warns and runs normally without it)
+x-realtime: &realtime
+  cap_add: [SYS_NICE]                # SCHED_FIFO (CPU1 > CPU2 > plant)
+  devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting
+x-realtime-env: &realtime_env
+  <<: *env
+  VALVEBENCH_CPU_LATENCY_US: "0"
+
 services:
   router:
     build: .
@@ -24,36 +32,27 @@ services:
     ports: ["7447:7447"]
 
   plant:
-    <<: *service
+    <<: [*service, *realtime]
     entrypoint: ["python", "-m", "services.plant_bench"]
     command: []
-    cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
-    devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting (VALVEBENCH_CPU_LATENCY_US)
     environment:
-      <<: *env
-      VALVEBENCH_CPU_LATENCY_US: "0"
+      <<: *realtime_env
       VALVEBENCH_RT_PRIORITY: "10"
 
   cpu2:
-    <<: *service
+    <<: [*service, *realtime]
     entrypoint: ["python", "-m", "services.cpu2_fast"]
     command: []
-    cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
-    devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting (VALVEBENCH_CPU_LATENCY_US)
     environment:
-      <<: *env
-      VALVEBENCH_CPU_LATENCY_US: "0"
+      <<: *realtime_env
       VALVEBENCH_RT_PRIORITY: "20"
 
   cpu1:
-    <<: *service
+    <<: [*service, *realtime]
     entrypoint: ["python", "-m", "services.cpu1_event"]
     command: []
-    cap_add: [SYS_NICE]           # SCHED_FIFO (CPU1 > CPU2 > plant); without it the service warns and runs
-    devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting (VALVEBENCH_CPU_LATENCY_US)
     environment:
-      <<: *env
-      VALVEBENCH_CPU_LATENCY_US: "0"
+      <<: *realtime_env
       VALVEBENCH_RT_PRIORITY: "30"
 
   # the Rerun web viewer: open http://localhost:9090 (ports published 1:1, the viewer's address uses localhost)

@@ -78,6 +78,16 @@ class LoopStats:
     def latency(self, name: str, seconds: float) -> None:
         self.latencies.setdefault(name, LatencyHistogram()).add(seconds)
 
+    def link(self, name: str, header, now_wall_ns: int) -> int:
+        """Record a message's time from its sender's wall stamp (``header.wall_ns``) to its
+        arrival here (``header.rx_wall_ns``, else ``now_wall_ns``); the arrival time.
+
+        A message its sender did not stamp is not timed."""
+        arrived = header.rx_wall_ns or now_wall_ns
+        if header.wall_ns:
+            self.latency(name, max(arrived - header.wall_ns, 0) * 1e-9)
+        return arrived
+
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
 

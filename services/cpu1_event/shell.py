@@ -45,10 +45,9 @@ class _Handlers:
     def on_estimates(self, msg: EventEstimates) -> None:
         clock, core, stats = self.clock, self.core, self.stats
         with self.lock:
-            if msg.header.wall_ns and self.started:
+            if self.started:
                 # from the closing-window frame reaching CPU2 to these estimates reaching CPU1
-                arrived = msg.header.rx_wall_ns or clock.wall_ns()
-                stats.latency("estimate_latency", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+                stats.link("estimate_latency", msg.header, clock.wall_ns())
             self.started = True
             t0 = clock.now_ns()
             cmd = core.on_estimates(msg)

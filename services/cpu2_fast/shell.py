@@ -45,9 +45,7 @@ class _Handlers:
     def on_frame(self, msg: Frame) -> None:
         bus, clock, core, stats = self.bus, self.clock, self.core, self.stats
         with self.lock:
-            arrived = msg.header.rx_wall_ns or clock.wall_ns()
-            if msg.header.wall_ns:
-                stats.latency("frame_transport", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+            arrived = stats.link("frame_transport", msg.header, clock.wall_ns())
             last_seq = self.last_seq
             if last_seq is not None and msg.header.seq != last_seq + 1:
                 stats.count("frames_lost" if msg.header.seq > last_seq + 1 else "frames_out_of_order",
@@ -73,9 +71,7 @@ class _Handlers:
 
     def on_command(self, msg: EventCommand) -> None:
         with self.lock:
-            if msg.header.wall_ns:
-                arrived = msg.header.rx_wall_ns or self.clock.wall_ns()
-                self.stats.latency("command_transport", max(arrived - msg.header.wall_ns, 0) * 1e-9)
+            self.stats.link("command_transport", msg.header, self.clock.wall_ns())
             if msg.cycle in self.scheduled:  # CPU1 repeats its first command until it is heard
                 self.stats.count("duplicate_commands")
                 return

@@ -68,10 +68,9 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         if topic == "schedule" and isinstance(msg, SolenoidSchedule):
             last_schedule_tick = core.tick
             now_wall = clock.wall_ns()
-            if msg.header.wall_ns and msg.header.rx_wall_ns:
-                # CPU2's publication → this process, and → taken from the inbox (between frames)
-                stats.latency("schedule_transport", max(msg.header.rx_wall_ns - msg.header.wall_ns, 0) * 1e-9)
-                stats.latency("schedule_wait", max(now_wall - msg.header.rx_wall_ns, 0) * 1e-9)
+            # CPU2's publication → this process, and → taken from the inbox (between frames)
+            arrived = stats.link("schedule_transport", msg.header, now_wall)
+            stats.latency("schedule_wait", max(now_wall - arrived, 0) * 1e-9)
             if msg.edge_tick.shape[0]:
                 # simulated time to spare before the schedule's first edge (negative: a miss)
                 margin_ms = (int(msg.edge_tick.min()) - core.tick) * TICK_NS * 1e-6
@@ -83,10 +82,9 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
             if core.late_edges != before:
                 stats.count("late_edges", core.late_edges - before)
                 log.warning("deadline miss: the schedule of cycle %d came %.2f ms (simulated) after its first edge "
-                            "(it left CPU2 %.2f ms ago, reached this process %.2f ms ago)", msg.cycle,
-                            (core.tick - int(msg.edge_tick.min())) * TICK_NS * 1e-6,
+                            "(it left CPU2 %.2f ms ago, reached this process %.2f ms ago)", msg.cycle, -margin_ms,
                             (now_wall - msg.header.wall_ns) * 1e-6 if msg.header.wall_ns else float("nan"),
-                            (now_wall - msg.header.rx_wall_ns) * 1e-6 if msg.header.rx_wall_ns else float("nan"))
+                            (now_wall - arrived) * 1e-6)
             horizon = max(horizon, msg.horizon_tick)
         elif topic == "injection" and isinstance(msg, Injection) and msg.quantity.startswith("link_"):
             ack = answer_link_injection(bus, msg, core.tick * TICK_NS)
