@@ -44,8 +44,8 @@ REALTIME_CPU_LATENCY_US = 0
 """Realtime benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores
 poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~10 ms late
 by the host, one core at a time, and a controller core woken late while the plant's runs on
-misses (5 minutes at 5000 r/min, the same code: 1 miss letting cores halt, 0 in four runs
-polling; docs/architecture.md)."""
+misses (5 minutes at 5000 r/min, the same code: 1 miss letting cores halt; polling, 0 in four
+runs of five; docs/architecture.md)."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
 FINISHED_QUIET_S = 3.0
