@@ -102,7 +102,7 @@ def bench_realtime(args) -> dict:
     log_dir.mkdir(parents=True, exist_ok=True)
     stolen_before = steal_s()
     bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports,
-                        poll_idle=not args.no_poll_idle)
+                        poll_idle=not args.no_poll_idle, placement=args.placement)
     try:
         # nothing else listens meanwhile: the figures are the three services' own
         time.sleep(args.duration)
@@ -121,6 +121,7 @@ def bench_realtime(args) -> dict:
 
     return {
         "benchmark": f"realtime {args.rpm} r/min for {args.duration} s", "machine": machine(),
+        "placement": args.placement, "poll_idle": not args.no_poll_idle,
         # a miss: a schedule that reached the plant after its first edge, or a command that reached
         # CPU2 after its first edge was due (refused)
         "deadline_misses": late_edges + late_commands,
@@ -163,6 +164,8 @@ def main() -> None:
     p.add_argument("--log-dir", default="runs/benchmark-realtime")
     p.add_argument("--no-poll-idle", action="store_true",
                    help="Let idle cores halt (the kernel's default) instead of polling while the bench runs.")
+    p.add_argument("--placement", choices=["shared", "split"], default="shared",
+                   help="shared: all three services on one core; split: the plant on one, the controllers on another.")
     for p in sub.choices.values():
         p.add_argument("--out", default=None)
     args = parser.parse_args()

@@ -205,6 +205,11 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
         assert set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
+        cores = {Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2].decode(): os.sched_getaffinity(pid)
+                 for pid in children}
+        if (os.cpu_count() or 1) >= 2:  # the services share one core; the viewer keeps off it
+            assert cores["services.plant_bench"] == cores["services.cpu2_fast"] == cores["services.cpu1_event"]
+            assert cores["valvebench.viewer"] and not cores["valvebench.viewer"] & cores["services.plant_bench"]
         up.send_signal(how)
         assert up.wait(timeout=30) == 0
     finally:
@@ -368,6 +373,11 @@ def _cpu_latency_request_us() -> int | None:
         return None
 
 
+def _cores(status: dict) -> dict[str, tuple[int, ...]]:
+    """The cores each service reports it is pinned to."""
+    return {name: tuple(status["stats"][name]["values"]["scheduling"]["cpus"]) for name in ("plant", "cpu2", "cpu1")}
+
+
 def _status_once_up(bench, bench_id: str, timeout_s: float = 30.0) -> dict:
     """The bench's status once all three services have published their statistics."""
     from valvebench.operator import gather_status, open_operator
@@ -383,8 +393,9 @@ def _status_once_up(bench, bench_id: str, timeout_s: float = 30.0) -> dict:
         bus.close()
 
 
-def test_a_realtime_bench_holds_idle_cores_polling_while_it_runs_and_lets_go_when_it_stops(tmp_path: Path) -> None:
-    """The PM QoS request is in force (the kernel reports 0 µs) only while the services run."""
+def test_a_realtime_bench_shares_one_core_and_holds_idle_cores_polling_only_while_it_runs(tmp_path: Path) -> None:
+    """All three services on one core (the default placement; `split` parts the plant from the controllers);
+    the PM QoS request is in force (the kernel reports 0 µs) only while the services run."""
     before = _cpu_latency_request_us()
     if before is None:
         pytest.skip("/dev/cpu_dma_latency is not readable here (needs root; CI runs as root)")
@@ -395,6 +406,9 @@ def test_a_realtime_bench_holds_idle_cores_polling_while_it_runs_and_lets_go_whe
         assert _cpu_latency_request_us() == 0
         for name in ("plant", "cpu2", "cpu1"):
             assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] == 0, name
+        cores = _cores(status)
+        if (os.cpu_count() or 1) >= 2:  # the default placement: all three on one core
+            assert len(set(cores.values())) == 1 and len(cores["plant"]) == 1, cores
         # every link of the chain estimates → command → schedule → plant is timed
         time.sleep(1.5)
         latency = {name: stats["latency"] for name, stats in _status_once_up(bench, "qos")["stats"].items()}
@@ -408,12 +422,15 @@ def test_a_realtime_bench_holds_idle_cores_polling_while_it_runs_and_lets_go_whe
     assert _cpu_latency_request_us() == before
     # a bench told not to poll leaves the kernel's default alone
     bench = start_bench(["--scenario", "paper-cl-5000"], "qos2", "realtime", 25, log_dir=str(tmp_path),
-                        poll_idle=False)
+                        poll_idle=False, placement="split")
     try:
         status = _status_once_up(bench, "qos2")
         for name in ("plant", "cpu2", "cpu1"):
             assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] is None, name
         assert _cpu_latency_request_us() == before
+        cores = _cores(status)
+        if (os.cpu_count() or 1) >= 2:  # split: the plant apart from the controllers, which share a core
+            assert cores["cpu2"] == cores["cpu1"] != cores["plant"], cores
     finally:
         bench.stop()
 

@@ -204,8 +204,11 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Realtime: while the bench runs, idle cores poll instead of halting (PM QoS; needs root). "
                    "On a VM this keeps the host from waking the controllers' core late; it costs the cores' "
                    "idle time.")
+@click.option("--placement", type=click.Choice(["shared", "split"]), default="shared", show_default=True,
+              help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
+                   "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
-       rrd_path: Path | None, web_port: int, poll_idle: bool) -> None:
+       rrd_path: Path | None, web_port: int, poll_idle: bool, placement: str) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -226,7 +229,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     signal_mod.signal(signal_mod.SIGTERM, on_term)
     ports = [port_base + i for i in range(3)]
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
-                        poll_idle=poll_idle)
+                        poll_idle=poll_idle, placement=placement)
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1 on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
     if viewer:

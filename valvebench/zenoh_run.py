@@ -33,9 +33,17 @@ from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
 _RUN_NUMBER = itertools.count()
-REALTIME_CPUS = {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1}
-"""Realtime pinning: the plant on one core, CPU2 and CPU1 together on another, so the
-estimate hand-off between them is a same-core wake-up (~50 µs) rather than a cross-core one."""
+REALTIME_PLACEMENTS = {
+    "shared": {"plant": lambda n: n - 1, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1},
+    "split": {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1},
+}
+"""Realtime pinning (machines of two cores or more). ``shared``, the default: all three on one
+core, so that when the host stops that core the plant stops with the controllers and slips,
+rather than running on while they miss; the bench's other work (viewer, operator) keeps off
+it. ``split``: the plant on one core, CPU2 and CPU1 together on another (lower frame
+lateness; a stall of the controllers' core alone is a miss). 5 minutes at 5000 r/min on this
+project's VM, docs/architecture.md: shared, least schedule margin 8.2 ms; split, 1.4–5.4 ms and
+5 misses in one run of five, from a ~100 ms stall of the controllers' core alone."""
 REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
 """Realtime SCHED_FIFO priorities (where permitted): CPU1 above CPU2 so that the estimates,
 once published, are taken at once rather than after CPU2's next frame; the plant above the
@@ -81,6 +89,8 @@ class Bench:
     endpoints: tuple[str, ...] = ()
     socket_dir: str | None = None
     """Where the services' Unix sockets live (peer-to-peer benches); removed by `stop`."""
+    control_cpus: frozenset[int] = frozenset()
+    """Cores the services are pinned to (realtime); the bench's other processes keep off them."""
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGTERM every child, then SIGKILL what is left after ``timeout_s``."""
@@ -146,7 +156,8 @@ def _die_with_parent() -> None:
 def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
                 router: str | None = None, log_dir: str | None = None,
                 extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
-                credentials: dict[str, str] | None = None, poll_idle: bool = True) -> Bench:
+                credentials: dict[str, str] | None = None, poll_idle: bool = True,
+                placement: str = "shared") -> Bench:
     """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``.
 
     Realtime benches are pinned, run under SCHED_FIFO and (``poll_idle``) keep idle
@@ -170,7 +181,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
         if name == "plant":
             args += ["--frame-ticks", str(frame_ticks)]
         if mode == "realtime" and (os.cpu_count() or 1) >= 2:
-            args += ["--cpus", str(REALTIME_CPUS[name](os.cpu_count()))]
+            core = REALTIME_PLACEMENTS[placement][name](os.cpu_count())
+            bench.control_cpus |= {core}
+            args += ["--cpus", str(core)]
         if mode == "realtime":
             args += ["--rt-priority", str(REALTIME_PRIORITY[name])]
             if poll_idle:
@@ -190,6 +203,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
 def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str | None = None) -> None:
     """Add the Rerun viewer bridge to ``bench``, connected to its services (off the control path)."""
     args = [sys.executable, "-m", "valvebench.viewer", "--bench-id", bench_id, *sink_args]
+    elsewhere = set(os.sched_getaffinity(0)) - bench.control_cpus
+    if bench.control_cpus and elsewhere:
+        args += ["--cpus", ",".join(str(c) for c in sorted(elsewhere))]
     for ep in bench.endpoints:
         args += ["--connect", ep]
     out = open(os.path.join(log_dir, "viewer.log"), "w") if log_dir else subprocess.DEVNULL
