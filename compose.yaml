@@ -14,7 +14,9 @@ x-service: &service
     VALVEBENCH_CONNECT: tcp/router:7447
     VALVEBENCH_SCENARIO: paper-steps-1200
 
-# what the three control services add for realtime (each warns and runs normally without it)
+# what the three control services add for realtime (each warns and runs normally without it);
+# to place them as `valvebench up` does, all on one core the viewer does not use, add e.g.
+# `cpuset: "1"` to plant, cpu2 and cpu1
 x-realtime: &realtime
   cap_add: [SYS_NICE]                # SCHED_FIFO (CPU1 > CPU2 > plant)
   devices: ["/dev/cpu_dma_latency"]  # PM QoS: idle cores poll instead of halting

@@ -43,8 +43,8 @@ def service_options(func: Callable) -> Callable:
         click.option("--cycles", type=click.IntRange(min=1), default=None,
                      help="Stop after this many cycles (lockstep runs)."),
         click.option("--cpus", default=None, envvar="VALVEBENCH_CPUS",
-                     help="Pin the process to these CPUs (e.g. 1 or 0,1): realtime deployments keep CPU2 and CPU1 "
-                          "on one core so the estimate hand-off does not wait for a wake-up on the other."),
+                     help="Pin the process to these CPUs (e.g. 1 or 0,1): realtime benches put all three services "
+                          "on one core, so that a host stall of it stops the plant with the controllers."),
         click.option("--rt-priority", type=click.IntRange(1, 99), default=None, envvar="VALVEBENCH_RT_PRIORITY",
                      help="Run under SCHED_FIFO at this priority (needs CAP_SYS_NICE; without it the service "
                           "warns and runs normally). Realtime benches give CPU1 > CPU2 > plant."),

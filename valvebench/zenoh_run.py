@@ -46,14 +46,14 @@ project's VM, docs/architecture.md: shared, least schedule margin 8.2 ms; split,
 5 misses in one run of five, from a ~100 ms stall of the controllers' core alone."""
 REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
 """Realtime SCHED_FIFO priorities (where permitted): CPU1 above CPU2 so that the estimates,
-once published, are taken at once rather than after CPU2's next frame; the plant above the
-rest of the machine so that its pacing holds."""
+once published, are taken at once rather than after CPU2's next frame; the plant below both,
+so that on their shared core it yields to them (the plant on top: estimate latency p99
+1.75 ms and misses), and above the rest of the machine so that its pacing holds."""
 REALTIME_CPU_LATENCY_US = 0
 """Realtime benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores
 poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~10 ms late
-by the host, one core at a time, and a controller core woken late while the plant's runs on
-misses (5 minutes at 5000 r/min, the same code: 1 miss letting cores halt; polling, 0 in four
-runs of five; docs/architecture.md)."""
+by the host (5 minutes at 5000 r/min, all on one core: letting cores halt, estimate latency
+p99 0.98 ms and 3.5 s slipped; polling, 0.59-0.71 ms and ~1 s; docs/architecture.md)."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
 FINISHED_QUIET_S = 3.0
