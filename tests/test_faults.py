@@ -107,7 +107,7 @@ class _StallingClock:
 
 
 @pytest.mark.parametrize("stall_ms", [0.6, 2, 50])
-def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: float) -> None:
+def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: float, caplog) -> None:
     """Up to max_catch_up_s the plant catches up; a longer stall is an overrun and time slips."""
     import threading
 
@@ -131,5 +131,7 @@ def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: fl
     else:
         assert last["counters"]["overruns"] == 1
         assert last["values"]["slipped_ms"] == pytest.approx(stall_ms, abs=1.0)
+        overruns = [r.getMessage() for r in caplog.records if r.getMessage().startswith("overrun")]
+        assert len(overruns) == 1 and "stalled 1 time(s)" in overruns[0] and f"longest {stall_ms:.1f} ms" in overruns[0]
         assert wall_s == pytest.approx(sim_s + stall_ms * 1e-3, abs=1e-3)
     assert last["latency"]["frame_lateness"]["max_ms"] == pytest.approx(stall_ms, abs=1.0)

@@ -129,6 +129,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
     last_schedule_tick = core.tick
     epoch_wall = clock.wall_ns()
     slipped_ns = 0
+    overruns_unlogged: list[int] = []
     while not stop.is_set():
         drain()
         if settings.max_cycles is not None and core.cycle >= settings.max_cycles:
@@ -166,7 +167,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                 slipped_ns += late
                 stats.count("overruns")
                 stats.values["slipped_ms"] = slipped_ns * 1e-6
-                log.warning("overrun: the plant was stalled %.1f ms; it slips rather than catch up", late * 1e-6)
+                overruns_unlogged.append(late)  # logged once per statistics period, not once per stall
         t0 = clock.now_ns()
         frame, truths = core.step(n)
         frame.header.wall_ns = clock.wall_ns()
@@ -179,9 +180,20 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         if now >= next_stats:
             next_stats = now + int(settings.stats_period_s * 1e9)
             _publish_stats(bus, stats, core, now - t_start, epoch_wall, settings.mode)
+            _log_overruns(overruns_unlogged, slipped_ns)
     _publish_stats(bus, stats, core, clock.now_ns() - t_start, epoch_wall, settings.mode)
+    _log_overruns(overruns_unlogged, slipped_ns)
     log.info("stopped at tick %d (cycle %d): %s", core.tick, core.cycle,
              "stop requested" if stop.is_set() else "max cycles reached")
+
+
+def _log_overruns(stalls_ns: list[int], slipped_ns: int) -> None:
+    """One warning for the overruns since the last (a stalling host would fill the log with one per stall)."""
+    if stalls_ns:
+        log.warning("overrun: the plant was stalled %d time(s) since the last report, the longest %.1f ms; "
+                    "it slips rather than catch up (%.1f ms in all)", len(stalls_ns), max(stalls_ns) * 1e-6,
+                    slipped_ns * 1e-6)
+        stalls_ns.clear()
 
 
 def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_wall: int, mode: str) -> None:
