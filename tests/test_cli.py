@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -169,7 +170,13 @@ def test_a_killed_run_leaves_a_readable_partial_report_and_recording(tmp_path: P
     assert report["partial"] is True and report["cycles_done"] >= 300
     assert report["levels"] and report["levels"][0]["ref_mm"] == pytest.approx(9.3)
     assert not (out / "report.json.tmp").exists() or how == signal.SIGKILL
-    chunks = RrdReader(str(out / "recording.rrd")).stream().filter(content="/plant/frame/lift").to_chunks()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        reader = RrdReader(str(out / "recording.rrd"))
+    # SIGTERM finishes the recording (footer and all); SIGKILL leaves it readable by a scan
+    unfinished = any("no footer" in str(w.message) for w in caught)
+    assert unfinished == (how == signal.SIGKILL)
+    chunks = reader.stream().filter(content="/plant/frame/lift").to_chunks()
     samples = sum(chunk.to_record_batch().num_rows for chunk in chunks)
     assert samples > 0
 
