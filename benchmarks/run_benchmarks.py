@@ -105,7 +105,13 @@ def bench_realtime(args) -> dict:
                         poll_idle=not args.no_poll_idle, placement=args.placement)
     try:
         # nothing else listens meanwhile: the figures are the three services' own
-        time.sleep(args.duration)
+        end = time.monotonic() + args.duration
+        while time.monotonic() < end and not bench.dead():
+            time.sleep(0.5)
+        dead = {name: bench.processes[name].returncode for name in bench.dead()}
+        if dead:  # a bench that lost a service has no figures to give
+            raise SystemExit(f"realtime benchmark: {', '.join(f'{n} exited ({c})' for n, c in dead.items())} "
+                             f"after {args.duration - (end - time.monotonic()):.0f} s; see {log_dir}")
         bus = open_operator("rtbench", bench.endpoints)
         try:
             status = gather_status(bus, 2.5)

@@ -27,7 +27,7 @@ from common.codec import encode
 from common.messages import EventCommand, Frame, Header, Injection, SolenoidSchedule
 from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
-from valvebench.zenoh_run import BenchFailure, collect, free_ports, run_zenoh, start_bench
+from valvebench.zenoh_run import BenchFailure, collect, free_ports, realtime_cores, run_zenoh, start_bench
 
 from helpers import assert_same_columns, short_scenario
 
@@ -371,6 +371,13 @@ def _cpu_latency_request_us() -> int | None:
             return struct.unpack("=i", device.read(4))[0]
     except OSError:
         return None
+
+
+def test_realtime_placement_picks_among_the_cores_the_bench_may_use() -> None:
+    """Under taskset or a container's cpuset the cores are not 0..n-1; one core pins nothing."""
+    assert realtime_cores("shared", {2, 3}) == {"plant": 3, "cpu2": 3, "cpu1": 3}
+    assert realtime_cores("split", {3, 2, 7}) == {"plant": 2, "cpu2": 7, "cpu1": 7}
+    assert realtime_cores("shared", {5}) == {} == realtime_cores("split", {0})
 
 
 def _cores(status: dict) -> dict[str, tuple[int, ...]]:

@@ -33,11 +33,9 @@ from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
 _RUN_NUMBER = itertools.count()
-REALTIME_PLACEMENTS = {
-    "shared": {"plant": lambda n: n - 1, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1},
-    "split": {"plant": lambda n: 0, "cpu2": lambda n: n - 1, "cpu1": lambda n: n - 1},
-}
-"""Realtime pinning (machines of two cores or more). ``shared``, the default: all three on one
+REALTIME_PLACEMENTS = {"shared": {"plant": -1, "cpu2": -1, "cpu1": -1}, "split": {"plant": 0, "cpu2": -1, "cpu1": -1}}
+"""Realtime pinning, as indices into the cores this process may use (two or more; with one,
+nothing is pinned). ``shared``, the default: all three on one
 core, so that when the host stops that core the plant stops with the controllers and slips,
 rather than running on while they miss; the bench's other work (viewer, operator) keeps off
 it. ``split``: the plant on one core, CPU2 and CPU1 together on another (lower frame
@@ -153,6 +151,19 @@ def _die_with_parent() -> None:
         pass
 
 
+def realtime_cores(placement: str, allowed: set[int]) -> dict[str, int]:
+    """The core of each service under ``placement``, chosen among the ``allowed`` cores.
+
+    Picked from the process's own affinity, not the machine's core count, so that a bench
+    started under ``taskset`` or in a container's cpuset pins only to cores it may use.
+    Empty (nothing pinned) with fewer than two cores.
+    """
+    if len(allowed) < 2:
+        return {}
+    ordered = sorted(allowed)
+    return {name: ordered[index] for name, index in REALTIME_PLACEMENTS[placement].items()}
+
+
 def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
                 router: str | None = None, log_dir: str | None = None,
                 extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
@@ -170,6 +181,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
         bench.socket_dir = tempfile.mkdtemp(prefix=f"{SOCKET_DIR_PREFIX}{os.getpid()}-")
         sockets = [f"unixsock-stream/{bench.socket_dir}/{name}.sock" for name, _ in SERVICES]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cores = realtime_cores(placement, os.sched_getaffinity(0))
     for i, (name, module) in enumerate(SERVICES):
         args = [sys.executable, "-m", module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
         if router is None:
@@ -180,10 +192,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             args += ["--zenoh-mode", "client", "--connect", router]
         if name == "plant":
             args += ["--frame-ticks", str(frame_ticks)]
-        if mode == "realtime" and (os.cpu_count() or 1) >= 2:
-            core = REALTIME_PLACEMENTS[placement][name](os.cpu_count())
-            bench.control_cpus |= {core}
-            args += ["--cpus", str(core)]
+        if mode == "realtime" and name in cores:
+            bench.control_cpus |= {cores[name]}
+            args += ["--cpus", str(cores[name])]
         if mode == "realtime":
             args += ["--rt-priority", str(REALTIME_PRIORITY[name])]
             if poll_idle:
