@@ -246,18 +246,52 @@ def test_a_service_refuses_a_bad_scenario_with_a_clear_error(tmp_path: Path) -> 
     assert "speed" in result.stderr and "line 3" in result.stderr or "bad.toml:3" in result.stderr
 
 
-@pytest.fixture(autouse=True)
-def _no_stray_services():
-    yield
-    # a failing test must not leave services running into the next one
+# every process this test session starts carries this mark, so the clean-up below can tell
+# its own services from a bench someone else runs on the machine (which it must not touch)
+_SESSION_MARK = ("PYTEST_VALVEBENCH_SESSION", str(os.getpid()))
+os.environ[_SESSION_MARK[0]] = _SESSION_MARK[1]
+
+
+def _started_by_this_session(pid: int) -> bool:
+    try:
+        environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return "=".join(_SESSION_MARK).encode() in environ
+
+
+def _kill_stray_services() -> None:
+    """SIGKILL the services this session started that are still running."""
     out = subprocess.run(["pgrep", "-f", "services\\.(plant_bench|cpu2_fast|cpu1_event)"], capture_output=True,
                          text=True)
     for pid in out.stdout.split():
-        if int(pid) != os.getpid():
+        if int(pid) != os.getpid() and _started_by_this_session(int(pid)):
             try:
                 os.kill(int(pid), signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+@pytest.fixture(autouse=True)
+def _no_stray_services():
+    yield
+    _kill_stray_services()  # a failing test must not leave its services running into the next one
+
+
+def test_the_clean_up_after_a_test_kills_its_own_services_and_leaves_anyone_elses_alone() -> None:
+    """A bench run beside the tests (a benchmark, a user's `valvebench up`) must survive them."""
+    sleeper = [sys.executable, "-c", "import time; time.sleep(60)", "services.plant_bench"]
+    foreign_env = {k: v for k, v in os.environ.items() if k != _SESSION_MARK[0]}
+    ours, theirs = subprocess.Popen(sleeper), subprocess.Popen(sleeper, env=foreign_env)
+    try:
+        time.sleep(0.3)
+        _kill_stray_services()
+        assert ours.wait(timeout=10) == -signal.SIGKILL
+        assert theirs.poll() is None
+    finally:
+        for proc in (ours, theirs):
+            proc.kill()
+            proc.wait()
 
 
 def test_the_bus_stamps_arrival_hands_handled_topics_over_directly_and_never_sends_the_stamp() -> None:
