@@ -35,13 +35,13 @@ SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), (
 _RUN_NUMBER = itertools.count()
 REALTIME_PLACEMENTS = {"shared": {"plant": -1, "cpu2": -1, "cpu1": -1}, "split": {"plant": 0, "cpu2": -1, "cpu1": -1}}
 """Realtime pinning, as indices into the cores this process may use (two or more; with one,
-nothing is pinned). ``shared``, the default: all three on one
-core, so that when the host stops that core the plant stops with the controllers and slips,
-rather than running on while they miss; the bench's other work (viewer, operator) keeps off
-it. ``split``: the plant on one core, CPU2 and CPU1 together on another (lower frame
-lateness; a stall of the controllers' core alone is a miss). 5 minutes at 5000 r/min on this
-project's VM, docs/architecture.md: shared, least schedule margin 8.2 ms; split, 1.4–5.4 ms and
-5 misses in one run of five, from a ~100 ms stall of the controllers' core alone."""
+nothing is pinned). ``shared``, the default: all three on one core, so that when the host
+stops that core the plant stops with the controllers and slips, rather than running on while
+they miss; the viewer bridge keeps off it. ``split``: the plant on one core, CPU2 and CPU1
+together on another (lower frame lateness; a stall of the controllers' core alone is a miss).
+5 minutes at 5000 r/min on this project's VM, docs/architecture.md: shared, no miss in eight
+runs, least schedule margin 6.4 ms; split, 1.4–5.4 ms and 5 misses in one run of five, from a
+~100 ms stall of the controllers' core alone."""
 REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
 """Realtime SCHED_FIFO priorities (where permitted): CPU1 above CPU2 so that the estimates,
 once published, are taken at once rather than after CPU2's next frame; the plant below both,
@@ -51,7 +51,7 @@ REALTIME_CPU_LATENCY_US = 0
 """Realtime benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores
 poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~10 ms late
 by the host (5 minutes at 5000 r/min, all on one core: letting cores halt, estimate latency
-p99 0.98 ms and 3.5 s slipped; polling, 0.59-0.71 ms and ~1 s; docs/architecture.md)."""
+p99 0.98 ms and 3.5 s slipped; polling, 0.45-0.71 ms and ~1 s; docs/architecture.md)."""
 QUIET_S = 30.0
 """A run with no new message for this long has stalled."""
 FINISHED_QUIET_S = 3.0
