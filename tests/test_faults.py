@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ import numpy as np
 
 from common.messages import EventCommand, EventEstimates, Header, SolenoidSchedule
 from services.plant_bench.core import PlantConfig, PlantCore
-from valvebench.operator import collect_events, gather_status, open_operator
+from valvebench.operator import collect_events, deadline_misses, gather_status, open_operator
 from valvebench.zenoh_run import start_bench
 
 RECOVERY_BOUND_CYCLES = 30
@@ -67,6 +68,44 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
         assert recovered is not None and recovered <= RECOVERY_BOUND_CYCLES, (recovered, len(after))
         print(f"\n{victim}: closed-loop accuracy back {recovered} cycles after the restart's first event")
     finally:
+        bus.close()
+        bench.stop()
+
+
+def test_a_stall_of_the_whole_bench_is_slipped_and_a_stall_of_the_controllers_alone_is_missed(tmp_path: Path) -> None:
+    """What the one shared core relies on: when the host stops the plant with the controllers,
+    simulated time waits for them (an overrun, no miss); the controllers stopped alone while
+    the plant runs on miss. Stalls made with SIGSTOP, 200 ms (eight cycles at 5000 r/min)."""
+    bench = start_bench(["--scenario", "paper-cl-5000"], "stall", "realtime", 25, log_dir=str(tmp_path))
+    bus = open_operator("stall", bench.endpoints)
+
+    def stall(names: list[str], seconds: float = 0.2) -> None:
+        for name in names:  # the plant first, so no simulated time passes without the controllers
+            bench.processes[name].send_signal(signal.SIGSTOP)
+        time.sleep(seconds)
+        for name in reversed(names):
+            bench.processes[name].send_signal(signal.SIGCONT)
+        time.sleep(1.0)
+
+    def figures() -> tuple[int, int, float]:
+        status = gather_status(bus, 1.5)
+        plant = status["stats"]["plant"]
+        return sum(deadline_misses(status)), plant["counters"].get("overruns", 0), plant["values"].get("slipped_ms", 0.0)
+
+    try:
+        assert collect_events(bus, 4.0)  # up and scheduling
+        misses0, overruns0, slipped0 = figures()
+        stall(["plant", "cpu2", "cpu1"])
+        misses1, overruns1, slipped1 = figures()
+        assert misses1 == misses0
+        assert overruns1 > overruns0 and slipped1 - slipped0 >= 150.0
+        stall(["cpu2", "cpu1"])
+        misses2, _, _ = figures()
+        assert misses2 - misses1 >= 3  # the plant ran on (and slips a little after: CPU2's backlog comes first)
+    finally:
+        for process in bench.processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGCONT)
         bus.close()
         bench.stop()
 
