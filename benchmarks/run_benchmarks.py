@@ -2,7 +2,7 @@
 
     python benchmarks/run_benchmarks.py inproc      # RTF in process vs a fine-step pure-Python plant
     python benchmarks/run_benchmarks.py zenoh       # RTF lockstep over Zenoh vs in process
-    python benchmarks/run_benchmarks.py realtime --rpm 5000 --duration 300
+    python benchmarks/run_benchmarks.py realtime --rpm 5000 --duration 300 [--runs 5]
 
 Each prints a JSON object; ``--out FILE`` writes it too. Timings are wall-clock
 on a shared machine: compare the ratios measured in one run, not across runs.
@@ -92,13 +92,37 @@ def steal_s() -> float | None:
 
 
 def bench_realtime(args) -> dict:
+    """``runs`` realtime benches one after another; one run's figures, or each run's and a summary."""
+    if args.runs == 1:
+        return realtime_run(args, Path(args.log_dir))
+    runs = [realtime_run(args, Path(args.log_dir) / f"run-{k + 1}") for k in range(args.runs)]
+    return {"benchmark": runs[0]["benchmark"], "machine": machine(), "runs": len(runs),
+            "summary": realtime_summary(runs), "each": runs}
+
+
+def realtime_summary(runs: list[dict]) -> dict:
+    """The figures the README quotes, one entry per run, in order."""
+    def p99(run: dict, name: str):
+        return None if run.get(name) is None else run[name]["p99_ms"]
+
+    return {
+        "deadline_misses": [r["deadline_misses"] for r in runs],
+        "events": [r["events"] for r in runs],
+        "estimate_latency_p99_ms": [p99(r, "estimate_latency_ms") for r in runs],
+        "schedule_margin_min_ms": [r["schedule_margin_min_ms"] for r in runs],
+        "frame_lateness_p99_ms": [p99(r, "frame_lateness_ms") for r in runs],
+        "plant_slipped_ms": [round(r["plant_slipped_ms"]) for r in runs],
+        "frames_lost": [r["frames_lost"] for r in runs],
+    }
+
+
+def realtime_run(args, log_dir: Path) -> dict:
     """A realtime bench for ``duration`` seconds; the services' own statistics at the end."""
     from valvebench.operator import deadline_misses, gather_status, open_operator
     from valvebench.zenoh_run import free_ports, start_bench
 
     scenario = "paper-cl-5000" if args.rpm == 5000 else "paper-cl-1200"
     ports = free_ports(3)
-    log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     stolen_before = steal_s()
     bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports,
@@ -156,6 +180,13 @@ def bench_realtime(args) -> dict:
     }
 
 
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text}: at least 1")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="which", required=True)
@@ -167,6 +198,7 @@ def main() -> None:
     p = sub.add_parser("realtime")
     p.add_argument("--rpm", type=int, choices=[1200, 5000], default=5000)
     p.add_argument("--duration", type=float, default=300.0)
+    p.add_argument("--runs", type=positive_int, default=1, help="Benches one after another (a summary lists each).")
     p.add_argument("--log-dir", default="runs/benchmark-realtime")
     p.add_argument("--no-poll-idle", action="store_true",
                    help="Let idle cores halt (the kernel's default) instead of polling while the bench runs.")
