@@ -221,6 +221,30 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
     assert _descendants_alive(children) == []
 
 
+def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp_path: Path) -> None:
+    """`valvebench up 2>&1 | head -1`: the status line can no longer be written; the bench runs on
+    and a signal still stops every child (it used to leave `up` hung, its Zenoh session open)."""
+    base = free_ports(1)[0]
+    up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "pipegone", "--port-base",
+                           str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000", "--no-viewer"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert b"up (realtime)" in up.stderr.readline()
+        up.stderr.close()  # the reader goes away
+        time.sleep(4.0)  # several status lines' worth
+        children = _children_of(up.pid)
+        assert up.poll() is None and len(_descendants_alive(children)) == 3
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(timeout=30) == 0
+    finally:
+        if up.poll() is None:
+            up.kill()
+    deadline = time.monotonic() + 10
+    while _descendants_alive(children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _descendants_alive(children) == []
+
+
 def test_every_service_subscribes_to_what_the_wiring_says() -> None:
     from services.cpu1_event import shell as cpu1_shell
     from services.cpu2_fast import shell as cpu2_shell

@@ -230,7 +230,8 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     ports = [port_base + i for i in range(3)]
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement)
-    click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1 on {', '.join(bench.endpoints)}; "
+    pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
+    click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
     if viewer:
         from valvebench.rerun_adapter import has_display
@@ -245,22 +246,33 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     bus = open_operator(bench_id, bench.endpoints)
     code = 0
     shown = None
+    status_out = True  # until writing the status line fails (stderr closed: `up 2>&1 | head`)
     try:
         while not stopping["now"]:
             dead = bench.dead()
             if dead:
-                click.echo(f"\nerror: {', '.join(dead)} exited; see {log_dir}", err=True)
+                _echo_quietly(f"\nerror: {', '.join(dead)} exited; see {log_dir}")
                 code = 1
                 break
             shown = carry_status(shown, gather_status(bus, 0.5))
-            click.echo("\r" + _status_line(shown) + "   ", nl=False, err=True)
+            if status_out:  # the bench runs on without it; `valvebench status` still shows it
+                status_out = _echo_quietly("\r" + _status_line(shown) + "   ", nl=False)
     except KeyboardInterrupt:
         pass
     finally:
-        click.echo("\nstopping…", err=True)
         bus.close()
         bench.stop()
+        _echo_quietly("\nstopped")
     sys.exit(code)
+
+
+def _echo_quietly(text: str, nl: bool = True) -> bool:
+    """Write ``text`` to stderr; False, and nothing raised, if stderr is gone."""
+    try:
+        click.echo(text, nl=nl, err=True)
+        return True
+    except OSError:
+        return False
 
 
 def _status_line(st: dict) -> str:
