@@ -260,6 +260,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     except KeyboardInterrupt:
         pass
     finally:
+        signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)  # a second Ctrl-C does not cut the stop short
         bus.close()
         bench.stop()
         _echo_quietly("\nstopped")
