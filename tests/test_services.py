@@ -187,6 +187,16 @@ def _children_of(pid: int) -> list[int]:
     return out
 
 
+def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int) -> None:
+    """Signal `valvebench up`: it exits 0 and every child it had is gone within 10 s."""
+    up.send_signal(how)
+    assert up.wait(timeout=30) == 0
+    deadline = time.monotonic() + 10
+    while _descendants_alive(children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _descendants_alive(children) == []
+
+
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
 def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int) -> None:
     base = free_ports(1)[0] if how == signal.SIGTERM else free_ports(1)[0]
@@ -210,15 +220,10 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
         if (os.cpu_count() or 1) >= 2:  # the services share one core; the viewer keeps off it
             assert cores["services.plant_bench"] == cores["services.cpu2_fast"] == cores["services.cpu1_event"]
             assert cores["valvebench.viewer"] and not cores["valvebench.viewer"] & cores["services.plant_bench"]
-        up.send_signal(how)
-        assert up.wait(timeout=30) == 0
+        _stop_leaving_no_orphan(up, children, how)
     finally:
         if up.poll() is None:
             up.kill()
-    deadline = time.monotonic() + 10
-    while _descendants_alive(children) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert _descendants_alive(children) == []
 
 
 def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp_path: Path) -> None:
@@ -234,15 +239,10 @@ def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp
         time.sleep(4.0)  # several status lines' worth
         children = _children_of(up.pid)
         assert up.poll() is None and len(_descendants_alive(children)) == 3
-        up.send_signal(signal.SIGTERM)
-        assert up.wait(timeout=30) == 0
+        _stop_leaving_no_orphan(up, children, signal.SIGTERM)
     finally:
         if up.poll() is None:
             up.kill()
-    deadline = time.monotonic() + 10
-    while _descendants_alive(children) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert _descendants_alive(children) == []
 
 
 def test_every_service_subscribes_to_what_the_wiring_says() -> None:
