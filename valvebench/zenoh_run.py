@@ -39,7 +39,7 @@ nothing is pinned). ``shared``, the default: all three on one core, so that when
 stops that core the plant stops with the controllers and slips, rather than running on while
 they miss; the viewer bridge keeps off it. ``split``: the plant on one core, CPU2 and CPU1
 together on another (lower frame lateness; a stall of the controllers' core alone is a miss).
-5 minutes at 5000 r/min on this project's VM, docs/architecture.md: shared, no miss in eight
+5 minutes at 5000 r/min on this project's VM, docs/architecture.md: shared, no miss in ten
 runs, least schedule margin 6.4 ms; split, 1.4–5.4 ms and 5 misses in one run of five, from a
 ~100 ms stall of the controllers' core alone."""
 REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
