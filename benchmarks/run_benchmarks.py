@@ -25,6 +25,7 @@ from common.scenario import load_scenario
 from common.timebase import TICK_S
 from services.plant_bench.core import PlantConfig, PlantCore
 from valvebench.runner import run_inproc, warm_up
+from valvebench.zenoh_run import REALTIME_PLACEMENTS
 
 
 def machine() -> dict:
@@ -202,7 +203,7 @@ def main() -> None:
     p.add_argument("--log-dir", default="runs/benchmark-realtime")
     p.add_argument("--no-poll-idle", action="store_true",
                    help="Let idle cores halt (the kernel's default) instead of polling while the bench runs.")
-    p.add_argument("--placement", choices=["shared", "split"], default="shared",
+    p.add_argument("--placement", choices=list(REALTIME_PLACEMENTS), default="shared",
                    help="shared: all three services on one core; split: the plant on one, the controllers on another.")
     for p in sub.choices.values():
         p.add_argument("--out", default=None)

@@ -202,7 +202,7 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--web-port", type=click.IntRange(1, 65534), default=9090, show_default=True)
 @click.option("--poll-idle/--no-poll-idle", default=True, show_default=True,
               help="Realtime: while the bench runs, idle cores poll instead of halting (PM QoS; needs root). "
-                   "On a VM this keeps the host from waking the controllers' core late; it costs the cores' "
+                   "On a VM this keeps the host from waking the bench's core late; it costs the cores' "
                    "idle time.")
 @click.option("--placement", type=click.Choice(["shared", "split"]), default="shared", show_default=True,
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
