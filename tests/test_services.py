@@ -199,7 +199,7 @@ def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int)
 
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
 def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int) -> None:
-    base = free_ports(1)[0] if how == signal.SIGTERM else free_ports(1)[0]
+    base = free_ports(1)[0]
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "uptest", "--port-base",
                            str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

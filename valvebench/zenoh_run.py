@@ -181,7 +181,8 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
         bench.socket_dir = tempfile.mkdtemp(prefix=f"{SOCKET_DIR_PREFIX}{os.getpid()}-")
         sockets = [f"unixsock-stream/{bench.socket_dir}/{name}.sock" for name, _ in SERVICES]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    cores = realtime_cores(placement, os.sched_getaffinity(0))
+    cores = realtime_cores(placement, os.sched_getaffinity(0)) if mode == "realtime" else {}
+    bench.control_cpus = frozenset(cores.values())
     for i, (name, module) in enumerate(SERVICES):
         args = [sys.executable, "-m", module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
         if router is None:
@@ -192,10 +193,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             args += ["--zenoh-mode", "client", "--connect", router]
         if name == "plant":
             args += ["--frame-ticks", str(frame_ticks)]
-        if mode == "realtime" and name in cores:
-            bench.control_cpus |= {cores[name]}
-            args += ["--cpus", str(cores[name])]
         if mode == "realtime":
+            if name in cores:
+                args += ["--cpus", str(cores[name])]
             args += ["--rt-priority", str(REALTIME_PRIORITY[name])]
             if poll_idle:
                 args += ["--cpu-latency-us", str(REALTIME_CPU_LATENCY_US)]

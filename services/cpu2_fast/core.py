@@ -147,18 +147,21 @@ class Cpu2Core:
         header = Header(seq=self._seq, t_ns=max(self._last_tick + 1, 0) * TICK_NS,
                         sample_t_ns=cmd.header.sample_t_ns, sender=self.sender)
         horizon = self.cycle_start_tick(cmd.cycle + 1)
-        empty = np.zeros(0, dtype=np.int64)
-        refused = SolenoidSchedule(header=header, cycle=cmd.cycle, edge_tick=empty, channel=empty.astype(np.int8),
-                                   level=empty.astype(np.int8), horizon_tick=horizon)
+
+        def refused() -> SolenoidSchedule:  # no edges (the valve stays shut), the horizon still granted
+            empty = np.zeros(0, dtype=np.int64)
+            return SolenoidSchedule(header=header, cycle=cmd.cycle, edge_tick=empty, channel=empty.astype(np.int8),
+                                    level=empty.astype(np.int8), horizon_tick=horizon)
+
         if not (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
                 and 0.5e-3 <= cmd.lag_s <= 12e-3):
             self.rejected_commands += 1
-            return refused
+            return refused()
         start = self.cycle_start_tick(cmd.cycle)
         t1 = start + ticks_to_reach(0.0, cmd.sol1_on_deg, self._rpm)
         if (self._report_cycle is not None and cmd.cycle < self._report_cycle) or self._last_tick >= t1:
             self.late_commands += 1
-            return refused
+            return refused()
         self._expected_on_deg = cmd.sol1_on_deg
         t3 = t1 + int(round(cmd.lag_s / TICK_S))
         t5 = max(start + ticks_to_reach(0.0, cmd.sol1_off_deg, self._rpm), t3 + 1)
