@@ -34,6 +34,9 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from common.quantities import ANGLE_DEG, LIFT_MM
+from common.timebase import cycle_period_s
+
 CONTROL_MODES: tuple[str, ...] = ("closed", "open")
 """``closed``: lift and timing PI after identification; ``open``: fixed lag forever."""
 
@@ -43,8 +46,15 @@ FEEDFORWARD_READINGS: tuple[str, ...] = ("exact", "first")
 LAG_BOUNDS_MS: tuple[float, float] = (2.5, 8.0)
 """Range of the solenoid lag Δt_s, the lift PI's anti-windup limits (MODEL.md §4)."""
 
-LIFT_BOUNDS_MM: tuple[float, float] = (0.5, 11.5)
-"""Range of a lift reference; 11.5 mm is the stroke stop (MODEL.md §3)."""
+MAX_CYCLES = 100_000
+"""Engine cycles one run (one group) may take: at 1200 r/min about 2.8 h of simulated time."""
+
+MAX_GROUPS = 100
+"""Groups a statistics run may repeat."""
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+"""A scenario name: it names the default output folder, so it is a plain name, never a path."""
+
 
 DISTURBANCE_BOUNDS: Mapping[str, tuple[float, float]] = MappingProxyType(
     {
@@ -66,6 +76,7 @@ LEVEL_METRICS: tuple[str, ...] = (
     "mean_mm",
     "sigma3_mm",
     "area_sigma3_pct",
+    "valid_fraction",
 )
 """Metrics reported per reference level (or per statistics group); ``ref_mm`` selects one."""
 
@@ -74,6 +85,7 @@ RUN_METRICS: tuple[str, ...] = (
     "zeta_c_cycles_to_90pct",
     "rtf",
     "deadline_misses",
+    "interlock_trips",
     "zeta_o_final",
     "zeta_c_final",
 )
@@ -284,6 +296,36 @@ class Scenario:
         return Scenario.from_dict(document)
 
 
+def expectations_not_checked(original: Scenario, shortened: Scenario) -> list[dict[str, Any]]:
+    """The expectations of ``original`` that a ``--cycles`` override left out of ``shortened``, with why.
+
+    Parameters
+    ----------
+    original : Scenario
+        The scenario as written.
+    shortened : Scenario
+        ``original.with_overrides(cycles=...)``.
+
+    Returns
+    -------
+    list of dict
+        ``{metric, ref_mm, min, max, reason}`` for each expectation no longer checked, in order.
+    """
+    kept = list(shortened.expectations)
+    first_cycle = {}
+    for step in original.references:
+        first_cycle.setdefault(step.lift_mm, step.cycle)
+    out = []
+    for expectation in original.expectations:
+        if expectation in kept:
+            kept.remove(expectation)
+            continue
+        reason = (f"its level {expectation.ref_mm:g} mm starts at cycle {first_cycle[expectation.ref_mm]},"
+                  f" past the end of the {shortened.cycles}-cycle run")
+        out.append({**_set_fields(expectation), "reason": reason})
+    return out
+
+
 def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
     """Load a scenario file, or a built-in scenario by name.
 
@@ -307,7 +349,7 @@ def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
     spelled = os.fspath(name_or_path)
     if isinstance(name_or_path, os.PathLike) or spelled.endswith(".toml") or _has_separator(spelled):
         try:
-            text = Path(spelled).read_text(encoding="utf-8")
+            text = Path(spelled).read_text(encoding="utf-8-sig")  # a byte-order mark is not TOML
         except (OSError, UnicodeDecodeError) as exc:
             raise ScenarioError(f"cannot read scenario file: {exc}", source=spelled) from exc
         return parse_scenario(text, source=spelled)
@@ -340,6 +382,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     ScenarioError
         On a TOML syntax error or any invalid content.
     """
+    text = text.removeprefix("\ufeff")
     try:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -406,7 +449,8 @@ class _Key:
         return f"[{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
 
 
-_ANGLE = _Key(float, low=0.0, high=720.0, high_open=True)
+_ANGLE = _Key(float, low=ANGLE_DEG.low, high=ANGLE_DEG.high, high_open=ANGLE_DEG.high_open)
+_LIFT_MM = _Key(float, low=LIFT_MM.low, high=LIFT_MM.high)
 _LAG_MS = _Key(float, low=LAG_BOUNDS_MS[0], high=LAG_BOUNDS_MS[1])
 
 _TOP_KEYS: Mapping[str, _Key] = {
@@ -415,7 +459,7 @@ _TOP_KEYS: Mapping[str, _Key] = {
     "seed": _Key(int, low=0),
     "rpm": _Key(float, required=True, low=500.0, high=7000.0),
     "oil_temp_c": _Key(float, low=-30.0, high=150.0),
-    "cycles": _Key(int, low=1),
+    "cycles": _Key(int, low=1, high=MAX_CYCLES),
     "frame_ticks": _Key(int, low=1, high=2500),
     "noise": _Key(bool),
 }
@@ -429,7 +473,7 @@ _TOP_DEFAULTS: Mapping[str, Any] = {
 _TABLES = ("identification", "control", "statistics")
 _ARRAYS = ("reference", "disturbance", "expect")
 
-_IDENTIFICATION_KEYS = {"cycles": _Key(int, low=1), "lag_ms": _LAG_MS}
+_IDENTIFICATION_KEYS = {"cycles": _Key(int, low=1, high=MAX_CYCLES), "lag_ms": _LAG_MS}
 _CONTROL_KEYS = {
     "mode": _Key(str, choices=CONTROL_MODES),
     "feedforward": _Key(str, choices=FEEDFORWARD_READINGS),
@@ -438,10 +482,14 @@ _CONTROL_KEYS = {
     "open_deg": _ANGLE,
     "close_deg": _ANGLE,
 }
-_STATISTICS_KEYS = {"groups": _Key(int, low=1), "cycles": _Key(int, low=1), "settle_cycles": _Key(int, low=0)}
+_STATISTICS_KEYS = {
+    "groups": _Key(int, low=1, high=MAX_GROUPS),
+    "cycles": _Key(int, low=1, high=MAX_CYCLES),
+    "settle_cycles": _Key(int, low=0, high=MAX_CYCLES),
+}
 _REFERENCE_KEYS = {
     "cycle": _Key(int, required=True, low=0),
-    "lift_mm": _Key(float, required=True, low=LIFT_BOUNDS_MM[0], high=LIFT_BOUNDS_MM[1]),
+    "lift_mm": _Key(float, required=True, low=LIFT_MM.low, high=LIFT_MM.high),
     "open_deg": _ANGLE,
     "close_deg": _ANGLE,
 }
@@ -454,7 +502,7 @@ _DISTURBANCE_KEYS = {
 }
 _EXPECT_KEYS = {
     "metric": _Key(str, required=True, choices=LEVEL_METRICS + RUN_METRICS),
-    "ref_mm": _Key(float, low=LIFT_BOUNDS_MM[0], high=LIFT_BOUNDS_MM[1]),
+    "ref_mm": _LIFT_MM,
     "max": _Key(float),
     "min": _Key(float),
 }
@@ -478,6 +526,10 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
     top = {**_TOP_DEFAULTS, **reader.table(document, _TOP_KEYS, (), sections=_TABLES + _ARRAYS)}
     if not top["name"].strip():
         raise reader.error((), "name", "'name' must not be empty")
+    if not NAME_PATTERN.fullmatch(top["name"]):
+        raise reader.error((), "name", f"'name' = {top['name']!r} is not a plain name: use 1 to 64 letters,"
+                                       " digits, '.', '_' or '-', starting with a letter or digit (it names the"
+                                       " output folder)")
     identification = Identification(
         **reader.table(reader.section(document, "identification"), _IDENTIFICATION_KEYS, ("identification",))
     )
@@ -489,6 +541,9 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
         )
     references = _read_references(document, reader, identification)
     cycles = top.get("cycles", _default_cycles(identification, statistics, references))
+    if cycles > MAX_CYCLES:
+        raise reader.error((), "cycles", f"the run takes {cycles} cycles (identification, settling and statistics,"
+                                         f" or 500 past the last reference); at most {MAX_CYCLES}")
     _check_run_length(reader, cycles, identification, statistics)
     for index, step in enumerate(references):
         if step.cycle >= cycles:
@@ -509,7 +564,7 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
         identification=identification,
         control=control,
         references=references,
-        disturbances=_read_disturbances(document, reader, cycles),
+        disturbances=_read_disturbances(document, reader, cycles, top["rpm"]),
         statistics=statistics,
         expectations=_read_expectations(document, reader, references),
         source=reader.source,
@@ -574,7 +629,9 @@ def _check_run_length(
         )
 
 
-def _read_disturbances(document: Mapping[str, Any], reader: _Reader, cycles: int) -> tuple[Disturbance, ...]:
+def _read_disturbances(
+    document: Mapping[str, Any], reader: _Reader, cycles: int, rpm: float
+) -> tuple[Disturbance, ...]:
     """Read ``[[disturbance]]``: value within the quantity's bounds, exactly one start."""
     disturbances = []
     for index, raw in enumerate(reader.items(document, "disturbance")):
@@ -602,6 +659,17 @@ def _read_disturbances(document: Mapping[str, Any], reader: _Reader, cycles: int
                 f"'at_cycle' = {disturbance.at_cycle} is past the end of the run (cycles = {cycles})",
             )
         disturbances.append(disturbance)
+    # the run is longest at its slowest speed; a start after that is never reached
+    slowest_rpm = min([rpm, *(item.value for item in disturbances if item.quantity == "rpm")])
+    longest_s = cycles * cycle_period_s(slowest_rpm)
+    for index, disturbance in enumerate(disturbances):
+        if disturbance.at_s is not None and disturbance.at_s >= longest_s:
+            raise reader.error(
+                ("disturbance", index),
+                "at_s",
+                f"'at_s' = {disturbance.at_s!r} is past the end of the run ({cycles} cycles last at most"
+                f" {longest_s:.6g} s, at {slowest_rpm:g} r/min)",
+            )
     return tuple(disturbances)
 
 

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from common.scenario import (
     DISTURBANCE_BOUNDS,
     LEVEL_METRICS,
+    NAME_PATTERN,
     RUN_METRICS,
     Control,
     Disturbance,
@@ -451,15 +452,17 @@ def test_a_single_table_where_an_array_is_expected() -> None:
         ("top", "rpm", "499.9", "[500, 7000]"),
         ("top", "rpm", "7001", "[500, 7000]"),
         ("top", "oil_temp_c", "-31", "[-30, 150]"),
-        ("top", "cycles", "0", ">= 1"),
+        ("top", "cycles", "0", "[1, 100000]"),
+        ("top", "cycles", "100001", "[1, 100000]"),
         ("top", "frame_ticks", "2501", "[1, 2500]"),
-        ("identification", "cycles", "0", ">= 1"),
+        ("identification", "cycles", "0", "[1, 100000]"),
         ("identification", "lag_ms", "2.4", "[2.5, 8]"),
         ("control", "lag_ms", "8.01", "[2.5, 8]"),
         ("control", "open_deg", "720", "[0, 720)"),
         ("control", "close_deg", "-0.5", "[0, 720)"),
-        ("statistics", "groups", "0", ">= 1"),
-        ("statistics", "settle_cycles", "-1", ">= 0"),
+        ("statistics", "groups", "0", "[1, 100]"),
+        ("statistics", "groups", "101", "[1, 100]"),
+        ("statistics", "settle_cycles", "-1", "[0, 100000]"),
         ("reference1", "lift_mm", "11.6", "[0.5, 11.5]"),
         ("reference2", "lift_mm", "0.4", "[0.5, 11.5]"),
         ("reference2", "close_deg", "720.0", "[0, 720)"),
@@ -713,7 +716,7 @@ def test_with_overrides_drops_disturbances_after_the_end() -> None:
     [
         ({"seed": -1}, "seed", "'seed' = -1 is out of range (allowed: >= 0)"),
         ({"seed": True}, "seed", "'seed' must be an integer, got boolean true"),
-        ({"cycles": 0}, "cycles", "'cycles' = 0 is out of range (allowed: >= 1)"),
+        ({"cycles": 0}, "cycles", "'cycles' = 0 is out of range (allowed: [1, 100000])"),
         ({"cycles": 2.5}, "cycles", "'cycles' must be an integer, got float 2.5"),
         (
             {"cycles": 100},
@@ -821,7 +824,9 @@ def scenario_documents(draw: st.DrawFn) -> dict:
             {
                 "quantity": quantity,
                 "value": draw(finite(*DISTURBANCE_BOUNDS[quantity])),
-                start: draw(st.integers(0, cycles - 1)) if start == "at_cycle" else draw(finite(0.0, 1e4)),
+                # before the end of the run at any speed (7000 r/min is the fastest)
+                start: draw(st.integers(0, cycles - 1)) if start == "at_cycle" else draw(
+                    finite(0.0, 0.999 * cycles * 120.0 / 7000.0)),
                 "ramp_s": draw(finite(0.0, 100.0)),
             }
         )
@@ -837,7 +842,7 @@ def scenario_documents(draw: st.DrawFn) -> dict:
             expectation["ref_mm"] = draw(st.sampled_from(references))["lift_mm"]
         expectations.append(expectation)
     document = {
-        "name": draw(st.text(TEXT, min_size=1, max_size=20).filter(str.strip)),
+        "name": draw(st.from_regex(NAME_PATTERN, fullmatch=True)),
         "description": draw(
             st.text(TEXT, max_size=30)
             | st.lists(st.sampled_from(DECOY_LINES), min_size=2, max_size=6).map("\n".join)
