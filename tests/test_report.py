@@ -53,14 +53,14 @@ cycle = 20
 lift_mm = 9.0
 
 [[reference]]
-cycle = 61
+cycle = {second_step}
 lift_mm = 6.0
 {expect}
 """
 
 
-def steps_scenario(expect: str = "") -> Scenario:
-    return parse_scenario(STEPS_TOML.format(expect=expect), source="<test>")
+def steps_scenario(expect: str = "", second_step: int = 61) -> Scenario:
+    return parse_scenario(STEPS_TOML.format(expect=expect, second_step=second_step), source="<test>")
 
 
 def expect(metric: str, ref_mm: float | None = None, max: float | None = None, min: float | None = None) -> str:
@@ -84,6 +84,8 @@ def blank_group(n_cycles: int, group: int = 0) -> dict[str, np.ndarray]:
         lag_ms=np.full(n_cycles, 5.0),
         zeta_o_hat=np.full(n_cycles, 1.0),
         zeta_c_hat=np.full(n_cycles, 1.2),
+        zeta_o_converged=np.ones(n_cycles, dtype=bool),
+        zeta_c_converged=np.ones(n_cycles, dtype=bool),
         zeta_o_true=np.full(n_cycles, 0.95),
         zeta_c_true=np.full(n_cycles, 1.0),
         oil_temp_c=np.full(n_cycles, 40.0),
@@ -162,47 +164,66 @@ def test_steady_state_statistics_of_a_level(steps_report: dict) -> None:
     assert six["area_sigma3_pct"] == pytest.approx(0.0)
 
 
-def test_a_level_never_reached_or_too_short_reports_none() -> None:
+def test_a_level_never_reached_or_too_short_reports_none_with_the_reason() -> None:
     columns = blank_group(100)
     set_level(columns, 20, 95, 9.0, [10.0] * 75)  # 1 mm off throughout
     set_level(columns, 95, 100, 6.0, [])  # 5 cycles: no steady state
-    report = compute_report(finish(columns), steps_scenario(), RUN_INFO)
+    report = compute_report(finish(columns), steps_scenario(second_step=95), RUN_INFO)
     off, short = report["levels"]
     assert off["cycles_to_within_0p5mm"] is None
+    assert "never within 0.5 mm" in off["unevaluated"]["cycles_to_within_0p5mm"]
     assert off["max_ss_abs_error_mm"] == pytest.approx(1.0)
     assert short["cycles_to_within_0p5mm"] == 1
     assert short["n_ss_cycles"] == 0
     assert [short[key] for key in ("max_ss_abs_error_mm", "mean_mm", "sigma3_mm", "area_sigma3_pct")] == [None] * 4
+    assert "the level has 5 cycles" in short["unevaluated"]["max_ss_abs_error_mm"]
 
 
-def test_invalid_cycles_count_against_reaching_and_leave_the_statistics() -> None:
+def test_an_unmeasured_cycle_is_an_error_of_the_whole_reference_and_leaves_the_statistics() -> None:
     columns = blank_group(100)
     set_level(columns, 20, 61, 9.0, [])
     set_level(columns, 61, 100, 6.0, [])
     columns["valid"][21] = False  # second cycle of the 9 mm level: not within
-    columns["lift_mm"][40] = math.nan  # steady state: left out
+    columns["lift_mm"][40] = math.nan  # steady state: the valve did not open
     columns["valid"][41] = False
     columns["lift_mm"][41] = 20.0  # an invalid event's lift is not used
     report = compute_report(finish(columns), steps_scenario(), RUN_INFO)
-    nine = report["levels"][0]
+    nine, six = report["levels"]
     assert nine["n_invalid_cycles"] == 3
+    assert nine["valid_fraction"] == pytest.approx(38 / 41)
     assert nine["cycles_to_within_0p5mm"] == 3
-    assert nine["max_ss_abs_error_mm"] == 0.0
-    assert nine["mean_mm"] == 9.0
+    assert nine["max_ss_abs_error_mm"] == 9.0  # not a missing sample: the full reference
+    assert nine["mean_mm"] == 9.0  # the statistics are over what was measured
+    assert six["valid_fraction"] == 1.0
+    implied = report["expectations"][-1]
+    assert implied["metric"] == "valid_fraction" and implied["implied"] is True
+    assert implied["values"] == pytest.approx([38 / 41, 1.0]) and implied["passed"] is False
+    assert report["passed"] is False
 
 
-def test_levels_come_from_group_zero_only_and_split_on_open_loop() -> None:
+def test_a_level_the_controller_never_ran_in_closed_loop_fails() -> None:
+    columns = blank_group(100)  # open loop throughout, lift 9 mm: what a 9 mm reference asks, by chance
+    report = compute_report(finish(columns), steps_scenario(expect("max_ss_abs_error_mm", ref_mm=9, max=0.5)),
+                            RUN_INFO)
+    nine, six = report["levels"]
+    assert (nine["n_open_loop_cycles"], nine["valid_fraction"]) == (41, 0.0)
+    assert nine["max_ss_abs_error_mm"] == 0.0 and six["max_ss_abs_error_mm"] == 3.0
+    assert [result["passed"] for result in report["expectations"]] == [True, False]
+    assert report["passed"] is False
+
+
+def test_levels_are_the_schedule_of_group_zero_and_count_open_loop_cycles() -> None:
     first = blank_group(100)
     set_level(first, 20, 50, 9.0, [])
-    set_level(first, 51, 100, 9.0, [])  # cycle 50 fell back to open loop
+    set_level(first, 51, 61, 9.0, [])  # cycle 50 fell back to open loop
+    set_level(first, 61, 100, 6.0, [])
     other = blank_group(100, group=1)
-    set_level(other, 20, 100, 6.0, [])
+    set_level(other, 20, 100, 7.0, [])
     cycles = {name: np.concatenate([other[name], first[name]]) for name in CYCLE_COLUMNS}
     report = compute_report(finish(cycles), steps_scenario(), RUN_INFO)
-    assert [(level["ref_mm"], level["first_cycle"], level["entered_from_open_loop"]) for level in report["levels"]] == [
-        (9.0, 20, True),
-        (9.0, 51, True),
-    ]
+    assert [(level["ref_mm"], level["first_cycle"], level["n_cycles"], level["n_open_loop_cycles"])
+            for level in report["levels"]] == [(9.0, 20, 41, 1), (6.0, 61, 39, 0)]
+    assert report["levels"][0]["valid_fraction"] == pytest.approx(40 / 41)
     assert report["groups"] == []
 
 
@@ -328,12 +349,13 @@ def test_expectations_pass_fail_and_apply_to_the_right_levels() -> None:
     )
     report = compute_report(steps_cycles(), steps_scenario(expectations), RUN_INFO)
     results = report["expectations"]
-    assert [result["passed"] for result in results] == [True, False, True, False, True, True, True]
+    assert [result["passed"] for result in results] == [True, False, True, False, True, True, True, True]
     assert results[0]["values"] == [3]
     assert results[0]["subjects"] == ["level 9 mm from cycle 20"]
     assert results[2]["values"] == pytest.approx([0.1, 0.0])
     assert results[4] == {"metric": "zeta_o_cycles_to_90pct", "ref_mm": None, "max": 25.0, "min": None,
-                          "subjects": ["run"], "values": [7], "passed": True}
+                          "implied": False, "subjects": ["run"], "values": [7], "reasons": [None], "passed": True}
+    assert results[7]["metric"] == "valid_fraction" and results[7]["implied"] is True
     assert report["passed"] is False
 
 
@@ -350,11 +372,12 @@ def test_a_none_value_fails() -> None:
 
 
 def test_an_expectation_that_matches_nothing_fails() -> None:
-    columns = blank_group(100)
-    set_level(columns, 20, 100, 9.0, [])  # 6.0 mm never commanded
+    columns = blank_group(50)  # a partial run: the 6.0 mm level (from cycle 61) is not there
+    set_level(columns, 20, 50, 9.0, [])
     scenario = steps_scenario(expect("max_ss_abs_error_mm", ref_mm=6.0, max=1) + expect("sigma3_mm", max=1))
     report = compute_report(finish(columns), scenario, RUN_INFO)
     assert report["expectations"][0]["values"] == []
+    assert report["expectations"][0]["reasons"] == ["no level 6 mm in this run to apply it to"]
     assert report["expectations"][0]["passed"] is False
     assert report["expectations"][1]["passed"] is True
     assert report["passed"] is False
@@ -363,7 +386,8 @@ def test_an_expectation_that_matches_nothing_fails() -> None:
 def test_lift_statistics_without_ref_apply_to_every_group_of_a_statistics_run() -> None:
     scenario = statistics_scenario("closed", expect("sigma3_mm", max=0.5) + expect("max_ss_abs_error_mm", max=100))
     report = compute_report(statistics_cycles(True), scenario, RUN_INFO)
-    sigma3, max_error = report["expectations"]
+    sigma3, max_error, implied = report["expectations"]
+    assert implied["subjects"] == ["level 9 mm from cycle 20", "group 0", "group 1"]
     assert sigma3["subjects"] == ["group 0", "group 1"]
     assert sigma3["values"] == pytest.approx([0.3 * math.sqrt(10 / 9), 0.6 * math.sqrt(10 / 9)])
     assert sigma3["passed"] is False  # group 1: 0.63 mm
@@ -371,10 +395,13 @@ def test_lift_statistics_without_ref_apply_to_every_group_of_a_statistics_run() 
     assert max_error["passed"] is True
 
 
-def test_no_expectations_pass() -> None:
+def test_without_expectations_only_the_implied_one_is_checked() -> None:
     report = compute_report(steps_cycles(), steps_scenario(), RUN_INFO)
-    assert report["expectations"] == []
+    assert [(result["metric"], result["implied"], result["values"]) for result in report["expectations"]] == [
+        ("valid_fraction", True, [1.0, 1.0])]
     assert report["passed"] is True
+    own = compute_report(steps_cycles(), steps_scenario(expect("valid_fraction", min=0.5)), RUN_INFO)
+    assert [result["implied"] for result in own["expectations"]] == [False]  # the scenario's replaces it
 
 
 def test_bad_columns_are_rejected() -> None:
@@ -464,9 +491,10 @@ def test_summary_puts_the_papers_figures_beside_the_runs(tmp_path: Path) -> None
     assert "| cycles to within 0.5 mm | 6 | 1 |" in text
     assert "| lift 3σ (mm) | 0.305 | 0.45 (worst closed-loop group at 9 mm) |" in text
     assert "| ζ̂_o (opening) | 7 | ≤ 25 | 1.0000 | 0.9500 |" in text
-    assert "- ✗ `cycles_to_within_0p5mm` at 6 mm ≤ 1: level 6 mm from cycle 61: 6" in text
-    assert "- ✓ `mean_mm` ≤ 100:" in text
-    assert "✗ 1 of 2 expectations failed" in text
+    assert "- ✗ `cycles_to_within_0p5mm` @ 6 mm (max 1): level 6 mm from cycle 61: 6" in text
+    assert "- ✓ `mean_mm` (max 100): level 9 mm from cycle 20: 9" in text
+    assert "✗ 1 of 3 expectations failed" in text
+    assert "the COM" not in text and "is not that model" in text  # why ζ̂ is not ζ
     assert "| real-time factor | 5.00 |" in text
     assert f"| numpy | {np.__version__} |" in text
 

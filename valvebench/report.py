@@ -26,6 +26,7 @@ import csv
 import json
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,16 @@ HISTOGRAM_SKIP_CYCLES = 20
 
 ZETA_PLOT_CYCLES = 150
 """Cycles of group 0 shown in the ζ̂ convergence plot."""
+
+ZETA_ABOVE_TRUTH = (
+    "Why ζ̂ settles away from (mostly above) the true ζ: CPU2 fits the control-oriented model, a linear"
+    " mass-spring system with one damping ratio driven by a rectangular air pulse, to the measured lift. The plant"
+    " is not that model: its air pressure charges and exhausts over 0.15 ms, Coulomb friction opposes every"
+    " motion, and on the way down the damper's orifice brakes the valve. The damping ratio that makes the model's"
+    " response best match the lift absorbs those effects, so ζ̂ is the model's parameter, not the plant's; CPU1"
+    " inverts the same model, which is why it is the right number for the feedforward."
+)
+"""The summary's note under the ζ̂ table."""
 
 OIL_VARIATION_C = 1.0
 """The oil-temperature plot is drawn when group 0's oil temperature spans more than this."""
@@ -101,13 +112,19 @@ _PAPER_FIGURES: Mapping[int, dict[str, Any]] = {
 
 _REQUIRED_COLUMNS = (
     "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "area_mm_ms", "valid",
-    "zeta_o_hat", "zeta_c_hat", "zeta_o_true", "zeta_c_true",
+    "zeta_o_hat", "zeta_c_hat", "zeta_o_converged", "zeta_c_converged", "zeta_o_true", "zeta_c_true",
 )
 _RUN_INFO_KEYS = (
     "sim_s", "wall_s", "rtf", "transport", "deadline_misses", "interlock_trips", "rejected_messages",
-    "partial", "cycles_done", "error",
+    "partial", "cycles_done", "error", "scenario_cycles",
 )
 _GROUP_METRICS = ("mean_mm", "sigma3_mm", "area_sigma3_pct")
+_EVERYWHERE_METRICS = ("valid_fraction",)
+"""Level metrics that, without ``ref_mm``, apply to every level and every group."""
+
+IMPLIED_VALID_FRACTION = 1.0
+"""Share of the cycles of every level and group that must be measured and controlled,
+unless the scenario sets its own ``valid_fraction`` expectation."""
 
 
 # --- report -------------------------------------------------------------------------------
@@ -128,7 +145,8 @@ def compute_report(
     run_info : Mapping
         What the runner measured: ``sim_s``, ``wall_s``, ``rtf``, ``seed``, ``transport``,
         ``deadline_misses``, ``interlock_trips``, ``rejected_messages`` and ``versions``
-        (a dict of package versions). Missing entries are reported as ``None``
+        (a dict of package versions); ``scenario_cycles`` and ``not_checked`` when
+        ``--cycles`` shortened the run. Missing entries are reported as ``None``
         (``seed``: the scenario's; ``versions``: empty).
 
     Returns
@@ -147,8 +165,8 @@ def compute_report(
     _check_columns(cycles)
     group0 = _group_view(cycles, 0)
     identification_cycles = scenario.identification.cycles
-    zeta_o_cycles, zeta_o_final = _zeta_convergence(group0["zeta_o_hat"], identification_cycles)
-    zeta_c_cycles, zeta_c_final = _zeta_convergence(group0["zeta_c_hat"], identification_cycles)
+    zeta_o = _zeta_convergence(group0["zeta_o_hat"], group0["zeta_o_converged"], identification_cycles, "ζ̂_o")
+    zeta_c = _zeta_convergence(group0["zeta_c_hat"], group0["zeta_c_converged"], identification_cycles, "ζ̂_c")
     report: dict[str, Any] = {
         "report_version": REPORT_VERSION,
         "name": scenario.name,
@@ -156,18 +174,32 @@ def compute_report(
         "seed": run_info.get("seed", scenario.seed),
         "versions": dict(run_info.get("versions", {})),
         **{key: run_info.get(key) for key in _RUN_INFO_KEYS},
+        "not_checked": list(run_info.get("not_checked", [])),
         "n_cycles": len(cycles["cycle"]),
-        "levels": _levels(group0),
-        "groups": _groups(cycles, scenario.statistics.cycles) if scenario.statistics is not None else [],
-        "zeta_o_cycles_to_90pct": zeta_o_cycles,
-        "zeta_c_cycles_to_90pct": zeta_c_cycles,
-        "zeta_o_final": zeta_o_final,
-        "zeta_c_final": zeta_c_final,
+        "levels": _levels(group0, scenario),
+        "groups": _groups(cycles, scenario) if scenario.statistics is not None else [],
+        "zeta_o_cycles_to_90pct": zeta_o.cycles,
+        "zeta_c_cycles_to_90pct": zeta_c.cycles,
+        "zeta_o_final": zeta_o.final,
+        "zeta_c_final": zeta_c.final,
         "zeta_o_true": _mean(group0["zeta_o_true"][:identification_cycles]),
         "zeta_c_true": _mean(group0["zeta_c_true"][:identification_cycles]),
+        "unevaluated": {
+            key: reason for key, reason in (
+                ("zeta_o_cycles_to_90pct", zeta_o.reason), ("zeta_o_final", zeta_o.reason),
+                ("zeta_c_cycles_to_90pct", zeta_c.reason), ("zeta_c_final", zeta_c.reason),
+            ) if reason
+        },
     }
-    report = _json_clean(report)
-    report["expectations"] = [_evaluate(expectation, report) for expectation in scenario.expectations]
+    report = json_clean(report)
+    for key in RUN_METRICS:
+        if report.get(key) is None and key not in report["unevaluated"]:
+            report["unevaluated"][key] = "not measured by this run"
+    report["expectations"] = [
+        *(_evaluate(expectation, report) for expectation in scenario.expectations),
+        *(result for result in (_evaluate(expectation, report, implied=True)
+                                for expectation in _implied_expectations(scenario)) if result["subjects"]),
+    ]
     report["passed"] = all(result["passed"] for result in report["expectations"])
     return report
 
@@ -201,38 +233,90 @@ def _segments(view: Mapping[str, np.ndarray]) -> list[tuple[int, int]]:
     return [(int(start), int(stop)) for start, stop in zip(starts, stops)]
 
 
+def _scheduled_levels(scenario: Scenario) -> list[tuple[float, int, int]]:
+    """``(ref_mm, first_cycle, stop_cycle)`` of each level a closed-loop scenario asks for.
+
+    A level runs from its reference step to the next step with another lift (steps that
+    change only the timing references continue it) or to the end of the run.
+    """
+    if scenario.control.mode != "closed":
+        return []
+    levels: list[tuple[float, int, int]] = []
+    for step in scenario.references:
+        if levels and abs(levels[-1][0] - step.lift_mm) < REF_TOLERANCE_MM:
+            continue
+        if levels:
+            levels[-1] = (levels[-1][0], levels[-1][1], step.cycle)
+        levels.append((step.lift_mm, step.cycle, scenario.cycles))
+    return levels
+
+
 def _measured(view: Mapping[str, np.ndarray], name: str) -> np.ndarray:
     """Mask of the rows whose event was valid and whose column ``name`` is finite."""
     return np.asarray(view["valid"], dtype=bool) & np.isfinite(view[name])
 
 
-def _levels(view: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
-    """One entry per closed-loop reference level of a group's ordered rows."""
+def _levels(view: Mapping[str, np.ndarray], scenario: Scenario) -> list[dict[str, Any]]:
+    """One entry per reference level the scenario schedules, from group 0's ordered rows.
+
+    A cycle whose lift was not measured (the valve did not open, or the event was not
+    complete) counts as an error of the whole reference; a cycle of the level the
+    controller did not run in closed loop is not under control. Both lower the level's
+    ``valid_fraction``.
+    """
     closed = np.asarray(view["closed_loop"], dtype=bool)
     measured = _measured(view, "lift_mm")
     levels = []
-    for start, stop in _segments(view):
-        ref_mm = float(view["ref_mm"][start])
+    for ref_mm, first_cycle, stop_cycle in _scheduled_levels(scenario):
+        start, stop = (int(index) for index in np.searchsorted(view["cycle"], [first_cycle, stop_cycle]))
+        if stop <= start:  # a partial run that has not got there yet
+            continue
         lift_ok = measured[start:stop]
-        abs_error_mm = np.where(lift_ok, np.abs(view["lift_mm"][start:stop] - ref_mm), np.inf)
-        steady_error_mm = abs_error_mm[STEADY_STATE_FROM_INDEX:]
-        levels.append({
+        controlled = closed[start:stop]
+        abs_error_mm = np.where(lift_ok, np.abs(view["lift_mm"][start:stop] - ref_mm), ref_mm)
+        within = lift_ok & (abs_error_mm <= WITHIN_MM)
+        n_cycles = stop - start
+        n_ss_cycles = max(n_cycles - STEADY_STATE_FROM_INDEX, 0)
+        level = {
             "ref_mm": round(ref_mm, 6),
             "first_cycle": int(view["cycle"][start]),
-            "n_cycles": stop - start,
-            "n_ss_cycles": max(stop - start - STEADY_STATE_FROM_INDEX, 0),
+            "n_cycles": n_cycles,
+            "n_ss_cycles": n_ss_cycles,
             "n_invalid_cycles": int(np.count_nonzero(~lift_ok)),
+            "n_open_loop_cycles": int(np.count_nonzero(~controlled)),
+            "valid_fraction": float(np.count_nonzero(lift_ok & controlled)) / n_cycles,
             "entered_from_open_loop": start == 0 or not closed[start - 1],
-            "cycles_to_within_0p5mm": _cycles_to_within(abs_error_mm),
-            "max_ss_abs_error_mm": _max(steady_error_mm[np.isfinite(steady_error_mm)]),
+            "cycles_to_within_0p5mm": _cycles_to_within(within),
+            "max_ss_abs_error_mm": _max(abs_error_mm[STEADY_STATE_FROM_INDEX:]),
             **_lift_statistics(view, slice(start + STEADY_STATE_FROM_INDEX, stop)),
-        })
+        }
+        level["unevaluated"] = _level_reasons(level)
+        levels.append(level)
     return levels
 
 
-def _cycles_to_within(abs_error_mm: np.ndarray) -> int | None:
+def _level_reasons(level: Mapping[str, Any]) -> dict[str, str]:
+    """Why each metric of a level that is None could not be evaluated."""
+    reasons = {}
+    if level["cycles_to_within_0p5mm"] is None:
+        reasons["cycles_to_within_0p5mm"] = (
+            f"never within {WITHIN_MM:g} mm for {WITHIN_HOLD_CYCLES} measured cycles in a row"
+        )
+    if level["n_ss_cycles"] == 0:
+        reason = (f"no steady state: the level has {level['n_cycles']} cycles, steady state starts at its"
+                  f" {STEADY_STATE_FROM_INDEX + 1}th")
+        for key in ("max_ss_abs_error_mm", *_GROUP_METRICS):
+            reasons[key] = reason
+    else:
+        for key in _GROUP_METRICS:
+            if level[key] is None:
+                reasons[key] = "fewer than 2 measured steady-state cycles" if key != "mean_mm" else (
+                    "no measured steady-state cycle")
+    return reasons
+
+
+def _cycles_to_within(within: np.ndarray) -> int | None:
     """Smallest n ≥ 1 with cycles n − 1 … n + 3 of the level all within ``WITHIN_MM``."""
-    within = abs_error_mm <= WITHIN_MM
     for index in range(len(within) - WITHIN_HOLD_CYCLES + 1):
         if within[index : index + WITHIN_HOLD_CYCLES].all():
             return index + 1
@@ -254,23 +338,36 @@ def _lift_statistics(view: Mapping[str, np.ndarray], rows: slice) -> dict[str, f
     }
 
 
-def _groups(cycles: Mapping[str, np.ndarray], window_cycles: int) -> list[dict[str, Any]]:
-    """Statistics over the last ``window_cycles`` cycles of every group."""
+def _groups(cycles: Mapping[str, np.ndarray], scenario: Scenario) -> list[dict[str, Any]]:
+    """Statistics over the last ``statistics.cycles`` cycles of every group.
+
+    In a closed-loop scenario a cycle of the window counts as valid only if it was
+    measured and run in closed loop; in an open-loop one, if it was measured.
+    """
     entries = []
     for group in np.unique(np.asarray(cycles["group"])):
         view = _group_view(cycles, int(group))
-        window = _statistics_window(len(view["cycle"]), window_cycles)
-        closed = bool(np.all(view["closed_loop"][window]))
+        window = _statistics_window(len(view["cycle"]), scenario.statistics.cycles)
+        closed_rows = np.asarray(view["closed_loop"][window], dtype=bool)
+        closed = bool(np.all(closed_rows))
         ref_mm = view["ref_mm"][window]
         single_ref = closed and np.all(np.abs(ref_mm - ref_mm[0]) < REF_TOLERANCE_MM)
-        entries.append({
+        ok = _measured(view, "lift_mm")[window]
+        if scenario.control.mode == "closed":
+            ok = ok & closed_rows
+        entry = {
             "group": int(group),
             "first_cycle": int(view["cycle"][window][0]),
             "n_cycles": len(view["cycle"][window]),
             "closed_loop": closed,
             "ref_mm": round(float(ref_mm[0]), 6) if single_ref else None,
+            "n_invalid_cycles": int(np.count_nonzero(~_measured(view, "lift_mm")[window])),
+            "valid_fraction": float(np.count_nonzero(ok)) / len(ok),
             **_lift_statistics(view, window),
-        })
+        }
+        entry["unevaluated"] = {key: "fewer than 2 measured cycles in the window" if key != "mean_mm" else
+                                "no measured cycle in the window" for key in _GROUP_METRICS if entry[key] is None}
+        entries.append(entry)
     return entries
 
 
@@ -279,20 +376,37 @@ def _statistics_window(n_rows: int, window_cycles: int) -> slice:
     return slice(max(n_rows - window_cycles, 0), n_rows)
 
 
-def _zeta_convergence(zeta_hat: np.ndarray, identification_cycles: int) -> tuple[int | None, float | None]:
+@dataclass(frozen=True)
+class _Convergence:
+    """What the identification phase showed of one estimate."""
+
+    cycles: int | None
+    final: float | None
+    reason: str = ""
+
+
+def _zeta_convergence(zeta_hat: np.ndarray, converged: np.ndarray, identification_cycles: int,
+                      name: str) -> _Convergence:
     """Cycles until ζ̂ stays within 10 % of its change over identification, and its final value.
 
     The final value z_f is ζ̂ at the last identification cycle (or the last cycle, if
     the run is shorter). The count is c + 1 for the first cycle c from which
-    |ζ̂ − z_f| ≤ 0.1 |ζ̂_0 − z_f| holds to the end of identification.
+    |ζ̂ − z_f| ≤ 0.1 |ζ̂_0 − z_f| holds to the end of identification. Both count only
+    if CPU2 declared the estimate converged by then (its steps became small); an
+    estimate that never moved, or still moves, has not converged.
     """
-    phase = zeta_hat[: min(identification_cycles, len(zeta_hat))]
-    if len(phase) == 0 or not (math.isfinite(phase[0]) and math.isfinite(phase[-1])):
-        return None, None
+    n = min(identification_cycles, len(zeta_hat))
+    phase = zeta_hat[:n]
+    if n == 0 or not (math.isfinite(phase[0]) and math.isfinite(phase[-1])):
+        return _Convergence(None, None, f"{name}: no estimate at the start or the end of identification")
+    if not bool(np.asarray(converged[:n], dtype=bool)[-1]):
+        still = "never moved from" if np.all(phase == phase[0]) else "had not converged from"
+        return _Convergence(None, None, f"{name} {still} its initial value {phase[0]:g} by cycle {n - 1}, the end"
+                                        " of identification (CPU2 never saw five small steps in a row)")
     final = float(phase[-1])
     outside = np.flatnonzero(~(np.abs(phase - final) <= CONVERGED_FRACTION * abs(phase[0] - final)))
     first_converged = int(outside[-1]) + 1 if len(outside) else 0
-    return first_converged + 1, final
+    return _Convergence(first_converged + 1, final)
 
 
 def _mean(values: np.ndarray) -> float | None:
@@ -311,12 +425,12 @@ def _sigma3(values: np.ndarray) -> float | None:
     return 3.0 * float(np.std(values, ddof=1)) if len(values) >= 2 else None
 
 
-def _json_clean(value: Any) -> Any:
-    """Recursively turn numpy scalars into Python ones and non-finite floats into None."""
+def json_clean(value: Any) -> Any:
+    """A JSON-able copy: recursively turn numpy scalars into Python ones and non-finite floats into None."""
     if isinstance(value, Mapping):
-        return {str(key): _json_clean(item) for key, item in value.items()}
+        return {str(key): json_clean(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_clean(item) for item in value]
+        return [json_clean(item) for item in value]
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     if isinstance(value, (int, np.integer)):
@@ -326,43 +440,74 @@ def _json_clean(value: Any) -> Any:
     return value
 
 
-def _evaluate(expectation: Expectation, report: Mapping[str, Any]) -> dict[str, Any]:
+def _implied_expectations(scenario: Scenario) -> tuple[Expectation, ...]:
+    """Expectations every run carries unless its scenario sets its own on the same metric.
+
+    Every cycle of every level and statistics group must be measured (and, in closed
+    loop, controlled): ``valid_fraction`` ≥ ``IMPLIED_VALID_FRACTION``.
+    """
+    if any(expectation.metric == "valid_fraction" for expectation in scenario.expectations):
+        return ()
+    return (Expectation(metric="valid_fraction", min=IMPLIED_VALID_FRACTION),)
+
+
+def _evaluate(expectation: Expectation, report: Mapping[str, Any], implied: bool = False) -> dict[str, Any]:
     """Check one scenario expectation against the report (without its expectations).
 
     A run metric is read from the report. With ``ref_mm`` a level metric applies to every
     level at that reference; without, the lift statistics apply to every group of a
-    statistics run, and otherwise (and the step metrics always) to every level. A None
-    value fails, and so does an expectation that matches nothing.
+    statistics run, and otherwise (and the step metrics always) to every level;
+    ``valid_fraction`` applies to every level and every group. A metric that could not
+    be evaluated (None) fails with its reason, and so does an expectation that matches
+    nothing (the caller leaves out an implied one that matches nothing: it claims nothing).
     """
     metric = expectation.metric
     if metric in RUN_METRICS:
-        subjects, values = ["run"], [report[metric]]
+        matched = [("run", report)]
+    elif expectation.ref_mm is not None:
+        matched = [(subject, entry) for subject, entry in _level_subjects(report)
+                   if abs(entry["ref_mm"] - expectation.ref_mm) < REF_TOLERANCE_MM]
+    elif metric in _EVERYWHERE_METRICS:
+        matched = [*_level_subjects(report), *_group_subjects(report)]
+    elif metric in _GROUP_METRICS and report["groups"]:
+        matched = _group_subjects(report)
     else:
-        if expectation.ref_mm is None and metric in _GROUP_METRICS and report["groups"]:
-            matched = [(f"group {entry['group']}", entry) for entry in report["groups"]]
-        else:
-            matched = [
-                (f"level {entry['ref_mm']:g} mm from cycle {entry['first_cycle']}", entry)
-                for entry in report["levels"]
-                if expectation.ref_mm is None or abs(entry["ref_mm"] - expectation.ref_mm) < REF_TOLERANCE_MM
-            ]
-        subjects = [subject for subject, _ in matched]
-        values = [entry[metric] for _, entry in matched]
-    passed = bool(values) and all(
+        matched = _level_subjects(report)
+    subjects = [subject for subject, _ in matched]
+    values = [entry.get(metric) for _, entry in matched]
+    reasons = [
+        None if value is not None else entry.get("unevaluated", {}).get(metric, "not evaluated")
+        for (_, entry), value in zip(matched, values)
+    ]
+    passed = all(
         value is not None
         and (expectation.min is None or value >= expectation.min)
         and (expectation.max is None or value <= expectation.max)
         for value in values
     )
+    if not matched:
+        passed = False
+        where = f"level {expectation.ref_mm:g} mm" if expectation.ref_mm is not None else "level or group"
+        reasons = [f"no {where} in this run to apply it to"]
     return {
         "metric": metric,
         "ref_mm": expectation.ref_mm,
         "max": expectation.max,
         "min": expectation.min,
+        "implied": implied,
         "subjects": subjects,
         "values": values,
-        "passed": passed,
+        "reasons": reasons,
+        "passed": bool(passed),
     }
+
+
+def _level_subjects(report: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    return [(f"level {entry['ref_mm']:g} mm from cycle {entry['first_cycle']}", entry) for entry in report["levels"]]
+
+
+def _group_subjects(report: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    return [(f"group {entry['group']}", entry) for entry in report["groups"]]
 
 
 # --- the paper's figures --------------------------------------------------------------------
@@ -429,11 +574,16 @@ def write_summary(report: Mapping[str, Any], path: str | Path) -> None:
     lines = [f"# valvebench report: {report['name']}", ""]
     if report["scenario"].get("description"):
         lines += [report["scenario"]["description"].strip(), ""]
+    if report["scenario_cycles"] is not None:
+        lines += [f"**This run was shortened by `--cycles` to {report['scenario']['cycles']} of the scenario's"
+                  f" {report['scenario_cycles']} cycles** (of each group): the description above is the whole"
+                  f" scenario's; {len(report['not_checked'])} of its expectations are not checked (see Warnings).",
+                  ""]
     lines += _run_table(report, paper)
     lines += _levels_section(report["levels"], paper)
     lines += _groups_section(report["groups"], paper)
     lines += _zeta_section(report, paper)
-    lines += _expectations_section(report["expectations"])
+    lines += _expectations_section(report)
     lines += _versions_section(report["versions"])
     Path(path).write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
 
@@ -454,6 +604,8 @@ def _run_table(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]
         f"✓ all {n_expectations} expectations passed" if n_failed == 0
         else f"✗ {n_failed} of {n_expectations} expectations failed"
     )
+    if report["not_checked"]:
+        verdict += f"; {len(report['not_checked'])} not checked (run shortened)"
     rows = [
         ("result", verdict),
         ("scenario source", f"`{report['scenario']['source']}`"),
@@ -568,27 +720,81 @@ def _zeta_section(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[s
             f"| {name} | {_fmt(report[f'{key}_cycles_to_90pct'], 'd')} | {paper_text} |"
             f" {_fmt(report[f'{key}_final'], '.4f')} | {_fmt(report[f'{key}_true'], '.4f')} |"
         )
-    return [*lines, ""]
+    reasons = [report["unevaluated"][f"{key}_cycles_to_90pct"] for key in ("zeta_o", "zeta_c")
+               if f"{key}_cycles_to_90pct" in report["unevaluated"]]
+    return [*lines, "", *(f"Not evaluated: {reason}." for reason in reasons), *([""] if reasons else []),
+            ZETA_ABOVE_TRUTH, ""]
 
 
-def _expectations_section(expectations: list[Mapping[str, Any]]) -> list[str]:
-    if not expectations:
-        return ["## Expectations", "", "The scenario sets none.", ""]
+def _expectations_section(report: Mapping[str, Any]) -> list[str]:
     lines = ["## Expectations", ""]
-    for result in expectations:
-        bounds = " and ".join(
-            text for text in (
-                f"≥ {result['min']:g}" if result["min"] is not None else "",
-                f"≤ {result['max']:g}" if result["max"] is not None else "",
-            ) if text
-        )
-        where = f" at {result['ref_mm']:g} mm" if result["ref_mm"] is not None else ""
-        found = ", ".join(
-            f"{subject}: {_fmt(value, '.4g')}" for subject, value in zip(result["subjects"], result["values"])
-        ) or "nothing matched"
-        mark = "✓" if result["passed"] else "✗"
-        lines.append(f"- {mark} `{result['metric']}`{where} {bounds}: {found}")
+    if not report["expectations"]:
+        lines += ["The scenario sets none.", ""]
+    marks = {True: "✓", False: "✗"}
+    lines += [f"- {line}" for line in expectation_lines(report, marks, code="`")]
+    warnings = run_warnings(report)
+    if warnings:
+        lines += ["", "## Warnings", "", *(f"- {warning}" for warning in warnings)]
     return [*lines, ""]
+
+
+def expectation_lines(report: Mapping[str, Any], marks: Mapping[bool, str] | None = None,
+                      code: str = "") -> list[str]:
+    """One line per expectation: verdict, metric, where, bounds, each subject's value or why it has none.
+
+    Parameters
+    ----------
+    report : Mapping
+        As returned by :func:`compute_report`.
+    marks : Mapping of bool to str, optional
+        The verdict words, ``PASS`` and ``FAIL`` by default.
+    code : str
+        Put around the metric name (a backtick in Markdown).
+
+    Returns
+    -------
+    list of str
+    """
+    marks = marks or {True: "PASS", False: "FAIL"}
+    lines = []
+    for result in report["expectations"]:
+        bounds = ", ".join(f"{key} {result[key]:g}" for key in ("min", "max") if result[key] is not None)
+        if result["implied"]:
+            bounds += ", implied: every cycle of every level and group measured and controlled"
+        where = f" @ {result['ref_mm']:g} mm" if result["ref_mm"] is not None else ""
+        found = []
+        for subject, value, reason in zip(result["subjects"], result["values"], result["reasons"]):
+            shown = f"not evaluated ({reason})" if value is None else format(value, ".4g")
+            found.append(shown if subject == "run" else f"{subject}: {shown}")
+        if not result["subjects"]:
+            found = result["reasons"] or ["nothing to apply it to"]
+        lines.append(f"{marks[result['passed']]} {code}{result['metric']}{code}{where} ({bounds}): {'; '.join(found)}")
+    return lines
+
+
+def run_warnings(report: Mapping[str, Any]) -> list[str]:
+    """What a reader of the verdict must know: faults counted, cycles not measured, checks left out."""
+    warnings = []
+    counted = (("deadline_misses", "deadline misses (a schedule or command came after its first edge)"),
+               ("interlock_trips", "interlock trips (the plant forced solenoid 1 off: it was on too long)"),
+               ("rejected_messages", "commands rejected by CPU2 or the plant"))
+    for key, text in counted:
+        if report.get(key):
+            warnings.append(f"{report[key]} {text}")
+    for subject, entry in (*_level_subjects(report), *_group_subjects(report)):
+        if entry["n_invalid_cycles"]:
+            warnings.append(f"{subject}: {entry['n_invalid_cycles']} of {entry['n_cycles']} cycles not measured"
+                            " (the valve did not open, or the event was incomplete)")
+        if entry.get("n_open_loop_cycles"):
+            warnings.append(f"{subject}: {entry['n_open_loop_cycles']} of {entry['n_cycles']} cycles not in closed"
+                            " loop (ζ̂ not converged, or CPU1 fell back to open loop)")
+    if report["not_checked"]:
+        names = ", ".join(f"{item['metric']}" + (f" @ {item['ref_mm']:g} mm" if item.get("ref_mm") is not None
+                                                  else "") for item in report["not_checked"])
+        warnings.append(f"--cycles shortened the run to {report['scenario']['cycles']} cycles (the scenario has"
+                        f" {report['scenario_cycles']}): {len(report['not_checked'])} of its expectations are"
+                        f" not checked, their levels lie past the end: {names}")
+    return warnings
 
 
 def _versions_section(versions: Mapping[str, Any]) -> list[str]:
@@ -709,8 +915,10 @@ def _worst_group(
         return None
     group, view, rows = max(candidates, key=lambda side: _sigma3(side[1]["lift_mm"][side[2]]) or 0.0)
     area_mm_ms = view["area_mm_ms"][rows & _measured(view, "area_mm_ms")]
+    taken = view["cycle"][rows]
+    label = f"{label}, cycles {int(taken.min())}–{int(taken.max())}"
     if len(sides) > 1:
-        label = f"{label}, group {group} (largest 3σ of {len(sides)})"
+        label = f"{label} of group {group} (largest 3σ of {len(sides)})"
     return label, view["lift_mm"][rows], area_mm_ms / np.mean(area_mm_ms) if len(area_mm_ms) else area_mm_ms
 
 
@@ -730,12 +938,19 @@ def _plot_histograms(plt: Any, cycles: Mapping[str, np.ndarray], window_cycles: 
             for label, data in data_sets:
                 sigma3 = _sigma3(data)
                 sigma_text = f"3σ = {sigma3 * scale:.2f} {unit}" if sigma3 is not None else "3σ: n < 2"
-                axes.hist(data, bins=bins, alpha=0.55, label=f"{label} (n = {len(data)}, {sigma_text})")
-            axes.legend(fontsize=8)
+                # densities: the two samples may differ in size (40 identification cycles against
+                # hundreds of closed-loop ones), and raw counts would make the larger look wider
+                axes.hist(data, bins=bins, alpha=0.55, density=True,
+                          label=f"{label}\n(n = {len(data)}, {sigma_text})")
+            axes.legend(fontsize=7)
         axes.set_xlabel(x_label)
-        axes.set_ylabel("cycles")
+        axes.set_ylabel("share of the sample's cycles (density)")
         axes.set_title(title)
-    figure.suptitle("Lift histograms, open vs closed loop (cf. paper Figs. 12–13)")
+    sizes = [len(sample[1]) for sample in samples]
+    like_for_like = max(sizes) <= 2 * min(sizes)
+    figure.suptitle("Lift histograms of the samples named in the legends (cf. paper Figs. 12–13)"
+                    + ("" if like_for_like else f"\nnot like for like: {' against '.join(map(str, sizes))} cycles,"
+                       " over different lengths of time (slow drift widens the longer one)"), fontsize=10)
     figure.tight_layout()
     return figure
 
@@ -774,7 +989,8 @@ def _plot_zeta(plt: Any, view: Mapping[str, np.ndarray], identification_cycles: 
         estimate = view[f"{key}_hat"]
         axes.plot(cycle, estimate[shown], label="estimate ζ̂")
         axes.plot(cycle, view[f"{key}_true"][shown], ls="--", color="k", lw=1.0, label="truth")
-        count, final = _zeta_convergence(estimate, identification_cycles)
+        convergence = _zeta_convergence(estimate, view[f"{key}_converged"], identification_cycles, name)
+        count, final = convergence.cycles, convergence.final
         if count is not None:
             half_width = CONVERGED_FRACTION * abs(estimate[0] - final)
             phase = cycle[cycle < identification_cycles]

@@ -29,10 +29,10 @@ INPROC_FRAME_TICKS = 2500
 
 CYCLE_COLUMNS = (
     "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "true_lift_mm", "area_mm_ms", "true_area_mm_ms",
-    "lag_ms", "lag_ff_ms", "lag_p_ms", "lag_i_ms", "error_mm", "zeta_o_hat", "zeta_c_hat", "zeta_o_true",
-    "zeta_c_true", "delta1_hat_ms", "delta2_hat_ms", "delta1_true_ms", "delta2_true_ms", "delta1_off_hat_ms",
-    "delta1_off_true_ms", "oil_temp_c", "supply_kpa", "open_deg", "close_deg", "sol1_on_deg", "sol1_off_deg",
-    "valid", "seat_speed_m_s", "rpm",
+    "lag_ms", "lag_ff_ms", "lag_p_ms", "lag_i_ms", "error_mm", "zeta_o_hat", "zeta_c_hat", "zeta_o_converged",
+    "zeta_c_converged", "zeta_o_true", "zeta_c_true", "delta1_hat_ms", "delta2_hat_ms", "delta1_true_ms",
+    "delta2_true_ms", "delta1_off_hat_ms", "delta1_off_true_ms", "oil_temp_c", "supply_kpa", "open_deg",
+    "close_deg", "sol1_on_deg", "sol1_off_deg", "valid", "seat_speed_m_s", "rpm",
 )
 """Per-cycle columns a run produces (units in the names)."""
 
@@ -93,6 +93,8 @@ class CycleLog:
             "error_mm": (cmd.ref_lift_m - est.lift_m) * 1e3 if cmd and est else nan,
             "zeta_o_hat": est.zeta_open_hat if est else nan,
             "zeta_c_hat": est.zeta_close_hat if est else nan,
+            "zeta_o_converged": bool(est.zeta_open_converged) if est else False,
+            "zeta_c_converged": bool(est.zeta_close_converged) if est else False,
             "zeta_o_true": tru.zeta_open if tru else nan,
             "zeta_c_true": tru.zeta_close if tru else nan,
             "delta1_hat_ms": est.delta1_hat_s * 1e3 if est else nan,
