@@ -15,6 +15,24 @@ PSI_PA = 6894.757
 
 
 @dataclass(frozen=True)
+class Interlocks:
+    """The actuator's safety limits on solenoid 1: enforced by the plant, respected by CPU1.
+
+    Solenoid 1 may switch on only inside ``on_window_deg`` of the cycle (an intake valve
+    opening near compression or combustion would hit the piston), and is forced off after
+    ``max_on_s`` or ``max_on_fraction`` of a cycle, whichever is shorter.
+    """
+
+    on_window_deg: tuple[float, float] = (0.0, 360.0)
+    max_on_s: float = 0.06
+    max_on_fraction: float = 0.6
+
+    def max_on_time_s(self, period_s: float) -> float:
+        """Longest time solenoid 1 may stay on in a cycle of ``period_s``."""
+        return min(self.max_on_s, self.max_on_fraction * period_s)
+
+
+@dataclass(frozen=True)
 class ActuatorParams:
     """EPVA truth-model parameters at 40 °C oil (MODEL.md §3 table)."""
 
@@ -128,4 +146,4 @@ def params_with(base: ActuatorParams, **changes: float) -> ActuatorParams:
     return replace(base, **changes)
 
 
-__all__ = ["ActuatorParams", "NominalModel", "PSI_PA", "params_with", "field"]
+__all__ = ["ActuatorParams", "Interlocks", "NominalModel", "PSI_PA", "params_with", "field"]

@@ -173,7 +173,7 @@ def test_no_solenoid_2_runs_to_the_stop_and_interlock_ends_the_event():
     plant = PlantCore(PlantConfig(noise=False))
     plant.apply_schedule(_schedule([10], [1], [1]))  # solenoid 1 on, no off edge
     frame, truths = plant.step(2500)
-    limit_ticks = int(round(min(plant.config.max_sol1_on_s, plant.config.max_sol1_on_fraction * 0.1) / TICK_S))
+    limit_ticks = int(round(plant.config.interlocks.max_on_time_s(0.1) / TICK_S))
     assert plant.interlock_trips == 1
     assert frame.lift_m.max() == pytest.approx(STOP_M, abs=LIFT_QUANTUM_M)
     # coil 1 carries its hold current until the trip, then decays
@@ -267,7 +267,7 @@ def test_sol1_interlock_trips_once_and_is_counted():
     assert plant.interlock_trips == 0
     frame, _ = plant.step(1500)
     assert plant.interlock_trips == 1
-    trip = 10 + int(round(plant.config.max_sol1_on_s / TICK_S)) - frame.tick0  # 60 ms < 0.6 of the cycle
+    trip = 10 + int(round(plant.config.interlocks.max_on_s / TICK_S)) - frame.tick0  # 60 ms < 0.6 of the cycle
     assert frame.coil1_a[trip - 1] > 0.9 and frame.coil1_a[trip + 50] < 0.01
     plant.step(2500)
     assert plant.interlock_trips == 1  # counted once

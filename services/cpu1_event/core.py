@@ -16,9 +16,18 @@ from dataclasses import dataclass, field
 from common.messages import EventCommand, EventEstimates, Header
 from common.params import NominalModel
 from common.scenario import Scenario
-from common.timebase import deg_per_s, quantise_deg, quantise_s_to_tick
+from common.params import Interlocks
+from common.quantities import SETPOINTS
+from common.timebase import CRANK_RESOLUTION_DEG, DEG_PER_CYCLE, deg_per_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 
+ON_TIME_SHARE = 11.0 / 12.0
+"""CPU1 keeps solenoid 1 on for at most this share of the interlock's longest on time
+(at 1200 r/min 55 of 60 ms), so that its own commands never trip the interlock."""
+NOMINAL_DELTA1_S = 3.5e-3
+"""δ1 by design (1.0 ms electrical + 2.5 ms magnetic), until an event has shown the real one."""
+NOMINAL_DELTA1_OFF_S = 1.8e-3
+"""δ1,off by design, until an event has shown the real one."""
 NOMINAL_DELAY_DIFF_S = 2.5e-3
 """δ1 − δ2 by design (3.5 − 1.0 ms), until an event has shown the real one."""
 LEARN_EVENTS = 10
@@ -52,7 +61,10 @@ class Cpu1Config:
     references: tuple[Reference, ...] = ()
     sol1_on_deg: float = 10.0
     sol1_duty_deg: float = 180.0
-    """Open loop: solenoid 1 on for 25 % of the cycle [P]."""
+    """Open loop: solenoid 1 on for 25 % of the cycle [P] (shorter where the interlock's
+    on-time limit is shorter, below about 550 r/min)."""
+    interlocks: Interlocks = field(default_factory=Interlocks)
+    """The actuator's limits on solenoid 1, which CPU1's commands stay within."""
     kp_lift_s: float = 0.06e-3
     ki_lift_s: float = 0.4e-3
     """PI gains on the relative lift error (e in units of x_ref, output in s) [P]."""
@@ -101,6 +113,10 @@ class Cpu1Core:
         self._overrides: dict[str, float] = {}
         self._seq = 0
         self._stamp = Header()
+        self._rpm = self.config.rpm
+        self._zeta_close = math.nan
+        self._open_offset_deg = math.nan
+        """Measured opening angle minus the solenoid-1 angle of the last valid event."""
         self._held: tuple[float, float] | None = None
         self.closed_loop = False
         self.degraded = False
@@ -109,13 +125,21 @@ class Cpu1Core:
     # -- references -----------------------------------------------------------
 
     def set_reference(self, quantity: str, value: float) -> None:
-        """Operator set-point: 'lift_mm', 'open_deg' or 'close_deg' (raises ValueError)."""
-        bounds = {"lift_mm": (0.5, 11.5), "open_deg": (0.0, 720.0), "close_deg": (0.0, 720.0)}
-        if quantity not in bounds:
-            raise ValueError(f"unknown reference {quantity!r}; known: {', '.join(bounds)}")
-        lo, hi = bounds[quantity]
-        if not (math.isfinite(value) and lo <= value <= hi):
-            raise ValueError(f"{quantity} = {value} is outside [{lo}, {hi}]")
+        """Operator set-point: 'lift_mm', 'open_deg' or 'close_deg'.
+
+        Raises ValueError, changing nothing, for a value out of bounds or one the valve
+        cannot reach now (an angle outside what solenoid 1's window and delays allow).
+        """
+        if quantity not in SETPOINTS:
+            raise ValueError(f"unknown reference {quantity!r}; known: {', '.join(SETPOINTS)}")
+        SETPOINTS[quantity].check(quantity, value)
+        reach = self.reachable(quantity)
+        if reach is not None and not reach[0] <= value <= reach[1]:
+            window_lo, window_hi = self.config.interlocks.on_window_deg
+            raise ValueError(f"{quantity} = {value:g} is out of reach now: the valve can {quantity[:-4]} between"
+                             f" {reach[0]:.1f}° and {reach[1]:.1f}° of the cycle at {self._rpm:g} r/min"
+                             f" (solenoid 1 may switch on only in [{window_lo:g}, {window_hi:g})° and acts after"
+                             " its delay; its on time is limited)")
         self._overrides[quantity] = value
 
     def clear_reference(self, quantity: str) -> None:
@@ -167,6 +191,9 @@ class Cpu1Core:
         dps = deg_per_s(rpm)
         open_meas = est.sol1_on_deg + est.open_s * dps if est.valid else math.nan
         close_meas = est.sol1_on_deg + est.close_s * dps if est.valid else math.nan
+        self._rpm = rpm
+        if math.isfinite(open_meas):
+            self._open_offset_deg = open_meas - est.sol1_on_deg
         if not self.closed_loop and est.valid and est.cycle < cfg.identification_cycles:
             _remember(self._learned.open_deg, open_meas)
             _remember(self._learned.close_deg, close_meas)
@@ -178,6 +205,7 @@ class Cpu1Core:
                          NOMINAL_DELAY_DIFF_S)
         converged = est.zeta_open_converged and est.zeta_close_converged
         zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
+        self._zeta_close = zeta_close
         if converged:
             self._held = (zeta_open, zeta_close)
             self.degraded = False
@@ -234,14 +262,52 @@ class Cpu1Core:
         if not loop.active:
             loop.active = True
             loop.integral = cfg.sol1_on_deg - ff
-        return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, 0.0, 360.0)
+        lo, hi = self._sol1_on_range()
+        return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, lo, hi)
+
+    def _sol1_on_range(self) -> tuple[float, float]:
+        """Solenoid-1 on angles the interlock allows: its window, less one output step at the top."""
+        lo, hi = self.config.interlocks.on_window_deg
+        return lo, hi - CRANK_RESOLUTION_DEG
+
+    def _max_on_deg(self, dps: float) -> float:
+        """Longest solenoid-1 on time CPU1 commands, in crank degrees at ``dps``."""
+        return ON_TIME_SHARE * self.config.interlocks.max_on_time_s(DEG_PER_CYCLE / dps) * dps
+
+    @property
+    def now_ns(self) -> int:
+        """Simulated time of the last estimates CPU1 acted on (0 before any)."""
+        return self._stamp.t_ns
+
+    def reachable(self, quantity: str) -> tuple[float, float] | None:
+        """The set-point range the valve can follow now, or None where CPU1 cannot tell (yet).
+
+        ``open_deg``: solenoid 1's switch-on window shifted by the measured delay from its
+        command to the valve opening. ``close_deg``: the closing angles the solenoid-1 off
+        command can give within the on-time limit, after the last command's opening and lag.
+        """
+        dps = deg_per_s(self._rpm)
+        if quantity == "open_deg":
+            offset = self._open_offset_deg
+            if not math.isfinite(offset):
+                offset = _or(self._delta1.value, NOMINAL_DELTA1_S) * dps
+            lo, hi = self._sol1_on_range()
+            return lo + offset, hi + offset
+        if quantity == "close_deg" and self._last is not None and math.isfinite(self._zeta_close):
+            last = self._last
+            lift_m = last.ref_lift_m if math.isfinite(last.ref_lift_m) else self.config.nominal.damper_height_m
+            offset = (control.return_time_s(lift_m, self._zeta_close, self.config.nominal)
+                      + _or(self._delta1_off.value, NOMINAL_DELTA1_OFF_S)) * dps
+            lo = last.sol1_on_deg + (last.lag_s + 1.0e-3) * dps
+            return lo + offset, last.sol1_on_deg + self._max_on_deg(dps) + offset
+        return None
 
     def _closing_angle(self, est: EventEstimates, zeta_close: float, ref: float | None, meas: float,
                        lift_ref: float, sol1_on: float, lag_s: float, dps: float) -> float:
         """t5 = t_close,desired − t_r − δ̂1,off (feedforward) + PI on the measured closing angle."""
         cfg = self.config
         lo = sol1_on + (lag_s + 1.0e-3) * dps
-        hi = sol1_on + 0.55 * 720.0
+        hi = sol1_on + self._max_on_deg(dps)
         if not cfg.timing_control or ref is None:
             return quantise_deg(min(max(sol1_on + cfg.sol1_duty_deg, lo), hi))
         t_r = control.return_time_s(lift_ref, zeta_close, cfg.nominal)
@@ -263,7 +329,8 @@ class Cpu1Core:
     def _open_loop_command(self, cycle: int, lag_s: float) -> EventCommand:
         cfg = self.config
         lag = quantise_s_to_tick(lag_s)
-        return self._command(cycle, cfg.sol1_on_deg, lag, cfg.sol1_on_deg + cfg.sol1_duty_deg, False, math.nan,
+        duty_deg = min(cfg.sol1_duty_deg, self._max_on_deg(deg_per_s(cfg.rpm if cycle == 0 else self._rpm)))
+        return self._command(cycle, cfg.sol1_on_deg, lag, cfg.sol1_on_deg + duty_deg, False, math.nan,
                              math.nan, math.nan, math.nan, math.nan)
 
     def _command(self, cycle: int, sol1_on: float, lag: float, sol1_off: float, closed: bool, ref: float,

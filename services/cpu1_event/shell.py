@@ -102,7 +102,7 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
                 with handlers.lock:
                     stats.count("setpoints_refused")
             log.info("set-point %s: %s", "applied" if accepted else "refused", detail)
-            bus.publish("ack", Ack(header=Header(sender="cpu1"), request_seq=msg.header.seq,
+            bus.publish("ack", Ack(header=Header(t_ns=core.now_ns, sender="cpu1"), request_seq=msg.header.seq,
                                    request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
                                    detail=detail))
         if now >= next_stats:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
-from common.params import ActuatorParams
+from common.params import ActuatorParams, Interlocks
 from common.scenario import DISTURBANCE_BOUNDS, Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick, ticks_to_reach
 from services.plant_bench import physics
@@ -48,12 +48,8 @@ class PlantConfig:
     reference_kernel: bool = False
     """Integrate with the interpreted fine-step oracle (``physics.advance_reference``)
     instead of the compiled kernel: for tests and the speed baseline only."""
-    max_sol1_on_s: float = 0.06
-    max_sol1_on_fraction: float = 0.6
-    """Safety interlock: solenoid 1 is forced off after this share of a cycle."""
-    open_window_deg: tuple[float, float] = (0.0, 360.0)
-    """Safety interlock: solenoid 1 may be switched on only in this crank window of the
-    cycle (an intake valve opening near compression or combustion would hit the piston)."""
+    interlocks: Interlocks = field(default_factory=Interlocks)
+    """Solenoid 1's switch-on window and longest on time, enforced here."""
 
 
 QUANTITIES: dict[str, tuple[float, float]] = dict(DISTURBANCE_BOUNDS)
@@ -151,7 +147,7 @@ class PlantCore:
         if ticks and min(ticks) < self.tick:
             self.late_edges += 1
             return
-        lo, hi = self.config.open_window_deg
+        lo, hi = self.config.interlocks.on_window_deg
         for tick, channel, level in zip(ticks, msg.channel.tolist(), msg.level.tolist()):
             if channel == 1 and level == 1 and not lo <= self.crank_angle_at(tick) < hi:
                 self.interlock_trips += 1  # refused whole: the valve stays shut
@@ -330,7 +326,7 @@ class PlantCore:
         if channel == 1 and level == 1:
             self._begin_event(truths if truths is not None else [])
             ev = self._event
-            limit = min(self.config.max_sol1_on_s, self.config.max_sol1_on_fraction * cycle_period_s(self.rpm))
+            limit = self.config.interlocks.max_on_time_s(cycle_period_s(self.rpm))
             self._forced_off_tick = self.tick + max(int(round(limit / TICK_S)), 1)
             self._coil[1] = CoilActivation(t_s, math.inf, ev.params.delta1_electrical_s,
                                            ev.delta1_s - ev.params.delta1_electrical_s,
