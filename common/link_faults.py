@@ -36,8 +36,10 @@ def parse_link_quantity(quantity: str) -> tuple[str, str] | None:
     kind, _, topic = quantity.partition(":")
     if kind not in LINK_QUANTITIES:
         raise ValueError(f"unknown link fault {kind!r}; known: {', '.join(LINK_QUANTITIES)}")
+    if not topic:
+        raise ValueError(f"link fault {kind} needs a topic (--topic): one of {', '.join(LINK_TOPICS)}")
     if topic not in LINK_TOPICS:
-        raise ValueError(f"link fault {kind} needs a topic, one of {', '.join(LINK_TOPICS)} (e.g. {kind}:estimates)")
+        raise ValueError(f"unknown topic {topic!r} for link fault {kind}; topics: {', '.join(LINK_TOPICS)}")
     return kind, topic
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -92,6 +93,11 @@ def test_sweep_json_has_the_documented_fields_and_the_model_table() -> None:
     assert rows[0]["lift_mm"] == pytest.approx(2.94, abs=0.15)
 
 
+def reject_non_json(constant: str) -> None:
+    """``json.loads`` hook: NaN and Infinity are not JSON."""
+    raise AssertionError(f"status --json wrote {constant}, which is not JSON")
+
+
 @pytest.fixture
 def live_bench(tmp_path: Path, request):
     """``valvebench up`` at 5000 r/min in realtime; yields the CLI arguments that reach it."""
@@ -118,13 +124,20 @@ def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(l
     lift = cli("set", "lift", "7.0", *bench)
     assert lift.returncode == 0, lift.stdout + lift.stderr
     assert "cpu1: applied" in lift.stdout and "lift_mm = 7" in lift.stdout
+    applied_at_s = float(re.search(r"applied at t=([0-9.]+) s", lift.stdout)[1])
+    assert applied_at_s > 1.0  # the simulated time of the event CPU1 last acted on, not 0
+    unreachable = cli("set", "open", "719.9", *bench)  # solenoid 1 may not switch on there
+    assert unreachable.returncode == 2 and "cpu1: REFUSED" in unreachable.stdout
+    assert "out of reach" in unreachable.stdout
     time.sleep(2.5)
-    st = json.loads(cli("status", "--json", *bench).stdout)
+    st = json.loads(cli("status", "--json", *bench).stdout, parse_constant=reject_non_json)
     injections = st["stats"]["plant"]["values"]["injections"]
     assert injections["oil_temp_c"]["state"] == "ramping" and injections["oil_temp_c"]["target"] == 90.0
     assert 40.0 < st["stats"]["plant"]["values"]["oil_temp_c"] < 90.0
     assert st["stats"]["cpu1"]["values"]["setpoints"] == {"lift_mm": 7.0}
     assert st["stats"]["cpu1"]["values"]["ref_mm"] == pytest.approx(7.0)
+    plain = cli("status", *bench).stdout
+    assert "injection oil_temp_c: " in plain and "target 90" in plain and "set-point lift_mm = 7" in plain
     cleared = cli("set", "lift", "--clear", *bench)
     assert cleared.returncode == 0 and "back to the scenario" in cleared.stdout
     time.sleep(1.5)
@@ -138,7 +151,7 @@ def test_link_faults_are_applied_by_the_publisher_and_show_in_status(live_bench)
     assert delay.returncode == 0, delay.stdout + delay.stderr
     assert delay.stdout.startswith("cpu2: applied") and "link_delay_ms = 20 on estimates" in delay.stdout
     bad = cli("inject", "link-delay", "20", "--topic", "bogus", *bench)
-    assert bad.returncode == 2 and "needs a topic" in bad.stderr
+    assert bad.returncode == 2 and "unknown topic 'bogus'" in bad.stderr
     time.sleep(2.5)
     st = json.loads(cli("status", "--json", *bench).stdout)
     assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_ms": 20.0}}

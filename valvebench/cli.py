@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -53,7 +54,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         frame_ticks: int | None, router: str | None, record: bool, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     try:
-        sc = load_scenario(scenario).with_overrides(seed=seed, cycles=cycles)
+        original = load_scenario(scenario)
+        sc = original.with_overrides(seed=seed, cycles=cycles)
     except ScenarioError as exc:
         _fail_input(str(exc))
     except FileNotFoundError as exc:
@@ -107,15 +109,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
             sys.exit(3)
 
     try:
-        if progress and sys.stderr.isatty():
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-            with Progress("[bold]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                          transient=True) as bar:
-                task = bar.add_task(sc.name, total=None)
-                result = execute(lambda done, total: bar.update(task, completed=done, total=total))
-        else:
-            result = execute()
+        result = _with_progress(sc.name, execute) if progress else execute(None)
     except KeyboardInterrupt:
         click.echo(f"interrupted; the last checkpoint report and the recording are in {out}", err=True)
         sys.exit(130)
@@ -130,21 +124,43 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         "interlock_trips": result.interlock_trips,
         "rejected_messages": result.rejected,
         "versions": software_versions(),
+        **_shortening(original, sc),
     }
     rep = report_mod.write_outputs(out, result.cycles, sc, run_info)
     _print_outcome(rep, out)
     sys.exit(0 if rep["passed"] else 1)
 
 
+def _shortening(original, shortened) -> dict:
+    """What a ``--cycles`` override changed, for the report: the scenario's length and the checks left out."""
+    from common.scenario import expectations_not_checked
+
+    if shortened.cycles == original.cycles:
+        return {}
+    return {"scenario_cycles": original.cycles, "not_checked": expectations_not_checked(original, shortened)}
+
+
+def _with_progress(label: str, work):
+    """Run ``work(on_step)`` with a progress bar on a terminal (``on_step(done, total)``), quietly otherwise."""
+    if not sys.stderr.isatty():
+        return work(None)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    with Progress("[bold]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  transient=True) as bar:
+        task = bar.add_task(label, total=None)
+        return work(lambda done, total: bar.update(task, completed=done, total=total))
+
+
 def _print_outcome(rep: dict, out: Path) -> None:
+    from valvebench.report import expectation_lines, run_warnings
+
     click.echo(f"{rep['name']}: {rep['sim_s']:.1f} s simulated in {rep['wall_s']:.2f} s "
                f"({rep['rtf']:.0f}x real time); report in {out}")
-    for e in rep["expectations"]:
-        mark = "PASS" if e["passed"] else "FAIL"
-        where = f" @ {e['ref_mm']} mm" if e.get("ref_mm") is not None else ""
-        bound = " ".join(f"{k} {e[k]}" for k in ("min", "max") if e.get(k) is not None)
-        values = ", ".join("None" if v is None else f"{v:.4g}" for v in e["values"])
-        click.echo(f"  {mark} {e['metric']}{where} ({bound}): {values}")
+    for line in expectation_lines(rep):
+        click.echo(f"  {line}")
+    for warning in run_warnings(rep):
+        click.echo(f"  warning: {warning}")
 
 
 @main.command()
@@ -154,17 +170,27 @@ def _print_outcome(rep: dict, out: Path) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of objects instead of a table.")
 def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
     """The actuator's open-loop map, noise off: lift and timings against lag, speed, oil temperature."""
-    from valvebench.sweep import parse_range, sweep as run_sweep
+    from common.scenario import DISTURBANCE_BOUNDS
+    from valvebench.sweep import LAG_BOUNDS_MS, MAX_POINTS, parse_range, sweep as run_sweep
 
-    try:
-        rpms, temps, lags = parse_range(rpm), parse_range(oil_temp), parse_range(lag_ms)
-    except ValueError as exc:
-        _fail_input(str(exc))
-    for name, values, lo, hi in (("--rpm", rpms, 500, 7000), ("--oil-temp", temps, -30, 150), ("--lag-ms", lags, 0.5, 12)):
-        bad = [v for v in values if not (lo <= v <= hi)]
+    axes = (("--rpm", rpm, DISTURBANCE_BOUNDS["rpm"]), ("--oil-temp", oil_temp, DISTURBANCE_BOUNDS["oil_temp_c"]),
+            ("--lag-ms", lag_ms, LAG_BOUNDS_MS))
+    values = []
+    for name, text, (lo, hi) in axes:
+        try:
+            axis = parse_range(text)
+        except ValueError as exc:
+            _fail_input(f"{name} {exc}")
+        bad = [v for v in axis if not (lo <= v <= hi)]
         if bad:
-            _fail_input(f"{name} {bad[0]:g} is outside [{lo}, {hi}]")
-    rows = run_sweep(rpms, temps, lags)
+            _fail_input(f"{name} {bad[0]:g} is outside [{lo:g}, {hi:g}]")
+        values.append(axis)
+    rpms, temps, lags = values
+    n_points = len(rpms) * len(temps) * len(lags)
+    if n_points > MAX_POINTS:
+        _fail_input(f"the sweep has {n_points} points ({len(rpms)} × {len(temps)} × {len(lags)}); at most"
+                    f" {MAX_POINTS} (each one simulates a valve event): coarsen a step or split the sweep")
+    rows = _with_progress(f"sweep, {n_points} points", lambda on_point: run_sweep(rpms, temps, lags, on_point))
     if as_json:
         clean = [{k: (None if isinstance(v, float) and not math.isfinite(v) else round(float(v), 6))
                   for k, v in r.items()} for r in rows]
@@ -307,7 +333,9 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
     finally:
         bus.close()
     if as_json:
-        click.echo(json.dumps(st, indent=2, default=str))
+        from valvebench.report import json_clean
+
+        click.echo(json.dumps(json_clean(st), indent=2, default=str, allow_nan=False))
         return
     click.echo(f"bench {bench_id}: alive {', '.join(st['alive']) or 'none'}")
     for service, snap in sorted(st["stats"].items()):
@@ -315,8 +343,26 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
                         for k, v in snap.get("latency", {}).items() if v.get("p50_ms") is not None)
         counters = ", ".join(f"{k} {v}" for k, v in sorted(snap.get("counters", {}).items()))
         click.echo(f"  {service}: {counters}" + (f"\n    {lat}" if lat else ""))
+        for line in _changes_in_force(snap.get("values", {})):
+            click.echo(f"    {line}")
     if "last_event" in st:
         click.echo("  " + _status_line(st))
+
+
+def _changes_in_force(values: dict) -> list[str]:
+    """Injections, set-points and link faults a service reports as in force, one line each."""
+    lines = []
+    for name, state in sorted((values.get("injections") or {}).items()):
+        if isinstance(state, dict):
+            shown = ", ".join(f"{key} {value:g}" if isinstance(value, (int, float)) else f"{value}"
+                              for key, value in state.items())
+            lines.append(f"injection {name}: {shown}")
+    for name, value in sorted((values.get("setpoints") or {}).items()):
+        lines.append(f"set-point {name} = {value:g}")
+    for topic, faults in sorted((values.get("link_faults") or {}).items()):
+        if isinstance(faults, dict):
+            lines.append(f"link faults on {topic}: " + ", ".join(f"{k} {v:g}" for k, v in sorted(faults.items())))
+    return lines
 
 
 def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: float | None, ramp: str | None,
@@ -343,7 +389,8 @@ def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: floa
         sys.exit(2)
 
 
-@main.command()
+# a negative value (inject delay1 -0.5, set open -10) is a value, not an option
+@main.command(context_settings={"ignore_unknown_options": True})
 @click.argument("quantity")
 @click.argument("value", type=float, required=False)
 @click.option("--ramp", default=None, help="Ramp to VALUE over this long (30s, 2m); a step without it.")
@@ -369,7 +416,7 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
     _request(bench_id, connect, name, value, ramp, clear)
 
 
-@main.command("set")
+@main.command("set", context_settings={"ignore_unknown_options": True})
 @click.argument("reference", type=click.Choice(["lift", "open", "close"]))
 @click.argument("value", type=float, required=False)
 @click.option("--clear", is_flag=True, help="Back to the scenario's reference schedule.")
@@ -423,20 +470,34 @@ def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> No
 
 @main.command()
 @click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
-def credentials(path: Path) -> None:
+@click.option("--force", is_flag=True, help="Replace an existing file.")
+def credentials(path: Path, force: bool) -> None:
     """Write a user:password file with a random password for every service (for router --users)."""
     from common.security import write_users
 
-    users = write_users(path)
+    if path.exists() and not force:
+        _fail_input(f"{path} exists; its passwords may be in use (--force replaces it)")
+    if not path.parent.is_dir():
+        _fail_input(f"cannot write {path}: folder {path.parent} does not exist")
+    try:
+        users = write_users(path)
+    except OSError as exc:
+        _fail_input(f"cannot write {path}: {exc.strerror or exc}")
     click.echo(f"wrote {path} for {', '.join(users)}; give each service VALVEBENCH_USER and VALVEBENCH_PASSWORD")
 
 
 @main.command("scenarios")
 def scenarios_cmd() -> None:
-    """List the built-in scenarios."""
+    """List the built-in scenarios, each with the first sentence of its description."""
+    import textwrap
+
     for name in builtin_names():
-        sc = load_scenario(name)
-        click.echo(f"{name:20s} {sc.description.splitlines()[0] if sc.description else ''}")
+        description = " ".join(load_scenario(name).description.split())
+        first = re.split(r"(?<=[.!?])\s+(?=[A-Z])", description, maxsplit=1)[0]  # "Fig. 12" goes on
+        lines = textwrap.wrap(first, 100 - 22) or [""]
+        click.echo(f"{name:20s}  {lines[0]}")
+        for line in lines[1:]:
+            click.echo(" " * 22 + line)
 
 
 if __name__ == "__main__":

@@ -15,27 +15,27 @@ import time
 from common import topics
 from common.messages import SETPOINT_QUANTITIES, Ack, EventCommand, EventEstimates, Header, Injection
 from common.link_faults import link_bounds, parse_link_quantity
+from common.quantities import SETPOINTS, Bounds
 from common.zenoh_conf import ZenohOptions, loopback_endpoint
 from services.plant_bench.core import QUANTITIES as PLANT_QUANTITIES
 
 UP_PORTS = (7447, 7448, 7449)
 """Loopback ports of plant, CPU2 and CPU1 under ``valvebench up``."""
 DEFAULT_CONNECT = tuple(loopback_endpoint(p) for p in UP_PORTS)
-SETPOINT_BOUNDS = {"lift_mm": (0.5, 11.5), "open_deg": (0.0, 720.0), "close_deg": (0.0, 720.0)}
 
 
 def validate_request(quantity: str, value: float | None, clear: bool) -> None:
     """Refuse an unknown quantity or an out-of-range value before anything is sent."""
-    bounds = {**PLANT_QUANTITIES, **SETPOINT_BOUNDS}
+    bounds = {**{name: Bounds(lo, hi) for name, (lo, hi) in PLANT_QUANTITIES.items()}, **SETPOINTS}
     if quantity.startswith("link_"):
-        bounds[quantity] = link_bounds(quantity)  # ValueError names the problem
+        bounds[quantity] = Bounds(*link_bounds(quantity))  # ValueError names the problem
     if quantity not in bounds:
         raise ValueError(f"unknown quantity {quantity!r}; known: {', '.join(sorted(bounds))}")
     if clear:
         return
-    lo, hi = bounds[quantity]
-    if value is None or not math.isfinite(value) or not lo <= value <= hi:
-        raise ValueError(f"{quantity} = {value} is outside [{lo:g}, {hi:g}]")
+    if value is None:
+        raise ValueError(f"{quantity} needs a value in {bounds[quantity].text()} (or --clear to remove it)")
+    bounds[quantity].check(quantity, value)
 
 
 def open_operator(bench_id: str, connect: tuple[str, ...]):

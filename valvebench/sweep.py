@@ -8,6 +8,7 @@ from the solenoid-1 command (MODEL.md §3 timing table).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -19,6 +20,12 @@ SWEEP_FIELDS = ("rpm", "oil_temp_c", "lag_ms", "lift_mm", "open_ms", "peak_ms", 
                 "seat_speed_m_s")
 T1_TICK = 10
 """Solenoid 1 is commanded at this tick of the first cycle."""
+MAX_AXIS_POINTS = 1000
+"""Values one axis of a sweep may take."""
+MAX_POINTS = 20_000
+"""Points a whole sweep may take (each simulates one valve event: about 10 ms here)."""
+LAG_BOUNDS_MS = (0.5, 12.0)
+"""Lags the plant is swept over: CPU2's accepted command range."""
 
 
 def sweep_point(rpm: float, oil_temp_c: float, lag_s: float, duty: float = 0.25) -> dict[str, float]:
@@ -61,21 +68,44 @@ def parse_range(text: str) -> list[float]:
     """
     text = text.strip()
     if "," in text:
-        return [float(v) for v in text.split(",") if v.strip()]
-    parts = text.split(":")
-    if len(parts) == 1:
-        return [float(parts[0])]
-    if len(parts) != 3:
-        raise ValueError(f"{text!r}: use START:STOP:STEP, a list A,B,C or one value")
-    start, stop, step = (float(p) for p in parts)
-    if step <= 0 or stop < start:
-        raise ValueError(f"{text!r}: STEP must be > 0 and STOP ≥ START")
-    n = int(math.floor((stop - start) / step + 1e-9)) + 1
-    if n > 1000:
-        raise ValueError(f"{text!r}: {n} points; at most 1000")
-    return [round(start + k * step, 10) for k in range(n)]
+        values = [_number(v, text) for v in text.split(",") if v.strip()]
+        if not values:
+            raise ValueError(f"{text!r}: no value")
+    else:
+        parts = text.split(":")
+        if len(parts) == 1:
+            return [_number(parts[0], text)]
+        if len(parts) != 3:
+            raise ValueError(f"{text!r}: use START:STOP:STEP, a list A,B,C or one value")
+        start, stop, step = (_number(p, text) for p in parts)
+        if step <= 0 or stop < start:
+            raise ValueError(f"{text!r}: STEP must be > 0 and STOP ≥ START")
+        n = int(math.floor((stop - start) / step + 1e-9)) + 1
+        if n > MAX_AXIS_POINTS:
+            raise ValueError(f"{text!r} has {n} points; at most {MAX_AXIS_POINTS} per axis")
+        values = [round(start + k * step, 10) for k in range(n)]
+    if len(values) > MAX_AXIS_POINTS:
+        raise ValueError(f"{text!r} has {len(values)} points; at most {MAX_AXIS_POINTS} per axis")
+    return values
 
 
-def sweep(rpms: list[float], temps_c: list[float], lags_ms: list[float]) -> list[dict[str, float]]:
-    """The map over every combination, rpm outermost."""
-    return [sweep_point(r, t, lag * 1e-3) for r in rpms for t in temps_c for lag in lags_ms]
+def _number(part: str, text: str) -> float:
+    try:
+        value = float(part)
+    except ValueError:
+        raise ValueError(f"{text!r}: {part.strip()!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{text!r}: {part.strip()!r} is not a finite number")
+    return value
+
+
+def sweep(rpms: list[float], temps_c: list[float], lags_ms: list[float],
+          on_point: Callable[[int, int], None] | None = None) -> list[dict[str, float]]:
+    """The map over every combination, rpm outermost; ``on_point(done, total)`` after each point."""
+    points = [(r, t, lag) for r in rpms for t in temps_c for lag in lags_ms]
+    rows = []
+    for done, (rpm, temp_c, lag_ms) in enumerate(points, start=1):
+        rows.append(sweep_point(rpm, temp_c, lag_ms * 1e-3))
+        if on_point is not None:
+            on_point(done, len(points))
+    return rows
