@@ -26,15 +26,16 @@ import math
 import os
 import re
 import tomllib
+import typing
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from common.quantities import ANGLE_DEG, LIFT_MM
+from common.quantities import ANGLE_DEG, BY_FILE_KEY, LAG_CONTROL_MS, LIFT_MM, PLANT_QUANTITIES, QUANTITIES, Bounds
 from common.timebase import cycle_period_s
 
 CONTROL_MODES: tuple[str, ...] = ("closed", "open")
@@ -42,9 +43,6 @@ CONTROL_MODES: tuple[str, ...] = ("closed", "open")
 
 FEEDFORWARD_READINGS: tuple[str, ...] = ("exact", "first")
 """The two readings of the paper's lift feedforward, eqs. 22-24 (MODEL.md §4)."""
-
-LAG_BOUNDS_MS: tuple[float, float] = (2.5, 8.0)
-"""Range of the solenoid lag Δt_s, the lift PI's anti-windup limits (MODEL.md §4)."""
 
 MAX_CYCLES = 100_000
 """Engine cycles one run (one group) may take: at 1200 r/min about 2.8 h of simulated time."""
@@ -57,16 +55,8 @@ NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
 DISTURBANCE_BOUNDS: Mapping[str, tuple[float, float]] = MappingProxyType(
-    {
-        "oil_temp_c": (-30.0, 150.0),
-        "supply_pressure_kpa": (100.0, 900.0),
-        "rpm": (500.0, 7000.0),
-        "delay1_offset_ms": (-2.0, 2.0),
-        "delay2_offset_ms": (-2.0, 2.0),
-        "lift_sensor_offset_mm": (-2.0, 2.0),
-        "lift_sensor_dropout": (0.0, 1.0),
-        "oil_pressure_kpa": (100.0, 1000.0),
-    }
+    {QUANTITIES[name].file_key: (QUANTITIES[name].bounds.low, QUANTITIES[name].bounds.high)
+     for name in PLANT_QUANTITIES}
 )
 """Injectable quantities and the closed bounds of their target values."""
 
@@ -119,11 +109,53 @@ class ScenarioError(ValueError):
 
 
 @dataclass(frozen=True)
-class Identification:
-    """Open-loop phase that runs first, while CPU2 identifies ζ_o and ζ_c (MODEL.md §4)."""
+class _Key:
+    """Type and bounds of one key of a scenario file; ``high_open`` excludes the upper bound."""
 
-    cycles: int = 60
-    lag_ms: float = 5.0
+    kind: type
+    required: bool = False
+    low: float | None = None
+    high: float | None = None
+    high_open: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def contains(self, value: Any) -> bool:
+        """Whether ``value`` (already of the right kind) lies within the bounds."""
+        above_low = self.low is None or value >= self.low
+        below_high = self.high is None or (value < self.high if self.high_open else value <= self.high)
+        return above_low and below_high
+
+    def bounds_text(self) -> str:
+        """The bounds as an interval, e.g. ``[0, 720)`` or ``>= 0``."""
+        if self.high is None:
+            return f">= {self.low:g}"
+        if self.low is None:
+            return f"<= {self.high:g}"
+        return f"[{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+
+
+def _key(default: Any = MISSING, *, low: float | None = None, high: float | None = None,
+         bounds: Bounds | None = None, choices: tuple[str, ...] | None = None, computed: bool = False) -> Any:
+    """A field that is a key of the file: its default (none: the key is required) and bounds.
+
+    The key's kind is the field's annotation (``float | None`` reads as an optional float).
+    ``computed``: the file may leave the key out; the loader then works it out.
+    """
+    if bounds is not None:
+        low, high = bounds.low, bounds.high
+    key = {"low": low, "high": high, "high_open": bool(bounds and bounds.high_open), "choices": choices,
+           "computed": computed}
+    if default is MISSING:
+        return field(metadata={"key": key})
+    return field(default=default, metadata={"key": key})
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Open-loop phase that runs first, while CPU2 identifies ζ_o and ζ_c (docs/model.md)."""
+
+    cycles: int = _key(60, low=1, high=MAX_CYCLES)
+    lag_ms: float = _key(5.0, bounds=LAG_CONTROL_MS)
 
 
 @dataclass(frozen=True)
@@ -134,12 +166,12 @@ class Control:
     angles in [0, 720); ``None`` holds what identification measured.
     """
 
-    mode: str = "closed"
-    feedforward: str = "first"
-    lag_ms: float = 5.0
-    timing_control: bool = True
-    open_deg: float | None = None
-    close_deg: float | None = None
+    mode: str = _key("closed", choices=CONTROL_MODES)
+    feedforward: str = _key("first", choices=FEEDFORWARD_READINGS)
+    lag_ms: float = _key(5.0, bounds=LAG_CONTROL_MS)
+    timing_control: bool = _key(True)
+    open_deg: float | None = _key(None, bounds=ANGLE_DEG)
+    close_deg: float | None = _key(None, bounds=ANGLE_DEG)
 
 
 @dataclass(frozen=True)
@@ -149,10 +181,10 @@ class ReferenceStep:
     ``open_deg`` / ``close_deg`` of ``None`` keep the desired timing unchanged.
     """
 
-    cycle: int
-    lift_mm: float
-    open_deg: float | None = None
-    close_deg: float | None = None
+    cycle: int = _key(low=0)
+    lift_mm: float = _key(bounds=LIFT_MM)
+    open_deg: float | None = _key(None, bounds=ANGLE_DEG)
+    close_deg: float | None = _key(None, bounds=ANGLE_DEG)
 
 
 @dataclass(frozen=True)
@@ -160,58 +192,61 @@ class Disturbance:
     """A step (``ramp_s`` = 0) or linear ramp of an injectable quantity to ``value``.
 
     It starts at the beginning of engine cycle ``at_cycle`` or at simulated time
-    ``at_s``: exactly one of the two is set.
+    ``at_s``: exactly one of the two is set. ``value`` is in the unit the quantity's
+    name carries (``supply_pressure_kpa``: kPa).
     """
 
-    quantity: str
-    value: float
-    at_cycle: int | None = None
-    at_s: float | None = None
-    ramp_s: float = 0.0
+    quantity: str = _key(choices=tuple(DISTURBANCE_BOUNDS))
+    value: float = _key()
+    at_cycle: int | None = _key(None, low=0)
+    at_s: float | None = _key(None, low=0.0)
+    ramp_s: float = _key(0.0, low=0.0)
 
 
 @dataclass(frozen=True)
 class Statistics:
     """Repeat the run ``groups`` times (seeds differ by group); take statistics on the last ``cycles``."""
 
-    groups: int = 1
-    cycles: int = 200
-    settle_cycles: int = 0
+    groups: int = _key(1, low=1, high=MAX_GROUPS)
+    cycles: int = _key(200, low=1, high=MAX_CYCLES)
+    settle_cycles: int = _key(0, low=0, high=MAX_CYCLES)
 
 
 @dataclass(frozen=True)
 class Expectation:
     """A bound on a reported metric, checked at the end of the run: ``min <= metric <= max``."""
 
-    metric: str
-    ref_mm: float | None = None
-    max: float | None = None
-    min: float | None = None
+    metric: str = _key(choices=LEVEL_METRICS + RUN_METRICS)
+    ref_mm: float | None = _key(None, bounds=LIFT_MM)
+    max: float | None = _key(None)
+    min: float | None = _key(None)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Scenario:
     """A validated scenario; build it with :func:`load_scenario` or :func:`parse_scenario`.
 
-    ``cycles`` is the number of engine cycles of one run (of each group, with
-    statistics). ``source`` is the file path or ``<builtin:NAME>``.
+    The fields up to ``noise`` are the file's top-level keys. ``cycles`` is the number of
+    engine cycles of one run (of each group, with statistics). ``source`` is the file path
+    or ``<builtin:NAME>``.
     """
 
-    name: str
-    description: str
-    seed: int
-    rpm: float
-    oil_temp_c: float
-    cycles: int
-    frame_ticks: int
-    noise: bool
-    identification: Identification
-    control: Control
-    references: tuple[ReferenceStep, ...]
-    disturbances: tuple[Disturbance, ...]
-    statistics: Statistics | None
-    expectations: tuple[Expectation, ...]
-    source: str
+    name: str = _key()
+    description: str = _key("")
+    seed: int = _key(1, low=0)
+    rpm: float = _key(bounds=BY_FILE_KEY["rpm"].bounds)
+    oil_temp_c: float = _key(40.0, bounds=BY_FILE_KEY["oil_temp_c"].bounds)
+    cycles: int = _key(low=1, high=MAX_CYCLES, computed=True)
+    """A file may leave it out (see `_default_cycles`)."""
+    frame_ticks: int = _key(25, low=1, high=2500)
+    noise: bool = _key(True)
+    identification: Identification = field(default_factory=Identification)
+    control: Control = field(default_factory=Control)
+    references: tuple[ReferenceStep, ...] = ()
+    disturbances: tuple[Disturbance, ...] = ()
+    statistics: Statistics | None = None
+    expectations: tuple[Expectation, ...] = ()
+    source: str = "<string>"
 
     def to_dict(self) -> dict[str, Any]:
         """Return a plain JSON-able dict in the file's layout, plus ``source``.
@@ -423,89 +458,31 @@ def reference_at(s: Scenario, cycle: int) -> ReferenceStep | None:
 # --- schema ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _Key:
-    """Type and bounds of one key; ``high_open`` excludes the upper bound."""
-
-    kind: type
-    required: bool = False
-    low: float | None = None
-    high: float | None = None
-    high_open: bool = False
-    choices: tuple[str, ...] | None = None
-
-    def contains(self, value: Any) -> bool:
-        """Whether ``value`` (already of the right kind) lies within the bounds."""
-        above_low = self.low is None or value >= self.low
-        below_high = self.high is None or (value < self.high if self.high_open else value <= self.high)
-        return above_low and below_high
-
-    def bounds_text(self) -> str:
-        """The bounds as an interval, e.g. ``[0, 720)`` or ``>= 0``."""
-        if self.high is None:
-            return f">= {self.low:g}"
-        if self.low is None:
-            return f"<= {self.high:g}"
-        return f"[{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+def _keys(cls: type) -> dict[str, _Key]:
+    """The file keys of a record, from its fields: the kind is the annotation (``float | None``
+    is an optional float), a key without a default is required."""
+    hints = typing.get_type_hints(cls)
+    keys = {}
+    for record_field in fields(cls):
+        key = record_field.metadata.get("key")
+        if key is None:
+            continue
+        kinds = [kind for kind in typing.get_args(hints[record_field.name]) if kind is not type(None)]
+        required = record_field.default is MISSING and not key["computed"]
+        keys[record_field.name] = _Key(kinds[0] if kinds else hints[record_field.name], required,
+                                       key["low"], key["high"], key["high_open"], key["choices"])
+    return keys
 
 
-_ANGLE = _Key(float, low=ANGLE_DEG.low, high=ANGLE_DEG.high, high_open=ANGLE_DEG.high_open)
-_LIFT_MM = _Key(float, low=LIFT_MM.low, high=LIFT_MM.high)
-_LAG_MS = _Key(float, low=LAG_BOUNDS_MS[0], high=LAG_BOUNDS_MS[1])
-
-_TOP_KEYS: Mapping[str, _Key] = {
-    "name": _Key(str, required=True),
-    "description": _Key(str),
-    "seed": _Key(int, low=0),
-    "rpm": _Key(float, required=True, low=500.0, high=7000.0),
-    "oil_temp_c": _Key(float, low=-30.0, high=150.0),
-    "cycles": _Key(int, low=1, high=MAX_CYCLES),
-    "frame_ticks": _Key(int, low=1, high=2500),
-    "noise": _Key(bool),
-}
-_TOP_DEFAULTS: Mapping[str, Any] = {
-    "description": "",
-    "seed": 1,
-    "oil_temp_c": 40.0,
-    "frame_ticks": 25,
-    "noise": True,
-}
+_TOP_KEYS = _keys(Scenario)
 _TABLES = ("identification", "control", "statistics")
 _ARRAYS = ("reference", "disturbance", "expect")
-
-_IDENTIFICATION_KEYS = {"cycles": _Key(int, low=1, high=MAX_CYCLES), "lag_ms": _LAG_MS}
-_CONTROL_KEYS = {
-    "mode": _Key(str, choices=CONTROL_MODES),
-    "feedforward": _Key(str, choices=FEEDFORWARD_READINGS),
-    "lag_ms": _LAG_MS,
-    "timing_control": _Key(bool),
-    "open_deg": _ANGLE,
-    "close_deg": _ANGLE,
-}
-_STATISTICS_KEYS = {
-    "groups": _Key(int, low=1, high=MAX_GROUPS),
-    "cycles": _Key(int, low=1, high=MAX_CYCLES),
-    "settle_cycles": _Key(int, low=0, high=MAX_CYCLES),
-}
-_REFERENCE_KEYS = {
-    "cycle": _Key(int, required=True, low=0),
-    "lift_mm": _Key(float, required=True, low=LIFT_MM.low, high=LIFT_MM.high),
-    "open_deg": _ANGLE,
-    "close_deg": _ANGLE,
-}
-_DISTURBANCE_KEYS = {
-    "quantity": _Key(str, required=True, choices=tuple(DISTURBANCE_BOUNDS)),
-    "value": _Key(float, required=True),
-    "at_cycle": _Key(int, low=0),
-    "at_s": _Key(float, low=0.0),
-    "ramp_s": _Key(float, low=0.0),
-}
-_EXPECT_KEYS = {
-    "metric": _Key(str, required=True, choices=LEVEL_METRICS + RUN_METRICS),
-    "ref_mm": _LIFT_MM,
-    "max": _Key(float),
-    "min": _Key(float),
-}
+_IDENTIFICATION_KEYS = _keys(Identification)
+_CONTROL_KEYS = _keys(Control)
+_STATISTICS_KEYS = _keys(Statistics)
+_REFERENCE_KEYS = _keys(ReferenceStep)
+_DISTURBANCE_KEYS = _keys(Disturbance)
+_EXPECT_KEYS = _keys(Expectation)
 
 _KIND_NAMES = {
     str: "a string",
@@ -523,7 +500,7 @@ _Path = tuple[str | int, ...]
 
 def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
     """Validate a parsed document and assemble the scenario."""
-    top = {**_TOP_DEFAULTS, **reader.table(document, _TOP_KEYS, (), sections=_TABLES + _ARRAYS)}
+    top = reader.table(document, _TOP_KEYS, (), sections=_TABLES + _ARRAYS)
     if not top["name"].strip():
         raise reader.error((), "name", "'name' must not be empty")
     if not NAME_PATTERN.fullmatch(top["name"]):
@@ -540,7 +517,7 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
             **reader.table(reader.section(document, "statistics"), _STATISTICS_KEYS, ("statistics",))
         )
     references = _read_references(document, reader, identification)
-    cycles = top.get("cycles", _default_cycles(identification, statistics, references))
+    cycles = top.pop("cycles", None) or _default_cycles(identification, statistics, references)
     if cycles > MAX_CYCLES:
         raise reader.error((), "cycles", f"the run takes {cycles} cycles (identification, settling and statistics,"
                                          f" or 500 past the last reference); at most {MAX_CYCLES}")
@@ -553,14 +530,8 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
                 f"'cycle' = {step.cycle} is past the end of the run (cycles = {cycles})",
             )
     return Scenario(
-        name=top["name"],
-        description=top["description"],
-        seed=top["seed"],
-        rpm=top["rpm"],
-        oil_temp_c=top["oil_temp_c"],
+        **top,
         cycles=cycles,
-        frame_ticks=top["frame_ticks"],
-        noise=top["noise"],
         identification=identification,
         control=control,
         references=references,

@@ -15,7 +15,7 @@ import time
 from common import topics
 from common.messages import SETPOINT_QUANTITIES, Ack, EventCommand, EventEstimates, Header, Injection
 from common.link_faults import link_bounds, parse_link_quantity
-from common.quantities import SETPOINTS, Bounds
+from common.quantities import BY_FILE_KEY, Bounds
 from common.zenoh_conf import ZenohOptions, loopback_endpoint
 from services.plant_bench.core import QUANTITIES as PLANT_QUANTITIES
 
@@ -26,7 +26,7 @@ DEFAULT_CONNECT = tuple(loopback_endpoint(p) for p in UP_PORTS)
 
 def validate_request(quantity: str, value: float | None, clear: bool) -> None:
     """Refuse an unknown quantity or an out-of-range value before anything is sent."""
-    bounds = {**{name: Bounds(lo, hi) for name, (lo, hi) in PLANT_QUANTITIES.items()}, **SETPOINTS}
+    bounds = {name: BY_FILE_KEY[name].bounds for name in (*PLANT_QUANTITIES, *SETPOINT_QUANTITIES)}
     if quantity.startswith("link_"):
         bounds[quantity] = Bounds(*link_bounds(quantity))  # ValueError names the problem
     if quantity not in bounds:

@@ -13,11 +13,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from common.messages import EventCommand, EventEstimates, Header
+from common.messages import SETPOINT_QUANTITIES, EventCommand, EventEstimates, Header
 from common.params import NominalModel
 from common.scenario import Scenario
 from common.params import Interlocks
-from common.quantities import SETPOINTS
+from common.quantities import BY_FILE_KEY
 from common.timebase import CRANK_RESOLUTION_DEG, DEG_PER_CYCLE, deg_per_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 
@@ -130,9 +130,9 @@ class Cpu1Core:
         Raises ValueError, changing nothing, for a value out of bounds or one the valve
         cannot reach now (an angle outside what solenoid 1's window and delays allow).
         """
-        if quantity not in SETPOINTS:
-            raise ValueError(f"unknown reference {quantity!r}; known: {', '.join(SETPOINTS)}")
-        SETPOINTS[quantity].check(quantity, value)
+        if quantity not in SETPOINT_QUANTITIES:
+            raise ValueError(f"unknown reference {quantity!r}; known: {', '.join(SETPOINT_QUANTITIES)}")
+        BY_FILE_KEY[quantity].bounds.check(quantity, value)
         reach = self.reachable(quantity)
         if reach is not None and not reach[0] <= value <= reach[1]:
             window_lo, window_hi = self.config.interlocks.on_window_deg
