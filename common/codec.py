@@ -1,30 +1,26 @@
-"""Wire format of the messages: msgpack maps with named keys (DESIGN.md "Topics and messages").
+"""Wire format of the messages: msgpack maps with named keys, decoded and checked by msgspec.
 
-A payload is one msgpack map. It holds the header keys ``schema``, ``version``,
-``seq``, ``t_ns``, ``sample_t_ns`` and ``sender``, then one key per field of
-the message dataclass (``common.messages``), by name. numpy arrays travel as
-typed binary, never as lists of numbers::
+A payload is one msgpack map. It holds the header keys ``schema``, ``version``, ``seq``,
+``t_ns``, ``sample_t_ns``, ``sender`` and ``wall_ns``, then one key per field of the
+message dataclass (``common.messages``), by name. numpy arrays travel as typed binary,
+never as lists of numbers::
 
     {"dtype": "<f8", "shape": [n], "data": <n * 8 bytes, little-endian>}
 
-`decode` is strict: a payload that does not match its schema raises
-`DecodeError`, whose message names the schema and the field. Keys the schema
-does not know are ignored, so a newer sender may add fields without breaking
-an older receiver; anything else that changes the meaning of a field needs a
-new ``VERSION``. A service wraps `decode` in a `RejectCounter`, which counts
-and logs the rejects and keeps the service running.
+Every rule comes from the field declarations in ``common.messages`` (``wire(...)``):
+`SCHEMAS` turns each message into a msgspec struct that checks kinds, integer and string
+bounds while it decodes (a bool is not an int, an int is a valid float, ints fit int64),
+and into a short list of the checks msgspec cannot make (floats finite and within their
+bounds, typed arrays: exact dtype, one dimension, length, finite values within bounds,
+one length for all arrays of a message).
 
-The rules live in one table, `SCHEMAS`: each field's kind comes from the
-dataclass annotation, its bounds and array dtype from ``_CONSTRAINTS`` below.
-Rules that hold for every schema:
-
-- ``int`` fields are msgpack integers (a bool is not an int) within int64.
-- ``float`` fields accept msgpack floats and integers and must be finite.
-- ``bool`` fields are msgpack booleans; ``str`` fields are UTF-8 strings.
-- arrays have exactly the schema's dtype, one dimension and finite values;
-  all arrays of one message have the same length.
-
-Decoded arrays are read-only views of the payload bytes.
+`decode` is strict: a payload that does not match its schema raises `DecodeError`,
+whose message names the schema and the field and whose ``reason`` is a fixed code for
+counting. Keys the schema does not know are ignored, so a newer sender may add fields
+without breaking an older receiver; anything else that changes the meaning of a field
+needs a new ``VERSION``. A service wraps `decode` in a `RejectCounter`, which counts and
+logs the rejects and keeps the service running. Decoded arrays are read-only views of
+the payload bytes.
 """
 
 from __future__ import annotations
@@ -33,30 +29,20 @@ import dataclasses
 import logging
 import math
 import operator
+import re
 import threading
 import typing
-from collections.abc import Callable
 from types import MappingProxyType
+from typing import Annotated, Any
 
-import msgpack
+import msgspec
 import numpy as np
 
-from common.messages import (
-    MESSAGE_TYPES,
-    EventCommand,
-    EventEstimates,
-    Frame,
-    GroundTruth,
-    Header,
-    Injection,
-    Ack,
-    SolenoidSchedule,
-)
+from common.messages import MESSAGE_TYPES, Header
 
-_INT64_MIN = -(2**63)
-_INT64_MAX = 2**63 - 1
+_INT64 = (-(2**63), 2**63 - 1)
 _MAX_REPR_CHARS = 60
-_MISSING = object()
+_KINDS = {int: "int", float: "float", bool: "bool", str: "str", np.ndarray: "array"}
 
 
 class DecodeError(ValueError):
@@ -98,56 +84,23 @@ class DecodeError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class Constraint:
-    """Bounds on one field beyond its kind.
-
-    Parameters
-    ----------
-    lo, hi : float or None
-        Inclusive bounds on the value (on every element of an array).
-    hi_open : bool
-        Makes ``hi`` exclusive: the value must be below it.
-    dtype : str or None
-        Exact numpy dtype string of an array field, e.g. ``"<f8"``.
-    length : tuple of int or None
-        Inclusive bounds on the length of a ``str`` or of an array.
-    missing : bool
-        For a float: "not measured" is a legal value. NaN travels as nil and
-        comes back as NaN; any other non-finite value is still rejected.
-    """
-
-    lo: float | None = None
-    hi: float | None = None
-    hi_open: bool = False
-    dtype: str | None = None
-    length: tuple[int, int] | None = None
-    missing: bool = False
-
-
-_MAY_BE_MISSING = Constraint(missing=True)
-
-
-@dataclasses.dataclass(frozen=True)
 class FieldSpec:
-    """One field of a schema: its name, wire kind and constraint.
-
-    ``kind`` is ``"int"``, ``"float"``, ``"bool"``, ``"str"`` or ``"array"``.
-    """
+    """One field of a schema: its name, wire kind and rule (``common.messages.wire``)."""
 
     name: str
     kind: str
-    constraint: Constraint
+    rule: MappingProxyType
     array_dtype: np.dtype | None = None
-    """``constraint.dtype`` as a numpy dtype, for array fields."""
 
 
 @dataclasses.dataclass(frozen=True)
 class MessageSpec:
-    """The schema of one message type: header fields, then body fields."""
+    """The schema of one message type: header fields, body fields, and its msgspec decoder."""
 
     message_type: type
     header_fields: tuple[FieldSpec, ...]
     body_fields: tuple[FieldSpec, ...]
+    decoder: msgspec.msgpack.Decoder
 
     @property
     def schema(self) -> str:
@@ -160,117 +113,80 @@ class MessageSpec:
         return self.message_type.VERSION
 
 
-_FRAME_SAMPLES = (1, 10_000)
-_SCHEDULE_EDGES = (0, 64)
+class _TypedArray(msgspec.Struct):
+    """An array on the wire."""
 
-_CONSTRAINTS: dict[type, dict[str, Constraint]] = {
-    Header: {
-        "seq": Constraint(lo=0),
-        "sender": Constraint(length=(0, 64)),
-    },
-    Frame: {
-        "rpm": Constraint(lo=100.0, hi=10_000.0),
-        "lift_m": Constraint(dtype="<f8", length=_FRAME_SAMPLES),
-        "coil1_a": Constraint(dtype="<f8", length=_FRAME_SAMPLES),
-        "coil2_a": Constraint(dtype="<f8", length=_FRAME_SAMPLES),
-        "supply_pa": Constraint(dtype="<f8", length=_FRAME_SAMPLES),
-        "crank_deg": Constraint(dtype="<f8", length=_FRAME_SAMPLES, lo=0.0, hi=720.0, hi_open=True),
-    },
-    SolenoidSchedule: {
-        "edge_tick": Constraint(dtype="<i8", length=_SCHEDULE_EDGES, lo=0),
-        "channel": Constraint(dtype="|i1", length=_SCHEDULE_EDGES, lo=1, hi=2),
-        "level": Constraint(dtype="|i1", length=_SCHEDULE_EDGES, lo=0, hi=1),
-    },
-    EventEstimates: {
-        "zeta_open_hat": Constraint(lo=0.0, hi=10.0),
-        "zeta_close_hat": Constraint(lo=0.0, hi=10.0),
-        # an event that did not complete measured nothing
-        **{name: _MAY_BE_MISSING for name in ("lift_m", "area_m_s", "open_s", "close_s", "lag_s", "sol1_on_deg",
-                                               "supply_pa")},
-    },
-    EventCommand: {
-        "sol1_on_deg": Constraint(lo=-720.0, hi=1440.0),
-        "lag_s": Constraint(lo=0.0, hi=0.02),
-        "sol1_off_deg": Constraint(lo=-720.0, hi=1440.0),
-        # open loop has no reference, error or PI parts
-        **{name: _MAY_BE_MISSING for name in ("ref_lift_m", "lift_error_m", "lag_ff_s", "lag_p_s", "lag_i_s")},
-    },
-    GroundTruth: {
-        "interlock_trips": Constraint(lo=0),
-        # a valve that never opened has no timings
-        **{name: _MAY_BE_MISSING for name in ("open_s", "peak_s", "dwell_s", "close_s", "seat_s", "seat_speed_m_s")},
-    },
-    Injection: {
-        "quantity": Constraint(length=(1, 64)),
-        "ramp_s": Constraint(lo=0.0),
-    },
-    Ack: {
-        "request_seq": Constraint(lo=0),
-        "request_sender": Constraint(length=(0, 64)),
-        "quantity": Constraint(length=(1, 64)),
-        "detail": Constraint(length=(0, 1024)),
-    },
-}
-"""Explicit bounds and array dtypes, by message type and field name."""
-
-_KIND_OF_ANNOTATION: dict[object, str] = {
-    int: "int",
-    float: "float",
-    bool: "bool",
-    str: "str",
-    np.ndarray: "array",
-}
+    dtype: str
+    shape: list[int]
+    data: bytes
 
 
 def _field_specs(cls: type) -> tuple[FieldSpec, ...]:
-    """Derive the field specs of dataclass ``cls`` from its annotations and ``_CONSTRAINTS``."""
+    """The wire fields of dataclass ``cls``, from its declarations."""
     hints = typing.get_type_hints(cls)
-    constraints = _CONSTRAINTS.get(cls, {})
     specs = []
-    for dataclass_field in dataclasses.fields(cls):
-        if dataclass_field.name == "header" or not dataclass_field.metadata.get("wire", True):
-            continue
-        annotation = hints[dataclass_field.name]
-        if annotation not in _KIND_OF_ANNOTATION:
-            raise TypeError(f"{cls.__name__}.{dataclass_field.name}: no wire kind for {annotation!r}")
-        kind = _KIND_OF_ANNOTATION[annotation]
-        constraint = constraints.get(dataclass_field.name, Constraint())
-        if (kind == "array") != (constraint.dtype is not None):
-            raise TypeError(f"{cls.__name__}.{dataclass_field.name}: a dtype is required for arrays and only for them")
-        array_dtype = None if constraint.dtype is None else np.dtype(constraint.dtype)
-        specs.append(FieldSpec(dataclass_field.name, kind, constraint, array_dtype))
-    unknown = set(constraints) - {spec.name for spec in specs}
-    if unknown:
-        raise TypeError(f"{cls.__name__}: constraints for unknown fields {sorted(unknown)}")
+    for declared in dataclasses.fields(cls):
+        rule = declared.metadata.get("wire")
+        if rule is None:
+            continue  # the header, or a field that is never sent
+        kind = _KINDS[hints[declared.name]]
+        if (kind == "array") != (rule["dtype"] is not None):
+            raise TypeError(f"{cls.__name__}.{declared.name}: a dtype is required for arrays and only for them")
+        array_dtype = np.dtype(rule["dtype"]) if rule["dtype"] else None
+        specs.append(FieldSpec(declared.name, kind, MappingProxyType(rule), array_dtype))
     return tuple(specs)
+
+
+def _wire_type(spec: FieldSpec) -> Any:
+    """The type msgspec decodes a field as, with the bounds it checks itself."""
+    rule = spec.rule
+    if spec.kind == "int":
+        low = _INT64[0] if rule["lo"] is None else max(int(rule["lo"]), _INT64[0])
+        high = _INT64[1] if rule["hi"] is None else min(int(rule["hi"]), _INT64[1])
+        return Annotated[int, msgspec.Meta(ge=low, le=high)]
+    if spec.kind == "str" and rule["length"] is not None:
+        return Annotated[str, msgspec.Meta(min_length=rule["length"][0], max_length=rule["length"][1])]
+    if spec.kind == "float":
+        return float | None if rule["missing"] else float  # finite and bounds: checked after
+    return {"str": str, "bool": bool, "array": _TypedArray}[spec.kind]
 
 
 _HEADER_FIELDS = _field_specs(Header)
 
+
+def _message_spec(cls: type) -> MessageSpec:
+    body = _field_specs(cls)
+    fields = [(spec.name, _wire_type(spec)) for spec in _HEADER_FIELDS + body]
+    # the schema is the struct's tag: a payload of another schema is refused while decoding
+    struct = msgspec.defstruct(f"{cls.__name__}Wire", [("version", Any), *fields], tag_field="schema",
+                               tag=cls.SCHEMA)
+    return MessageSpec(cls, _HEADER_FIELDS, body, msgspec.msgpack.Decoder(struct))
+
+
 SCHEMAS: MappingProxyType[str, MessageSpec] = MappingProxyType(
-    {cls.SCHEMA: MessageSpec(cls, _HEADER_FIELDS, _field_specs(cls)) for cls in MESSAGE_TYPES}
-)
+    {cls.SCHEMA: _message_spec(cls) for cls in MESSAGE_TYPES})
 """Every message schema, by schema name: the one table the codec checks against."""
 
 _SPEC_BY_TYPE: dict[type, MessageSpec] = {spec.message_type: spec for spec in SCHEMAS.values()}
+_ANY_MESSAGE = msgspec.msgpack.Decoder(typing.Union[tuple(spec.decoder.type for spec in SCHEMAS.values())])
+"""Decodes a payload of any schema: msgspec picks the struct by the ``schema`` tag."""
+_PEEK = msgspec.msgpack.Decoder()
 
 
 # --- encoding -------------------------------------------------------------------------------
-
-
-def _int_to_wire(spec: FieldSpec, value: object) -> int:
-    if isinstance(value, (bool, np.bool_)):
-        raise TypeError("expected an int, got a bool")
-    return operator.index(value)
 
 
 def _float_to_wire(spec: FieldSpec, value: object) -> float | None:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"expected a float, got {type(value).__name__}")
     value = float(value)
-    if spec.constraint.missing and math.isnan(value):
-        return None
-    return value
+    return None if spec.rule["missing"] and math.isnan(value) else value
+
+
+def _int_to_wire(spec: FieldSpec, value: object) -> int:
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError("expected an int, got a bool")
+    return operator.index(value)
 
 
 def _bool_to_wire(spec: FieldSpec, value: object) -> bool:
@@ -292,42 +208,28 @@ def _array_to_wire(spec: FieldSpec, value: object) -> dict[str, object]:
     if array.dtype != spec.array_dtype:
         converted = array.astype(spec.array_dtype)
         if not np.array_equal(converted, array, equal_nan=True):
-            raise ValueError(f"{array.dtype} values do not fit {spec.constraint.dtype}")
+            raise ValueError(f"{array.dtype} values do not fit {spec.rule['dtype']}")
         array = converted
-    return {"dtype": spec.constraint.dtype, "shape": [array.shape[0]], "data": array.tobytes()}
+    return {"dtype": spec.rule["dtype"], "shape": [array.shape[0]], "data": array.tobytes()}
 
 
-_TO_WIRE: dict[str, Callable[[FieldSpec, object], object]] = {
-    "int": _int_to_wire,
-    "float": _float_to_wire,
-    "bool": _bool_to_wire,
-    "str": _str_to_wire,
-    "array": _array_to_wire,
-}
+_TO_WIRE = {"int": _int_to_wire, "float": _float_to_wire, "bool": _bool_to_wire, "str": _str_to_wire,
+            "array": _array_to_wire}
+_ENCODER = msgspec.msgpack.Encoder()
 
 
 def encode(msg: object) -> bytes:
     """Encode a message as a msgpack map with named keys.
 
-    Scalars are converted to their wire kind (numpy scalars become Python
-    numbers) and arrays to the schema's dtype when that loses nothing.
-    Bounds are not checked here: the receiver's `decode` does that.
-
-    Parameters
-    ----------
-    msg : message dataclass
-        An instance of one of ``common.messages.MESSAGE_TYPES``.
-
-    Returns
-    -------
-    bytes
-        The msgpack payload.
+    Scalars are converted to their wire kind (numpy scalars become Python numbers) and
+    arrays to the schema's dtype when that loses nothing. Bounds are not checked here:
+    the receiver's `decode` does that.
 
     Raises
     ------
     TypeError
-        ``msg`` is not a message, or a field has a type that cannot travel as
-        its kind (a float in an int field, a bool in a float field, ...).
+        ``msg`` is not a message, or a field has a type that cannot travel as its kind
+        (a float in an int field, a bool in a float field, ...).
     ValueError
         An array is not 1-D, or its values do not fit the schema's dtype.
     """
@@ -342,7 +244,7 @@ def encode(msg: object) -> bytes:
             except (TypeError, ValueError) as exc:
                 error_type = TypeError if isinstance(exc, TypeError) else ValueError
                 raise error_type(f"cannot encode {spec.schema}.{field_spec.name}: {exc}") from exc
-    return msgpack.packb(payload, use_bin_type=True)
+    return _ENCODER.encode(payload)
 
 
 # --- decoding -------------------------------------------------------------------------------
@@ -354,150 +256,93 @@ def _short(value: object) -> str:
     return text if len(text) <= _MAX_REPR_CHARS else text[: _MAX_REPR_CHARS - 3] + "..."
 
 
-def _bounds_text(constraint: Constraint) -> str:
-    lo = "-inf" if constraint.lo is None else f"{constraint.lo:g}"
-    hi = "inf" if constraint.hi is None else f"{constraint.hi:g}"
-    return f"[{lo}, {hi}{')' if constraint.hi_open else ']'}"
+def _bounds_text(rule: MappingProxyType) -> str:
+    lo = "-inf" if rule["lo"] is None else f"{rule['lo']:g}"
+    hi = "inf" if rule["hi"] is None else f"{rule['hi']:g}"
+    return f"[{lo}, {hi}{')' if rule['hi_open'] else ']'}"
 
 
-def _check_scalar_range(schema: str, spec: FieldSpec, value: float) -> None:
-    constraint = spec.constraint
-    if (
-        (constraint.lo is not None and value < constraint.lo)
-        or (constraint.hi is not None and (value >= constraint.hi if constraint.hi_open else value > constraint.hi))
-    ):
-        raise _range_error(schema, spec, value)
+def _within(rule: MappingProxyType, low: float, high: float) -> bool:
+    """Whether the range [low, high] of a value (or of an array's values) meets the rule's bounds."""
+    if rule["lo"] is not None and not low >= rule["lo"]:
+        return False
+    return rule["hi"] is None or (high < rule["hi"] if rule["hi_open"] else high <= rule["hi"])
 
 
-def _range_error(schema: str, spec: FieldSpec, value: float) -> DecodeError:
-    return DecodeError("out_of_range", f"{value!r} is outside {_bounds_text(spec.constraint)}", schema, spec.name)
-
-
-def _check_length(schema: str, spec: FieldSpec, length: int) -> None:
-    low, high = spec.constraint.length
-    if not low <= length <= high:
-        raise DecodeError("out_of_range", f"length {length} is outside [{low}, {high}]", schema, spec.name)
-
-
-def _wrong_type(schema: str, spec: FieldSpec, expected: str, value: object) -> DecodeError:
-    return DecodeError("wrong_type", f"expected {expected}, got {type(value).__name__}", schema, spec.name)
-
-
-def _int_from_wire(schema: str, spec: FieldSpec, value: object) -> int:
-    if type(value) is not int:
-        raise _wrong_type(schema, spec, "an int", value)
-    if not _INT64_MIN <= value <= _INT64_MAX:
-        raise DecodeError("out_of_range", f"{value} does not fit int64", schema, spec.name)
-    _check_scalar_range(schema, spec, value)
-    return value
-
-
-def _float_from_wire(schema: str, spec: FieldSpec, value: object) -> float:
-    value_type = type(value)
-    if value is None and spec.constraint.missing:
-        return math.nan
-    if value_type is int:
-        value = float(value)
-    elif value_type is not float:
-        raise _wrong_type(schema, spec, "a float", value)
+def _check_float(schema: str, spec: FieldSpec, value: float | None) -> float:
+    if value is None:
+        return math.nan  # "not measured" (msgspec let nil through only where the rule allows it)
     if not math.isfinite(value):
         raise DecodeError("non_finite", f"{value!r} is not finite", schema, spec.name)
-    _check_scalar_range(schema, spec, value)
+    if not _within(spec.rule, value, value):
+        raise DecodeError("out_of_range", f"{value!r} is outside {_bounds_text(spec.rule)}", schema, spec.name)
     return value
 
 
-def _bool_from_wire(schema: str, spec: FieldSpec, value: object) -> bool:
-    if type(value) is not bool:
-        raise _wrong_type(schema, spec, "a bool", value)
-    return value
-
-
-def _str_from_wire(schema: str, spec: FieldSpec, value: object) -> str:
-    if type(value) is not str:
-        raise _wrong_type(schema, spec, "a str", value)
-    if spec.constraint.length is not None:
-        _check_length(schema, spec, len(value))
-    return value
-
-
-def _array_from_wire(schema: str, spec: FieldSpec, value: object) -> np.ndarray:
-    if type(value) is not dict:
-        raise _wrong_type(schema, spec, "a typed-array map {dtype, shape, data}", value)
-    constraint = spec.constraint
-    dtype = value.get("dtype")
-    if dtype != constraint.dtype:
-        raise DecodeError("wrong_dtype", f"dtype {_short(dtype)}, expected {constraint.dtype!r}", schema, spec.name)
-    shape = value.get("shape")
-    if type(shape) is not list or len(shape) != 1 or type(shape[0]) is not int:
-        raise DecodeError("wrong_shape", f"shape {_short(shape)}, expected [length]", schema, spec.name)
-    length = shape[0]
-    _check_length(schema, spec, length)
-    data = value.get("data")
+def _check_array(schema: str, spec: FieldSpec, value: _TypedArray) -> np.ndarray:
+    rule = spec.rule
+    if value.dtype != rule["dtype"]:
+        raise DecodeError("wrong_dtype", f"dtype {_short(value.dtype)}, expected {rule['dtype']!r}", schema,
+                          spec.name)
+    if len(value.shape) != 1:
+        raise DecodeError("wrong_shape", f"shape {_short(value.shape)}, expected [length]", schema, spec.name)
+    length = value.shape[0]
+    low, high = rule["length"]
+    if not low <= length <= high:
+        raise DecodeError("out_of_range", f"length {length} is outside [{low}, {high}]", schema, spec.name)
     size_bytes = length * spec.array_dtype.itemsize
-    if type(data) is not bytes or len(data) != size_bytes:
-        size = f"{len(data)} bytes" if type(data) is bytes else type(data).__name__
-        detail = f"data is {size}, shape [{length}] needs {size_bytes} bytes"
+    if len(value.data) != size_bytes:
+        detail = f"data is {len(value.data)} bytes, shape [{length}] needs {size_bytes} bytes"
         raise DecodeError("wrong_shape", detail, schema, spec.name)
-    array = np.frombuffer(data, dtype=spec.array_dtype)
-    if length and not _array_values_ok(array, constraint):
-        raise _array_value_error(schema, spec, array)
+    array = np.frombuffer(value.data, dtype=spec.array_dtype)
+    if length:
+        low_value, high_value = np.minimum.reduce(array), np.maximum.reduce(array)
+        # np.minimum and np.maximum carry a NaN through, and an infinity is an extreme
+        if not _within(rule, low_value, high_value) or (
+                array.dtype.kind == "f" and not (np.isfinite(low_value) and np.isfinite(high_value))):
+            raise _array_value_error(schema, spec, array)
     return array
 
 
-def _array_values_ok(array: np.ndarray, constraint: Constraint) -> bool:
-    """Fast check that ``array`` is finite and within bounds (a NaN fails any bound test)."""
-    low, high = constraint.lo, constraint.hi
-    if low is not None and not np.minimum.reduce(array) >= low:
-        return False
-    if high is not None:
-        largest = np.maximum.reduce(array)
-        if not (largest < high if constraint.hi_open else largest <= high):
-            return False
-    if array.dtype.kind == "f" and (low is None or high is None):
-        return bool(np.logical_and.reduce(np.isfinite(array)))
-    return True
-
-
 def _array_value_error(schema: str, spec: FieldSpec, array: np.ndarray) -> DecodeError:
-    """The `DecodeError` that explains why `_array_values_ok` failed."""
+    """The `DecodeError` that explains why an array's values were refused."""
     if array.dtype.kind == "f" and not np.isfinite(array).all():
         index = int(np.flatnonzero(~np.isfinite(array))[0])
         return DecodeError("non_finite", f"element {index} is {array[index].item()!r}", schema, spec.name)
-    low = spec.constraint.lo
+    low = spec.rule["lo"]
     worst = array.min() if low is not None and array.min() < low else array.max()
-    return _range_error(schema, spec, worst.item())
+    return DecodeError("out_of_range", f"{worst.item()!r} is outside {_bounds_text(spec.rule)}", schema, spec.name)
 
 
-_FROM_WIRE: dict[str, Callable[[str, FieldSpec, object], object]] = {
-    "int": _int_from_wire,
-    "float": _float_from_wire,
-    "bool": _bool_from_wire,
-    "str": _str_from_wire,
-    "array": _array_from_wire,
-}
+_AT = re.compile(r" - at `\$\.?([A-Za-z0-9_]*)")
 
 
-def _read_fields(payload: dict, schema: str, fields: tuple[FieldSpec, ...]) -> dict[str, object]:
-    values: dict[str, object] = {}
-    array_length: tuple[str, int] | None = None
-    for spec in fields:
-        value = payload.get(spec.name, _MISSING)
-        if value is _MISSING:
-            raise DecodeError("missing_field", "missing field", schema, spec.name)
-        value = _FROM_WIRE[spec.kind](schema, spec, value)
-        if spec.kind == "array":
-            if array_length is None:
-                array_length = (spec.name, value.shape[0])
-            elif value.shape[0] != array_length[1]:
-                first_name, first_length = array_length
-                raise DecodeError(
-                    "length_mismatch",
-                    f"length {value.shape[0]} differs from {first_name} length {first_length}",
-                    schema,
-                    spec.name,
-                )
-        values[spec.name] = value
-    return values
+def _from_validation(error: msgspec.ValidationError, spec: MessageSpec) -> DecodeError:
+    """Our reason code and field for what msgspec refused."""
+    text = str(error)
+    located = _AT.search(text)
+    path = located[1] if located else ""
+    missing = re.match(r"Object missing required field `(\w+)`", text)
+    kinds = {f.name: f.kind for f in spec.header_fields + spec.body_fields}
+    if missing and not path:
+        return DecodeError("missing_field", "missing field", spec.schema, missing[1])
+    if path in kinds and kinds[path] == "array":
+        got = re.match(r"Expected `object`, got `(\w+)`", text)
+        if got:
+            return DecodeError("wrong_type", f"expected a typed-array map {{dtype, shape, data}}, got {got[1]}",
+                               spec.schema, path)
+        return DecodeError("wrong_dtype" if ".dtype" in text else "wrong_shape", _plain(text), spec.schema, path)
+    if path == "version":
+        return DecodeError("wrong_version", f"version {_plain(text)}, expected {spec.version}", spec.schema, path)
+    if text.startswith("Expected `object`"):
+        return DecodeError("not_a_map", f"expected a msgpack map ({_plain(text)})", spec.schema)
+    reason = "wrong_type" if re.match(r"Expected `\w+( \| \w+)*`, got", text) else "out_of_range"
+    return DecodeError(reason, _plain(text), spec.schema, path)
+
+
+def _plain(text: str) -> str:
+    """msgspec's message without its path and backticks."""
+    return _AT.sub("", text).replace("`", "").split(" - at ")[0]
 
 
 def decode(data: bytes, expected: type | None = None) -> object:
@@ -518,9 +363,9 @@ def decode(data: bytes, expected: type | None = None) -> object:
     Raises
     ------
     DecodeError
-        The payload is not a msgpack map, names an unknown or unexpected
-        schema or another version, lacks a field, or a field has the wrong
-        type, dtype or shape, a non-finite number or a value out of range.
+        The payload is not a msgpack map, names an unknown or unexpected schema or
+        another version, lacks a field, or a field has the wrong type, dtype or shape,
+        a non-finite number or a value out of range.
     TypeError
         ``expected`` is not a message type (a bug in the caller, not bad input).
     """
@@ -528,26 +373,56 @@ def decode(data: bytes, expected: type | None = None) -> object:
         raise TypeError(f"not a message type: {expected!r}")
     expected_schema = "" if expected is None else expected.SCHEMA
     try:
-        payload = msgpack.unpackb(data, raw=False)
-    except Exception as exc:  # msgpack raises many types on garbage; all mean "not msgpack"
-        cause = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        raise DecodeError("not_msgpack", f"not a msgpack payload ({cause})", expected_schema) from exc
+        wire = (_ANY_MESSAGE if expected is None else _SPEC_BY_TYPE[expected].decoder).decode(data)
+    except msgspec.ValidationError as error:
+        raise _from_validation(error, _spec_of(data, expected_schema)) from None
+    except msgspec.DecodeError as error:
+        raise DecodeError("not_msgpack", f"not a msgpack payload ({error})", expected_schema) from None
+    spec = SCHEMAS[type(wire).__struct_config__.tag]
+    if type(wire.version) is not int or wire.version != spec.version:
+        raise DecodeError("wrong_version", f"version {_short(wire.version)}, expected {spec.version}", spec.schema,
+                          "version")
+    return spec.message_type(header=Header(**_values(wire, spec.schema, spec.header_fields)),
+                             **_values(wire, spec.schema, spec.body_fields))
+
+
+def _spec_of(data: bytes, expected_schema: str) -> MessageSpec:
+    """The spec of a payload msgspec refused: the one its ``schema`` names (and the caller
+    expects); a `DecodeError` if the payload names none, or another."""
+    try:
+        payload = _PEEK.decode(data)
+    except msgspec.DecodeError as error:  # msgspec refused a value before it reached the garbage
+        raise DecodeError("not_msgpack", f"not a msgpack payload ({error})", expected_schema) from None
     if type(payload) is not dict:
         raise DecodeError("not_a_map", f"expected a msgpack map, got {type(payload).__name__}", expected_schema)
     schema = payload.get("schema")
     if type(schema) is not str:
         raise DecodeError("wrong_type", f"expected a str, got {type(schema).__name__}", expected_schema, "schema")
-    spec = SCHEMAS.get(schema)
-    if expected is not None and schema != expected_schema:
+    if expected_schema and schema != expected_schema:
         detail = f"got schema {_short(schema)}, expected {expected_schema!r}"
         raise DecodeError("unexpected_schema", detail, expected_schema, "schema")
-    if spec is None:
+    if schema not in SCHEMAS:
         raise DecodeError("unknown_schema", f"unknown schema {_short(schema)}", field="schema")
-    version = payload.get("version")
-    if type(version) is not int or version != spec.version:
-        raise DecodeError("wrong_version", f"version {_short(version)}, expected {spec.version}", schema, "version")
-    header = Header(**_read_fields(payload, schema, spec.header_fields))
-    return spec.message_type(header=header, **_read_fields(payload, schema, spec.body_fields))
+    return SCHEMAS[schema]
+
+
+def _values(wire: msgspec.Struct, schema: str, fields: tuple[FieldSpec, ...]) -> dict[str, object]:
+    """The checked field values of a decoded struct, for the message dataclass."""
+    values: dict[str, object] = {}
+    first_array: tuple[str, int] | None = None
+    for spec in fields:
+        value = getattr(wire, spec.name)
+        if spec.kind == "float":
+            value = _check_float(schema, spec, value)
+        elif spec.kind == "array":
+            value = _check_array(schema, spec, value)
+            if first_array is None:
+                first_array = (spec.name, value.shape[0])
+            elif value.shape[0] != first_array[1]:
+                detail = f"length {value.shape[0]} differs from {first_array[0]} length {first_array[1]}"
+                raise DecodeError("length_mismatch", detail, schema, spec.name)
+        values[spec.name] = value
+    return values
 
 
 class RejectCounter:
@@ -558,11 +433,6 @@ class RejectCounter:
     later ones are only counted. The keys never hold text from the payload,
     so garbage cannot grow ``by_reason`` without bound. Safe to share between
     the threads that deliver messages.
-
-    Parameters
-    ----------
-    logger : logging.Logger or None
-        Where the first reject of each kind is logged; this module's logger by default.
 
     Attributes
     ----------
@@ -579,20 +449,7 @@ class RejectCounter:
         self._lock = threading.Lock()
 
     def decode(self, data: bytes, expected: type | None = None) -> object | None:
-        """Decode ``data`` like `decode`; on a `DecodeError` count it and return None.
-
-        Parameters
-        ----------
-        data : bytes
-            The msgpack payload.
-        expected : message type or None
-            When given, the payload must carry this type's schema.
-
-        Returns
-        -------
-        message dataclass or None
-            The message, or None when the payload was rejected.
-        """
+        """Decode ``data`` like `decode`; on a `DecodeError` count it and return None."""
         try:
             return decode(data, expected)
         except DecodeError as error:

@@ -1,35 +1,72 @@
-"""Message types exchanged by the services (DESIGN.md "Topics and messages").
+"""Message types exchanged by the services, one declaration each.
 
-One dataclass per message. Every message carries a header: schema name and
-version (class attributes), sequence number, the simulated time it was sent
-(``t_ns``), the simulated time of the data it is based on (``sample_t_ns``) and
-the sender. The same objects travel through the in-process bus unchanged and
-through Zenoh as msgpack maps (``common.codec``).
+Every field is declared on one line with its wire rule: ``wire(unit, bounds…)``, as a
+uORB message file declares type, unit and range together. `common.codec` derives the
+encoding and every check from these declarations; nothing else repeats them. Each
+message has a schema name and a version (raised when a field changes meaning or goes
+away) and a header: sequence number, the simulated time it was sent (``t_ns``), the
+simulated time of the data it is based on (``sample_t_ns``) and the sender. The same
+objects travel through the in-process runner unchanged and over Zenoh as msgpack maps.
 
-Who publishes and who consumes each message is written in ``common.topics``.
-Units are SI; names carry them.
+Who publishes and who consumes each message is written in ``common.topics``. Values are
+SI; names carry their units.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
+
+FRAME_SAMPLES = (1, 10_000)
+"""Samples a frame may carry (10 000 ticks: 0.4 s)."""
+SCHEDULE_EDGES = (0, 64)
+"""Edges a schedule may carry."""
+TEXT = (0, 64)
+"""Length of a name on the wire (a sender, a quantity)."""
+
+
+def wire(unit: str = "", *, lo: float | None = None, hi: float | None = None, hi_open: bool = False,
+         dtype: str | None = None, length: tuple[int, int] | None = None, missing: bool = False,
+         default: Any = None) -> Any:
+    """Declare a message field and its wire rule.
+
+    Parameters
+    ----------
+    unit : str
+        The field's SI unit, for documentation and display ("" for counts and flags).
+    lo, hi : float or None
+        Inclusive bounds on the value (on every element of an array); ``hi_open`` makes
+        ``hi`` exclusive.
+    dtype : str or None
+        Exact numpy dtype of an array field, e.g. ``"<f8"`` (arrays only, and required there).
+    length : tuple of int or None
+        Inclusive bounds on the length of a string or an array.
+    missing : bool
+        A float that may be "not measured": NaN travels as nil and comes back as NaN.
+    default : object
+        The field's default (None: the field has none).
+    """
+    rule = {"unit": unit, "lo": lo, "hi": hi, "hi_open": hi_open, "dtype": dtype, "length": length,
+            "missing": missing}
+    if default is None:
+        return field(metadata={"wire": rule})
+    return field(default=default, metadata={"wire": rule})
 
 
 @dataclass
 class Header:
     """Fields every message carries."""
 
-    seq: int = 0
-    t_ns: int = 0
-    sample_t_ns: int = 0
-    sender: str = ""
-    wall_ns: int = 0
+    seq: int = wire(lo=0, default=0)
+    t_ns: int = wire("ns", default=0)
+    sample_t_ns: int = wire("ns", default=0)
+    sender: str = wire(length=TEXT, default="")
+    wall_ns: int = wire("ns", default=0)
     """Realtime latency stamp: the sender's wall clock (ns since the epoch) when the
     data it answers arrived; 0 in lockstep and in process. Never used by control."""
-    rx_wall_ns: int = field(default=0, compare=False, metadata={"wire": False})
+    rx_wall_ns: int = field(default=0, compare=False)
     """Wall clock (ns since the epoch) at which the receiving bus got the payload;
     set by the receiver, never sent (0 for a message that did not travel)."""
 
@@ -44,15 +81,15 @@ class Frame:
     SCHEMA: ClassVar[str] = "frame"
     VERSION: ClassVar[int] = 1
     header: Header
-    tick0: int
-    rpm: float
-    cycle0: int
+    tick0: int = wire()
+    rpm: float = wire("r/min", lo=100.0, hi=10_000.0)
+    cycle0: int = wire()
     """Engine cycle index of the first sample."""
-    lift_m: np.ndarray
-    coil1_a: np.ndarray
-    coil2_a: np.ndarray
-    supply_pa: np.ndarray
-    crank_deg: np.ndarray
+    lift_m: np.ndarray = wire("m", dtype="<f8", length=FRAME_SAMPLES)
+    coil1_a: np.ndarray = wire("A", dtype="<f8", length=FRAME_SAMPLES)
+    coil2_a: np.ndarray = wire("A", dtype="<f8", length=FRAME_SAMPLES)
+    supply_pa: np.ndarray = wire("Pa", dtype="<f8", length=FRAME_SAMPLES)
+    crank_deg: np.ndarray = wire("deg", dtype="<f8", length=FRAME_SAMPLES, lo=0.0, hi=720.0, hi_open=True)
     """Crank angle in the cycle, 0 ≤ θ < 720."""
 
     @property
@@ -72,46 +109,47 @@ class SolenoidSchedule:
     SCHEMA: ClassVar[str] = "solenoid_schedule"
     VERSION: ClassVar[int] = 1
     header: Header
-    cycle: int
-    edge_tick: np.ndarray
-    channel: np.ndarray
-    level: np.ndarray
-    horizon_tick: int
+    cycle: int = wire()
+    edge_tick: np.ndarray = wire("tick", dtype="<i8", length=SCHEDULE_EDGES, lo=0)
+    channel: np.ndarray = wire(dtype="|i1", length=SCHEDULE_EDGES, lo=1, hi=2)
+    level: np.ndarray = wire(dtype="|i1", length=SCHEDULE_EDGES, lo=0, hi=1)
+    horizon_tick: int = wire("tick")
 
 
 @dataclass
 class EventEstimates:
     """CPU2 → CPU1: what one valve event showed, and the identified parameters.
 
-    Sent within 1 ms (simulated) of the end of the closing window (MODEL.md §4).
-    Times are relative to the event's solenoid-1 command.
+    Sent within 1 ms (simulated) of the end of the closing window. Times are relative
+    to the event's solenoid-1 command; an event that did not complete measured nothing
+    (NaN, nil on the wire).
     """
 
     SCHEMA: ClassVar[str] = "event_estimates"
     VERSION: ClassVar[int] = 1
     header: Header
-    cycle: int
-    valid: bool
+    cycle: int = wire()
+    valid: bool = wire()
     """False when the event was incomplete (valve never opened or closed)."""
-    lift_m: float
-    area_m_s: float
+    lift_m: float = wire("m", missing=True)
+    area_m_s: float = wire("m·s", missing=True)
     """Lift integral over the open period."""
-    open_s: float
-    close_s: float
+    open_s: float = wire("s", missing=True)
+    close_s: float = wire("s", missing=True)
     """Time the lift crossed the damper height on the way down (t_h)."""
-    zeta_open_hat: float
-    zeta_close_hat: float
-    zeta_open_converged: bool
-    zeta_close_converged: bool
-    delta1_hat_s: float
-    delta2_hat_s: float
-    delta1_off_hat_s: float
-    lag_s: float
+    zeta_open_hat: float = wire(lo=0.0, hi=10.0)
+    zeta_close_hat: float = wire(lo=0.0, hi=10.0)
+    zeta_open_converged: bool = wire()
+    zeta_close_converged: bool = wire()
+    delta1_hat_s: float = wire("s")
+    delta2_hat_s: float = wire("s")
+    delta1_off_hat_s: float = wire("s")
+    lag_s: float = wire("s", missing=True)
     """The lag that was applied in this event."""
-    sol1_on_deg: float
-    supply_pa: float
+    sol1_on_deg: float = wire("deg", missing=True)
+    supply_pa: float = wire("Pa", missing=True)
     """Mean supply pressure measured over the opening window."""
-    rpm: float
+    rpm: float = wire("r/min")
     """Engine speed CPU2 last read from the crank."""
 
 
@@ -119,51 +157,55 @@ class EventEstimates:
 class EventCommand:
     """CPU1 → CPU2: the command for one valve event, in crank angle and lag.
 
-    The diagnostic fields (mode, reference, feedforward and PI parts) are for
-    the viewer and the reports; CPU2 uses only the three timing fields.
+    The diagnostic fields (mode, reference, feedforward and PI parts; NaN in open loop)
+    are for the viewer and the reports; CPU2 uses only the three timing fields.
     """
 
     SCHEMA: ClassVar[str] = "event_command"
     VERSION: ClassVar[int] = 1
     header: Header
-    cycle: int
-    sol1_on_deg: float
-    lag_s: float
-    sol1_off_deg: float
-    closed_loop: bool
-    ref_lift_m: float
-    lift_error_m: float
-    lag_ff_s: float
-    lag_p_s: float
-    lag_i_s: float
+    cycle: int = wire()
+    sol1_on_deg: float = wire("deg", lo=-720.0, hi=1440.0)
+    lag_s: float = wire("s", lo=0.0, hi=0.02)
+    sol1_off_deg: float = wire("deg", lo=-720.0, hi=1440.0)
+    closed_loop: bool = wire()
+    ref_lift_m: float = wire("m", missing=True)
+    lift_error_m: float = wire("m", missing=True)
+    lag_ff_s: float = wire("s", missing=True)
+    lag_p_s: float = wire("s", missing=True)
+    lag_i_s: float = wire("s", missing=True)
 
 
 @dataclass
 class GroundTruth:
-    """Plant → viewer, reports (never the controllers): one event's truth."""
+    """Plant → viewer, reports (never the controllers): one event's truth.
+
+    Times are relative to the event's solenoid-1 command; a valve that never opened
+    has none (NaN, nil on the wire).
+    """
 
     SCHEMA: ClassVar[str] = "ground_truth"
     VERSION: ClassVar[int] = 1
     header: Header
-    cycle: int
-    t1_tick: int
-    lift_m: float
-    area_m_s: float
-    open_s: float
-    peak_s: float
-    dwell_s: float
-    close_s: float
-    seat_s: float
-    seat_speed_m_s: float
-    zeta_open: float
-    zeta_close: float
-    delta1_s: float
-    delta2_s: float
-    delta1_off_s: float
-    oil_temp_c: float
-    supply_pa: float
-    rpm: float
-    interlock_trips: int
+    cycle: int = wire()
+    t1_tick: int = wire("tick")
+    lift_m: float = wire("m")
+    area_m_s: float = wire("m·s")
+    open_s: float = wire("s", missing=True)
+    peak_s: float = wire("s", missing=True)
+    dwell_s: float = wire("s", missing=True)
+    close_s: float = wire("s", missing=True)
+    seat_s: float = wire("s", missing=True)
+    seat_speed_m_s: float = wire("m/s", missing=True)
+    zeta_open: float = wire()
+    zeta_close: float = wire()
+    delta1_s: float = wire("s")
+    delta2_s: float = wire("s")
+    delta1_off_s: float = wire("s")
+    oil_temp_c: float = wire("°C")
+    supply_pa: float = wire("Pa")
+    rpm: float = wire("r/min")
+    interlock_trips: int = wire(lo=0)
 
 
 SETPOINT_QUANTITIES: tuple[str, ...] = ("lift_mm", "open_deg", "close_deg")
@@ -177,10 +219,10 @@ class Injection:
     SCHEMA: ClassVar[str] = "injection"
     VERSION: ClassVar[int] = 1
     header: Header
-    quantity: str
-    value: float
-    ramp_s: float = 0.0
-    clear: bool = False
+    quantity: str = wire(length=(1, 64))
+    value: float = wire()
+    ramp_s: float = wire("s", lo=0.0, default=0.0)
+    clear: bool = wire(default=False)
 
 
 @dataclass
@@ -190,12 +232,12 @@ class Ack:
     SCHEMA: ClassVar[str] = "ack"
     VERSION: ClassVar[int] = 1
     header: Header
-    request_seq: int
+    request_seq: int = wire(lo=0)
     """``header.seq`` of the injection this answers."""
-    request_sender: str
-    quantity: str
-    accepted: bool
-    detail: str
+    request_sender: str = wire(length=TEXT)
+    quantity: str = wire(length=(1, 64))
+    accepted: bool = wire()
+    detail: str = wire(length=(0, 1024))
     """What was applied and from when, or why it was refused."""
 
 
@@ -213,4 +255,5 @@ __all__ = [
     "Ack",
     "MESSAGE_TYPES",
     "field",
+    "wire",
 ]
