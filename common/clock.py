@@ -1,4 +1,4 @@
-"""Wall clocks for the service shells only (STYLE.md §2): numerics never read one."""
+"""Wall clocks for the service shells only: numerics never read one, they are given the time."""
 
 from __future__ import annotations
 

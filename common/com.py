@@ -1,4 +1,4 @@
-"""Control-oriented model (COM) of the valve, shared by CPU2 and CPU1 (MODEL.md §4).
+"""Control-oriented model (COM) of the valve, shared by CPU2 and CPU1 (docs/control.md §1).
 
 COM of one stage (eqs. 8–10):  ÿ + 2ζω_n ẏ + ω_n² y = ω_n² u(t),  y = x − x_e0,
 u = x_ss − x_e0 while the air force acts (a pulse of width Δt), 0 otherwise.

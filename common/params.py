@@ -1,4 +1,4 @@
-"""Typed parameters of the actuator, with units in the names (MODEL.md §3).
+"""Typed parameters of the actuator, with units in the names (docs/model.md §4).
 
 ``ActuatorParams`` holds the physical design values at 40 °C oil. The plant uses
 all of them as its truth; the controllers use only the nominal design values a
@@ -34,7 +34,7 @@ class Interlocks:
 
 @dataclass(frozen=True)
 class ActuatorParams:
-    """EPVA truth-model parameters at 40 °C oil (MODEL.md §3 table)."""
+    """EPVA truth-model parameters at 40 °C oil (docs/model.md §4.1 table)."""
 
     piston_mass_kg: float = 0.035
     valve_mass_kg: float = 0.045
@@ -67,7 +67,7 @@ class ActuatorParams:
     delta1_off_s: float = 1.8e-3
     stroke_stop_m: float = 11.5e-3
     open_threshold_m: float = 0.1e-3
-    """Lift above which the valve counts as open (MODEL.md timing table)."""
+    """Lift above which the valve counts as open (docs/model.md §2, §11)."""
 
     @property
     def moving_mass_kg(self) -> float:
@@ -101,7 +101,7 @@ class ActuatorParams:
 
 @dataclass(frozen=True)
 class NominalModel:
-    """Control-oriented model constants shared by CPU2 and CPU1 (MODEL.md §4).
+    """Control-oriented model constants shared by CPU2 and CPU1 (docs/control.md §1).
 
     COM: ÿ + 2ζω_n ẏ + ω_n² y = ω_n² u, y = x − x_e0, with u a pulse of height
     x_ss − x_e0 while the air force acts (eqs. 8–10).

@@ -1,13 +1,13 @@
-"""Scenario files: strict TOML loading into frozen dataclasses (DESIGN.md "Scenario files").
+"""Scenario files: strict TOML loading into frozen dataclasses (docs/scenarios.md).
 
 A scenario fixes what a batch run does: engine speed, seed, oil temperature, the
 open-loop identification phase, the controller configuration, a reference schedule by
 engine cycle, timed disturbances, optional open/closed-loop statistics groups, and the
-expectations checked at the end. The built-in scenarios (the paper's protocols, MODEL.md
-§5) are files of this format in ``valvebench/scenarios/``; ``docs/scenarios.md``
+expectations checked at the end. The built-in scenarios (the paper's protocols, docs/control.md
+§4) are files of this format in ``valvebench/scenarios/``; ``docs/scenarios.md``
 documents every key.
 
-Validation is strict (STYLE.md §7): an unknown key, a wrong type (a boolean is never a
+Validation is strict: an unknown key, a wrong type (a boolean is never a
 number; an integer is accepted where a float is expected), a value out of its bounds, a
 missing required key or a TOML syntax error raises :class:`ScenarioError`, whose message
 names the file, the TOML line and the key. ``tomllib`` reports no line numbers for
@@ -42,7 +42,7 @@ CONTROL_MODES: tuple[str, ...] = ("closed", "open")
 """``closed``: lift and timing PI after identification; ``open``: fixed lag forever."""
 
 FEEDFORWARD_READINGS: tuple[str, ...] = ("exact", "first")
-"""The two readings of the paper's lift feedforward, eqs. 22-24 (MODEL.md §4)."""
+"""The two readings of the paper's lift feedforward, eqs. 22-24 (docs/control.md §3.4)."""
 
 MAX_CYCLES = 100_000
 """Engine cycles one run (one group) may take: at 1200 r/min about 2.8 h of simulated time."""

@@ -3,7 +3,8 @@
 ``python -m services.plant_bench`` (and cpu2_fast, cpu1_event) all take the
 same bench and Zenoh options, open the bus the same way and stop cleanly on
 SIGINT or SIGTERM. ``main()`` parses and connects; ``run(bus, clock, core, …)``
-in each shell does the work (STYLE.md §5).
+in each shell does the work, so a test can drive a shell with an in-memory bus
+and a simulated clock.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Loop statistics every service publishes once a second (STYLE.md §11).
+"""Loop statistics every service publishes once a second, so that every loop's timing is visible.
 
 Latencies and execution times are counted in a fixed histogram from the
 service's start, so p50/p99/max cover the whole run (a five-minute benchmark

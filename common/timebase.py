@@ -1,4 +1,4 @@
-"""Simulated time base: integer nanoseconds, one tick = 40 µs (25 kHz, MODEL.md §1).
+"""Simulated time base: integer nanoseconds, one tick = 40 µs (25 kHz, docs/model.md §1).
 
 Algorithms never read a wall clock; they receive ``t_ns`` or a tick index.
 Conversions to seconds and crank degrees happen only at the edges.
@@ -16,7 +16,7 @@ NS_PER_S: int = 1_000_000_000
 DEG_PER_CYCLE: float = 720.0
 """A four-stroke valve event repeats every two crank revolutions."""
 CRANK_RESOLUTION_DEG: float = 1.0 / 3.0
-"""CPU1's digital outputs are synchronised to crank angle at 1/3 degree (MODEL.md §1)."""
+"""CPU1's digital outputs are synchronised to crank angle at 1/3 degree (docs/control.md §3.9)."""
 
 
 def ticks_to_ns(ticks: int) -> int:

@@ -1,7 +1,7 @@
 """The wiring of the bench in one table: topic → key → message → publisher → subscribers.
 
 Every Zenoh key expression is rooted at ``valvebench/<bench_id>/`` so that
-several benches can share one network (DESIGN.md "Topics and messages").
+several benches can share one network (docs/architecture.md, "Topics and messages").
 This module is the only place that spells a key; the services, the viewer
 and the CLI ask it with `key`, `liveliness_key` and `bench_wildcard`.
 
