@@ -1,4 +1,4 @@
-"""CPU1 numerics: feedforward and PI laws, once per valve event (MODEL.md §4, CPU1).
+"""CPU1 numerics: feedforward and PI laws, once per valve event (docs/control.md §3).
 
 Lift feedforward (eqs. 22–24, 28), two readings of the paper:
 - "first": the first-order approximation, peak assumed where the pulse ends,

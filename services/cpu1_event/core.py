@@ -1,4 +1,4 @@
-"""The CPU1 service's core: one control decision per valve event (MODEL.md §4, CPU1).
+"""The CPU1 service's core: one control decision per valve event (docs/control.md §3).
 
 After CPU2 reports event k (the valve has closed), CPU1 computes the command
 for event k + 1: lift lag from feedforward + PI, solenoid-1 on angle from the

@@ -1,4 +1,4 @@
-"""The CPU2 service's core: the 40 µs sample loop (MODEL.md §4, CPU2).
+"""The CPU2 service's core: the 40 µs sample loop (docs/control.md §2).
 
 Every sample of every frame goes into a ring buffer. For the valve event under
 way CPU2 watches the lift for the end of the closing window (the lift falling

@@ -1,4 +1,4 @@
-"""Solenoid delay detection from the coil-current traces (MODEL.md §4, [P]).
+"""Solenoid delay detection from the coil-current traces (docs/control.md §2.2).
 
 The current rises after the command, peaks when the armature starts to move
 (end of the electrical delay), dips while it travels and peaks again at the end
@@ -6,8 +6,9 @@ of travel (end of the magnetic delay, i.e. the whole delay δ = δ_e + δ_m). Bo
 peaks are kinks: each is located to a fraction of a sample by intersecting
 straight lines fitted to the samples on either side of the highest sample,
 leaving that sample out since it may lie on either side of the kink. Over the
-plant's waveforms this is within 6 µs without noise and 9 µs with its noise
-(tests/test_cpu2.py), the size of the delays' own per-event jitter.
+plant's waveforms this is within 6 µs without noise and, with its noise, 8 µs in 99 %
+of traces (15 µs the worst seen; tests/test_cpu2.py), the size of the delays' own
+per-event jitter.
 """
 
 from __future__ import annotations

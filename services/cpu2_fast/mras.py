@@ -1,4 +1,4 @@
-"""MIT-rule MRAS identification of ζ_o and ζ_c (MODEL.md §4, eqs. 8–19).
+"""MIT-rule MRAS identification of ζ_o and ζ_c (docs/control.md §2.6, eqs. 8–19).
 
 With J = ½e², e = x − x_m, the MIT rule is dζ̂/dt = γ e s with s = ∂x_m/∂ζ̂.
 Run at the sample rate over a window with ζ̂ frozen, it becomes one update per

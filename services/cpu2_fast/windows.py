@@ -1,4 +1,4 @@
-"""Compiled numerics of one valve event's lift trace, for CPU2 (MODEL.md §4).
+"""Compiled numerics of one valve event's lift trace, for CPU2 (docs/control.md §2.1, §2.4).
 
 The moment the closing window ends is the moment CPU2's estimates fall due
 (within 1 ms), so what runs then is compiled: the incremental search for the

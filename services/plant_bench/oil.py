@@ -1,4 +1,4 @@
-"""Oil-temperature laws of the actuator (MODEL.md §3 "Oil temperature").
+"""Oil-temperature laws of the actuator (docs/model.md §9).
 
 Viscosity of an SAE 5W-20-like oil (ν40 = 48 cSt, ν100 = 8.5 cSt) follows a
 Vogel law ν(T) = a·exp(b / (T + c)), fitted through the Walther (ASTM D341)

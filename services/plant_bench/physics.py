@@ -1,4 +1,4 @@
-"""EPVA truth model: the valve's mechanics on the 40 µs grid (MODEL.md §3).
+"""EPVA truth model: the valve's mechanics on the 40 µs grid (docs/model.md §3, §5).
 
 Forces on the moving mass m, by stage (x > 0 opens the valve):
 
@@ -8,9 +8,9 @@ Forces on the moving mass m, by stage (x > 0 opens the valve):
 3. Closing:  free return with c_c, plus the orifice pressure of the oil leaving the
              cap chamber, ΔP = ρ A_c² ẋ² / (2 C_d² A_f(x)²), with A_f = A_f0 above x_h
              and shrinking linearly to A_f,min at the seat below it (the damper).
-             MODEL.md's timing table (seat at 31.4 ms from 9 mm, 29.3 ms from
-             2.94 mm) is met only with the orifice acting over the whole return;
-             with it acting below x_h alone the 9 mm valve seats 0.74 ms early.
+             The timing table of docs/model.md §11 (seat at 31.4 ms from 9 mm,
+             29.3 ms from 2.94 mm) is met only with the orifice acting over the whole
+             return; with it acting below x_h alone the 9 mm valve seats 0.75 ms early.
 
 The cylinder pressure P_a charges towards P_s with τ_charge while the air force
 acts (t2 ≤ t < t4) and exhausts with τ_exhaust otherwise; it is integrated in

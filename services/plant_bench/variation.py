@@ -1,4 +1,4 @@
-"""Cycle-to-cycle variation of the actuator (MODEL.md §3 "Cycle-to-cycle variation").
+"""Cycle-to-cycle variation of the actuator (docs/model.md §8).
 
 Every draw comes from generators seeded by the plant's seed. Slow drifts are
 Ornstein–Uhlenbeck processes in simulated time, x ← x e^{−Δt/τ} + σ√(1 − e^{−2Δt/τ}) N,
