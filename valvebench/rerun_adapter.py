@@ -1,4 +1,4 @@
-"""The one adapter to Rerun (STYLE.md §10): bench messages in, a Rerun recording out.
+"""The one adapter to Rerun: bench messages in, a Rerun recording out.
 
 Nothing else in the project imports ``rerun``; this module imports it only when a
 `RerunTracer` is made, so `NullTracer` (the default of the batch runner) costs

@@ -2,7 +2,7 @@
 
 Noise off, one valve event per point, through the plant core and a solenoid
 schedule like CPU2 would send (solenoid 1 for 25 % of the cycle). Times are
-from the solenoid-1 command (MODEL.md §3 timing table).
+from the solenoid-1 command (the timing table of docs/model.md §11).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """``python -m valvebench.viewer``: the viewer bridge, from the bench's topics to Rerun.
 
-A process of its own, off the control path (DESIGN.md "Processes"): it subscribes
+A process of its own, off the control path (docs/architecture.md): it subscribes
 to every topic of one bench, declares the liveliness token ``viewer`` and feeds
 every message to a `valvebench.rerun_adapter.RerunTracer` (an ``.rrd`` file, the
 native viewer, or Rerun's web viewer). Nothing it does can slow or change the
@@ -8,7 +8,7 @@ control loop: a message it cannot decode is counted and dropped by the bus, a
 message the tracer cannot log is counted and skipped.
 
 ``main()`` parses and connects; `run` does the work, so a test drives it with
-``common.bus.LocalNetwork`` (STYLE.md §5). SIGINT and SIGTERM stop it normally,
+``common.bus.LocalNetwork``. SIGINT and SIGTERM stop it normally,
 so the ``.rrd`` file gets its footer.
 """
 
