@@ -59,7 +59,7 @@ def _delay_grid():
 
 # The kinks are located by straight lines through curved segments (the armature's
 # travel, the driver's hold decay): without noise that leaves up to 0.2 of a
-# 40 µs sample, the size of the delays' own per-event jitter (6 µs, MODEL.md §3).
+# 40 µs sample, the size of the delays' own per-event jitter (6 µs, docs/model.md §8).
 KINK_BIAS_S = 8e-6
 
 

@@ -1,4 +1,4 @@
-"""Oil-temperature laws (services/plant_bench/oil.py) and their effect on the lift (MODEL.md §3)."""
+"""Oil-temperature laws (services/plant_bench/oil.py) and their effect on the lift (docs/model.md §9)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The paper's protocols, run in full in process: every built-in scenario meets its
-expectations (MODEL.md §5 / issue: the bench's core), and closed loop beats open loop."""
+expectations (the paper's bars, docs/control.md §4), and closed loop beats open loop."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """EPVA truth model (services/plant_bench/physics.py) and the plant core around it.
 
-Layers (STYLE.md §9): golden tables from MODEL.md §3, the same model two ways
+Layers: golden tables (docs/model.md §11), the same model two ways
 (the numba integrator against the interpreted fine-step reference), invariants
 with Hypothesis, and the plant core's bookkeeping (frame-size independence,
 seeding, quantisation, interlock, late edges, injections).
@@ -27,7 +27,7 @@ from valvebench.sweep import sweep_point
 ACTUATOR = ActuatorParams()
 STOP_M = ACTUATOR.stroke_stop_m
 
-# -- golden table (MODEL.md §3, noise off, 40 °C) ---------------------------------
+# -- golden table (docs/model.md §11, noise off, 40 °C) ---------------------------
 
 # rpm, lag_ms, lift_mm, opens_ms, peak_ms, dwell_ms, seat_ms, seat_speed_m_s
 TIMING_TABLE = [
@@ -47,7 +47,7 @@ def test_timing_table_of_model_md(rpm, lag_ms, lift_mm, open_ms, peak_ms, dwell_
     assert p["lift_mm"] == pytest.approx(lift_mm, abs=0.15)
     assert p["open_ms"] == pytest.approx(open_ms, abs=0.1)
     assert p["peak_ms"] == pytest.approx(peak_ms, abs=0.1)
-    # MODEL.md's dwell is t6 − t_p
+    # the dwell is t6 − t_p (docs/model.md §2)
     assert p["dwell_ms"] == pytest.approx(dwell_ms, abs=0.1)
     assert p["seat_ms"] == pytest.approx(seat_ms, abs=0.1)
     assert p["seat_speed_m_s"] == pytest.approx(speed, abs=0.02)
