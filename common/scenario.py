@@ -152,7 +152,7 @@ def _key(default: Any = MISSING, *, low: float | None = None, high: float | None
 
 @dataclass(frozen=True)
 class Identification:
-    """Open-loop phase that runs first, while CPU2 identifies ζ_o and ζ_c (docs/model.md)."""
+    """Open-loop phase that runs first, while CPU2 identifies ζ_o and ζ_c (docs/control.md §3.2)."""
 
     cycles: int = _key(60, low=1, high=MAX_CYCLES)
     lag_ms: float = _key(5.0, bounds=LAG_CONTROL_MS)

@@ -1,6 +1,6 @@
 """The paper's results, the bar of the reproduction (Ma, Zhu, Schock, IEEE TCST 19(4), 2011).
 
-The figures are data, in ``paper_figures.toml`` beside this module; docs/model.md lists
+The figures are data, in ``paper_figures.toml`` beside this module; docs/control.md §4.1 lists
 them with their sources in the paper.
 """
 
