@@ -18,6 +18,7 @@ from valvebench.report import (
     paper_figures,
     paper_max_ss_abs_error_mm,
     write_cycles_csv,
+    write_cycles_parquet,
     write_outputs,
     write_plots,
     write_summary,
@@ -558,7 +559,7 @@ def test_write_outputs_writes_every_file(tmp_path: Path) -> None:
     folder = tmp_path / "out" / "run"
     report = write_outputs(folder, steps_cycles(), steps_scenario(), RUN_INFO)
     assert sorted(path.name for path in folder.iterdir()) == [
-        "cycles.csv", "lift_histograms.png", "report.json", "step_response.png", "summary.md",
+        "cycles.csv", "cycles.parquet", "lift_histograms.png", "report.json", "step_response.png", "summary.md",
         "zeta_convergence.png",
     ]
     assert read_report(folder) == report
@@ -576,3 +577,20 @@ def test_cycles_csv_holds_every_column(tmp_path: Path) -> None:
     level = dict(zip(rows[0], rows[21]))
     assert (level["closed_loop"], float(level["ref_mm"]), float(level["lift_mm"])) == ("true", 9.0, 9.6)
     assert [float(row[rows[0].index("lift_mm")]) for row in rows[1:]] == cycles["lift_mm"].tolist()
+
+
+def test_cycles_parquet_holds_every_column_typed_and_exact(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    cycles = steps_cycles()
+    cycles["lift_mm"][[3, 40]] = math.nan
+    cycles["valid"][[3, 40]] = False
+    write_cycles_parquet(cycles, tmp_path / "cycles.parquet")
+    table = pq.read_table(tmp_path / "cycles.parquet")
+    assert table.column_names == list(CYCLE_COLUMNS)
+    assert str(table.schema.field("closed_loop").type) == "bool"
+    assert str(table.schema.field("cycle").type) == "int64"
+    for name in CYCLE_COLUMNS:
+        read = table.column(name).to_numpy()
+        assert read.dtype == cycles[name].dtype, name
+        assert np.array_equal(read, cycles[name], equal_nan=read.dtype.kind == "f"), name

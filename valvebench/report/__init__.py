@@ -5,7 +5,7 @@ results as data, `markdown` writes the summary, `plots` draws the figures, `file
 the output folder. ``docs/report.md`` documents every field and plot.
 """
 
-from valvebench.report.files import write_cycles_csv, write_outputs, write_report_json
+from valvebench.report.files import write_cycles_csv, write_cycles_parquet, write_outputs, write_report_json
 from valvebench.report.markdown import expectation_lines, run_warnings, write_summary
 from valvebench.report.metrics import REPORT_VERSION, compute_report, json_clean
 from valvebench.report.paper import paper_figures, paper_max_ss_abs_error_mm
@@ -13,6 +13,6 @@ from valvebench.report.plots import write_plots
 
 __all__ = [
     "REPORT_VERSION", "compute_report", "expectation_lines", "json_clean", "paper_figures",
-    "paper_max_ss_abs_error_mm", "run_warnings", "write_cycles_csv", "write_outputs", "write_plots",
-    "write_report_json", "write_summary",
+    "paper_max_ss_abs_error_mm", "run_warnings", "write_cycles_csv", "write_cycles_parquet", "write_outputs",
+    "write_plots", "write_report_json", "write_summary",
 ]

@@ -1,4 +1,5 @@
-"""A run's output folder: ``report.json`` (replaced atomically), ``summary.md``, plots, ``cycles.csv``."""
+"""A run's output folder: ``report.json`` (replaced atomically), ``summary.md``, plots, ``cycles.csv``
+and ``cycles.parquet``."""
 
 from __future__ import annotations
 
@@ -33,6 +34,24 @@ def write_cycles_csv(cycles: Mapping[str, np.ndarray], path: str | Path) -> None
         writer.writerow(names)
         for row in zip(*(column.tolist() for column in columns)):
             writer.writerow([_csv_field(value) for value in row])
+
+
+def write_cycles_parquet(cycles: Mapping[str, np.ndarray], path: str | Path) -> None:
+    """Write every column, one row per cycle, as Parquet: the same table as ``cycles.csv``, typed.
+
+    Floats stay float64 (NaN as NaN), booleans bool, counts int64, in the columns' order.
+
+    Parameters
+    ----------
+    cycles : Mapping of str to numpy.ndarray
+        The per-cycle columns.
+    path : str or Path
+        The file to write (``cycles.parquet``).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({name: np.asarray(column) for name, column in cycles.items()}), str(path))
 
 
 def _csv_field(value: Any) -> str:
@@ -70,7 +89,7 @@ def write_outputs(
     scenario: Scenario | Mapping[str, Any],
     run_info: Mapping[str, Any],
 ) -> dict[str, Any]:
-    """Write a run's output folder: ``report.json``, ``summary.md``, plots, ``cycles.csv``.
+    """Write a run's output folder: ``report.json``, ``summary.md``, plots, ``cycles.csv``, ``cycles.parquet``.
 
     Parameters
     ----------
@@ -89,4 +108,5 @@ def write_outputs(
     write_summary(report, out_dir / "summary.md")
     write_plots(cycles, report, out_dir)
     write_cycles_csv(cycles, out_dir / "cycles.csv")
+    write_cycles_parquet(cycles, out_dir / "cycles.parquet")
     return report
