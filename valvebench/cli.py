@@ -500,5 +500,55 @@ def scenarios_cmd() -> None:
             click.echo(" " * 22 + line)
 
 
+@main.command("compare")
+@click.argument("run_dirs", nargs=-1, metavar="RUN_DIR RUN_DIR...", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON instead of Markdown.")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
+              help="Write the overlaid plots, comparison.md and comparison.json to this folder.")
+@click.option("--fail-if-worse", "guards", multiple=True, metavar="METRIC=TOL",
+              help="Exit 1 if a later run is worse than the first by more than TOL (in the metric's unit) on"
+                   " any level, group or run figure of METRIC, or lacks it. Repeatable.")
+def compare_cmd(run_dirs: tuple[Path, ...], as_json: bool, out_dir: Path | None, guards: tuple[str, ...]) -> None:
+    """Compare runs: their figures side by side, the paper's beside them, the differences from the first.
+
+    Each RUN_DIR is a folder written by `valvebench run`; the first is the baseline.
+    Lower is better for errors, 3σ and cycle counts, higher for valid_fraction and rtf,
+    closer to the reference for mean_mm (docs/api.md).
+    """
+    from valvebench.api import RunFolderError, compare
+    from valvebench.comparison import check_guards, failure_line, parse_guard
+
+    if len(run_dirs) < 2:
+        _fail_input(f"compare needs at least two run folders (the first is the baseline), got {len(run_dirs)}")
+    parsed: dict[str, float] = {}
+    for text in guards:
+        try:
+            metric, tolerance = parse_guard(text)
+            check_guards({metric: tolerance})
+        except ValueError as exc:
+            _fail_input(str(exc))
+        if metric in parsed:
+            _fail_input(f"--fail-if-worse {metric} is given twice")
+        parsed[metric] = tolerance
+    try:
+        comparison = compare(*run_dirs, fail_if_worse=parsed, out=out_dir)
+    except RunFolderError as exc:
+        _fail_input(str(exc))
+    except OSError as exc:
+        _fail_input(f"cannot write the comparison to {out_dir}: {exc.strerror or exc}")
+    if as_json:
+        click.echo(json.dumps(comparison.data, indent=2, ensure_ascii=False, allow_nan=False))
+    else:
+        click.echo(comparison.markdown(), nl=False)
+    if out_dir is not None:
+        click.echo(f"plots in {out_dir}: {', '.join(path.name for path in comparison.plots.values()) or 'none'}"
+                   " (and comparison.md, comparison.json)", err=True)
+    if not comparison.passed:
+        for failure in comparison.failures:
+            click.echo(f"regression: {failure['metric']}: {failure_line(failure, comparison.data['baseline'])}",
+                       err=True)
+        sys.exit(1)
+
+
 if __name__ == "__main__":
     main()
