@@ -167,9 +167,11 @@ def _read_cycles(path: Path, report: Mapping[str, Any]) -> pd.DataFrame:
             cycles = pd.read_parquet(parquet)
         elif csv.is_file():
             source = csv
-            # empty fields are NaN, true/false booleans; round_trip reads floats back exactly
+            # empty fields are NaN, true/false booleans; floats read back exactly (pandas 3 does by
+            # default and deprecates the option; pandas 2 needs it)
+            exact = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
             cycles = pd.read_csv(csv, keep_default_na=False, na_values=[""], true_values=["true"],
-                                 false_values=["false"], float_precision="round_trip")
+                                 false_values=["false"], **exact)
         else:
             stopped = (f": its report is the checkpoint of a run stopped after {report.get('cycles_done')} cycles"
                        if report.get("partial") else "")

@@ -503,7 +503,7 @@ def scenarios_cmd() -> None:
 @main.command("compare")
 @click.argument("run_dirs", nargs=-1, metavar="RUN_DIR RUN_DIR...", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON instead of Markdown.")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None, metavar="DIR",
               help="Write the overlaid plots, comparison.md and comparison.json to this folder.")
 @click.option("--fail-if-worse", "guards", multiple=True, metavar="METRIC=TOL",
               help="Exit 1 if a later run is worse than the first by more than TOL (in the metric's unit) on"
