@@ -114,7 +114,8 @@ def test_a_difference_of_rounding_is_none() -> None:
 def test_the_papers_column_is_its_figure_for_the_subject() -> None:
     comparison = compare_reports([("a", steps_report()), ("b", steps_report())])
     assert comparison["paper_rpms"] == [1200]
-    paper = {(r["subject"], r["metric"]): r["paper"]["1200"] for r in comparison["rows"]}
+    paper = {(r["subject"], r["metric"]): r["paper"]["A"] for r in comparison["rows"]}
+    assert all(r["paper"]["A"] == r["paper"]["B"] for r in comparison["rows"])
     assert paper[(LEVEL_9, "max_ss_abs_error_mm")] == 0.5
     assert paper[(LEVEL_6, "max_ss_abs_error_mm")] == 1.3
     assert paper[(LEVEL_9, "cycles_to_within_0p5mm")] is None  # entered from open loop
@@ -122,6 +123,8 @@ def test_the_papers_column_is_its_figure_for_the_subject() -> None:
     assert paper[(LEVEL_9, "sigma3_mm")] == 0.45 and paper[(LEVEL_6, "sigma3_mm")] is None
     assert paper[("run", "zeta_o_cycles_to_90pct")] == 25
     assert paper[(LEVEL_9, "mean_mm")] is None
+    late = compare_reports([("a", steps_report()), ("b", steps_report(second_step=70))])
+    assert row(late, LEVEL_6, "max_ss_abs_error_mm")["paper"] == {"A": 1.3, "B": None}  # B has no such level
 
 
 def test_a_run_at_the_other_speed_gets_its_own_paper_column() -> None:
@@ -130,7 +133,8 @@ def test_a_run_at_the_other_speed_gets_its_own_paper_column() -> None:
     comparison = compare_reports([("a", steps_report()), ("b", fast)])
     assert comparison["paper_rpms"] == [1200, 5000]
     error = row(comparison, LEVEL_9, "max_ss_abs_error_mm")
-    assert error["paper"] == {"1200": 0.5, "5000": 0.8}
+    assert error["paper"] == {"A": 0.5, "B": 0.8}
+    assert "| `max_ss_abs_error_mm` (mm) | 0.5 | 0.8 |" in to_markdown(comparison)
     assert any("different engine speeds" in note for note in comparison["notes"])
 
 
@@ -143,10 +147,10 @@ def test_groups_and_the_worst_group() -> None:
     assert worst["values"]["B"] == worst["values"]["A"]
     assert row(comparison, "group 0", "sigma3_mm")["values"]["A"] == pytest.approx(3 * 0.1 * math.sqrt(10 / 9))
     # the paper's worst group: its open loop beside open-loop groups near its open-loop lift
-    assert worst["paper"] == {"5000": 0.63}  # the synthetic groups are at 5000 r/min
-    assert row(compare_reports([("closed", closed), ("open", opened)]), WORST_GROUP, "sigma3_mm")["paper"] == {
-        "5000": 0.45}
-    assert row(comparison, WORST_GROUP, "area_sigma3_pct")["paper"] == {"5000": 11.7}
+    # the paper's worst group of the same loop, at 5000 r/min (the synthetic groups' speed)
+    assert worst["paper"] == {"A": 0.63, "B": 0.45}
+    assert row(comparison, WORST_GROUP, "area_sigma3_pct")["paper"] == {"A": 11.7, "B": 9.45}
+    assert "| `sigma3_mm` (mm) | 0.63 (A), 0.45 (B) |" in to_markdown(comparison)
     assert row(comparison, WORST_GROUP, "valid_fraction")["values"] == {"A": 1.0, "B": 1.0}
 
 

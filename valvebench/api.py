@@ -264,10 +264,14 @@ def _run_command(args: list[str]) -> tuple[int, str]:
 
 
 def _command_error(stderr: str) -> str:
-    """The command's error message without its ``error:`` prefix (or all it wrote, if it wrote no such line)."""
+    """The command's error message without its ``error:`` prefix; a crash's last line; else all it wrote."""
     lines = [line.split(":", 1)[1].strip() for line in stderr.splitlines()
              if line.lower().startswith("error:")]
-    return "; ".join(lines) if lines else stderr.strip() or "no message"
+    if lines:
+        return "; ".join(lines)
+    if "Traceback (most recent call last)" in stderr:
+        return f"it crashed: {stderr.strip().splitlines()[-1]}"
+    return stderr.strip() or "no message"
 
 
 @dataclass(frozen=True, eq=False)
@@ -316,7 +320,7 @@ class Comparison:
                 label = run["label"]
                 records.append({
                     "subject": row["subject"], "metric": row["metric"], "unit": row["unit"], "run": label,
-                    "value": row["values"][label], "paper": row["paper"].get(str(run["paper_rpm"])),
+                    "value": row["values"][label], "paper": row["paper"][label],
                     "difference": row["differences"].get(label), "change": row["change"].get(label),
                     "reason": row["reasons"].get(label),
                 })

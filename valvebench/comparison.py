@@ -287,7 +287,7 @@ def compare_reports(runs: Sequence[tuple[str, Mapping[str, Any]]],
                                  "reason": f"only in {', '.join(present)}"})
         kind = next(run_subjects[name][0] for run_subjects in subjects if name in run_subjects)
         for metric in _SUBJECT_METRICS[kind]:
-            row = _row(name, metric, labels, subjects, figures, paper_rpms)
+            row = _row(name, metric, labels, subjects, figures)
             rows.append(row)
             not_compared += [{"subject": name, "metric": metric, "runs": [label], "reason": reason}
                              for label, reason in row["reasons"].items() if label in present]
@@ -306,17 +306,19 @@ def compare_reports(runs: Sequence[tuple[str, Mapping[str, Any]]],
 
 
 def _row(name: str, metric: str, labels: Sequence[str], subjects: Sequence[Mapping[str, Any]],
-         figures: Sequence[Mapping[str, Any]], paper_rpms: Sequence[int]) -> dict[str, Any]:
-    """One subject's metric across the runs: values, why some are missing, the paper's, the differences."""
+         figures: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One subject's metric across the runs: values, why some are missing, the paper's, the differences.
+
+    The paper's figure is each run's own (at its speed, for its subject: an open-loop and a
+    closed-loop group face different figures of the paper)."""
     sense = METRICS[metric]
     values: dict[str, Any] = {}
     reasons: dict[str, str] = {}
     refs: dict[str, float | None] = {}
-    paper: dict[str, Any] = {str(rpm): None for rpm in paper_rpms}
-    paper_seen: set[str] = set()
+    paper: dict[str, Any] = {}
     for label, run_subjects, figure in zip(labels, subjects, figures):
         if name not in run_subjects:
-            values[label] = None
+            values[label] = paper[label] = None
             reasons[label] = f"no {name} in this run"
             continue
         kind, entry = run_subjects[name]
@@ -324,10 +326,7 @@ def _row(name: str, metric: str, labels: Sequence[str], subjects: Sequence[Mappi
         refs[label] = entry.get("ref_mm") if kind != "run" else None
         if values[label] is None:
             reasons[label] = entry.get("unevaluated", {}).get(metric, "not evaluated")
-        speed = str(figure["rpm"])
-        if speed not in paper_seen:  # the paper's figure as the first run at that speed reads it
-            paper_seen.add(speed)
-            paper[speed] = _paper_value(kind, entry, metric, figure)
+        paper[label] = _paper_value(kind, entry, metric, figure)
     base = values[labels[0]]
     differences, worse_by, change = {}, {}, {}
     for label in labels[1:]:
@@ -453,7 +452,7 @@ def to_markdown(comparison: Mapping[str, Any]) -> str:
                 lines.append("")
             lines += [f"## {subject}", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
         unit = f" ({row['unit']})" if row["unit"] else ""
-        cells = [f"`{row['metric']}`{unit}", *(_num(row["paper"][str(rpm)]) for rpm in comparison["paper_rpms"]),
+        cells = [f"`{row['metric']}`{unit}", *(_paper_cell(row, runs, rpm) for rpm in comparison["paper_rpms"]),
                  *(_num(row["values"][label]) for label in labels)]
         for label in later:
             difference = row["differences"][label]
@@ -484,6 +483,16 @@ def to_markdown(comparison: Mapping[str, Any]) -> str:
         verdict = "all guards passed" if comparison["passed"] else "a guard failed"
         lines += ["", f"**{verdict}**", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _paper_cell(row: Mapping[str, Any], runs: Sequence[Mapping[str, Any]], rpm: int) -> str:
+    """The paper's figure for the runs at ``rpm``: one value, or each run's where they differ."""
+    figures = {run["label"]: row["paper"][run["label"]] for run in runs
+               if run["paper_rpm"] == rpm and row["paper"][run["label"]] is not None}
+    distinct = list(dict.fromkeys(map(repr, figures.values())))
+    if len(distinct) <= 1:
+        return _num(next(iter(figures.values()), None))
+    return ", ".join(f"{_num(value)} ({label})" for label, value in figures.items())
 
 
 def failure_line(failure: Mapping[str, Any], baseline: str) -> str:
