@@ -99,11 +99,12 @@ def run_labels(n: int) -> list[str]:
 def parse_guard(text: str) -> tuple[str, float]:
     """Read one ``--fail-if-worse`` argument, ``METRIC=TOL``.
 
+    The metric and the tolerance's bounds are checked by :func:`check_guards`.
+
     Raises
     ------
     ValueError
-        With a message for the user: no ``=``, an unknown or directionless metric, a
-        tolerance that is not a finite number ≥ 0.
+        With a message for the user: no ``=``, no tolerance, or one that is not a finite number.
     """
     metric, sep, tolerance = text.partition("=")
     if not sep:
@@ -246,9 +247,9 @@ def compare_reports(runs: Sequence[tuple[str, Mapping[str, Any]]],
     runs : sequence of (str, Mapping)
         ``(where, report)`` per run, the baseline first; ``where`` names it (its folder).
     guards : Mapping of str to float, optional
-        ``{metric: tolerance}``: the comparison fails if a later run is worse than the
-        baseline by more than the tolerance (in the metric's unit) on any subject the
-        baseline evaluated, or did not evaluate it. Validated by :func:`check_guards`.
+        ``{metric: tolerance}``: the comparison fails if, on any subject the baseline
+        evaluated, a later run is worse than the baseline by more than the tolerance (in
+        the metric's unit) or has no value. Validated by :func:`check_guards`.
 
     Returns
     -------
