@@ -69,6 +69,9 @@ def test_rows_hold_each_runs_value_and_the_difference_from_the_first() -> None:
     assert error["values"] == {"A": 0.0, "B": pytest.approx(0.3)}
     assert error["differences"]["B"] == pytest.approx(0.3)
     assert error["change"]["B"] == "worse" and error["unit"] == "mm" and error["better"] == "lower"
+    assert error["relative"]["B"] is None  # of nothing
+    mean = row(comparison, LEVEL_6, "mean_mm")  # 30 steady-state cycles, one 0.3 mm higher
+    assert mean["relative"]["B"] == pytest.approx(0.3 / 30 / 6.0)
     sigma = row(comparison, LEVEL_6, "sigma3_mm")
     assert sigma["change"]["B"] == "worse" and sigma["values"]["A"] == 0.0
     unchanged = row(comparison, LEVEL_9, "max_ss_abs_error_mm")
@@ -152,6 +155,8 @@ def test_groups_and_the_worst_group() -> None:
     assert row(comparison, WORST_GROUP, "area_sigma3_pct")["paper"] == {"A": 11.7, "B": 9.45}
     assert "| `sigma3_mm` (mm) | 0.63 (A), 0.45 (B) |" in to_markdown(comparison)
     assert row(comparison, WORST_GROUP, "valid_fraction")["values"] == {"A": 1.0, "B": 1.0}
+    area = row(comparison, WORST_GROUP, "area_sigma3_pct")  # the same spread: 0 % of reduction
+    assert area["relative"]["B"] == 0.0 and "| 0 |" in to_markdown(comparison).split("## worst group")[1]
 
 
 def test_a_group_without_a_figure_leaves_the_worst_group_without_it() -> None:

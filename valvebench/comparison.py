@@ -329,19 +329,21 @@ def _row(name: str, metric: str, labels: Sequence[str], subjects: Sequence[Mappi
             reasons[label] = entry.get("unevaluated", {}).get(metric, "not evaluated")
         paper[label] = _paper_value(kind, entry, metric, figure)
     base = values[labels[0]]
-    differences, worse_by, change = {}, {}, {}
+    differences, relative, worse_by, change = {}, {}, {}, {}
     for label in labels[1:]:
         value = values[label]
         if base is None or value is None:
-            differences[label] = worse_by[label] = change[label] = None
+            differences[label] = relative[label] = worse_by[label] = change[label] = None
             continue
         differences[label] = _snap(value - base, base, value)
+        relative[label] = differences[label] / abs(base) if base else None
         amount = _worse_by(sense.better, base, value, refs.get(labels[0]), refs.get(label))
         amount = None if amount is None else _snap(amount, base, value)
         worse_by[label] = amount
         change[label] = None if amount is None else "worse" if amount > 0 else "better" if amount < 0 else "same"
     return {"subject": name, "metric": metric, "unit": sense.unit, "better": sense.better, "values": values,
-            "reasons": reasons, "paper": paper, "differences": differences, "worse_by": worse_by, "change": change}
+            "reasons": reasons, "paper": paper, "differences": differences, "relative": relative, "worse_by": worse_by,
+            "change": change}
 
 
 def _judge(metric: str, tolerance: float, rows: Sequence[Mapping[str, Any]], labels: Sequence[str]) -> dict[str, Any]:
@@ -456,8 +458,10 @@ def to_markdown(comparison: Mapping[str, Any]) -> str:
         cells = [f"`{row['metric']}`{unit}", *(_paper_cell(row, runs, rpm) for rpm in comparison["paper_rpms"]),
                  *(_num(row["values"][label]) for label in labels)]
         for label in later:
-            difference = row["differences"][label]
+            difference, relative = row["differences"][label], row["relative"][label]
             cell = _num(difference, sign=True)
+            if difference and relative is not None:
+                cell += f" ({relative:+.1%})".replace("%", " %")
             if row["change"][label] in ("worse", "better"):
                 cell += f" {row['change'][label]}"
             if (subject, label, row["metric"]) in failed:
