@@ -267,7 +267,9 @@ def test_a_service_refuses_a_bad_scenario_with_a_clear_error(tmp_path: Path) -> 
     result = subprocess.run([sys.executable, "-m", "services.cpu2_fast", "--scenario", str(bad)],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
-    assert "speed" in result.stderr and "line 3" in result.stderr or "bad.toml:3" in result.stderr
+    # file, line, key and the suggestion, in one message; no traceback
+    assert f"{bad}:3: unknown key 'speed'; did you mean 'seed'?" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 # every process this test session starts carries this mark, so the clean-up below can tell

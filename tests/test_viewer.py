@@ -303,9 +303,12 @@ def test_a_failing_tracer_does_not_stop_the_viewer():
 
 
 def test_the_null_tracer_is_the_default_and_does_nothing():
-    NULL_TRACER.on_message("frame", object())
-    NULL_TRACER.begin_run("anything")
-    NULL_TRACER.close()
+    """It takes any message, keeps nothing and answers nothing, however often it is closed."""
+    assert NULL_TRACER.on_message("frame", _frame(0, 25)) is None
+    assert NULL_TRACER.on_message("no such topic", object()) is None
+    assert NULL_TRACER.begin_run("anything") is None
+    assert NULL_TRACER.close() is None and NULL_TRACER.close() is None
+    assert vars(NULL_TRACER) == {}, "the null tracer kept something"
     for function in (run_inproc, run_cores):
         assert inspect.signature(function).parameters["tracer"].default is NULL_TRACER
 
