@@ -9,11 +9,12 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from common import com
-from common.messages import EventEstimates, Header
+from common.messages import EventCommand, EventEstimates, Header
 from common.params import ActuatorParams
 from common.timebase import CRANK_RESOLUTION_DEG, TICK_S
 from services.cpu1_event import control
 from services.cpu1_event.core import Cpu1Config, Cpu1Core, Reference
+from services.cpu2_fast.mras import ZETA_START
 
 NOMINAL = ActuatorParams().nominal()
 WN = NOMINAL.omega_n_rad_s
@@ -312,3 +313,51 @@ def test_reset_is_idempotent_and_returns_to_open_loop():
     core.reset()
     assert not core.closed_loop
     assert not core.on_estimates(_estimates(0)).closed_loop
+
+
+# -- degraded mode: CPU2 restarted and lost its identification ---------------------------------
+
+
+def _closed_at_9mm(**changes) -> tuple[Cpu1Core, EventCommand]:
+    """A core in closed loop at 9 mm on converged estimates (ζ̂ = 1.14, 1.34), and its last command."""
+    core = _core(references=(Reference(60, 9e-3),), open_deg=30.0, close_deg=230.0, **changes)
+    cmd = core.start()
+    for c in range(62):
+        cmd = core.on_estimates(_estimates(c, lift_m=9e-3, lag_s=cmd.lag_s))
+    assert cmd.closed_loop and not core.degraded
+    return core, cmd
+
+
+def test_cpu1_runs_on_the_last_good_estimates_while_cpu2_re_identifies():
+    """A restarted CPU2 reports ζ̂ from its start value, unconverged: CPU1 stays in closed loop
+    and commands exactly what the held, converged estimates give (a twin fed those agrees)."""
+    held, held_cmd = _closed_at_9mm()
+    twin, twin_cmd = _closed_at_9mm()
+    assert held_cmd == twin_cmd
+    for c in range(62, 80):
+        lift = 9e-3 + (0.4e-3 if c % 3 else -0.3e-3)  # errors to act on
+        restarted = _estimates(c, converged=False, lift_m=lift, lag_s=held_cmd.lag_s, zeta_open=ZETA_START,
+                               zeta_close=ZETA_START)
+        held_cmd = held.on_estimates(restarted)
+        twin_cmd = twin.on_estimates(_estimates(c, lift_m=lift, lag_s=twin_cmd.lag_s))
+        assert held.degraded and not twin.degraded
+        assert held_cmd.closed_loop
+        assert (held_cmd.lag_s, held_cmd.sol1_on_deg, held_cmd.sol1_off_deg, held_cmd.lag_ff_s) == (
+            twin_cmd.lag_s, twin_cmd.sol1_on_deg, twin_cmd.sol1_off_deg, twin_cmd.lag_ff_s), c
+    # CPU2 converged again, on other values: they are used from then on
+    back = held.on_estimates(_estimates(80, lift_m=9e-3, lag_s=held_cmd.lag_s, zeta_open=1.25, zeta_close=1.45))
+    stale = twin.on_estimates(_estimates(80, lift_m=9e-3, lag_s=twin_cmd.lag_s))
+    assert not held.degraded and back.closed_loop
+    assert back.lag_ff_s > stale.lag_ff_s  # more damping opens slower: a longer lag for the same lift
+    again = held.on_estimates(_estimates(81, converged=False, lift_m=9e-3, lag_s=back.lag_s, zeta_open=ZETA_START,
+                                         zeta_close=ZETA_START))
+    assert held.degraded and again.lag_ff_s == pytest.approx(back.lag_ff_s, rel=1e-3)  # now holds the new ones
+
+
+def test_without_good_estimates_ever_seen_cpu1_stays_in_open_loop():
+    """Degraded mode needs estimates to hold: before CPU2 ever converged there are none."""
+    core = _core()
+    cmd = core.start()
+    for c in range(90):
+        cmd = core.on_estimates(_estimates(c, converged=False, lag_s=cmd.lag_s))
+        assert not cmd.closed_loop and not core.degraded
