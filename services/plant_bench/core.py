@@ -116,8 +116,10 @@ class PlantCore:
         self._forced_off_tick: int | None = None
         self._event: _Event | None = None
         self._variation = VariationModel(cfg.seed, cfg.noise)
-        seeds = np.random.SeedSequence([cfg.seed, 2]).spawn(4)
+        seeds = np.random.SeedSequence([cfg.seed, 2]).spawn(5)
         self._sensor_rng = [np.random.Generator(np.random.PCG64(s)) for s in seeds]
+        """Lift noise, coil 1 and 2 noise, supply noise, lift-sample dropout (the first four
+        are what spawn(4) gave before the fifth was added: earlier runs are unchanged)."""
         self._seq = {"frame": 0, "truth": 0}
         self.values = self._defaults()
         self._ramps: dict[str, _Ramp] = {}
@@ -424,8 +426,11 @@ class PlantCore:
         v = self._cycle_values
         noise = self._sensor_rng[0].standard_normal(x.shape[0]) * (LIFT_NOISE_M if self.config.noise else 0.0)
         reading = np.round((x + noise + v["lift_sensor_offset_mm"] * 1e-3) / LIFT_QUANTUM_M) * LIFT_QUANTUM_M
-        if v["lift_sensor_dropout"] >= 0.5:
-            reading = np.zeros_like(reading)
+        share = v["lift_sensor_dropout"]
+        if share > 0.0:
+            # each sample is lost (reads 0) with probability ``share``; drawn only while the
+            # fault is on, one draw per tick, so frame sizes do not change which ones
+            reading[self._sensor_rng[4].random(x.shape[0]) < share] = 0.0
         return reading
 
     def _current_sensor(self, i: np.ndarray, channel: int) -> np.ndarray:
