@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.messages import Header, SolenoidSchedule
 from common.scenario import Scenario, parse_scenario
 
 SHORT = """
@@ -40,3 +41,10 @@ def assert_same_columns(a: dict, b: dict) -> None:
             assert np.array_equal(x, y, equal_nan=True), name
         else:
             assert np.array_equal(x, y), name
+
+
+def solenoid_schedule(ticks, channels, levels, cycle: int = 0, horizon: int = 0) -> SolenoidSchedule:
+    """A schedule of solenoid edges (tick, channel, level), as CPU2 sends the plant."""
+    return SolenoidSchedule(header=Header(sender="test"), cycle=cycle, edge_tick=np.array(ticks, dtype=np.int64),
+                            channel=np.array(channels, dtype=np.int8), level=np.array(levels, dtype=np.int8),
+                            horizon_tick=horizon)

@@ -24,6 +24,8 @@ from services.plant_bench.core import LIFT_QUANTUM_M, PlantConfig, PlantCore
 from services.plant_bench.oil import at_temperature
 from valvebench.sweep import sweep_point
 
+from helpers import solenoid_schedule as _schedule
+
 ACTUATOR = ActuatorParams()
 STOP_M = ACTUATOR.stroke_stop_m
 
@@ -135,12 +137,6 @@ def _single_event_frame(lag_s: float, rpm: float = 1200.0):
                                    [1, 1, 0, 0]))
     frame, truths = plant.step(period)
     return plant, frame, truths
-
-
-def _schedule(ticks, channels, levels, cycle: int = 0, horizon: int = 0) -> SolenoidSchedule:
-    return SolenoidSchedule(header=Header(sender="test"), cycle=cycle, edge_tick=np.array(ticks, dtype=np.int64),
-                            channel=np.array(channels, dtype=np.int8), level=np.array(levels, dtype=np.int8),
-                            horizon_tick=horizon)
 
 
 @pytest.mark.parametrize("lag_ms", [1.0, 2.0, 2.5])
