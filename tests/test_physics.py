@@ -169,7 +169,7 @@ def test_no_solenoid_2_runs_to_the_stop_and_interlock_ends_the_event():
     plant = PlantCore(PlantConfig(noise=False))
     plant.apply_schedule(_schedule([10], [1], [1]))  # solenoid 1 on, no off edge
     frame, truths = plant.step(2500)
-    limit_ticks = int(round(plant.config.interlocks.max_on_time_s(0.1) / TICK_S))
+    limit_ticks = 1500  # 60 ms: the interlock's max_on_s, shorter than 0.6 of the 100 ms cycle
     assert plant.interlock_trips == 1
     assert frame.lift_m.max() == pytest.approx(STOP_M, abs=LIFT_QUANTUM_M)
     # coil 1 carries its hold current until the trip, then decays
@@ -263,7 +263,7 @@ def test_sol1_interlock_trips_once_and_is_counted():
     assert plant.interlock_trips == 0
     frame, _ = plant.step(1500)
     assert plant.interlock_trips == 1
-    trip = 10 + int(round(plant.config.interlocks.max_on_s / TICK_S)) - frame.tick0  # 60 ms < 0.6 of the cycle
+    trip = 10 + 1500 - frame.tick0  # 60 ms (1500 ticks) < 0.6 of the 100 ms cycle
     assert frame.coil1_a[trip - 1] > 0.9 and frame.coil1_a[trip + 50] < 0.01
     plant.step(2500)
     assert plant.interlock_trips == 1  # counted once
@@ -354,3 +354,33 @@ def test_solenoid_1_outside_the_crank_window_is_refused_and_counted():
     plant.apply_schedule(_schedule([2510, 2635, 3135, 2735], [1, 2, 1, 2], [1, 1, 0, 0]))  # 2.9 deg: inside
     frame, truths = plant.step(2500)
     assert plant.interlock_trips == 1 and frame.lift_m.max() > 8e-3
+
+
+def test_at_speed_the_on_time_limit_is_the_share_of_the_cycle():
+    """At 5000 r/min a cycle is 24 ms: 0.6 of it (14.4 ms, 360 ticks) is shorter than 60 ms."""
+    plant = PlantCore(PlantConfig(rpm=5000.0, noise=False))
+    plant.apply_schedule(_schedule([10, 135, 235], [1, 2, 2], [1, 1, 0]))  # no solenoid-1 off edge
+    frame, _ = plant.step(600)
+    assert plant.interlock_trips == 1
+    assert frame.coil1_a[10 + 360 - 1] > 0.9 and frame.coil1_a[10 + 360 + 50] < 0.01
+
+
+def test_a_schedule_whose_first_edge_is_the_current_tick_is_in_time():
+    """Edges act at the start of the tick they name: one naming the plant's next tick has not passed."""
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.step(100)
+    plant.apply_schedule(_schedule([100, 225, 725, 325], [1, 2, 1, 2], [1, 1, 0, 0]))
+    assert plant.late_edges == 0
+    frame, truths = plant.step(2400)
+    assert frame.coil1_a[1] > 0.0 and frame.lift_m.max() > 8e-3
+
+
+def test_the_crank_window_holds_solenoid_1_switching_on_only():
+    """Solenoid 1 on at 355° (inside [0, 360)): its off edge and solenoid 2's edges fall past 360°
+    and are accepted; the window guards the opening, not the rest of the event."""
+    plant = PlantCore(PlantConfig(noise=False))  # 0.288° per tick at 1200 r/min
+    t1 = int(355 / 0.288) + 1  # 355.1°
+    plant.apply_schedule(_schedule([t1, t1 + 125, t1 + 625, t1 + 225], [1, 2, 1, 2], [1, 1, 0, 0]))
+    assert plant.interlock_trips == 0
+    frame, _ = plant.step(2500)
+    assert frame.lift_m.max() > 8e-3 and plant.interlock_trips == 0
