@@ -200,25 +200,44 @@ def _command(cycle: int, lag_s: float = 5e-3, on_deg: float = 10.0, off_deg: flo
 
 def _lockstep(n_events: int, rpm: float = 1200.0, lag_s: float = 5e-3, frame_ticks: int = 500):
     """Plant and CPU2 in lockstep, a fixed open-loop command each event (CPU1 left out)."""
-    off_deg = 10.0 + 0.25 * DEG_PER_CYCLE
     plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
     cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=rpm))
-    estimates, truths = [], {}
-    schedule = cpu2.on_command(_command(0, lag_s, off_deg=off_deg))
-    plant.apply_schedule(schedule)
-    horizon = schedule.horizon_tick
+    estimates, truths, _ = _drive(plant, cpu2, n_events, lag_s, frame_ticks, first_command=0)
+    return estimates, truths, plant
+
+
+def _drive(plant: PlantCore, cpu2: Cpu2Core, n_events: int, lag_s: float = 5e-3, frame_ticks: int = 500,
+           first_command: int | None = None, cuts: tuple[int, ...] = (), lost: tuple[int, ...] = ()):
+    """Step ``plant`` and feed ``cpu2`` until it reported ``n_events`` more events, commanding
+    the next cycle after each (and ``first_command`` before the first frame, if given).
+
+    Frames also start at the ticks in ``cuts``; the frames that start at a tick in ``lost``
+    never reach CPU2 (a link that dropped them). Then the plant runs to the horizon, for the
+    last event's truth. Returns (estimates, truths by cycle, why each invalid event was).
+    """
+    off_deg = 10.0 + 0.25 * DEG_PER_CYCLE
+    estimates, truths, reasons = [], {}, {}
+    horizon = plant.tick + frame_ticks
+    if first_command is not None:
+        schedule = cpu2.on_command(_command(first_command, lag_s, off_deg=off_deg))
+        plant.apply_schedule(schedule)
+        horizon = schedule.horizon_tick
     while len(estimates) < n_events:
-        n = min(frame_ticks, horizon - plant.tick)
+        n = min([frame_ticks, horizon - plant.tick] + [c - plant.tick for c in cuts if c > plant.tick])
         assert n > 0, "CPU2 stopped granting the plant a horizon"
+        tick0 = plant.tick
         frame, done = plant.step(n)
         truths.update((t.cycle, t) for t in done)
+        if tick0 in lost:
+            continue
         for est in cpu2.on_frame(frame):
             estimates.append(est)
             schedule = cpu2.on_command(_command(est.cycle + 1, lag_s, off_deg=off_deg))
             plant.apply_schedule(schedule)
             horizon = max(horizon, schedule.horizon_tick)
-    plant.step(max(horizon - plant.tick, 1))  # the last truth
-    return estimates, truths, plant
+        reasons.update(cpu2.invalid_reasons)
+    truths.update((t.cycle, t) for t in plant.step(max(horizon - plant.tick, 1))[1])  # the last truth
+    return estimates, truths, reasons
 
 
 @pytest.fixture(scope="module")
@@ -491,3 +510,56 @@ def test_a_command_is_due_by_its_first_edge_not_by_the_start_of_its_cycle() -> N
     run_to(2449)  # cycle 4 began at 2400: a command whose own first edge (30°: 2425) has passed is late
     assert core.on_command(_command(4, on_deg=30.0)).edge_tick.shape == (0,) and core.late_commands == 2
     assert core.rejected_commands == 0
+
+
+# -- lost frames and a restarted plant ------------------------------------------------------
+
+T1_CYCLE_2 = 2 * 2500 + 35
+"""Solenoid 1 of cycle 2 at 1200 r/min: 10° is the 35th tick (0.288° each) of a 2500-tick cycle."""
+
+
+@pytest.mark.parametrize(("lost_from", "lost_to", "valid"), [
+    (T1_CYCLE_2 + 40, T1_CYCLE_2 + 99, False),    # while the valve opens: no opening measured
+    (T1_CYCLE_2 + 600, T1_CYCLE_2 + 649, False),  # during the return: no closing measured
+    (T1_CYCLE_2 - 60, T1_CYCLE_2, False),         # the gap's last sample is the event's first
+    (T1_CYCLE_2 - 60, T1_CYCLE_2 - 1, True),      # before the event: nothing of it was lost
+])
+def test_a_lost_frame_voids_the_event_it_falls_in_and_no_other(lost_from, lost_to, valid):
+    """The ring still holds the samples of 16 384 ticks ago where the frame was lost: CPU2 must
+    not measure from them. The plant's truth says the event was a normal one."""
+    plant = PlantCore(PlantConfig(noise=False))
+    cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL))
+    estimates, truths, reasons = _drive(plant, cpu2, 5, first_command=0, cuts=(lost_from, lost_to + 1),
+                                        lost=(lost_from,))
+    assert [e.cycle for e in estimates] == [0, 1, 2, 3, 4]
+    assert estimates[2].valid is valid
+    assert all(e.valid for e in estimates if e.cycle != 2)
+    assert truths[2].lift_m > 8e-3
+    if not valid:
+        assert math.isnan(estimates[2].lift_m) and reasons == {2: "samples lost"}
+        # ζ̂_c is not identified from a voided event; ζ̂_o only from an opening whose samples all came
+        assert estimates[2].zeta_close_hat == estimates[1].zeta_close_hat
+        opening_lost = lost_to >= T1_CYCLE_2 and lost_from < T1_CYCLE_2 + 300
+        assert (estimates[2].zeta_open_hat == estimates[1].zeta_open_hat) is opening_lost
+
+
+def test_a_restarted_plant_resumes_reporting_from_its_first_cycle_and_keeps_the_identification():
+    plant = PlantCore(PlantConfig(noise=False))
+    cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL))
+    # a frame lost in cycle 2 before the restart: after it, cycle 2 comes again at the same ticks
+    before, _, _ = _drive(plant, cpu2, 30, first_command=0, cuts=(T1_CYCLE_2 + 40, T1_CYCLE_2 + 100),
+                       lost=(T1_CYCLE_2 + 40,))
+    assert not before[2].valid and before[-1].valid
+    zeta_open, zeta_close = before[-1].zeta_open_hat, before[-1].zeta_close_hat
+    assert abs(zeta_open - mras.ZETA_START) > 0.3 and abs(zeta_close - mras.ZETA_START) > 0.3
+    restarted = PlantCore(PlantConfig(noise=False))  # ticks and cycles from 0 again
+    after, truths, reasons = _drive(restarted, cpu2, 6, frame_ticks=25)
+    assert cpu2.restarts == 1
+    # cycle 0 of the new timeline had no command by its first edge (the old plans are gone)
+    assert [e.cycle for e in after] == [0, 1, 2, 3, 4, 5]
+    assert not after[0].valid and reasons == {0: "nothing scheduled"}
+    assert all(e.valid for e in after[1:]), [e.cycle for e in after if not e.valid]
+    # what was identified stays: the first new step moves ζ̂ from where it was, by little
+    assert abs(after[1].zeta_open_hat - zeta_open) < 0.05 and abs(after[1].zeta_close_hat - zeta_close) < 0.05
+    for est in after[1:]:
+        assert abs(est.lift_m - truths[est.cycle].lift_m) <= 7.5e-6 + 1e-12
