@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
+import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
@@ -361,3 +363,101 @@ def test_without_good_estimates_ever_seen_cpu1_stays_in_open_loop():
     for c in range(90):
         cmd = core.on_estimates(_estimates(c, converged=False, lag_s=cmd.lag_s))
         assert not cmd.closed_loop and not core.degraded
+
+
+# -- the per-event law, from the core's side -------------------------------------------------
+
+
+def test_the_lift_pi_integrates_the_relative_error_with_the_error_dependent_gain():
+    """Eq. 29 with the paper's gains, by hand: a lift 1 mm short of 9 mm is e = 1/9, g(1 mm) = 2,
+    so P = 2·0.06 ms/9 and each event adds 2·0.4 ms/9 to I; 0.2 mm short: g = 0.9."""
+    core, cmd = _closed_at_9mm()
+    integrals = [cmd.lag_i_s]
+    for c in range(62, 65):
+        cmd = core.on_estimates(_estimates(c, lift_m=8e-3, lag_s=cmd.lag_s))
+        assert cmd.lift_error_m == pytest.approx(1e-3, abs=1e-15)
+        assert cmd.lag_p_s == pytest.approx(2.0 * 0.06e-3 / 9.0, rel=1e-9)
+        integrals.append(cmd.lag_i_s)
+    assert np.diff(integrals) == pytest.approx([2.0 * 0.4e-3 / 9.0] * 3, rel=1e-9)
+    cmd = core.on_estimates(_estimates(65, lift_m=8.8e-3, lag_s=cmd.lag_s))
+    assert cmd.lag_p_s == pytest.approx(0.9 * 0.06e-3 * 0.2 / 9.0, rel=1e-6)
+    assert cmd.lag_i_s - integrals[-1] == pytest.approx(0.9 * 0.4e-3 * 0.2 / 9.0, rel=1e-6)
+    # the lag is feedforward + P + I on the 40 µs grid
+    assert abs(cmd.lag_s - (cmd.lag_ff_s + cmd.lag_p_s + cmd.lag_i_s)) <= 0.5 * TICK_S + 1e-12
+
+
+def test_the_lift_feedforward_is_fed_the_nominal_static_lift_and_the_filtered_delays():
+    """At nominal supply the feedforward is the law at the nominal model's x_ss (its own property)."""
+    core, cmd = _closed_at_9mm()
+    cmd = core.on_estimates(_estimates(62, lag_s=cmd.lag_s))
+    expected = control.lift_feedforward_s("first", 9e-3, 1.14, NOMINAL, NOMINAL.x_ss_m, 3.5e-3 - 1.0e-3)
+    assert cmd.lag_ff_s == pytest.approx(expected, rel=1e-12)
+    higher = core.on_estimates(replace(_estimates(63, lag_s=cmd.lag_s), supply_pa=1.1 * NOMINAL.supply_pressure_pa))
+    assert higher.lag_ff_s < cmd.lag_ff_s  # more air force: a shorter pulse for the same lift
+
+
+def test_an_invalid_event_acts_as_one_measured_on_target():
+    """Nothing was measured (a blind sensor, lost samples): its delays, lift and timing are not
+    data. The command is that of a twin whose event was measured exactly on its references
+    with the delays already learned: no error, nothing new."""
+    dps = 7200.0  # 1200 r/min
+    for wild in (dict(delta1_s=6e-3, delta2_s=0.2e-3), dict(lift_m=math.nan, lag_s=math.nan)):
+        core, cmd = _closed_at_9mm()
+        twin, twin_cmd = _closed_at_9mm()
+        est = replace(_estimates(62, valid=False, **wild), delta1_off_hat_s=4e-3, open_s=math.nan, close_s=9e-3)
+        on_target = replace(_estimates(62, lift_m=9e-3, lag_s=twin_cmd.lag_s), open_s=(30.0 - 10.0) / dps,
+                            close_s=(230.0 - 10.0) / dps)
+        got, want = core.on_estimates(est), twin.on_estimates(on_target)
+        assert got.closed_loop and got.cycle == 63
+        assert got == replace(want, header=got.header, lift_error_m=got.lift_error_m)
+        assert math.isnan(got.lift_error_m) and want.lift_error_m == 0.0
+        assert (got.lag_s, got.lag_i_s) == (cmd.lag_s, cmd.lag_i_s)  # the lift was on target before too
+
+
+@pytest.mark.parametrize("rpm", [math.nan, 0.0, -5.0, math.inf])
+def test_estimates_without_a_usable_engine_speed_are_read_at_the_configured_one(rpm):
+    core, cmd = _closed_at_9mm()
+    twin, twin_cmd = _closed_at_9mm()
+    got = core.on_estimates(_estimates(62, lift_m=8.7e-3, lag_s=cmd.lag_s, rpm=rpm))
+    want = twin.on_estimates(_estimates(62, lift_m=8.7e-3, lag_s=twin_cmd.lag_s, rpm=1200.0))
+    assert got == replace(want, header=got.header)
+
+
+def test_open_loop_learns_where_the_valve_opened_and_closed_from_the_last_identification_events():
+    """Measured angle = solenoid-1 angle + measured time × crank speed (7200°/s at 1200 r/min):
+    10° + 3.91 ms → 38.152°, 10° + 30.2 ms → 227.44°, averaged over the last ten of the 60
+    identification events; the event after identification is not one of them."""
+    core = _core(open_loop_lag_s=5e-3)
+    cmd = core.start()
+    for c in range(61):
+        open_s = 3.81e-3 if c < 50 else 3.91e-3 if c < 60 else 5.0e-3
+        cmd = core.on_estimates(replace(_estimates(c, converged=False, lag_s=cmd.lag_s), open_s=open_s))
+        assert not cmd.closed_loop
+    _, open_deg, close_deg = core.reference(100)
+    assert open_deg == pytest.approx(38.152, abs=1e-9) and close_deg == pytest.approx(227.44, abs=1e-9)
+    # the opening is 5 ms × 7200°/s = 36° after its command now: the window [0, 360) moves with it
+    lo, hi = core.reachable("open_deg")
+    assert lo == pytest.approx(36.0, abs=1e-9) and hi == pytest.approx(360.0 - CRANK_RESOLUTION_DEG + 36.0, abs=1e-9)
+
+
+def test_a_reference_step_in_closed_loop_is_followed_and_a_plant_restart_keeps_the_last_one():
+    core = _core()  # 9 mm from cycle 60, 7 mm from 120
+    cmd = core.start()
+    refs = {}
+    for c in range(120):
+        cmd = core.on_estimates(_estimates(c, lag_s=cmd.lag_s))
+        refs[cmd.cycle] = cmd.ref_lift_m
+    assert refs[60] == refs[119] == 9e-3 and refs[120] == 7e-3
+    # the plant restarted: its cycles count from 0 again, where no reference is in force yet
+    again = core.on_estimates(_estimates(0, lag_s=cmd.lag_s))
+    assert again.cycle == 1 and again.closed_loop and again.ref_lift_m == 7e-3
+
+
+def test_closing_the_loop_on_an_invalid_event_keeps_the_integrator_empty():
+    core = _core(references=(Reference(60, 9e-3),))
+    cmd = core.start()
+    for c in range(59):
+        cmd = core.on_estimates(_estimates(c, lag_s=cmd.lag_s))
+    first = core.on_estimates(_estimates(59, valid=False, lift_m=math.nan, lag_s=cmd.lag_s))
+    assert first.closed_loop and first.lag_i_s == 0.0
+    assert first.lag_s == pytest.approx(first.lag_ff_s, abs=0.5 * TICK_S)
