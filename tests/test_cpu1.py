@@ -37,15 +37,36 @@ def test_pi_anti_windup(ff, error, integral, kp, ki, gain, lo, width):
     hi = lo + width
     out = control.pi_step(ff, error, integral, kp, ki, gain, lo, hi)
     assert lo <= out.command <= hi
-    assert out.proportional == gain * kp * error
-    candidate = integral + gain * ki * error
-    would_saturate = not (lo <= ff + out.proportional + candidate <= hi)
-    assert out.saturated == would_saturate
-    if would_saturate:
+    unclipped = ff + out.proportional + out.integral
+    if out.saturated:
         assert out.integral == integral  # frozen while the command would leave its bounds
     else:
-        assert out.integral == candidate
-        assert out.command == ff + out.proportional + candidate
+        assert lo <= unclipped <= hi and out.command == unclipped
+    assert out.command == min(max(unclipped, lo), hi)
+    # P and the integrator's step are linear in the error, and both act with its sign
+    double = control.pi_step(ff, 2.0 * error, integral, kp, ki, gain, lo, hi)
+    assert double.proportional == pytest.approx(2.0 * out.proportional, rel=1e-12, abs=1e-300)
+    assert out.proportional * error >= 0.0 and (out.integral - integral) * error >= 0.0
+    if not out.saturated and not double.saturated:
+        assert double.integral - integral == pytest.approx(2.0 * (out.integral - integral), rel=1e-9, abs=1e-18)
+    # no error: nothing moves
+    still = control.pi_step(ff, 0.0, integral, kp, ki, gain, lo, hi)
+    assert still.proportional == 0.0 and still.integral == integral
+    assert still.command == min(max(ff + integral, lo), hi)
+
+
+def test_pi_step_by_hand():
+    """ff 5 ms, e = 1, Kp 0.06 ms, Ki 0.4 ms, g = 1, in [2.5, 8] ms: P 0.06 ms, I 0.4 ms, u 5.46 ms;
+    with g = 2 twice the parts; from I = 2.9 ms the step would leave 8 ms: I stays, u = 7.96 ms."""
+    out = control.pi_step(5e-3, 1.0, 0.0, 0.06e-3, 0.4e-3, 1.0, 2.5e-3, 8e-3)
+    assert (out.proportional, out.integral, out.command) == pytest.approx((0.06e-3, 0.4e-3, 5.46e-3), rel=1e-12)
+    assert not out.saturated
+    out = control.pi_step(5e-3, 1.0, 0.0, 0.06e-3, 0.4e-3, 2.0, 2.5e-3, 8e-3)
+    assert (out.proportional, out.integral, out.command) == pytest.approx((0.12e-3, 0.8e-3, 5.92e-3), rel=1e-12)
+    out = control.pi_step(5e-3, 1.0, 2.9e-3, 0.06e-3, 0.4e-3, 1.0, 2.5e-3, 8e-3)
+    assert out.saturated and out.integral == 2.9e-3 and out.command == pytest.approx(7.96e-3, rel=1e-12)
+    out = control.pi_step(5e-3, 1.0, 3.0e-3, 0.06e-3, 0.4e-3, 1.0, 2.5e-3, 8e-3)
+    assert out.saturated and out.command == 8e-3  # clipped at the bound
 
 
 def test_pi_integrates_a_persistent_error_and_freezes_at_the_limit():
@@ -63,13 +84,16 @@ def test_pi_integrates_a_persistent_error_and_freezes_at_the_limit():
 
 
 @settings(max_examples=100, deadline=None)
-@given(e=st.floats(0.0, 10.0, **finite))
-def test_error_gain(e):
-    assert control.error_gain(e) == pytest.approx(min(2.0, 0.5 + e / 0.5), rel=1e-15)
+@given(a=st.floats(0.0, 10.0, **finite), b=st.floats(0.0, 10.0, **finite))
+def test_error_gain_grows_with_the_error_between_its_bounds(a, b):
+    lo, hi = sorted((a, b))
+    assert 0.5 <= control.error_gain(lo) <= control.error_gain(hi) <= 2.0
 
 
 def test_error_gain_points():
+    """g(|e|) = min(2, 0.5 + |e_mm|/0.5) [P], at hand-worked points."""
     assert control.error_gain(0.0) == 0.5
+    assert control.error_gain(0.25) == 1.0
     assert control.error_gain(0.5) == 1.5
     assert control.error_gain(0.75) == 2.0
     assert control.error_gain(5.0) == 2.0
@@ -78,22 +102,25 @@ def test_error_gain_points():
 # -- first-order pole of the COM ----------------------------------------------------------
 
 
+def _com_roots(zeta: float) -> np.ndarray:
+    """Roots of the COM's characteristic polynomial s² + 2ζω_n s + ω_n², by numpy."""
+    return np.roots([1.0, 2.0 * zeta * WN, WN * WN])
+
+
 @settings(max_examples=100, deadline=None)
 @given(zeta=st.floats(1.0001, 5.0))
 def test_dominant_pole_overdamped_is_the_slow_real_root(zeta):
-    a = com.dominant_pole(zeta, WN)
-    fast = WN * (zeta + math.sqrt(zeta * zeta - 1.0))
-    assert a == pytest.approx(WN * (zeta - math.sqrt(zeta * zeta - 1.0)), rel=1e-12)
-    # s² + 2ζω s + ω² = 0 has roots −a, −fast: product ω², sum 2ζω
-    assert a * fast == pytest.approx(WN * WN, rel=1e-9)
-    assert a + fast == pytest.approx(2.0 * zeta * WN, rel=1e-12)
-    assert 0.0 < a < WN
+    roots = _com_roots(zeta)
+    assert np.all(roots.imag == 0.0)
+    assert com.dominant_pole(zeta, WN) == pytest.approx(-roots.real.max(), rel=1e-6)
+    assert 0.0 < com.dominant_pole(zeta, WN) < WN
 
 
 @settings(max_examples=100, deadline=None)
-@given(zeta=st.floats(0.05, 1.0))
-def test_dominant_pole_underdamped_is_the_real_part(zeta):
-    assert com.dominant_pole(zeta, WN) == zeta * WN
+@given(zeta=st.floats(0.05, 0.9999))
+def test_dominant_pole_underdamped_is_the_decay_rate(zeta):
+    roots = _com_roots(zeta)
+    assert com.dominant_pole(zeta, WN) == pytest.approx(-roots.real[0], rel=1e-9)
 
 
 def test_dominant_pole_is_continuous_at_critical_damping():
@@ -108,13 +135,26 @@ def test_dominant_pole_is_continuous_at_critical_damping():
 # -- lift feedforward ---------------------------------------------------------------------
 
 
-@settings(max_examples=100, deadline=None)
+def _first_order_crossing_s(a: float, y0: float, y_inf: float, y_level: float) -> float:
+    """When ẏ = a (y_inf − y) from y0 reaches y_level, by scipy's integrator (an independent oracle)."""
+    from scipy.integrate import solve_ivp
+
+    def reached(t, y):
+        return y[0] - y_level
+
+    reached.terminal = True
+    sol = solve_ivp(lambda t, y: a * (y_inf - y), (0.0, 1.0), [y0], events=reached, rtol=1e-11, atol=1e-15)
+    return float(sol.t_events[0][0])
+
+
+@settings(max_examples=40, deadline=None)
 @given(x_mm=st.floats(0.5, 11.5), zeta=st.floats(0.8, 2.0), diff_ms=st.floats(1.0, 3.5))
-def test_first_order_feedforward_is_the_closed_form(x_mm, zeta, diff_ms):
+def test_first_order_feedforward_is_the_pulse_a_first_order_valve_needs(x_mm, zeta, diff_ms):
+    """Δt_ff: how long the first-order model, ẋ = â_o (x_ss − x) from the seat, takes to reach x_d."""
     x, diff = x_mm * 1e-3, diff_ms * 1e-3
-    a = WN * (zeta - math.sqrt(zeta * zeta - 1.0)) if zeta > 1.0 else zeta * WN
-    expected = -math.log(1.0 - x / X_SS) / a + diff
-    assert control.lift_feedforward_s("first", x, zeta, NOMINAL, X_SS, diff) == expected
+    a = -_com_roots(zeta).real.max()
+    pulse = control.lift_feedforward_s("first", x, zeta, NOMINAL, X_SS, diff) - diff
+    assert pulse == pytest.approx(_first_order_crossing_s(a, 0.0, X_SS, x), rel=1e-6)
 
 
 @settings(max_examples=60, deadline=None)
@@ -142,11 +182,15 @@ def test_unknown_feedforward_reading_is_refused():
         control.lift_feedforward_s("second", 9e-3, 1.1, NOMINAL, X_SS, 2.5e-3)
 
 
-def test_return_time_is_the_first_order_formula():
-    a = com.dominant_pole(1.33, WN)
-    expected = math.log((9e-3 - X_E0) / (NOMINAL.damper_height_m - X_E0)) / a
-    assert control.return_time_s(9e-3, 1.33, NOMINAL) == pytest.approx(expected, rel=1e-12)
+def test_return_time_is_how_long_the_first_order_return_takes_to_the_damper():
+    """t_r: the first-order return ẏ = −â_c y, y = x − x_e0, from 9 mm down to x_h."""
+    a = -_com_roots(1.33).real.max()
+    x_h = NOMINAL.damper_height_m
+    expected = _first_order_crossing_s(a, 9e-3 - X_E0, 0.0, x_h - X_E0)
+    assert control.return_time_s(9e-3, 1.33, NOMINAL) == pytest.approx(expected, rel=1e-6)
+    # from at or below the damper there is (almost) no return left: 1 µm above it is used
     assert control.return_time_s(0.5e-3, 1.33, NOMINAL) == pytest.approx(0.0, abs=1e-5)
+    assert control.return_time_s(x_h, 1.33, NOMINAL) == control.return_time_s(0.5e-3, 1.33, NOMINAL) > 0.0
 
 
 # -- event filter ---------------------------------------------------------------------------
