@@ -71,12 +71,32 @@ def test_electrical_delay_is_longer_when_hotter(a, b, delay_ms):
     assert oil.electrical_delay_s(delay_ms * 1e-3, hi) > oil.electrical_delay_s(delay_ms * 1e-3, lo)
 
 
-def test_electrical_delay_is_calibrated_at_40c():
+def _rl_threshold_time_s(inductance_h: float, resistance_ohm: float, volts: float, threshold_a: float) -> float:
+    """When the current of L di/dt = V − R i from 0 reaches ``threshold_a``, by scipy's integrator."""
+    from scipy.integrate import solve_ivp
+
+    def reached(t, i):
+        return i[0] - threshold_a
+
+    reached.terminal = True
+    sol = solve_ivp(lambda t, i: (volts - resistance_ohm * i) / inductance_h, (0.0, 0.1), [0.0], events=reached,
+                    rtol=1e-11, atol=1e-14)
+    return float(sol.t_events[0][0]) if sol.t_events[0].size else math.inf
+
+
+def test_electrical_delay_is_an_rl_circuit_reaching_a_fixed_threshold():
+    """The coil as a circuit: V = 12 V, R_40 = 3 Ω (4 A), threshold 60 % of 4 A, L chosen so
+    that 40 °C gives 1 ms; warmer copper (R = R_40 (1 + 0.00393 ΔT)) reaches it later."""
+    from scipy.optimize import brentq
+
+    volts, r40 = 12.0, 3.0
+    threshold = 0.6 * volts / r40
+    inductance = brentq(lambda ell: _rl_threshold_time_s(ell, r40, volts, threshold) - 1.0e-3, 1e-4, 1e-1, xtol=1e-14)
+    for temp_c in (0.0, 40.0, 90.0, 140.0):
+        resistance = r40 * (1.0 + 0.00393 * (temp_c - 40.0))
+        expected = _rl_threshold_time_s(inductance, resistance, volts, threshold)
+        assert oil.electrical_delay_s(1.0e-3, temp_c) == pytest.approx(expected, rel=1e-6), temp_c
     assert oil.electrical_delay_s(1.0e-3, 40.0) == pytest.approx(1.0e-3, rel=1e-12)
-    # RL law: threshold 0.6·V/R40 reached by (V/R)(1 − e^{−tR/L}); R = R40 (1 + 0.00393 ΔT)
-    rr = 1.0 + 0.00393 * (90.0 - 40.0)
-    tau40 = 1.0e-3 / -math.log(0.4)
-    assert oil.electrical_delay_s(1.0e-3, 90.0) == pytest.approx(-(tau40 / rr) * math.log(1.0 - 0.6 * rr), rel=1e-12)
 
 
 def test_at_40c_the_parameters_are_the_design_values():
@@ -95,10 +115,20 @@ def test_cold_oil_damps_more_and_slows_the_solenoids():
     for name in ("zeta_open", "zeta_close", "zeta_dwell", "delta1_magnetic_s", "delta2_magnetic_s", "delta1_off_s"):
         assert getattr(cold, name) > getattr(base, name) > getattr(hot, name), name
     assert cold.damper_area0_m2 < base.damper_area0_m2 < hot.damper_area0_m2
-    r = oil.viscosity_ratio(0.0)
+    # the laws of the model at a viscosity ratio taken from the Walther line and the density
+    # law written out here, not from oil.py (the Vogel fit passes through the line at 0 °C)
+    rho = lambda t: 860.0 * (1.0 - 6.5e-4 * (t - 15.0))  # noqa: E731
+    r = _walther_cst(0.0) * rho(0.0) / (_walther_cst(40.0) * rho(40.0))
+    assert r == pytest.approx(oil.viscosity_ratio(0.0), rel=1e-5)
     assert cold.zeta_open == pytest.approx(0.95 * (0.70 + 0.30 * math.sqrt(r)))
     assert cold.zeta_close == pytest.approx(1.0 * (0.5 + 0.5 * math.sqrt(r)))
     assert cold.delta1_off_s == pytest.approx(1.8e-3 * (0.6 + 0.4 * math.sqrt(r)))
+    assert cold.zeta_dwell == pytest.approx(8.0 * (0.5 + 0.5 * math.sqrt(r)))
+    assert cold.delta1_magnetic_s == pytest.approx(2.5e-3 * (0.85 + 0.15 * math.sqrt(r)))
+    assert cold.delta2_magnetic_s == pytest.approx(0.5e-3 * (0.85 + 0.15 * math.sqrt(r)))
+    assert cold.damper_area0_m2 == pytest.approx(4.0e-6 / (0.7 + 0.3 * math.sqrt(r)))
+    assert cold.damper_area_min_m2 == pytest.approx(0.4e-6 / (0.7 + 0.3 * math.sqrt(r)))
+    assert cold.oil_density_kg_m3 == pytest.approx(rho(0.0))
 
 
 @pytest.mark.parametrize(("temp_c", "lift_mm"), [(0.0, 5.2), (20.0, 7.6), (40.0, 9.0), (80.0, 10.25)])
