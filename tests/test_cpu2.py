@@ -18,9 +18,9 @@ from hypothesis import strategies as st
 from common import com
 from common.messages import EventCommand, Header
 from common.params import ActuatorParams
-from common.timebase import DEG_PER_CYCLE, TICK_S, quantise_deg, ticks_to_reach
+from common.timebase import DEG_PER_CYCLE, TICK_S, quantise_deg
 from services.cpu2_fast import mras
-from services.cpu2_fast.core import COIL1_WINDOW_S, SOL2_HOLD_S, Cpu2Config, Cpu2Core
+from services.cpu2_fast.core import COIL1_WINDOW_S, Cpu2Config, Cpu2Core
 from services.cpu2_fast.windows import release_time
 from services.cpu2_fast.delays import detect_delays
 from services.plant_bench.coils import CoilActivation, coil_current
@@ -320,19 +320,25 @@ def test_edges_land_on_the_tick_of_the_requested_crank_angle(rpm, on_steps, lag_
     lag_s = lag_ticks * TICK_S
     cpu2, _ = _cpu2_with_crank(rpm)
     sched = cpu2.on_command(_command(1, lag_s, on_deg, off_deg))
-    start = cpu2.cycle_start_tick(1)
-    assert start == ticks_to_reach(0.0, DEG_PER_CYCLE, rpm)
+    # the crank as the plant turns it from tick 0 (0°): rpm·6 degrees a second, 40 µs a tick
+    deg_per_tick = rpm * 6.0 * TICK_S
+
+    def first_tick_at(angle_deg: float) -> int:
+        """The first tick whose crank angle (absolute, from tick 0) is at or past ``angle_deg``."""
+        tick = int(angle_deg / deg_per_tick) - 2
+        while tick * deg_per_tick < angle_deg - 1e-9:
+            tick += 1
+        return tick
+
+    start = first_tick_at(DEG_PER_CYCLE)
+    assert cpu2.cycle_start_tick(1) == start
     t1, t3, t5, t2_off = sched.edge_tick.tolist()
     assert sched.channel.tolist() == [1, 2, 1, 2] and sched.level.tolist() == [1, 1, 0, 0]
-    assert t1 == start + ticks_to_reach(0.0, on_deg, rpm)
+    assert t1 == first_tick_at(DEG_PER_CYCLE + on_deg)
     assert t3 - t1 == lag_ticks
-    assert t5 == max(start + ticks_to_reach(0.0, off_deg, rpm), t3 + 1)
-    assert t2_off == t3 + int(round(SOL2_HOLD_S / TICK_S))
-    assert sched.horizon_tick == cpu2.cycle_start_tick(2)
-    # the plant's own crank agrees: t1 is the first tick of cycle 1 at or past the angle
-    deg_per_tick = rpm * 6.0 * TICK_S
-    crank_at = lambda tick: (tick - start) * deg_per_tick  # noqa: E731 - the plant's crank in cycle 1
-    assert crank_at(t1) >= on_deg - 2e-9 and crank_at(t1 - 1) < on_deg
+    assert t5 == max(first_tick_at(DEG_PER_CYCLE + off_deg), t3 + 1)
+    assert t2_off - t3 == 100  # solenoid 2 held 4 ms
+    assert sched.horizon_tick == first_tick_at(2 * DEG_PER_CYCLE)
 
 
 def test_plant_crank_and_cpu2_agree_on_the_cycle_start():
