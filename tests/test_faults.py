@@ -64,6 +64,14 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
             assert during and not during[-1][0].valid
         bench.restart(victim)
         after = collect_events(bus, 8.0)
+        if victim == "cpu2":
+            # the new CPU2 identifies ζ̂ from scratch; CPU1 holds its last good estimates meanwhile
+            # (degraded mode) and so never falls back to open loop
+            assert any(not (est.zeta_open_converged and est.zeta_close_converged) for est, _ in after), \
+                "the restarted CPU2 never reported an unconverged estimate"
+            commands = [cmd for _, cmd in after if cmd is not None]
+            assert commands and all(cmd.closed_loop for cmd in commands), \
+                [(cmd.cycle, cmd.closed_loop) for cmd in commands if not cmd.closed_loop][:5]
         recovered = cycles_to_recover(after)
         assert recovered is not None and recovered <= RECOVERY_BOUND_CYCLES, (recovered, len(after))
         print(f"\n{victim}: closed-loop accuracy back {recovered} cycles after the restart's first event")
