@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from common import com
 from common.messages import EventCommand, Header
 from common.params import ActuatorParams
-from common.timebase import DEG_PER_CYCLE, TICK_S, quantise_deg
+from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, quantise_deg
 from services.cpu2_fast import mras
 from services.cpu2_fast.core import COIL1_WINDOW_S, Cpu2Config, Cpu2Core
 from services.cpu2_fast.windows import release_time
@@ -559,13 +559,31 @@ def test_a_restarted_plant_resumes_reporting_from_its_first_cycle_and_keeps_the_
     zeta_open, zeta_close = before[-1].zeta_open_hat, before[-1].zeta_close_hat
     assert abs(zeta_open - mras.ZETA_START) > 0.3 and abs(zeta_close - mras.ZETA_START) > 0.3
     restarted = PlantCore(PlantConfig(noise=False))  # ticks and cycles from 0 again
-    after, truths, reasons = _drive(restarted, cpu2, 6, frame_ticks=25)
+    after, truths, reasons = _drive(restarted, cpu2, 6, frame_ticks=25, cuts=(1,))
     assert cpu2.restarts == 1
-    # cycle 0 of the new timeline had no command by its first edge (the old plans are gone)
+    # cycle 0 of the new timeline had no command by its first edge (the old plans are gone, and
+    # with them the last command's angle: it was due at once, and is reported from the first tick)
     assert [e.cycle for e in after] == [0, 1, 2, 3, 4, 5]
     assert not after[0].valid and reasons == {0: "nothing scheduled"}
+    assert after[0].header.t_ns == TICK_NS
     assert all(e.valid for e in after[1:]), [e.cycle for e in after if not e.valid]
     # what was identified stays: the first new step moves ζ̂ from where it was, by little
     assert abs(after[1].zeta_open_hat - zeta_open) < 0.05 and abs(after[1].zeta_close_hat - zeta_close) < 0.05
     for est in after[1:]:
         assert abs(est.lift_m - truths[est.cycle].lift_m) <= 7.5e-6 + 1e-12
+
+
+def test_an_event_whose_window_never_ends_is_reported_at_690_degrees():
+    """Solenoid 1 held to 700°: the valve is still latched open when the cycle reaches 690°
+    (the 2396th tick of a cycle: 690/0.288 = 2395.8), where CPU2 gives up on the event."""
+    plant = PlantCore(PlantConfig(noise=False))
+    cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL))
+    plant.apply_schedule(cpu2.on_command(_command(0, off_deg=700.0)))
+    reported = []
+    for stop in (2393, 2396, 2397):  # frames end just before 689°, 690° and on 690°
+        reported += [(e, plant.tick - 1) for e in cpu2.on_frame(plant.step(stop - plant.tick)[0])]
+        if stop < 2397:
+            assert reported == [], stop
+    (est, last_tick), = reported
+    assert est.cycle == 0 and not est.valid and cpu2.invalid_reasons == {0: "no window end by the timeout"}
+    assert last_tick == 2396
