@@ -384,3 +384,11 @@ def test_the_crank_window_holds_solenoid_1_switching_on_only():
     assert plant.interlock_trips == 0
     frame, _ = plant.step(2500)
     assert frame.lift_m.max() > 8e-3 and plant.interlock_trips == 0
+
+
+@pytest.mark.parametrize(("tick", "allowed"), [(0, True), (1249, True), (1250, False), (2499, False), (2500, True)])
+def test_the_crank_window_is_0_to_360_degrees_half_open(tick, allowed):
+    """At 1200 r/min a tick is 0.288°: tick 1249 is 359.712°, 1250 is 360° (outside), 2500 is 0° again."""
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_schedule(_schedule([tick], [1], [1]))
+    assert plant.interlock_trips == (0 if allowed else 1)
