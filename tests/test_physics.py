@@ -392,3 +392,43 @@ def test_the_crank_window_is_0_to_360_degrees_half_open(tick, allowed):
     plant = PlantCore(PlantConfig(noise=False))
     plant.apply_schedule(_schedule([tick], [1], [1]))
     assert plant.interlock_trips == (0 if allowed else 1)
+
+
+def _events_truths(lag_ticks: int, n: int, rpm: float = 5000.0, noise: bool = True):
+    """``n`` events at one lag, solenoid 1 on at 10 ticks into each cycle for a quarter of it."""
+    period = int(round(cycle_period_s(rpm) / TICK_S))
+    plant = PlantCore(PlantConfig(rpm=rpm, noise=noise, seed=11))
+    ticks, channels, levels = [], [], []
+    for c in range(n):
+        t1 = 10 + c * period
+        ticks += [t1, t1 + lag_ticks, t1 + period // 4, t1 + lag_ticks + 100]
+        channels += [1, 2, 1, 2]
+        levels += [1, 1, 0, 0]
+    plant.apply_schedule(_schedule(ticks, channels, levels))
+    frames, truths = [], []
+    for _ in range(n + 1):
+        frame, done = plant.step(period)
+        frames.append(frame)
+        truths += done
+    return frames, truths
+
+
+def test_short_lags_make_solenoid_2_jitter():
+    """δ2's interplay jitter: σ 0.17 ms for a lag within δ1 (3.4 ms), a few µs at 5 ms; the
+    common-mode (50 µs) and own (6 µs) jitter are there at both."""
+    short = np.std([t.delta2_s for t in _events_truths(85, 40)[1]])
+    long = np.std([t.delta2_s for t in _events_truths(125, 40)[1]])
+    assert 0.12e-3 < short < 0.25e-3
+    assert 0.02e-3 < long < 0.09e-3
+
+
+def test_the_coil_traces_carry_the_events_true_delays():
+    """CPU2's detector, run on the plant's own coil traces, reads the delays the truth records."""
+    from services.cpu2_fast.delays import detect_delays
+
+    frames, truths = _events_truths(125, 3, noise=False)
+    for c, truth in enumerate(truths):
+        coil1 = frames[c].coil1_a[10:10 + 200]
+        coil2 = frames[c].coil2_a[10 + 125:10 + 125 + 87]
+        assert detect_delays(coil1, TICK_S)[1] == pytest.approx(truth.delta1_s, abs=8e-6)
+        assert detect_delays(coil2, TICK_S)[1] == pytest.approx(truth.delta2_s, abs=8e-6)
