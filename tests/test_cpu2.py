@@ -149,9 +149,10 @@ def test_mras_converges_to_the_true_zeta_from_the_start_value(kind, zeta):
 
 
 def test_gain_drops_to_low_after_five_small_steps():
+    """γ_n = 0.12 until five events in a row move ζ̂ by less than 0.01, then 0.03 [P]."""
     state = mras.MrasState()
     big = mras.update(state, 1.0)
-    assert big.zeta == pytest.approx(state.zeta + mras.HIGH_GAIN)
+    assert big.zeta == pytest.approx(1.8 + 0.12, rel=1e-12)
     assert big.small_steps == 0 and not big.converged
     for k in range(1, 6):
         assert not state.converged
@@ -159,7 +160,7 @@ def test_gain_drops_to_low_after_five_small_steps():
         assert state.small_steps == k
     assert state.converged
     after = mras.update(state, 1.0)
-    assert after.zeta == pytest.approx(state.zeta + mras.LOW_GAIN)
+    assert after.zeta == pytest.approx(state.zeta + 0.03, rel=1e-12)
     assert after.converged  # a large step does not undo convergence
 
 
@@ -172,10 +173,12 @@ def test_a_large_step_restarts_the_count_of_small_ones():
 
 
 def test_estimate_stays_inside_its_bounds():
+    """ζ̂ is held within [0.2, 5]: a damping ratio outside it is no valve's."""
     state = mras.update(mras.MrasState(), -100.0)
-    assert state.zeta == mras.ZETA_BOUNDS[0]
+    assert state.zeta == 0.2
     state = mras.update(mras.MrasState(), 100.0)
-    assert state.zeta == mras.ZETA_BOUNDS[1]
+    assert state.zeta == 5.0
+    assert mras.update(replace(mras.MrasState(), zeta=4.9), 0.5).zeta == pytest.approx(4.96, rel=1e-12)
 
 
 @pytest.mark.parametrize("step", [math.nan, math.inf, -math.inf])
@@ -185,7 +188,15 @@ def test_non_finite_step_changes_nothing(step):
 
 
 def test_short_window_gives_no_step():
-    assert mras.window_step(1.5, WN, np.zeros(2), 0.0, 0.0, 0.0, 0.0, 0.0, DT) == 0.0
+    """Fewer than three samples carry no slope to fit: no step; three do."""
+    y, y0, u, pulse = _com_window(1.33, "close")
+    assert mras.window_step(1.5, WN, y[:2], y0, 0.0, u, pulse, 0.0, DT) == 0.0
+    assert mras.window_step(1.5, WN, y[:3], y0, 0.0, u, pulse, 0.0, DT) < 0.0  # ζ̂ too high: a step down
+
+
+def test_a_window_without_sensitivity_gives_no_step():
+    """A COM at rest on its equilibrium with no input does not depend on ζ: s ≡ 0, nothing to learn."""
+    assert mras.window_step(1.5, WN, np.full(50, 1e-4), 0.0, 0.0, 0.0, 0.0, 0.0, DT) == 0.0
 
 
 # -- the core, driven by a noise-free plant ---------------------------------------------
