@@ -177,6 +177,15 @@ def test_exact_feedforward_gives_the_target_com_peak(x_mm, zeta, diff_ms):
     assert abs(peak - x) < 1e-6
 
 
+def test_a_lift_beyond_the_static_lift_asks_for_the_longest_first_order_pulse():
+    """x_d ≥ x_ss is never reached by the first-order model: the pulse for 99.9 % of x_ss is used."""
+    longest = control.lift_feedforward_s("first", 0.999 * X_SS, 1.14, NOMINAL, X_SS, 2.5e-3)
+    for beyond in (X_SS, 1.2 * X_SS):
+        assert control.lift_feedforward_s("first", beyond, 1.14, NOMINAL, X_SS, 2.5e-3) == longest
+    assert math.isfinite(longest) and longest > control.lift_feedforward_s("first", 0.9 * X_SS, 1.14, NOMINAL,
+                                                                          X_SS, 2.5e-3)
+
+
 def test_unknown_feedforward_reading_is_refused():
     with pytest.raises(ValueError, match="reading"):
         control.lift_feedforward_s("second", 9e-3, 1.1, NOMINAL, X_SS, 2.5e-3)
