@@ -57,6 +57,21 @@ def test_the_first_event_draws_the_drifts_from_their_stationary_law_and_the_whit
         assert abs(np.mean(values)) < 5.0 * np.std(values) / math.sqrt(N)
 
 
+def test_the_terms_of_an_event_are_independent_but_for_the_shared_delay_terms():
+    """δ1 and δ2 share the common mode (+50²) and the drift with opposite halves (−60²):
+    correlation (2500 − 3600) µs² / (78.3 µs)²; every other pair is uncorrelated, at the first
+    event and at one 300 s later (the drifts then mostly new draws)."""
+    names = ("delta1_offset_s", "delta2_offset_s", "delta1_off_offset_s", "supply_factor", "friction_factor",
+             "short_lag_normal")
+    expected = np.eye(len(names))
+    sigma = math.sqrt(60e-6**2 + 50e-6**2 + 6e-6**2)
+    expected[0, 1] = expected[1, 0] = (50e-6**2 - 60e-6**2) / sigma**2
+    draws = _draws((0.0, 300.0))
+    for k in (0, 1):
+        corr = np.corrcoef(np.array([[getattr(d[k], name) for name in names] for d in draws]).T)
+        assert np.max(np.abs(corr - expected)) < 5.0 / math.sqrt(N), (k, np.round(corr - expected, 3))
+
+
 def test_friction_varies_by_20_percent_and_is_never_negative(at_start):
     friction = np.array([v.friction_factor for v in at_start])
     assert friction.min() >= 0.0
