@@ -185,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             if not session.exists():
                 print(f"no run of {args.name} yet: {session} is missing", file=sys.stderr)
                 return 2
+            config.write_text(_config(args.name, targets[args.name]))  # the selection as it is now
             db = sqlite3.connect(session)
             db.execute("DELETE FROM work_results WHERE test_outcome = 'SURVIVED'")
             db.commit()
