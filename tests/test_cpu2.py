@@ -88,6 +88,26 @@ def test_detects_the_whole_delay_within_20us_with_plant_noise():
     assert max(errors) < 20e-6
 
 
+def test_detects_the_electrical_delay_within_20us_with_plant_noise():
+    """Noise must not fake the first peak: it is where the next three samples all lie lower."""
+    errors = []
+    for delta_e40_s, delta_m_s, temp_c in _delay_grid():
+        for seed in range(5):
+            trace, delta_e, _ = _coil_trace(delta_e40_s, delta_m_s, temp_c, noise_seed=seed)
+            errors.append(abs(detect_delays(trace, DT)[0] - delta_e))
+    assert max(errors) < 20e-6
+
+
+def test_a_trace_with_one_peak_gives_the_whole_delay_and_no_electrical_delay():
+    """An armature that does not move leaves no dip: a plain RL rise to 3 ms, then the hold."""
+    t = np.arange(N_COIL) * DT
+    rise = 3.0 * (1.0 - np.exp(-t / 1e-3))
+    trace = np.where(t < 3e-3, rise, 1.0 + (3.0 * (1.0 - math.exp(-3.0)) - 1.0) * np.exp(-(t - 3e-3) / 0.3e-3))
+    found_e, found = detect_delays(trace, DT)
+    assert math.isnan(found_e)
+    assert found == pytest.approx(3e-3, abs=DT)
+
+
 @settings(max_examples=80, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), **DELAYS)
 def test_detects_any_whole_delay_within_20us_with_plant_noise(seed, delta_e40_ms, delta_m_ms, temp_c):
@@ -96,8 +116,10 @@ def test_detects_any_whole_delay_within_20us_with_plant_noise(seed, delta_e40_ms
     assert abs(found - (delta_e + delta_m)) < 20e-6
 
 
-@pytest.mark.parametrize("trace", [np.zeros(N_COIL), np.zeros(5), np.full(N_COIL, np.nan), np.full(N_COIL, 0.3)])
+@pytest.mark.parametrize("trace", [np.zeros(N_COIL), np.zeros(5), np.full(N_COIL, np.nan), np.full(N_COIL, 0.3),
+                                   _coil_trace(1.0e-3, 2.5e-3, 40.0)[0][:11]])
 def test_no_signature_gives_nan(trace):
+    """No current, no trace, a flat one, or 11 samples (0.44 ms) of a rise: too short for two peaks."""
     found_e, found = detect_delays(trace, DT)
     assert math.isnan(found_e) and math.isnan(found)
 
