@@ -408,6 +408,23 @@ def test_release_time_dates_a_free_fall_within_one_sample(level_mm, k6, frac, sa
     assert abs(release_time(lift, 10, WN * WN * (level - X_E0), DT) - t6) < DT
 
 
+def test_a_slide_slower_than_a_free_fall_is_not_the_release():
+    """Dropping 50 % of what a fall from rest covers over the detection span (148 µm from 9 mm),
+    above the 90 µm floor: a slide, not the release; the fall that follows is."""
+    level = 9e-3
+    accel = WN * WN * (level - X_E0)
+    span_fall = 0.5 * accel * (8 * DT) ** 2
+    k = np.arange(600)
+    slide = np.clip(k - 50, 0, 30) * 0.5 * span_fall / 8  # 30 samples at half the pace, then level again
+    lift = level - slide
+    assert 90e-6 < 0.5 * span_fall < 0.6 * span_fall
+    assert math.isnan(release_time(lift, 10, accel, DT))
+    t6 = 300.4 * DT
+    t = k * DT
+    lift = np.where(t > t6, lift - 0.5 * accel * (t - t6) ** 2, lift).clip(0.0, None)
+    assert abs(release_time(lift, 10, accel, DT) - t6) < DT
+
+
 def test_release_time_is_nan_without_a_fall():
     plateau = np.full(400, 9e-3) - np.linspace(0.0, 100e-6, 400)  # sag only
     assert math.isnan(release_time(plateau, 0, WN * WN * (9e-3 - X_E0), DT))
@@ -455,6 +472,9 @@ def test_ring_window_reads_back_what_ring_write_stored_across_the_wrap():
     assert np.array_equal(ring_window(ring, 12, 21), values)
     assert np.array_equal(ring_window(ring, 14, 17), values[2:6])
     assert np.array_equal(ring[:6], values[4:])
+    # far along the timeline, a window that does not wrap is the ring's own slice
+    ring_write(ring, 16 * 1000 + 3, values[:7])
+    assert np.array_equal(ring_window(ring, 16 * 1000 + 3, 16 * 1000 + 9), values[:7])
 
 
 @pytest.mark.parametrize("rising", [True, False])
