@@ -173,8 +173,55 @@ def test_exact_feedforward_gives_the_target_com_peak(x_mm, zeta, diff_ms):
     lag = control.lift_feedforward_s("exact", x, zeta, NOMINAL, X_SS, diff)
     pulse = lag - diff
     assert 0.0 < pulse < 0.012
-    peak = com.pulse_peak(zeta, WN, -X_E0, X_SS - X_E0, pulse) + X_E0
+    peak = _com_pulse_peak_by_scipy(zeta, -X_E0, X_SS - X_E0, pulse) + X_E0
     assert abs(peak - x) < 1e-6
+
+
+def _com_pulse_peak_by_scipy(zeta: float, y0: float, u: float, pulse_s: float) -> float:
+    """Peak of ÿ + 2ζω_n ẏ + ω_n² y = ω_n² u(t), u a pulse of width ``pulse_s``, from rest at y0:
+    scipy's integrator through the pulse, then on until ẏ = 0 (an independent oracle)."""
+    from scipy.integrate import solve_ivp
+
+    def com_ode(height):
+        return lambda t, z: [z[1], WN * WN * (height - z[0]) - 2.0 * zeta * WN * z[1]]
+
+    def stops(t, z):
+        return z[1]
+
+    on = solve_ivp(com_ode(u), (0.0, pulse_s), [y0, 0.0], events=stops, rtol=1e-12, atol=1e-15)
+    y, v = on.y[0, -1], on.y[1, -1]
+    peak = max([y0, y] + [float(z[0]) for z in on.y_events[0]])  # an overshoot within the pulse
+    if v <= 0.0:
+        return peak
+    stops.terminal = True
+    off = solve_ivp(com_ode(0.0), (0.0, 0.05), [y, v], events=stops, rtol=1e-12, atol=1e-15)
+    return max(peak, float(off.y_events[0][0][0]))
+
+
+@settings(max_examples=40, deadline=None)
+@given(zeta=st.floats(0.5, 2.5), pulse_ms=st.floats(0.2, 8.0))
+def test_the_com_pulse_peak_is_the_peak_of_the_second_order_model(zeta, pulse_ms):
+    peak = com.pulse_peak(zeta, WN, -X_E0, X_SS - X_E0, pulse_ms * 1e-3)
+    # the peak is taken on the 10 µs steps, so it may lie below the true one by ½·ÿ·(5 µs)²:
+    # up to 0.3 µm here (the sensor's quantum is 15 µm)
+    expected = _com_pulse_peak_by_scipy(zeta, -X_E0, X_SS - X_E0, pulse_ms * 1e-3)
+    assert expected - 3e-7 <= peak <= expected + 1e-9
+
+
+@pytest.mark.parametrize("zeta", [0.8, 1.14, 1.8])
+@pytest.mark.parametrize(("y0", "u", "pulse_s"), [(-X_E0, X_SS - X_E0, 2.5e-3), (9e-3 - X_E0, 0.0, 0.0)])
+def test_the_com_sensitivity_is_the_derivative_in_zeta(zeta, y0, u, pulse_s):
+    """s = ∂y/∂ζ, against a central difference of two simulations at ζ ± 1e-5."""
+    n, eps = 150, 1e-5
+    outputs = {}
+    for z in (zeta - eps, zeta, zeta + eps):
+        y, sens = np.empty(n), np.empty(n)
+        com.simulate(z, WN, y0, 0.0, u, pulse_s, 0.0, TICK_S, n, 4, y, sens)
+        outputs[z] = (y, sens)
+    difference = (outputs[zeta + eps][0] - outputs[zeta - eps][0]) / (2.0 * eps)
+    sens = outputs[zeta][1]
+    assert np.max(np.abs(sens - difference)) < 1e-6 * np.max(np.abs(sens))
+    assert np.max(np.abs(sens)) > 1e-4  # a real sensitivity, not two zeros agreeing
 
 
 def test_a_lift_beyond_the_static_lift_asks_for_the_longest_first_order_pulse():
