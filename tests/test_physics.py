@@ -432,3 +432,29 @@ def test_the_coil_traces_carry_the_events_true_delays():
         coil2 = frames[c].coil2_a[10 + 125:10 + 125 + 87]
         assert detect_delays(coil1, TICK_S)[1] == pytest.approx(truth.delta1_s, abs=8e-6)
         assert detect_delays(coil2, TICK_S)[1] == pytest.approx(truth.delta2_s, abs=8e-6)
+
+
+@pytest.mark.parametrize(("rpm", "lag_s"), [(1200, 3.4e-3), (1200, 5.0e-3), (5000, 5.0e-3)])
+def test_the_truth_record_agrees_with_the_trajectory_it_was_taken_from(rpm, lag_s):
+    """The record's times lie between the two ticks the sampled trajectory crosses between, and
+    its area is the trajectory's integral (the samples summed, within the rectangle rule's error)."""
+    x, rec, _ = _one_event(physics.advance, rpm, lag_s, 2, n_ticks=1000 if rpm == 1200 else 500)
+    t = np.arange(x.shape[0]) * TICK_S
+    k_open = int(np.argmax(x > ACTUATOR.open_threshold_m))
+    assert t[k_open - 1] <= rec[physics.R_OPEN_T] <= t[k_open]
+    k_peak = int(np.argmax(x))
+    after_peak = np.flatnonzero((np.arange(x.shape[0]) > k_peak) & (x < ACTUATOR.damper_height_m))
+    k_damper = int(after_peak[0])
+    assert t[k_damper - 1] <= rec[physics.R_DAMPER_T] <= t[k_damper]
+    k_seat = int(np.flatnonzero((np.arange(x.shape[0]) > k_peak) & (x == 0.0))[0])
+    assert t[k_seat - 1] <= rec[physics.R_SEAT_T] <= t[k_seat]
+    assert rec[physics.R_PEAK_X] == pytest.approx(x.max(), abs=2e-6)
+    assert rec[physics.R_AREA] == pytest.approx(float(np.sum(x)) * TICK_S, rel=2e-3)
+
+
+def test_resting_on_the_stroke_stop_the_valve_does_not_move():
+    """An 8 ms lag holds the air on past the stop: there the displacement is the stop and the
+    velocity zero, not a velocity the stop merely hides."""
+    x, _, state = _one_event(physics.advance, 1200, 8e-3, 2, n_ticks=220)  # 8.8 ms: air still on
+    assert x[-1] == STOP_M and state[physics.S_X] == STOP_M
+    assert state[physics.S_V] == 0.0
