@@ -458,3 +458,14 @@ def test_resting_on_the_stroke_stop_the_valve_does_not_move():
     x, _, state = _one_event(physics.advance, 1200, 8e-3, 2, n_ticks=220)  # 8.8 ms: air still on
     assert x[-1] == STOP_M and state[physics.S_X] == STOP_M
     assert state[physics.S_V] == 0.0
+
+
+def test_a_senseless_edge_is_refused_alone_and_the_rest_of_its_schedule_applies():
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_schedule(_schedule([10, 20, 135, 635, 235], [1, 3, 2, 1, 2], [1, 1, 1, 0, 0]))  # channel 3
+    assert plant.rejected_commands == 1 and plant.interlock_trips == 0
+    frame, _ = plant.step(2500)
+    # the edges after it came through: a 5 ms lag (9 mm, not the 11.5 mm stop), solenoid 1 off
+    # by its own edge (no interlock trip)
+    assert frame.lift_m.max() == pytest.approx(8.99e-3, abs=0.15e-3)
+    assert plant.interlock_trips == 0
