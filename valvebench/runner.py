@@ -136,11 +136,56 @@ class LockstepError(RuntimeError):
     """The plant reached its horizon and no controller moved it."""
 
 
+def group_count(scenario: Scenario) -> int:
+    """Groups of a run of ``scenario``: ``statistics.groups``, or 1."""
+    return scenario.statistics.groups if scenario.statistics is not None else 1
+
+
+@dataclass
+class GroupResult:
+    """What one group of a batch run produced (`run_group`)."""
+
+    cycles: dict[str, np.ndarray]
+    sim_s: float
+    deadline_misses: int
+    interlock_trips: int
+    rejected: int
+
+
+def run_group(scenario: Scenario, group: int, frame_ticks: int | None = None,
+              progress: Callable[[int], None] | None = None, tracer: Tracer = NULL_TRACER,
+              log: CycleLog | None = None) -> GroupResult:
+    """Run group ``group`` of ``scenario`` alone: the cores seeded ``scenario.seed + group``.
+
+    A group depends on nothing but the scenario and its index, so groups may run in any
+    order, in any process; `merge_groups` joins them into the run `run_inproc` makes.
+    ``progress(done)`` is called with the cycles reported so far; ``log``, if given,
+    is the `CycleLog` the group fills (a caller that reads it midway passes its own).
+    """
+    seed = scenario.seed + group
+    cores = build_cores(scenario, seed)
+    log = log if log is not None else CycleLog(group=group)
+    tracer.begin_run(f"group {group}, seed {seed}")
+    run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
+    return GroupResult(log.columns(scenario.cycles), log.sim_s(), cores.plant.late_edges + cores.cpu2.late_commands,
+                       cores.plant.interlock_trips, cores.plant.rejected_commands + cores.cpu2.rejected_commands)
+
+
+def merge_groups(groups: list[GroupResult], wall_s: float) -> RunResult:
+    """The run of groups 0, 1, … (in that order): columns concatenated, times and counts summed."""
+    merged = {k: np.concatenate([g.cycles[k] for g in groups]) for k in CYCLE_COLUMNS}
+    sim_s = 0.0
+    for g in groups:
+        sim_s += g.sim_s
+    return RunResult(merged, sim_s, wall_s, sum(g.deadline_misses for g in groups),
+                     sum(g.interlock_trips for g in groups), sum(g.rejected for g in groups))
+
+
 def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
                frame_ticks: int | None = None, tracer: Tracer = NULL_TRACER,
                checkpoint: Callable[[dict[str, np.ndarray], float], None] | None = None,
                checkpoint_every: int = 100) -> RunResult:
-    """Run ``scenario`` (every group) with the cores in this process.
+    """Run ``scenario`` (every group, one after another) with the cores in this process.
 
     ``frame_ticks``: plant frame size, by default ``INPROC_FRAME_TICKS`` (100 ms);
     results do not depend on it (a test checks), so in process large frames
@@ -151,14 +196,11 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
     ``checkpoint(columns, sim_s)`` is called with everything so far every
     ``checkpoint_every`` cycles, so that a run killed midway leaves a report.
     """
-    groups = scenario.statistics.groups if scenario.statistics is not None else 1
+    groups = group_count(scenario)
     total = groups * scenario.cycles
-    columns: list[dict[str, np.ndarray]] = []
-    sim_s = 0.0
-    misses = trips = rejected = 0
+    done_groups: list[GroupResult] = []
     t_wall = time.perf_counter()
     for g in range(groups):
-        cores = build_cores(scenario, scenario.seed + g)
         log = CycleLog(group=g)
         done_before = g * scenario.cycles
 
@@ -166,19 +208,12 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
             if on_cycle is not None:
                 on_cycle(done_before + done, total)
             if checkpoint is not None and done % checkpoint_every == 0 and done < scenario.cycles:
-                so_far = [*columns, log.columns(done)]
-                checkpoint({k: np.concatenate([c[k] for c in so_far]) for k in CYCLE_COLUMNS}, sim_s + log.sim_s())
+                so_far = [*(r.cycles for r in done_groups), log.columns(done)]
+                sim_s = sum((r.sim_s for r in done_groups), 0.0) + log.sim_s()
+                checkpoint({k: np.concatenate([c[k] for c in so_far]) for k in CYCLE_COLUMNS}, sim_s)
 
-        tracer.begin_run(f"group {g}, seed {scenario.seed + g}")
-        run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
-        columns.append(log.columns(scenario.cycles))
-        sim_s += log.sim_s()
-        misses += cores.plant.late_edges + cores.cpu2.late_commands
-        trips += cores.plant.interlock_trips
-        rejected += cores.plant.rejected_commands + cores.cpu2.rejected_commands
-    wall = time.perf_counter() - t_wall
-    merged = {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
-    return RunResult(merged, sim_s, wall, misses, trips, rejected)
+        done_groups.append(run_group(scenario, g, frame_ticks, progress, tracer, log))
+    return merge_groups(done_groups, time.perf_counter() - t_wall)
 
 
 def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
