@@ -164,6 +164,91 @@ def _print_outcome(rep: dict, out: Path) -> None:
 
 
 @main.command()
+@click.argument("scenarios", nargs=-1, required=True)
+@click.option("--seeds", default=None,
+              help="Seeds of every scenario: 7, 1:20 (20 included), 1:96:5 (step 5) or a comma list of those "
+                   "(default: each scenario's own seed).")
+@click.option("--cycles", type=click.IntRange(min=1), default=None, help="Shorten every run to this many cycles per group.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/campaign"),
+              show_default=True, help="Output folder: campaign.json, summary.md, spread plots, runs/*/report.json.")
+@click.option("--workers", type=click.IntRange(1, 1024), default=None,
+              help="Worker processes on this machine (default: one per core).")
+@click.option("--scheduler", default=None, help="Run on the Dask cluster of this scheduler (tcp://HOST:8786).")
+@click.option("--dask-local", "dask_local", type=click.IntRange(1, 1024), default=None,
+              help="Run on a Dask LocalCluster of this many worker processes started here.")
+@click.option("--retries", type=click.IntRange(0, 10), default=None,
+              help="Times a task whose worker died is run again (default 2; a scheduler's own setting applies).")
+@click.option("--plots/--no-plots", default=True, show_default=True, help="Draw spread-*.png.")
+@click.option("--json", "as_json", is_flag=True, help="Print campaign.json instead of the summary's headline.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, out_dir: Path, workers: int | None,
+             scheduler: str | None, dask_local: int | None, retries: int | None, plots: bool, as_json: bool,
+             progress: bool) -> None:
+    """Run SCENARIOS (built-in names or TOML files) at many seeds, in process on every core or on a
+    Dask cluster, and aggregate: per figure its spread over the seeds, the expectations' pass rates.
+
+    Exit codes: 0 every run met every expectation, 1 one did not, 2 bad input (nothing run),
+    3 a run could not complete (the aggregate of the others is written), 130 interrupted.
+    """
+    from valvebench import campaign as campaign_mod
+
+    if scheduler is not None and dask_local is not None:
+        _fail_input("--scheduler and --dask-local are two clusters: give one")
+    if workers is not None and (scheduler is not None or dask_local is not None):
+        _fail_input("--workers sizes the local pool; a Dask cluster has its own workers")
+    if retries is not None and scheduler is not None:
+        _fail_input("--retries does not apply to --scheduler: the scheduler's distributed.scheduler.allowed-failures"
+                    " does")
+    retries = campaign_mod.DEFAULT_RETRIES if retries is None else retries
+    try:
+        seed_list = campaign_mod.parse_seeds(seeds) if seeds is not None else None
+    except ValueError as exc:
+        _fail_input(f"--seeds {exc}")
+    try:
+        entries = campaign_mod.plan([load_scenario(name) for name in scenarios], seed_list, {"cycles": cycles})
+    except ValueError as exc:  # a ScenarioError too
+        _fail_input(str(exc))
+    if scheduler is not None or dask_local is not None:
+        executor = campaign_mod.DaskExecutor(scheduler, dask_local, retries)
+    else:
+        executor = campaign_mod.LocalPool(workers, retries)
+    import signal as signal_mod
+
+    def interrupt(signum, frame) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal_mod.signal(signal_mod.SIGTERM, interrupt)  # like Ctrl-C: the runs done so far are aggregated
+    label = f"campaign, {len(entries)} runs"
+    try:
+        if progress:
+            result = _with_progress(label, lambda on_step: campaign_mod.run_campaign(entries, executor, on_step, out_dir))
+        else:
+            result = campaign_mod.run_campaign(entries, executor, None, out_dir)
+    except campaign_mod.ExecutorError as exc:
+        _fail_input(str(exc))
+    summary = campaign_mod.write_campaign(out_dir, result, plots)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False))
+    else:
+        from valvebench.campaign.outputs import headline
+
+        click.echo(headline(summary))
+        for variant in summary["variants"]:
+            click.echo(f"  {variant['name']}: {variant['runs_passed']}/{variant['runs']} runs met every expectation"
+                       + (f"; failed seeds {', '.join(map(str, variant['failed_seeds']))}" if variant["failed_seeds"]
+                          else "")
+                       + (f"; {len(variant['incomplete'])} did not complete" if variant["incomplete"] else ""))
+        click.echo(f"summary in {out_dir / 'summary.md'}")
+    for run, error in sorted(result.errors.items()):
+        if not result.interrupted:
+            click.echo(f"error: {result.entries[run].folder}: {error}", err=True)
+    if result.interrupted:
+        click.echo(f"interrupted; the aggregate of the {len(result.reports)} runs done is in {out_dir}", err=True)
+        sys.exit(130)
+    sys.exit(0 if result.passed else 3 if not result.complete else 1)
+
+
+@main.command()
 @click.option("--rpm", default="1200", show_default=True, help="Engine speed(s): 1200, 1200,5000 or START:STOP:STEP.")
 @click.option("--oil-temp", default="40", show_default=True, help="Oil temperature(s) in °C, same forms.")
 @click.option("--lag-ms", default="3.0:5.8:0.4", show_default=True, help="Solenoid lag(s) in ms, same forms.")

@@ -74,12 +74,13 @@ _BETTER_TEXT = {LOWER: "lower is better", HIGHER: "higher is better", CLOSER: "c
 WORST_GROUP = "worst group"
 """The subject that stands for all statistics groups: the largest 3σ, the smallest valid fraction."""
 
-_SUBJECT_METRICS = {
+SUBJECT_METRICS = {
     "run": RUN_METRICS,
     "level": LEVEL_METRICS,
     "group": (*GROUP_METRICS, "valid_fraction"),
     "worst": ("sigma3_mm", "area_sigma3_pct", "valid_fraction"),
 }
+"""The metrics of each kind of subject (`report_subjects`), in the order they are shown."""
 _WORST_OF = {"sigma3_mm": max, "area_sigma3_pct": max, "valid_fraction": min}
 
 
@@ -179,7 +180,7 @@ def _worst_group(report: Mapping[str, Any]) -> dict[str, Any] | None:
     return entry
 
 
-def _subjects(report: Mapping[str, Any]) -> dict[str, tuple[str, Mapping[str, Any]]]:
+def report_subjects(report: Mapping[str, Any]) -> dict[str, tuple[str, Mapping[str, Any]]]:
     """A report's subjects in order: name → (kind, entry holding the metrics)."""
     subjects: dict[str, tuple[str, Mapping[str, Any]]] = {"run": ("run", report)}
     subjects.update((name, ("level", entry)) for name, entry in level_subjects(report))
@@ -190,7 +191,7 @@ def _subjects(report: Mapping[str, Any]) -> dict[str, tuple[str, Mapping[str, An
     return subjects
 
 
-def _paper_value(kind: str, entry: Mapping[str, Any], metric: str, figures: Mapping[str, Any]) -> Any:
+def paper_value(kind: str, entry: Mapping[str, Any], metric: str, figures: Mapping[str, Any]) -> Any:
     """The paper's figure for this subject and metric (a number, or None where the paper gives none).
 
     Cycles to within 0.5 mm: for steps between closed-loop levels; the maximum
@@ -268,7 +269,7 @@ def compare_reports(runs: Sequence[tuple[str, Mapping[str, Any]]],
     labels = run_labels(len(runs))
     reports = [report for _, report in runs]
     figures = [paper_figures(report["scenario"]["rpm"]) for report in reports]
-    subjects = [_subjects(report) for report in reports]
+    subjects = [report_subjects(report) for report in reports]
     baseline = labels[0]
     run_entries = [
         {"label": label, "path": where, "name": report["name"], "seed": report["seed"],
@@ -287,7 +288,7 @@ def compare_reports(runs: Sequence[tuple[str, Mapping[str, Any]]],
             not_compared.append({"subject": name, "metric": None, "runs": missing,
                                  "reason": f"only in {', '.join(present)}"})
         kind = next(run_subjects[name][0] for run_subjects in subjects if name in run_subjects)
-        for metric in _SUBJECT_METRICS[kind]:
+        for metric in SUBJECT_METRICS[kind]:
             row = _row(name, metric, labels, subjects, figures)
             rows.append(row)
             not_compared += [{"subject": name, "metric": metric, "runs": [label], "reason": reason}
@@ -327,7 +328,7 @@ def _row(name: str, metric: str, labels: Sequence[str], subjects: Sequence[Mappi
         refs[label] = entry.get("ref_mm") if kind != "run" else None
         if values[label] is None:
             reasons[label] = entry.get("unevaluated", {}).get(metric, "not evaluated")
-        paper[label] = _paper_value(kind, entry, metric, figure)
+        paper[label] = paper_value(kind, entry, metric, figure)
     base = values[labels[0]]
     differences, relative, worse_by, change = {}, {}, {}, {}
     for label in labels[1:]:
