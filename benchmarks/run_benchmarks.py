@@ -3,6 +3,7 @@
     python benchmarks/run_benchmarks.py inproc      # RTF in process vs a fine-step pure-Python plant
     python benchmarks/run_benchmarks.py zenoh       # RTF lockstep over Zenoh vs in process
     python benchmarks/run_benchmarks.py realtime --rpm 5000 --duration 300 [--runs 5]
+    python benchmarks/run_benchmarks.py campaign    # campaign runs/min: 1 core, every core, a 2-worker LocalCluster
 
 Each prints a JSON object; ``--out FILE`` writes it too. Timings are wall-clock
 on a shared machine: compare the ratios measured in one run, not across runs.
@@ -181,6 +182,50 @@ def realtime_run(args, log_dir: Path) -> dict:
     }
 
 
+def bench_campaign(args) -> dict:
+    """Runs per minute of one campaign on 1 worker, on every core and on a 2-worker Dask LocalCluster.
+
+    Runs per minute count from the workers being up to the last report; ``startup_s`` is
+    the time to start them (the local pool's first start includes its fork server's).
+    The executors take turns ``--repeat`` times and each keeps its best, which a
+    machine shared with other work needs. Then one statistics run, its groups the tasks,
+    on 1 worker and on every core.
+    """
+    from valvebench.campaign import DaskExecutor, LocalPool, default_workers, parse_seeds, plan, run_campaign, summary_of
+
+    entries = plan([load_scenario(name) for name in args.scenarios], parse_seeds(args.seeds))
+    cores = default_workers()
+    makers = {"1_core": lambda: LocalPool(1), "all_cores": lambda: LocalPool(cores),
+              "local_cluster_2": lambda: DaskExecutor(local_workers=2)}
+    out = {"benchmark": f"campaign of {', '.join(args.scenarios)} × seeds {args.seeds}", "machine": machine(),
+           "runs": len(entries), "cores": cores, "repeat": args.repeat}
+    aggregates = {}
+    for _ in range(args.repeat):
+        for name, make in makers.items():
+            campaign = run_campaign(entries, make())
+            if not campaign.complete:
+                raise SystemExit(f"campaign benchmark: {name}: {len(campaign.errors)} runs did not complete: "
+                                 f"{next(iter(campaign.errors.values()))}")
+            ex = campaign.execution
+            per_min = 60.0 * len(entries) / (ex["wall_s"] - ex["startup_s"])
+            if per_min > out.get(f"runs_per_min_{name}", 0.0):
+                out[f"runs_per_min_{name}"] = per_min
+                out[f"startup_s_{name}"] = ex["startup_s"]
+            aggregates[name] = summary_of(campaign)["variants"]
+    out["speedup_all_cores_vs_1_core"] = out["runs_per_min_all_cores"] / out["runs_per_min_1_core"]
+    out["speedup_local_cluster_2_vs_1_core"] = out["runs_per_min_local_cluster_2"] / out["runs_per_min_1_core"]
+    out["identical_aggregates"] = all(a == aggregates["1_core"] for a in aggregates.values())
+    groups = plan([load_scenario(args.groups_scenario)])
+    for _ in range(args.repeat):
+        for name, workers in (("1_core", 1), ("all_cores", cores)):
+            ex = run_campaign(groups, LocalPool(workers)).execution
+            wall = ex["wall_s"] - ex["startup_s"]
+            out[f"groups_run_wall_s_{name}"] = min(wall, out.get(f"groups_run_wall_s_{name}", wall))
+    out["groups_run"] = f"{args.groups_scenario}, {ex['tasks']} groups"
+    out["groups_run_speedup_all_cores_vs_1_core"] = out["groups_run_wall_s_1_core"] / out["groups_run_wall_s_all_cores"]
+    return out
+
+
 def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -205,10 +250,16 @@ def main() -> None:
                    help="Let idle cores halt (the kernel's default) instead of polling while the bench runs.")
     p.add_argument("--placement", choices=list(REALTIME_PLACEMENTS), default="shared",
                    help="shared: all three services on one core; split: the plant on one, the controllers on another.")
+    p = sub.add_parser("campaign")
+    p.add_argument("--scenarios", nargs="+", default=["paper-steps-1200", "paper-steps-5000"])
+    p.add_argument("--seeds", default="1:4")
+    p.add_argument("--groups-scenario", default="paper-cl-1200", help="A statistics scenario: one run, split by group.")
+    p.add_argument("--repeat", type=positive_int, default=1, help="Turns of each executor; each keeps its best.")
     for p in sub.choices.values():
         p.add_argument("--out", default=None)
     args = parser.parse_args()
-    result = {"inproc": bench_inproc, "zenoh": bench_zenoh, "realtime": bench_realtime}[args.which](args)
+    result = {"inproc": bench_inproc, "zenoh": bench_zenoh, "realtime": bench_realtime,
+              "campaign": bench_campaign}[args.which](args)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

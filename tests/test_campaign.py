@@ -267,3 +267,9 @@ def test_bad_input_exits_2_with_a_message_and_runs_nothing(tmp_path: Path, args:
     assert result.returncode == 2, result.stdout + result.stderr
     assert message in result.stderr and "Traceback" not in result.stderr
     assert not out.exists()
+
+
+def test_an_output_folder_that_cannot_be_written_is_bad_input(tmp_path: Path) -> None:
+    (tmp_path / "a-file").write_text("")
+    result = cli("campaign", "paper-steps-5000", "--out", str(tmp_path / "a-file" / "out"), "--no-progress")
+    assert result.returncode == 2 and "cannot write to" in result.stderr and "Traceback" not in result.stderr

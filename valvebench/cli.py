@@ -208,6 +208,14 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
         entries = campaign_mod.plan([load_scenario(name) for name in scenarios], seed_list, {"cycles": cycles})
     except ValueError as exc:  # a ScenarioError too
         _fail_input(str(exc))
+    created = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".campaign-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        _fail_input(f"cannot write to {out_dir}: {exc.strerror or exc}")
     if scheduler is not None or dask_local is not None:
         executor = campaign_mod.DaskExecutor(scheduler, dask_local, retries)
     else:
@@ -218,13 +226,16 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
         raise KeyboardInterrupt
 
     signal_mod.signal(signal_mod.SIGTERM, interrupt)  # like Ctrl-C: the runs done so far are aggregated
-    label = f"campaign, {len(entries)} runs"
+    n_tasks = len(campaign_mod.tasks_of(entries))
+    label = f"campaign, {len(entries)} runs" + (f" ({n_tasks} groups)" if n_tasks != len(entries) else "")
     try:
         if progress:
             result = _with_progress(label, lambda on_step: campaign_mod.run_campaign(entries, executor, on_step, out_dir))
         else:
             result = campaign_mod.run_campaign(entries, executor, None, out_dir)
     except campaign_mod.ExecutorError as exc:
+        for folder in created:  # nothing ran: leave nothing behind
+            folder.rmdir()
         _fail_input(str(exc))
     summary = campaign_mod.write_campaign(out_dir, result, plots)
     if as_json:
