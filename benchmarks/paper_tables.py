@@ -4,8 +4,8 @@
                                       [--workers N | --dask-local N | --scheduler tcp://HOST:8786]
 
 Without ``--seeds`` each scenario runs at its own seed (one run each) and a cell is that
-run's figure; with seeds, a cell is the median over the seeds and the 5th–95th percentiles
-in brackets. The paper's figures are those of ``valvebench/report/paper_figures.toml``. The
+run's figure; with seeds, a cell is the median over the seeds, and in brackets the 5th–95th
+percentiles and the worst seed's figure. The paper's figures are those of ``valvebench/report/paper_figures.toml``. The
 Markdown it prints is what README.md quotes; the campaign's folder (``campaign.json``,
 ``summary.md``, spread plots, each run's ``report.json``) is ``--out``.
 
@@ -43,11 +43,15 @@ def figure(variant: dict[str, Any], pick: Pick) -> dict[str, Any]:
 
 
 def cell(f: dict[str, Any], digits: int) -> str:
-    """A figure's median, with its 5–95 % range when there are several seeds."""
+    """A figure's median, with its 5–95 % range and its worst when there are several seeds."""
     def fmt(value: Any) -> str:
         return "—" if value is None else number(value) if digits == 0 else f"{value:.{digits}f}"
 
-    text = fmt(f["median"]) if f["n"] == 1 else f"{fmt(f['median'])} [{fmt(f['p5'])}–{fmt(f['p95'])}]"
+    if f["n"] == 1:
+        text = fmt(f["median"])
+    else:
+        worst = f", worst {fmt(f['worst'])}" if f["worst"] is not None else ""
+        text = f"{fmt(f['median'])} [{fmt(f['p5'])}–{fmt(f['p95'])}{worst}]"
     if f["n_evaluated"] < f["n"]:
         text += f" ({f['n'] - f['n_evaluated']} of {f['n']} runs not evaluated)"
     return text

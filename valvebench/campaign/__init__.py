@@ -132,6 +132,7 @@ def run_campaign(entries: Sequence[Entry], executor: LocalPool | DaskExecutor,
 
     t0 = time.perf_counter()
     with executor:
+        description = executor.description
         try:
             executor.execute(tasks, on_result)
         except KeyboardInterrupt:
@@ -142,7 +143,7 @@ def run_campaign(entries: Sequence[Entry], executor: LocalPool | DaskExecutor,
             campaign.errors[run] = "not run: the campaign was interrupted"
     attempts = getattr(executor, "attempts", {})
     campaign.execution = {
-        "executor": executor.description,
+        "executor": description,
         "runs": len(entries),
         "tasks": len(tasks),
         "runs_complete": len(campaign.reports),

@@ -242,7 +242,7 @@ class DaskExecutor:
     @property
     def description(self) -> str:
         if self.scheduler is not None:
-            workers = len(self.client.scheduler_info(n_workers=-1)["workers"]) if self.client else "?"
+            workers = len(self.client.nthreads()) if self.client else "?"
             return f"Dask cluster of scheduler {self.scheduler} ({workers} workers at the start)"
         return f"Dask LocalCluster of {self.local_workers} worker process{'es' if self.local_workers != 1 else ''}"
 
