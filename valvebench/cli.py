@@ -238,21 +238,14 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
             folder.rmdir()
         _fail_input(str(exc))
     summary = campaign_mod.write_campaign(out_dir, result, plots)
+    from valvebench.campaign.outputs import console_lines, error_lines
+
     if as_json:
         click.echo(json.dumps(summary, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False))
     else:
-        from valvebench.campaign.outputs import headline
-
-        click.echo(headline(summary))
-        for variant in summary["variants"]:
-            click.echo(f"  {variant['name']}: {variant['runs_passed']}/{variant['runs']} runs met every expectation"
-                       + (f"; failed seeds {', '.join(map(str, variant['failed_seeds']))}" if variant["failed_seeds"]
-                          else "")
-                       + (f"; {len(variant['incomplete'])} did not complete" if variant["incomplete"] else ""))
-        click.echo(f"summary in {out_dir / 'summary.md'}")
-    for run, error in sorted(result.errors.items()):
-        if not result.interrupted:
-            click.echo(f"error: {result.entries[run].folder}: {error}", err=True)
+        click.echo("\n".join(console_lines(summary, out_dir)))
+    for line in error_lines(result, out_dir):
+        click.echo(f"error: {line}", err=True)
     if result.interrupted:
         click.echo(f"interrupted; the aggregate of the {len(result.reports)} runs done is in {out_dir}", err=True)
         sys.exit(130)

@@ -30,6 +30,9 @@ DEFAULT_RETRIES = 2
 CONNECT_TIMEOUT_S = 10.0
 """How long to try to reach a Dask scheduler before giving up."""
 
+_QUIET_LOGGERS = ("distributed", "distributed.client")
+"""Loggers of the Dask client silenced while a campaign uses it (the campaign reports what they would)."""
+
 OnResult = Callable[[int, "TaskOutcome"], None]
 
 
@@ -238,6 +241,7 @@ class DaskExecutor:
         self.cluster: Any = None
         self.startup_s = 0.0
         self.attempts: dict[int, int] = {}
+        self._log_levels: dict[str, int] = {}
 
     @property
     def description(self) -> str:
@@ -263,6 +267,11 @@ class DaskExecutor:
                     parse_host_port(location)
             except ValueError as exc:
                 raise ExecutorError(f"{self.scheduler!r} is not a scheduler address like tcp://HOST:8786 ({exc})") from None
+        # the campaign reports a lost or unreachable scheduler itself; the client's own log of
+        # its reconnection attempts (tracebacks on stderr) is not for the user
+        self._log_levels = {name: logging.getLogger(name).level for name in _QUIET_LOGGERS}
+        for name in _QUIET_LOGGERS:
+            logging.getLogger(name).setLevel(logging.CRITICAL)
         try:
             if self.scheduler is not None:
                 self.client = Client(self.scheduler, timeout=self.connect_timeout_s, set_as_default=False)
@@ -286,10 +295,9 @@ class DaskExecutor:
                 except Exception:  # noqa: BLE001 - closing what may already be gone
                     pass
         self.client = self.cluster = None
-
-    def worker_pids(self) -> dict[str, int]:
-        """Address → process id of every worker now in the cluster."""
-        return self.client.run(os.getpid)
+        for name, level in self._log_levels.items():
+            logging.getLogger(name).setLevel(level)
+        self._log_levels = {}
 
     def execute(self, tasks: Sequence[Task], on_result: OnResult) -> None:
         """Submit every task; ``on_result(index, outcome)`` as each one ends (in this thread).

@@ -101,6 +101,30 @@ def headline(summary: Mapping[str, Any]) -> str:
             f" {ex['sim_s']:.0f} s simulated.")
 
 
+def console_lines(summary: Mapping[str, Any], out_dir: Path) -> list[str]:
+    """What ``valvebench campaign`` prints: the headline, a line a variant, where the summary is."""
+    lines = [headline(summary)]
+    for variant in summary["variants"]:
+        line = f"  {variant['name']}: {variant['runs_passed']}/{variant['runs']} runs met every expectation"
+        if variant["failed_seeds"]:
+            line += f"; failed seeds {', '.join(map(str, variant['failed_seeds']))}"
+        if variant["incomplete"]:
+            line += f"; {len(variant['incomplete'])} did not complete"
+        lines.append(line)
+    return [*lines, f"summary in {out_dir / 'summary.md'}"]
+
+
+def error_lines(campaign: Any, out_dir: Path, most: int = 5) -> list[str]:
+    """Why runs did not complete, ``most`` of them (none when the campaign was interrupted)."""
+    if campaign.interrupted:
+        return []
+    errors = sorted(campaign.errors.items())
+    lines = [f"{campaign.entries[run].folder}: {error}" for run, error in errors[:most]]
+    if len(errors) > most:
+        lines.append(f"… and {len(errors) - most} more runs did not complete (see {out_dir / 'summary.md'})")
+    return lines
+
+
 def summary_markdown(summary: Mapping[str, Any]) -> str:
     """``summary.md``: per variant the spread of every figure beside the paper's, then the pass rates."""
     lines = ["# valvebench campaign", "", headline(summary), ""]
