@@ -24,6 +24,7 @@ from typing import Any
 from common.scenario import builtin_names, load_scenario
 from valvebench.campaign import DaskExecutor, LocalPool, parse_seeds, plan, run_campaign, write_campaign
 from valvebench.campaign.outputs import headline, number
+from valvebench.comparison import WORST_GROUP
 
 Pick = tuple[str, Callable[[str], bool]]
 """A figure: its metric and which subject (``run``, ``groups``, ``level 9.3 mm from cycle 60``)."""
@@ -35,6 +36,10 @@ def level(ref_mm: float) -> Callable[[str], bool]:
 
 def anywhere(subject: str) -> bool:
     return True
+
+
+def worst_group(subject: str) -> bool:
+    return subject == WORST_GROUP
 
 
 def figure(variant: dict[str, Any], pick: Pick) -> dict[str, Any]:
@@ -100,14 +105,14 @@ def statistics_table(by_name: dict[str, dict[str, Any]]) -> list[str]:
                            f" (`paper-{loop}-*`)", variants, [
                                ("lowest – highest group mean (mm)",
                                 [("lowest_mean_mm", anywhere), ("highest_mean_mm", anywhere)], 2, "", " – "),
-                               ("worst group's lift 3σ (mm)", [("worst_sigma3_mm", anywhere)]),
-                               ("worst group's lift-integral 3σ (%)", [("worst_area_sigma3_pct", anywhere)], 1),
+                               ("worst group's lift 3σ (mm)", [("sigma3_mm", worst_group)]),
+                               ("worst group's lift-integral 3σ (%)", [("area_sigma3_pct", worst_group)], 1),
                            ])
     if "paper-ol-3mm" in by_name:
         lines += table("**Open loop at 3.4 ms lag** (`paper-ol-3mm`)", [by_name["paper-ol-3mm"]], [
             ("lowest – highest group mean (mm)", [("lowest_mean_mm", anywhere), ("highest_mean_mm", anywhere)], 2, "",
              " – "),
-            ("worst group's lift 3σ (mm)", [("worst_sigma3_mm", anywhere)]),
+            ("worst group's lift 3σ (mm)", [("sigma3_mm", worst_group)]),
         ])
     return lines
 
