@@ -54,16 +54,25 @@ class TaskOutcome:
 _warm = False
 
 
-def run_task(task: Task) -> TaskOutcome:
-    """Run one task in this process: `valvebench.runner.run_group` of its scenario and group.
+def warm_once() -> None:
+    """Load the compiled kernels into this process, once (`valvebench.runner.warm_up`).
 
-    The first task of a process loads the compiled kernels first (outside its wall time).
-    An error of the run is returned, not raised: it is the run's, not the worker's.
+    The local pool's fork server calls it as it starts (`valvebench.campaign._preload`),
+    so that its workers are forked warm; a Dask worker calls it before its first task.
     """
     global _warm
     if not _warm:
         warm_up()
         _warm = True
+
+
+def run_task(task: Task) -> TaskOutcome:
+    """Run one task in this process: `valvebench.runner.run_group` of its scenario and group.
+
+    The kernels are loaded first if they are not (outside the task's wall time). An
+    error of the run is returned, not raised: it is the run's, not the worker's.
+    """
+    warm_once()
     worker = f"{socket.gethostname()}:{os.getpid()}"
     t0 = time.perf_counter()
     try:
@@ -105,8 +114,9 @@ class _Worker:
 class LocalPool:
     """Worker processes on this machine, one a core by default.
 
-    Each worker is a process forked from a server that has imported the bench (so a
-    new worker starts in a fraction of a second); each runs one task at a time. A
+    Each worker is a process forked from a server that has imported the bench and
+    loaded its compiled kernels, so a new worker starts warm in a few milliseconds; each
+    runs one task at a time. A
     worker that dies (killed, out of memory) costs its own task only: that task goes
     back to the front of the queue and a fresh worker takes the dead one's place.
 
@@ -134,7 +144,7 @@ class LocalPool:
     def execute(self, tasks: Sequence[Task], on_result: OnResult) -> None:
         """Run every task; ``on_result(index, outcome)`` as each one ends (in this thread)."""
         context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload(["valvebench.campaign.execute"])
+        context.set_forkserver_preload(["valvebench.campaign._preload"])
         queue = deque(sorted(range(len(tasks)), key=lambda i: -tasks[i].sim_s))  # long tasks first
         self.attempts = {i: 0 for i in range(len(tasks))}
         finished: set[int] = set()
