@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,3 +42,58 @@ def assert_same_columns(a: dict, b: dict) -> None:
             assert np.array_equal(x, y, equal_nan=True), name
         else:
             assert np.array_equal(x, y), name
+
+
+# -- processes ------------------------------------------------------------------------------
+
+# every process this test session starts carries this mark, so a test can tell its own
+# services from a bench someone else runs on the machine (which it must not touch)
+SESSION_MARK = ("PYTEST_VALVEBENCH_SESSION", str(os.getpid()))
+os.environ[SESSION_MARK[0]] = SESSION_MARK[1]
+
+
+def started_by_this_session(pid: int) -> bool:
+    try:
+        environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return "=".join(SESSION_MARK).encode() in environ
+
+
+def alive(pids: list[int]) -> list[int]:
+    """Those of ``pids`` still running (zombies, exited but not reaped, count as gone)."""
+    out = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        if state not in ("Z", "X"):
+            out.append(pid)
+    return out
+
+
+def processes_with(text: str) -> list[int]:
+    """This session's running processes whose command line contains ``text``."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline and started_by_this_session(int(entry.name)):
+            out.append(int(entry.name))
+    return alive(out)
+
+
+def wait_until(condition, timeout_s: float, interval_s: float = 0.1) -> bool:
+    """Poll ``condition()`` until it is true (True) or ``timeout_s`` passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if condition():
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval_s)

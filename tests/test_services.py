@@ -29,7 +29,7 @@ from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
 from valvebench.zenoh_run import BenchFailure, collect, free_ports, realtime_cores, run_zenoh, start_bench
 
-from helpers import assert_same_columns, short_scenario
+from helpers import SESSION_MARK, alive, assert_same_columns, short_scenario, started_by_this_session
 
 def test_lockstep_over_zenoh_equals_in_process(tmp_path: Path) -> None:
     scenario, arg = short_scenario(tmp_path, rpm=5000, cycles=90)
@@ -169,11 +169,6 @@ def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path:
         assert "Traceback" not in (tmp_path / f"{name}.log").read_text(), name
 
 
-def _descendants_alive(pids: list[int]) -> list[int]:
-    return [pid for pid in pids if Path(f"/proc/{pid}").exists() and
-            "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]]
-
-
 def _children_of(pid: int) -> list[int]:
     out = []
     for entry in Path("/proc").iterdir():
@@ -192,9 +187,9 @@ def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int)
     up.send_signal(how)
     assert up.wait(timeout=30) == 0
     deadline = time.monotonic() + 10
-    while _descendants_alive(children) and time.monotonic() < deadline:
+    while alive(children) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert _descendants_alive(children) == []
+    assert alive(children) == []
 
 
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
@@ -238,7 +233,7 @@ def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp
         up.stderr.close()  # the reader goes away
         time.sleep(4.0)  # several status lines' worth
         children = _children_of(up.pid)
-        assert up.poll() is None and len(_descendants_alive(children)) == 3
+        assert up.poll() is None and len(alive(children)) == 3
         _stop_leaving_no_orphan(up, children, signal.SIGTERM)
     finally:
         if up.poll() is None:
@@ -270,26 +265,12 @@ def test_a_service_refuses_a_bad_scenario_with_a_clear_error(tmp_path: Path) -> 
     assert "speed" in result.stderr and "line 3" in result.stderr or "bad.toml:3" in result.stderr
 
 
-# every process this test session starts carries this mark, so the clean-up below can tell
-# its own services from a bench someone else runs on the machine (which it must not touch)
-_SESSION_MARK = ("PYTEST_VALVEBENCH_SESSION", str(os.getpid()))
-os.environ[_SESSION_MARK[0]] = _SESSION_MARK[1]
-
-
-def _started_by_this_session(pid: int) -> bool:
-    try:
-        environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-    except OSError:
-        return False
-    return "=".join(_SESSION_MARK).encode() in environ
-
-
 def _kill_stray_services() -> None:
     """SIGKILL the services this session started that are still running."""
     out = subprocess.run(["pgrep", "-f", "services\\.(plant_bench|cpu2_fast|cpu1_event)"], capture_output=True,
                          text=True)
     for pid in out.stdout.split():
-        if int(pid) != os.getpid() and _started_by_this_session(int(pid)):
+        if int(pid) != os.getpid() and started_by_this_session(int(pid)):
             try:
                 os.kill(int(pid), signal.SIGKILL)
             except ProcessLookupError:
@@ -305,7 +286,7 @@ def _no_stray_services():
 def test_the_clean_up_after_a_test_kills_its_own_services_and_leaves_anyone_elses_alone() -> None:
     """A bench run beside the tests (a benchmark, a user's `valvebench up`) must survive them."""
     sleeper = [sys.executable, "-c", "import time; time.sleep(60)", "services.plant_bench"]
-    foreign_env = {k: v for k, v in os.environ.items() if k != _SESSION_MARK[0]}
+    foreign_env = {k: v for k, v in os.environ.items() if k != SESSION_MARK[0]}
     ours, theirs = subprocess.Popen(sleeper), subprocess.Popen(sleeper, env=foreign_env)
     try:
         time.sleep(0.3)
