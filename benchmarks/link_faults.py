@@ -1,6 +1,6 @@
 """How the closed loop degrades with link faults: the table in docs/reliability.md.
 
-    python benchmarks/link_faults.py [--seconds 10]
+    python benchmarks/link_faults.py [--seconds 10] [--only jitter]
 
 One realtime bench at 5000 r/min (paper-cl-5000, 9 mm), link faults set one at
 a time from the operator's side; for each: lift error of the valid closed-loop
@@ -26,6 +26,7 @@ SETTINGS = [
     ("estimates +15 ms", "link_delay_ms:estimates", 15.0),
     ("command +5 ms", "link_delay_ms:command", 5.0),
     ("estimates jitter 3 ms", "link_jitter_ms:estimates", 3.0),
+    ("frame jitter 1 ms", "link_jitter_ms:frame", 1.0),
     ("estimates drop 5 %", "link_drop:estimates", 0.05),
     ("estimates drop 20 %", "link_drop:estimates", 0.20),
     ("command drop 5 %", "link_drop:command", 0.05),
@@ -49,19 +50,26 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--only", default=None, help="Only the rows whose label contains this (and 'none').")
     args = parser.parse_args()
+    settings = [row for row in SETTINGS if args.only is None or row[1] is None or args.only in row[0]]
     bench = start_bench(["--scenario", "paper-cl-5000"], "links", "realtime", 25, ports=free_ports(3))
     bus = open_operator("links", bench.endpoints)
     rows = []
     try:
         measure(bus, 6.0)  # start-up and identification
-        for label, quantity, value in SETTINGS:
-            misses0 = sum(deadline_misses(gather_status(bus, 1.2)))
+        for label, quantity, value in settings:
+            status0 = gather_status(bus, 1.2)
+            misses0, cpu2_0 = sum(deadline_misses(status0)), status0["stats"].get("cpu2", {}).get("counters", {})
             if quantity:
                 send_request(bus, quantity, value, 0.0, False)
             row = {"fault": label, **measure(bus, args.seconds)}
-            misses1 = sum(deadline_misses(gather_status(bus, 1.2)))
+            status1 = gather_status(bus, 1.2)
+            misses1, cpu2_1 = sum(deadline_misses(status1)), status1["stats"].get("cpu2", {}).get("counters", {})
             row["deadline_misses"] = misses1 - misses0
+            # what CPU2 made of the frames: a reordering link once made every late frame a plant restart
+            for counter in ("plant_restarts", "frames_lost", "frames_late"):
+                row[counter] = cpu2_1.get(counter, 0) - cpu2_0.get(counter, 0)
             if quantity:
                 send_request(bus, quantity, 0.0, 0.0, True)
             measure(bus, 1.0)

@@ -175,7 +175,8 @@ class ZenohBus(_BusBase):
     def publish(self, topic_name: str, msg) -> None:
         """Encode and publish a message on its topic (this service's key of a per-service topic).
 
-        Link faults set on the topic (``faults``) drop or delay it.
+        Link faults set on the topic (``faults``) drop or delay it; a topic's messages
+        stay in order (one sent while earlier ones are still delayed waits behind them).
         """
         service = self.service if topics.TOPICS[topic_name].per_service else None
         publisher = self._publisher(topic_name, service)
@@ -183,10 +184,10 @@ class ZenohBus(_BusBase):
         drop, delay_s = self.faults.plan(topic_name)
         if drop:
             return
-        if delay_s > 0.0:
+        if delay_s > 0.0 or (self._delay_line is not None and self._delay_line.holds(topic_name)):
             if self._delay_line is None:
                 self._delay_line = DelayLine()
-            self._delay_line.after(delay_s, lambda: publisher.put(data))
+            self._delay_line.after(delay_s, lambda: publisher.put(data), lane=topic_name)
             return
         publisher.put(data)
 

@@ -3,15 +3,20 @@
 They emulate a worse link than loopback Zenoh (the rig's IEEE 1394 bus, a busy
 lab network) on one topic at a time. An injection names them
 ``link_delay_ms:<topic>``, ``link_jitter_ms:<topic>`` or ``link_drop:<topic>``;
-the service that publishes the topic applies it to what it sends. Delayed
-messages leave from a delay line in order of their due time, so jitter can
-reorder them, as a real network does. Drops are drawn from a seeded generator.
+the service that publishes the topic applies it to what it sends. A link keeps
+the order of what it carries, as the bench's links do (TCP, Unix sockets,
+Zenoh's channels): delayed messages leave from a delay line, and none leaves
+before one sent ahead of it on the same topic, so jitter bunches messages up
+behind a late one but never reorders them. (It once did, and every jittered
+frame that overtook another looked like a plant restart to CPU2.) Drops are
+drawn from a seeded generator.
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -99,20 +104,35 @@ class LinkFaults:
 
 
 class DelayLine:
-    """A thread that runs callables at their due (monotonic) time, earliest first."""
+    """A thread that runs callables at their due (monotonic) time, earliest first.
+
+    Each ``lane`` (a topic) is first in, first out: an action is never due before
+    the one given ahead of it in its lane, as on a link that keeps order.
+    """
 
     def __init__(self) -> None:
-        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._heap: list[tuple[float, int, str, Callable[[], None]]] = []
         self._order = itertools.count()
+        self._last_due: dict[str, float] = {}
+        self._pending: dict[str, int] = {}
         self._wake = threading.Condition()
         self._stopped = False
         self._thread = threading.Thread(target=self._run, name="link-delay", daemon=True)
         self._thread.start()
 
-    def after(self, delay_s: float, action: Callable[[], None]) -> None:
+    def after(self, delay_s: float, action: Callable[[], None], lane: str = "") -> None:
+        """Run ``action`` in ``delay_s``, or when the last action of ``lane`` ran if that is later."""
         with self._wake:
-            heapq.heappush(self._heap, (time.monotonic() + delay_s, next(self._order), action))
+            due = max(time.monotonic() + delay_s, self._last_due.get(lane, -math.inf))
+            self._last_due[lane] = due
+            self._pending[lane] = self._pending.get(lane, 0) + 1
+            heapq.heappush(self._heap, (due, next(self._order), lane, action))
             self._wake.notify()
+
+    def holds(self, lane: str) -> bool:
+        """True while actions of ``lane`` wait (a message sent now without delay must queue behind them)."""
+        with self._wake:
+            return self._pending.get(lane, 0) > 0
 
     def _run(self) -> None:
         with self._wake:
@@ -120,7 +140,7 @@ class DelayLine:
                 if not self._heap:
                     self._wake.wait()
                     continue
-                due, _, action = self._heap[0]
+                due, _, lane, action = self._heap[0]
                 wait = due - time.monotonic()
                 if wait > 0:
                     self._wake.wait(wait)
@@ -131,6 +151,7 @@ class DelayLine:
                     action()
                 finally:
                     self._wake.acquire()
+                    self._pending[lane] -= 1
 
     def close(self) -> None:
         with self._wake:

@@ -491,3 +491,39 @@ def test_a_command_is_due_by_its_first_edge_not_by_the_start_of_its_cycle() -> N
     run_to(2449)  # cycle 4 began at 2400: a command whose own first edge (30°: 2425) has passed is late
     assert core.on_command(_command(4, on_deg=30.0)).edge_tick.shape == (0,) and core.late_commands == 2
     assert core.rejected_commands == 0
+
+
+def _silent_frame(tick0: int, seq: int | None = None):
+    """A 1 ms frame (25 ticks) at 5000 r/min (600 ticks a cycle) with the valve shut."""
+    from common.messages import Frame
+
+    zeros = np.zeros(25)
+    crank = (np.arange(tick0, tick0 + 25) * DEG_PER_CYCLE / 600.0) % DEG_PER_CYCLE
+    return Frame(header=Header(seq=tick0 // 25 if seq is None else seq), tick0=tick0, rpm=5000.0, cycle0=tick0 // 600,
+                 lift_m=zeros, coil1_a=zeros, coil2_a=zeros, supply_pa=zeros + 6e5, crank_deg=crank)
+
+
+def test_a_late_frame_is_dropped_and_only_a_new_plant_run_restarts_the_timeline() -> None:
+    """Frames that come after newer ones (a link that reordered them) used to restart CPU2's
+    timeline each time: with jitter on the frame link, ten thousand restarts a minute."""
+    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
+    for k in range(40):  # up to tick 999, in cycle 1
+        core.on_frame(_silent_frame(25 * k))
+    assert core.on_frame(_silent_frame(500)) == [] and core.last_tick == 999
+    assert (core.late_frames, core.restarts) == (1, 0)
+    core.on_frame(_silent_frame(0))  # the first cycle's, one cycle late: late, not a new run
+    assert (core.late_frames, core.restarts, core.last_tick) == (2, 0, 999)
+    for k in range(40, 80):  # on into cycle 3
+        core.on_frame(_silent_frame(25 * k))
+    assert core.last_tick == 1999
+    core.on_frame(_silent_frame(0))  # the tick back at 0, two cycles and more behind: the plant restarted
+    assert (core.late_frames, core.restarts, core.last_tick) == (2, 1, 24)
+    for k in range(1, 120):  # the new run goes on, to cycle 4
+        core.on_frame(_silent_frame(25 * k))
+    # a plant restarted again, its first cycle lost: frames from behind for a whole cycle are a new run
+    late_before = core.late_frames
+    for k in range(24):
+        core.on_frame(_silent_frame(700 + 25 * k))
+    assert core.restarts == 1 and core.late_frames == late_before + 24
+    core.on_frame(_silent_frame(700 + 25 * 24))
+    assert core.restarts == 2 and core.late_frames == late_before + 24 and core.last_tick == 700 + 25 * 25 - 1

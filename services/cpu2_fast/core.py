@@ -83,8 +83,13 @@ class Cpu2Core:
         """Forget every sample, plan and estimate; idempotent."""
         self._ring_reset()
         self._last_tick = -1
+        self._last_cycle0 = -1
         self._gaps: list[tuple[int, int]] = []
         self.restarts = 0
+        self.late_frames = 0
+        """Frames that came after newer ones (a link that reordered them): dropped, counted."""
+        self._behind_ticks = 0
+        """Samples of the frames in a row that came from behind the newest (see `on_frame`)."""
         self._ref_tick = 0
         self._ref_crank_abs = 0.0
         self._rpm = self.config.rpm
@@ -194,14 +199,30 @@ class Cpu2Core:
         self._report_cycle = None
 
     def on_frame(self, frame: Frame) -> list[EventEstimates]:
-        """Take in a frame of samples; return the estimates of events that ended in it."""
+        """Take in a frame of samples; return the estimates of events that ended in it.
+
+        A frame that starts at or before the newest sample is late (the link delivered
+        it after newer ones: dropped, counted in ``late_frames``) unless it comes from a
+        new plant run (``restarts``: the timeline starts again), which counts its ticks
+        and cycles from 0: a frame of the plant's first cycle while CPU2 is two cycles or
+        more past it, or frames coming from behind for a whole engine cycle (a new run
+        whose first frames were lost).
+        """
+        self.invalid_reasons = {}
         if frame.tick0 <= self._last_tick:
+            self._behind_ticks += frame.n_ticks
+            behind_a_cycle = self._behind_ticks > ticks_to_reach(0.0, DEG_PER_CYCLE, self._rpm)
+            if not ((frame.cycle0 == 0 and self._last_cycle0 >= 2) or behind_a_cycle):
+                self.late_frames += 1
+                return []
             self.restarts += 1
             self.restart_timeline()
         elif self._last_tick >= 0 and frame.tick0 > self._last_tick + 1:
             # a frame was lost: the ring holds stale samples for those ticks
             self._gaps.append((self._last_tick + 1, frame.tick0 - 1))
             del self._gaps[:-16]
+        self._behind_ticks = 0
+        self._last_cycle0 = frame.cycle0
         if self._report_cycle is None:
             self._report_cycle = frame.cycle0
         n = frame.n_ticks
@@ -214,7 +235,6 @@ class Cpu2Core:
         self._ref_tick = frame.tick0
         self._ref_crank_abs = float(frame.crank_deg[0]) + DEG_PER_CYCLE * frame.cycle0
         out: list[EventEstimates] = []
-        self.invalid_reasons = {}
         while True:
             est = self._scan(frame)
             if est is None:

@@ -6,8 +6,9 @@ lock: the estimates of an event leave within the handling of the frame that
 ends its closing window, with no thread hand-off in between. The loop itself
 answers injections and publishes the statistics once a second.
 
-Frames are checked by sequence number (lost or out-of-order frames are
-counted); every estimate carries, as its latency stamp, the wall time its
+Frames are checked by sequence number (frames lost on the way are counted;
+frames that came after newer ones are dropped by the core and counted late);
+every estimate carries, as its latency stamp, the wall time its
 closing-window frame reached this process, so CPU1 can measure CPU2's compute
 plus the link against the paper's 1 ms budget.
 """
@@ -46,17 +47,19 @@ class _Handlers:
         bus, clock, core, stats = self.bus, self.clock, self.core, self.stats
         with self.lock:
             arrived = stats.link("frame_transport", msg.header, clock.wall_ns())
-            last_seq = self.last_seq
-            if last_seq is not None and msg.header.seq != last_seq + 1:
-                stats.count("frames_lost" if msg.header.seq > last_seq + 1 else "frames_out_of_order",
-                            abs(msg.header.seq - last_seq - 1) or 1)
-            self.last_seq = msg.header.seq
             t0 = clock.now_ns()
-            restarts = core.restarts
+            restarts, late = core.restarts, core.late_frames
             estimates = core.on_frame(msg)
-            if core.restarts != restarts:  # the plant restarted: its cycles count from 0 again
+            if core.restarts != restarts:  # the plant restarted: its cycles and frames count from 0 again
                 self.scheduled.clear()
+                self.last_seq = None
                 stats.count("plant_restarts")
+            if core.late_frames != late:  # after newer ones: dropped (counted lost when they were missed)
+                stats.count("frames_late")
+            else:
+                if self.last_seq is not None and msg.header.seq > self.last_seq + 1:
+                    stats.count("frames_lost", msg.header.seq - self.last_seq - 1)
+                self.last_seq = msg.header.seq
             if estimates:
                 stats.latency("estimate_core", (clock.now_ns() - t0) * 1e-9)
             for est in estimates:
