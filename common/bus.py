@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -139,6 +140,77 @@ class _BusBase:
             return set(self._alive)
 
 
+class ZenohOpenError(RuntimeError):
+    """A Zenoh session could not be opened; the message says why, in one line.
+
+    ``unreachable``: no endpoint answered in time (nothing is wrong with the options);
+    otherwise an endpoint could not be used (a port in use, a host that does not resolve).
+    """
+
+    def __init__(self, message: str, unreachable: bool) -> None:
+        super().__init__(message)
+        self.unreachable = unreachable
+
+
+class OpenInterrupted(Exception):
+    """``stop`` was set while a session was being opened."""
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's error message, on one line, without the Rust source locations in it."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", text)
+
+
+def open_session(options, stop: threading.Event | None = None):
+    """A Zenoh session for ``options`` (``common.zenoh_conf.ZenohOptions``).
+
+    ``zenoh.open`` blocks in native code (a client waits up to ``connect_timeout_s``
+    for its router) where Python runs no signal handler; it runs on a helper thread
+    while this thread waits in short steps, so that a signal handler runs at once
+    (one that raises, as Ctrl-C's does, ends the wait) and a set ``stop`` ends it
+    with ``OpenInterrupted``. Failures raise ``ZenohOpenError``.
+    """
+    import zenoh
+
+    from common.zenoh_conf import build_config
+
+    config = build_config(options)
+    result: dict[str, object] = {}
+    done = threading.Event()
+
+    def opener() -> None:
+        try:
+            result["session"] = zenoh.open(config)
+        except Exception as exc:  # noqa: BLE001 - handed to the waiting thread
+            result["error"] = exc
+        finally:
+            done.set()
+
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    while not done.wait(0.05):
+        if stop is not None and stop.is_set():
+            raise OpenInterrupted("stopped while the Zenoh session was opening")
+    if "error" in result:
+        reason = _zenoh_reason(result["error"])
+        if reason.startswith("Unable to connect to any of"):
+            raise ZenohOpenError(f"could not reach {', '.join(options.connect)} within "
+                                 f"{options.connect_timeout_s:g} s", unreachable=True)
+        raise ZenohOpenError(_plain_reason(reason), unreachable=False)
+    return result["session"]
+
+
+def _plain_reason(reason: str) -> str:
+    """Zenoh's wording of the usual failures, in the user's terms."""
+    listener = re.match(r"Can not create a new \S+ listener (?:bound to|on) (\S+?):?\s", reason)
+    if listener:
+        detail = re.sub(r"\s*\(os error \d+\)", "", reason).strip(" .[]").rsplit(": ", 1)[-1].strip(" .[]")
+        return f"cannot listen on {listener[1]}: {detail.lower()}"
+    if "failed to lookup address information" in reason:
+        return f"a host name does not resolve ({reason})"
+    return reason
+
+
 class ZenohBus(_BusBase):
     """A service's Zenoh session: publishers, subscribers, liveliness."""
 
@@ -152,13 +224,9 @@ class ZenohBus(_BusBase):
         self._delay_line: DelayLine | None = None
 
     @classmethod
-    def open(cls, options, bench_id: str, service: str) -> "ZenohBus":
-        """Open a session with ``options`` (``common.zenoh_conf.ZenohOptions``)."""
-        import zenoh
-
-        from common.zenoh_conf import build_config
-
-        return cls(zenoh.open(build_config(options)), bench_id, service)
+    def open(cls, options, bench_id: str, service: str, stop: threading.Event | None = None) -> "ZenohBus":
+        """Open a session with ``options`` (``common.zenoh_conf.ZenohOptions``); see `open_session`."""
+        return cls(open_session(options, stop), bench_id, service)
 
     def _publisher(self, topic_name: str, service: str | None):
         k = topics.key(self.bench_id, topic_name, service)

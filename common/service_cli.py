@@ -1,9 +1,11 @@
 """Command-line options and start-up shared by the three service programs.
 
 ``python -m services.plant_bench`` (and cpu2_fast, cpu1_event) all take the
-same bench and Zenoh options, open the bus the same way and stop cleanly on
-SIGINT or SIGTERM. ``main()`` parses and connects; ``run(bus, clock, core, …)``
-in each shell does the work (STYLE.md §5).
+same bench and Zenoh options, open the bus the same way and stop on SIGINT or
+SIGTERM at every stage: during start-up (loading the kernels, waiting for the
+router) a signal ends the process at once, once running it stops the loop
+cleanly. ``main()`` parses and connects; ``run(bus, clock, core, …)`` in each
+shell does the work.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from collections.abc import Callable
 
 import click
 
-from common.zenoh_conf import MODES, ZenohOptions
+from common.zenoh_conf import CONNECT_TIMEOUT_S, MODES, ZenohOptions
 
 MODES_OF_TIME = ("lockstep", "realtime")
 
@@ -34,6 +36,9 @@ def service_options(func: Callable) -> Callable:
         click.option("--connect", multiple=True, envvar="VALVEBENCH_CONNECT",
                      help="Zenoh endpoint to connect to (repeatable), e.g. tcp/router:7447."),
         click.option("--listen", multiple=True, envvar="VALVEBENCH_LISTEN", help="Zenoh endpoint to listen on."),
+        click.option("--connect-timeout", "connect_timeout_s", type=click.FloatRange(min=0.1, max=86400.0),
+                     default=CONNECT_TIMEOUT_S, show_default=True, envvar="VALVEBENCH_CONNECT_TIMEOUT_S",
+                     help="Client mode: give up (exit 3) if the router does not answer within this many seconds."),
         click.option("--user", default=None, envvar="VALVEBENCH_USER",
                      help="Authenticate to a secured router as this user (the service's name)."),
         click.option("--password", default=None, envvar="VALVEBENCH_PASSWORD", help="Password for --user."),
@@ -63,7 +68,7 @@ def service_options(func: Callable) -> Callable:
 
 
 def zenoh_options(zenoh_mode: str, connect: tuple[str, ...], listen: tuple[str, ...], user: str | None = None,
-                  password: str | None = None) -> ZenohOptions:
+                  password: str | None = None, connect_timeout_s: float = CONNECT_TIMEOUT_S) -> ZenohOptions:
     """Split comma-separated endpoints (from the environment) and build the options."""
 
     def split(values: tuple[str, ...]) -> tuple[str, ...]:
@@ -71,13 +76,32 @@ def zenoh_options(zenoh_mode: str, connect: tuple[str, ...], listen: tuple[str, 
 
     try:
         return ZenohOptions(mode=zenoh_mode, connect=split(connect), listen=split(listen), user=user,
-                            password=password)
+                            password=password, connect_timeout_s=connect_timeout_s)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from exc
 
 
+class StopRequested(BaseException):
+    """SIGINT or SIGTERM during start-up (a BaseException: no ``except Exception`` swallows it)."""
+
+
+def exit_on_signals() -> None:
+    """Until `stop_on_signals`: SIGINT or SIGTERM raise `StopRequested`, wherever start-up is.
+
+    Start-up has nothing to clean up, and its waits (loading the kernels, a client
+    waiting for its router) would otherwise only notice a stop request once done.
+    """
+
+    def handler(signum, frame) -> None:  # noqa: ARG001
+        raise StopRequested(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (Python skips atexit on SIGTERM otherwise)."""
+    """An event set by SIGINT or SIGTERM, for the running service's loop to stop on
+    (Python skips atexit on SIGTERM otherwise)."""
     stop = threading.Event()
 
     def handler(signum, frame) -> None:  # noqa: ARG001
@@ -164,19 +188,31 @@ class ServiceContext:
     """What a service program has once its options are parsed: scenario, bus, stop event."""
 
     def __init__(self, service: str, options: dict, watch_alive: bool, warm_up: Callable[[], None]) -> None:
-        from common.bus import ZenohBus
+        from common.bus import ZenohBus, ZenohOpenError
 
         self.log = setup_logging(options["log_level"], service)
+        exit_on_signals()
         self.mode = options["mode"]
-        self.scenario = load_scenario_or_exit(options["scenario"], options["seed"], options["cycles"])
-        pin_cpus(options["cpus"])
-        self.stop = stop_on_signals()
-        warm_up()  # compile or load the numeric kernels before the loop must keep up
-        # after the warm-up (it is not real-time work), before Zenoh's threads start (they inherit it)
-        self.realtime_priority = set_realtime_priority(options["rt_priority"], self.log)
-        self.cpu_latency_fd = request_cpu_latency(options["cpu_latency_us"], self.log)
-        self.bus = ZenohBus.open(zenoh_options(options["zenoh_mode"], options["connect"], options["listen"],
-                                               options["user"], options["password"]), options["bench_id"], service)
+        try:
+            self.scenario = load_scenario_or_exit(options["scenario"], options["seed"], options["cycles"])
+            zenoh_opts = zenoh_options(options["zenoh_mode"], options["connect"], options["listen"], options["user"],
+                                       options["password"], options["connect_timeout_s"])
+            pin_cpus(options["cpus"])
+            warm_up()  # compile or load the numeric kernels before the loop must keep up
+            # after the warm-up (it is not real-time work), before Zenoh's threads start (they inherit it)
+            self.realtime_priority = set_realtime_priority(options["rt_priority"], self.log)
+            self.cpu_latency_fd = request_cpu_latency(options["cpu_latency_us"], self.log)
+            where = [f"connecting to {', '.join(zenoh_opts.connect)}"] if zenoh_opts.connect else []
+            where += [f"listening on {', '.join(zenoh_opts.listen)}"] if zenoh_opts.listen else []
+            self.log.info("%s session: %s", zenoh_opts.mode, "; ".join(where) or "no endpoints")
+            self.bus = ZenohBus.open(zenoh_opts, options["bench_id"], service)
+            self.stop = stop_on_signals()
+        except StopRequested as exc:
+            self.log.info("stopped during start-up (%s)", exc)
+            raise SystemExit(0) from None
+        except ZenohOpenError as exc:
+            self.log.error("%s", exc)
+            raise SystemExit(3 if exc.unreachable else 2) from None
         self.bus.scheduling = {
             "cpus": sorted(os.sched_getaffinity(0)),
             "rt_priority": options["rt_priority"] if self.realtime_priority else None,

@@ -8,10 +8,43 @@ default because containers do not share /dev/shm (../shared/ZENOH_RERUN.md).
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 
 MODES = ("peer", "client", "router")
 DEFAULT_PORT = 7447
+CONNECT_TIMEOUT_S = 10.0
+"""A client gives up on its router after this long (a peer's links come up in the background)."""
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+PATH_PROTOCOLS = ("unixsock-stream",)
+
+
+def check_endpoint(endpoint: str, listen: bool = False) -> str:
+    """``endpoint`` if it is a Zenoh endpoint this bench can use, else ValueError saying why.
+
+    ``PROTOCOL/HOST:PORT`` (tcp, udp, tls, quic, ws; an IPv6 host in brackets) or
+    ``unixsock-stream/PATH``, optionally followed by Zenoh's ``?metadata`` and
+    ``#config``. Port 0 (any free port) only to listen on. Zenoh itself takes
+    ``tcp/127.0.0.1:99999`` and retries it for ever, so the form is checked here;
+    whether the host answers is found out by connecting.
+    """
+    example = "e.g. tcp/127.0.0.1:7447"
+    protocol, slash, rest = endpoint.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if not slash or not address:
+        raise ValueError(f"zenoh endpoint {endpoint!r}: expected PROTOCOL/ADDRESS:PORT, {example}")
+    if protocol in PATH_PROTOCOLS:
+        return endpoint
+    if protocol not in IP_PROTOCOLS:
+        raise ValueError(f"zenoh endpoint {endpoint!r}: unknown protocol {protocol!r}; use one of "
+                         f"{', '.join(IP_PROTOCOLS + PATH_PROTOCOLS)}")
+    host, colon, port = address.rpartition(":")
+    if not colon or host in ("", "[]") or (host.startswith("[") != host.endswith("]")):
+        raise ValueError(f"zenoh endpoint {endpoint!r}: expected {protocol}/HOST:PORT, {example}")
+    if not port.isdigit() or not (0 if listen else 1) <= int(port) <= 65535:
+        raise ValueError(f"zenoh endpoint {endpoint!r}: the port must be a number in "
+                         f"[{0 if listen else 1}, 65535], {example}")
+    return endpoint
 
 
 @dataclass(frozen=True)
@@ -24,6 +57,8 @@ class ZenohOptions:
     shared_memory: bool = False
     lease_ms: int = 2000
     """A hung peer is declared gone after this long (liveliness)."""
+    connect_timeout_s: float = CONNECT_TIMEOUT_S
+    """Client mode: ``open()`` fails (``connect/timeout_ms``) if the router does not answer in this long."""
     user: str | None = None
     password: str | None = None
     """Credentials this session authenticates with (the router's dictionary)."""
@@ -37,9 +72,12 @@ class ZenohOptions:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"zenoh mode {self.mode!r}: use one of {', '.join(MODES)}")
-        for ep in (*self.connect, *self.listen):
-            if "/" not in ep:
-                raise ValueError(f"zenoh endpoint {ep!r}: expected PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447")
+        for ep in self.connect:
+            check_endpoint(ep)
+        for ep in self.listen:
+            check_endpoint(ep, listen=True)
+        if not self.connect_timeout_s > 0:
+            raise ValueError(f"connect timeout {self.connect_timeout_s} s: must be > 0")
 
 
 def build_config(opts: ZenohOptions):
@@ -56,8 +94,9 @@ def build_config(opts: ZenohOptions):
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(opts.shared_memory))
     conf.insert_json5("transport/link/tx/lease", str(int(opts.lease_ms)))
     if opts.mode == "client":
-        # wait for a router that is not up yet instead of failing at once
-        conf.insert_json5("connect/timeout_ms", "-1")
+        # wait a while for a router that is not up yet, then fail rather than wait for ever
+        conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
+        conf.insert_json5("connect/exit_on_failure", "true")
     if opts.user is not None:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(opts.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(opts.password or ""))

@@ -58,6 +58,127 @@ def _no_stray_processes():
             os.kill(pid, signal.SIGKILL)
 
 
+# -- a router that cannot be reached ------------------------------------------------------
+
+
+def test_a_zenoh_run_whose_router_cannot_be_reached_fails_with_a_clear_error_and_leaves_no_process(
+        tmp_path: Path) -> None:
+    """The issue's command: it printed nothing for over ten minutes."""
+    proc = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "run", "paper-steps-1200", "--transport", "zenoh",
+                             "--router", unused_endpoint(), "--cycles", "70", "--no-rrd", "--no-progress",
+                             "--out", str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    result = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+    assert proc.returncode == 3, stderr
+    assert_clear_error(result, "could not reach", "tcp/127.0.0.1:")
+    assert wait_until(lambda: not processes_with(f"run{proc.pid}n"), 30)
+
+
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_a_zenoh_run_waiting_for_its_router_honours_a_signal_and_leaves_no_process(tmp_path: Path,
+                                                                                  how: int) -> None:
+    """SIGINT and SIGTERM stop the runner and its services while they wait for the router;
+    after SIGKILL of the runner its services follow it. They would wait 10 minutes."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "run", "paper-steps-1200", "--transport", "zenoh",
+                             "--router", unused_endpoint(), "--connect-timeout", "600", "--cycles", "70",
+                             "--no-rrd", "--no-progress", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: logs_say(out, ("plant", "cpu2", "cpu1"), "connecting to"), 90), \
+            "the services never began to connect"
+        services = processes_with(f"run{proc.pid}n0")
+        assert len(services) == 3
+        proc.send_signal(how)
+        _, stderr = proc.communicate(timeout=60)
+        if how != signal.SIGKILL:
+            assert proc.returncode == 130, stderr
+            assert "interrupted" in stderr and "Traceback" not in stderr, stderr
+        assert wait_until(lambda: not alive(services), 30), "services outlived their runner"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
+def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how: int) -> None:
+    router = unused_endpoint()
+    procs = {}
+    for module in SERVICE_MODULES:
+        name = module.split(".")[1]
+        with (tmp_path / f"{name}.log").open("w") as log:
+            procs[name] = subprocess.Popen([PYTHON, "-m", module, "--zenoh-mode", "client", "--connect", router,
+                                            "--connect-timeout", "600", "--mode", "lockstep"],
+                                           stdout=log, stderr=subprocess.STDOUT)
+    try:
+        assert wait_until(lambda: logs_say(tmp_path, tuple(procs), "connecting to"), 90), \
+            {n: (tmp_path / f"{n}.log").read_text() for n in procs}
+        for p in procs.values():
+            p.send_signal(how)
+        codes = {name: p.wait(timeout=30) for name, p in procs.items()}
+        assert codes == {name: 0 for name in procs}
+        for name in procs:
+            assert "Traceback" not in (tmp_path / f"{name}.log").read_text()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+
+
+def test_a_service_that_cannot_reach_its_router_says_so_and_exits_3() -> None:
+    result = subprocess.run([PYTHON, "-m", "services.cpu2_fast", "--zenoh-mode", "client", "--connect",
+                             unused_endpoint(), "--connect-timeout", "1"], capture_output=True, text=True, timeout=90)
+    assert result.returncode == 3, result.stderr
+    assert_clear_error(result, "could not reach")
+
+
+# -- bad endpoints, ignored options, exit codes --------------------------------------------
+
+
+BAD_ENDPOINTS = ["localhost", "foo/bar:1", "tcp/127.0.0.1", "tcp/127.0.0.1:99999", "tcp/:7447", "tcp/host:port"]
+
+
+@pytest.mark.parametrize("endpoint", BAD_ENDPOINTS)
+def test_a_bad_endpoint_is_refused_by_every_command_in_one_line(endpoint: str) -> None:
+    commands = [["run", "paper-ol-1200", "--transport", "zenoh", "--router", endpoint],
+                ["status", "--connect", endpoint], ["inject", "oil-temp", "50", "--connect", endpoint],
+                ["set", "lift", "8", "--connect", endpoint], ["router", "--listen", endpoint]]
+    for args in commands:
+        result = cli(*args, timeout=60)
+        assert result.returncode == 2, (args, result.stderr)
+        assert_clear_error(result, endpoint)
+        assert len([line for line in result.stderr.splitlines() if line.strip()]) <= 3, result.stderr  # usage, hint
+
+
+@pytest.mark.parametrize("endpoint", ["localhost", "tcp/127.0.0.1:99999"])
+def test_a_bad_endpoint_is_refused_by_every_service(endpoint: str) -> None:
+    for module in SERVICE_MODULES:
+        for option in ("--connect", "--listen"):
+            result = subprocess.run([PYTHON, "-m", module, option, endpoint], capture_output=True, text=True,
+                                    timeout=60)
+            assert result.returncode == 2, (module, option, result.stderr)
+            assert_clear_error(result, endpoint)
+
+
+def test_a_router_that_cannot_listen_says_why(tmp_path: Path) -> None:
+    import socket
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    try:
+        result = cli("router", "--listen", f"tcp/127.0.0.1:{taken.getsockname()[1]}", timeout=60)
+    finally:
+        taken.close()
+    assert result.returncode == 2, result.stderr
+    assert_clear_error(result, "in use")
+
+
 # -- a jittered link keeps the order of what it carries --------------------------------------
 
 

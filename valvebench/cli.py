@@ -29,6 +29,21 @@ def _fail_input(message: str) -> None:
     sys.exit(2)
 
 
+def _endpoints(listen: bool = False):
+    """A click callback that refuses a malformed Zenoh endpoint (usage error, exit 2)."""
+    from common.zenoh_conf import check_endpoint
+
+    def check(ctx, param, value):  # noqa: ARG001
+        try:
+            for endpoint in (value if isinstance(value, tuple) else (value,) if value else ()):
+                check_endpoint(endpoint, listen=listen)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc)) from None
+        return value
+
+    return check
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="valvebench")
 def main() -> None:
@@ -45,19 +60,35 @@ def main() -> None:
               help="inproc: the three cores in this process; zenoh: three service processes in lockstep.")
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
               help="Ticks per plant frame (default 2500, 100 ms; results do not depend on it).")
-@click.option("--router", default=None, help="With --transport zenoh: join this router instead of peer-to-peer.")
+@click.option("--router", default=None, callback=_endpoints(),
+              help="With --transport zenoh: join this router instead of peer-to-peer.")
+@click.option("--connect-timeout", "connect_timeout_s", type=click.FloatRange(min=0.1, max=86400.0), default=None,
+              help="With --router: give up (exit 3) if it does not answer within this many seconds [default: 10].")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
               help="Write recording.rrd (full-rate traces, about 3 MB per simulated second) in process.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
-        frame_ticks: int | None, router: str | None, record: bool, progress: bool) -> None:
+        frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
+        progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
+    import signal as signal_mod
+
+    def interrupt(signum, frame) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    # SIGTERM ends the run like Ctrl-C, at any stage: the recording is closed, the last checkpoint stays
+    signal_mod.signal(signal_mod.SIGTERM, interrupt)
     try:
         sc = load_scenario(scenario).with_overrides(seed=seed, cycles=cycles)
     except ScenarioError as exc:
         _fail_input(str(exc))
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
+    if transport == "inproc" and router is not None:
+        _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
+    if router is None and connect_timeout_s is not None:
+        _fail_input("--connect-timeout is how long to wait for --router: give a router")
+    from common.zenoh_conf import CONNECT_TIMEOUT_S
     from valvebench import report as report_mod
     from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
 
@@ -67,13 +98,6 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     startup_s = time.perf_counter() - t0
     out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    import signal as signal_mod
-
-    def interrupt(signum, frame) -> None:  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    # SIGTERM ends the run like Ctrl-C: the recording is closed, the last checkpoint stays
-    signal_mod.signal(signal_mod.SIGTERM, interrupt)
 
     def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
         return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
@@ -98,7 +122,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         source = _scenario_argument(sc)
         try:
             return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or INPROC_FRAME_TICKS, router=router,
-                             log_dir=str(out), on_cycle=on_cycle)
+                             log_dir=str(out), on_cycle=on_cycle,
+                             connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S)
         except BenchFailure as exc:
             n = max(exc.log.estimates, default=-1) + 1
             if n:
@@ -294,7 +319,8 @@ def _status_line(st: dict) -> str:
 
 @main.command()
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--connect", multiple=True, help="Zenoh endpoint(s) of the bench (default: valvebench up's ports).")
+@click.option("--connect", multiple=True, callback=_endpoints(),
+              help="Zenoh endpoint(s) of the bench (default: valvebench up's ports).")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--wait", "wait_s", type=click.FloatRange(0.2, 30), default=1.5, show_default=True)
 def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float) -> None:
@@ -350,7 +376,7 @@ def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: floa
 @click.option("--clear", is_flag=True, help="Remove the injection: back to the scenario's value.")
 @click.option("--topic", default=None, help="For link faults (link-delay, link-jitter, link-drop): the topic.")
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--connect", multiple=True)
+@click.option("--connect", multiple=True, callback=_endpoints())
 def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, topic: str | None, bench_id: str,
            connect: tuple[str, ...]) -> None:
     """Inject a quantity on a running bench: oil temperature, supply pressure, engine speed, solenoid
@@ -374,7 +400,7 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
 @click.argument("value", type=float, required=False)
 @click.option("--clear", is_flag=True, help="Back to the scenario's reference schedule.")
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--connect", multiple=True)
+@click.option("--connect", multiple=True, callback=_endpoints())
 def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, connect: tuple[str, ...]) -> None:
     """Set a reference on a running bench: lift (mm), open or close (crank degrees)."""
     quantity = {"lift": "lift_mm", "open": "open_deg", "close": "close_deg"}[reference]
@@ -382,7 +408,8 @@ def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, con
 
 
 @main.command()
-@click.option("--listen", multiple=True, default=("tcp/0.0.0.0:7447",), show_default=True)
+@click.option("--listen", multiple=True, default=("tcp/0.0.0.0:7447",), show_default=True,
+              callback=_endpoints(listen=True))
 @click.option("--users", "users_file", type=click.Path(exists=True, dir_okay=False), default=None,
               envvar="VALVEBENCH_USERS_FILE",
               help="Require authentication against this user:password file and enforce the bench's access policy.")
@@ -396,9 +423,8 @@ def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> No
     import signal as signal_mod
     import threading
 
-    import zenoh
-
-    from common.zenoh_conf import ZenohOptions, build_config
+    from common.bus import ZenohOpenError, open_session
+    from common.zenoh_conf import ZenohOptions
 
     stop = threading.Event()
     for sig in (signal_mod.SIGINT, signal_mod.SIGTERM):
@@ -414,7 +440,10 @@ def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> No
             _fail_input(str(exc))
         opts = ZenohOptions(mode="router", listen=listen, users_file=str(Path(users_file).resolve()),
                             access_control=topics_bench)
-    session = zenoh.open(build_config(opts))
+    try:
+        session = open_session(opts)
+    except ZenohOpenError as exc:
+        _fail_input(str(exc))
     click.echo(f"zenoh router listening on {', '.join(listen)}"
                + (f", authenticated, access control for bench {bench_id!r}" if users_file else ""), err=True)
     stop.wait()

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 from common.messages import EventCommand, EventEstimates, GroundTruth
 from common.scenario import Scenario
-from common.zenoh_conf import ZenohOptions, loopback_endpoint
+from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
 from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
@@ -118,7 +118,7 @@ class Bench:
         old = self.processes[name]
         self.processes[name] = subprocess.Popen(old.args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                                                 env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                preexec_fn=_die_with_parent)
+                                                preexec_fn=die_with_parent())
 
 
 SOCKET_DIR_PREFIX = "valvebench-"
@@ -141,14 +141,27 @@ def sweep_socket_dirs(root: str | None = None) -> list[str]:
     return removed
 
 
-def _die_with_parent() -> None:
-    """Child side of fork: get SIGTERM if the parent dies, so no service is orphaned."""
-    import ctypes
+def die_with_parent():
+    """A ``preexec_fn``: the child gets SIGTERM when this process dies, so no service is orphaned.
 
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+    The services stop on SIGTERM at every stage, start-up included
+    (``common.service_cli``: a client still waiting for its router used to miss it,
+    blocked in ``zenoh.open``, and outlived a killed runner). A parent that died
+    before the request was made is noticed too.
+    """
+    parent = os.getpid()
+
+    def in_child() -> None:
+        import ctypes
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except OSError:
+            return
+        if os.getppid() != parent:  # gone already: the request came too late to fire
+            os._exit(1)
+
+    return in_child
 
 
 def realtime_cores(placement: str, allowed: set[int]) -> dict[str, int]:
@@ -168,8 +181,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
                 router: str | None = None, log_dir: str | None = None,
                 extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
                 credentials: dict[str, str] | None = None, poll_idle: bool = True,
-                placement: str = "shared") -> Bench:
-    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``.
+                placement: str = "shared", connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Bench:
+    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``
+    (each gives up, exit 3, if the router does not answer within ``connect_timeout_s``).
 
     Realtime benches are pinned, run under SCHED_FIFO and (``poll_idle``) keep idle
     cores polling, each where the system permits it.
@@ -190,7 +204,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             for ep in sockets[:i]:
                 args += ["--connect", ep]
         else:
-            args += ["--zenoh-mode", "client", "--connect", router]
+            args += ["--zenoh-mode", "client", "--connect", router, "--connect-timeout", f"{connect_timeout_s:g}"]
         if name == "plant":
             args += ["--frame-ticks", str(frame_ticks)]
         if mode == "realtime":
@@ -206,7 +220,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             env_name = env
         out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
         bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env_name,
-                                                 preexec_fn=_die_with_parent)
+                                                 preexec_fn=die_with_parent())
     bench.endpoints = tuple(listens) if router is None else (router,)
     return bench
 
@@ -222,7 +236,7 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
     out = open(os.path.join(log_dir, "viewer.log"), "w") if log_dir else subprocess.DEVNULL
     bench.processes["viewer"] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT,
                                                  env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                 preexec_fn=_die_with_parent)
+                                                 preexec_fn=die_with_parent())
 
 
 SETTLE_S = 0.3
@@ -283,30 +297,44 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
 
 def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_ticks: int, bench_id: str,
               router: str | None, log_dir: str | None, on_cycle=None,
-              credentials: dict[str, str] | None = None) -> tuple[CycleLog, float]:
-    """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log and the simulated seconds."""
-    from common.bus import ZenohBus
+              credentials: dict[str, str] | None = None, log: CycleLog | None = None,
+              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> tuple[CycleLog, float]:
+    """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log and the simulated seconds.
+
+    ``on_cycle(done)`` as cycles are reported; ``log``, if given, is filled. A router
+    that does not answer within ``connect_timeout_s`` is a `BenchFailure`.
+    """
+    from common.bus import ZenohBus, ZenohOpenError
 
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
     # the plant also waits for this runner, so that nothing is sent before it listens
     bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
-                        credentials=credentials, extra={"plant": ["--wait-for", "runner"]})
-    log = CycleLog(group=group)
-    opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints,
-                        user="runner" if credentials else None, password=(credentials or {}).get("runner"))
-    bus = ZenohBus.open(opts, bench_id, "runner")
+                        credentials=credentials, extra={"plant": ["--wait-for", "runner"]},
+                        connect_timeout_s=connect_timeout_s)
+    log = log if log is not None else CycleLog(group=group)
     try:
-        join_as_listener(bus, ("estimates", "command", "truth"), bench)
-        collect(bus, log, scenario.cycles, bench, on_cycle)
+        opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints,
+                            user="runner" if credentials else None, password=(credentials or {}).get("runner"),
+                            connect_timeout_s=connect_timeout_s)
+        try:
+            bus = ZenohBus.open(opts, bench_id, "runner")
+        except ZenohOpenError as exc:
+            hint = " (is a Zenoh router, e.g. `valvebench router`, listening there?)" if exc.unreachable else ""
+            raise BenchFailure(f"{'the router: ' if router else ''}{exc}{hint}", log) from None
+        try:
+            join_as_listener(bus, ("estimates", "command", "truth"), bench)
+            collect(bus, log, scenario.cycles, bench, on_cycle)
+        finally:
+            bus.close()
     finally:
-        bus.close()
         bench.stop()
     return log, log.sim_s()
 
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
               router: str | None = None, log_dir: str | None = None, on_cycle=None,
-              credentials: dict[str, str] | None = None) -> RunResult:
+              credentials: dict[str, str] | None = None,
+              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> RunResult:
     """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group)."""
     import numpy as np
 
@@ -321,7 +349,7 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
                 on_cycle(g * scenario.cycles + done, total)
 
         log, s = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
-                           router, log_dir, progress, credentials)
+                           router, log_dir, progress, credentials, connect_timeout_s=connect_timeout_s)
         columns.append(log.columns(scenario.cycles))
         sim_s += s
     wall = time.perf_counter() - t0
