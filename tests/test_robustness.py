@@ -137,6 +137,36 @@ def test_a_service_that_cannot_reach_its_router_says_so_and_exits_3() -> None:
     assert_clear_error(result, "could not reach")
 
 
+# -- a killed lockstep run leaves its checkpoint -------------------------------------------
+
+
+def test_kill_9_of_a_zenoh_run_leaves_a_checkpoint_report_and_no_orphan(tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "run", "paper-steps-1200", "--transport", "zenoh",
+                             "--no-rrd", "--no-progress", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def cycles_done() -> int:
+        try:
+            return json.loads((out / "report.json").read_text()).get("cycles_done", 0)
+        except (OSError, ValueError):
+            return 0
+
+    try:
+        assert wait_until(lambda: cycles_done() >= 200, 180), "no checkpoint report"
+        services = processes_with(f"run{proc.pid}n0")
+        assert len(services) == 3
+        proc.kill()
+        proc.wait(timeout=30)
+        report = json.loads((out / "report.json").read_text())  # never half written
+        assert report["partial"] is True and report["cycles_done"] >= 200 and report["transport"] == "zenoh"
+        assert report["levels"] and report["levels"][0]["ref_mm"] == pytest.approx(9.3)
+        assert wait_until(lambda: not alive(services), 30), "services outlived their runner"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 # -- bad endpoints, ignored options, exit codes --------------------------------------------
 
 

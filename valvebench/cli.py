@@ -122,13 +122,14 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         source = _scenario_argument(sc)
         try:
             return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or INPROC_FRAME_TICKS, router=router,
-                             log_dir=str(out), on_cycle=on_cycle,
+                             log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
                              connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S)
         except BenchFailure as exc:
-            n = max(exc.log.estimates, default=-1) + 1
+            n = exc.cycles_done
             if n:
-                report_mod.write_outputs(out, exc.log.columns(n), sc, partial_info(exc.log.sim_s(), n, str(exc)))
-            click.echo(f"error: {exc}; partial report of {n} cycles in {out}", err=True)
+                report_mod.write_outputs(out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)))
+            click.echo(f"error: {exc}; " + (f"partial report of {n} cycles in {out}" if n else "no cycle was run"),
+                       err=True)
             sys.exit(3)
 
     try:

@@ -134,6 +134,34 @@ class LockstepError(RuntimeError):
     """The plant reached its horizon and no controller moved it."""
 
 
+def merge_columns(columns: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The per-cycle columns of several groups, one after the other."""
+    return {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
+
+
+class Checkpoints:
+    """Hands ``write(columns, sim_s)`` everything a run has done so far, every ``every`` cycles,
+    so that a run killed midway leaves a report (both transports use it).
+
+    Call `cycle_done` as cycles are reported and `group_done` at the end of each group.
+    """
+
+    def __init__(self, write: Callable[[dict[str, np.ndarray], float], None] | None, every: int = 100) -> None:
+        self.write = write
+        self.every = every
+        self.columns: list[dict[str, np.ndarray]] = []
+        self.sim_s = 0.0
+
+    def cycle_done(self, log: CycleLog, done: int, n_cycles: int) -> None:
+        """``done`` cycles of the group ``log`` collects (``n_cycles`` in all) are reported."""
+        if self.write is not None and done % self.every == 0 and done < n_cycles:
+            self.write(merge_columns([*self.columns, log.columns(done)]), self.sim_s + log.sim_s())
+
+    def group_done(self, columns: dict[str, np.ndarray], sim_s: float) -> None:
+        self.columns.append(columns)
+        self.sim_s += sim_s
+
+
 def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
                frame_ticks: int | None = None, tracer: Tracer = NULL_TRACER,
                checkpoint: Callable[[dict[str, np.ndarray], float], None] | None = None,
@@ -151,8 +179,7 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
     """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
-    columns: list[dict[str, np.ndarray]] = []
-    sim_s = 0.0
+    done = Checkpoints(checkpoint, checkpoint_every)
     misses = trips = rejected = 0
     t_wall = time.perf_counter()
     for g in range(groups):
@@ -160,23 +187,19 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
         log = CycleLog(group=g)
         done_before = g * scenario.cycles
 
-        def progress(done: int, log: CycleLog = log) -> None:
+        def progress(n_done: int, log: CycleLog = log) -> None:
             if on_cycle is not None:
-                on_cycle(done_before + done, total)
-            if checkpoint is not None and done % checkpoint_every == 0 and done < scenario.cycles:
-                so_far = [*columns, log.columns(done)]
-                checkpoint({k: np.concatenate([c[k] for c in so_far]) for k in CYCLE_COLUMNS}, sim_s + log.sim_s())
+                on_cycle(done_before + n_done, total)
+            done.cycle_done(log, n_done, scenario.cycles)
 
         tracer.begin_run(f"group {g}, seed {scenario.seed + g}")
         run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
-        columns.append(log.columns(scenario.cycles))
-        sim_s += log.sim_s()
+        done.group_done(log.columns(scenario.cycles), log.sim_s())
         misses += cores.plant.late_edges + cores.cpu2.late_commands
         trips += cores.plant.interlock_trips
         rejected += cores.plant.rejected_commands + cores.cpu2.rejected_commands
     wall = time.perf_counter() - t_wall
-    merged = {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
-    return RunResult(merged, sim_s, wall, misses, trips, rejected)
+    return RunResult(merge_columns(done.columns), done.sim_s, wall, misses, trips, rejected)
 
 
 def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from common.messages import EventCommand, EventEstimates, GroundTruth
 from common.scenario import Scenario
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
-from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
+from valvebench.runner import Checkpoints, CycleLog, RunResult, merge_columns
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
 _RUN_NUMBER = itertools.count()
@@ -59,11 +59,21 @@ FINISHED_QUIET_S = 3.0
 
 
 class BenchFailure(RuntimeError):
-    """A service died or the bench stalled; ``log`` holds what was collected."""
+    """A service died, could not be reached, or the bench stalled.
+
+    ``log`` holds what the failing group collected; ``columns`` and ``sim_s`` what the
+    whole run did up to its last reported cycle (earlier groups included, by `run_zenoh`).
+    """
 
     def __init__(self, message: str, log: CycleLog) -> None:
         super().__init__(message)
         self.log = log
+        self.columns = log.columns(max(log.estimates, default=-1) + 1)
+        self.sim_s = log.sim_s()
+
+    @property
+    def cycles_done(self) -> int:
+        return len(self.columns["cycle"])
 
 
 def free_ports(n: int) -> list[int]:
@@ -333,28 +343,36 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
               router: str | None = None, log_dir: str | None = None, on_cycle=None,
-              credentials: dict[str, str] | None = None,
+              credentials: dict[str, str] | None = None, checkpoint=None, checkpoint_every: int = 100,
               connect_timeout_s: float = CONNECT_TIMEOUT_S) -> RunResult:
-    """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group)."""
-    import numpy as np
+    """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group).
 
+    ``checkpoint(columns, sim_s)`` every ``checkpoint_every`` cycles, as in process
+    (`valvebench.runner.run_inproc`): a runner killed midway leaves a report.
+    """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
     bench_id = bench_id or f"run{os.getpid()}n{next(_RUN_NUMBER)}"
-    columns, sim_s = [], 0.0
+    done = Checkpoints(checkpoint, checkpoint_every)
     t0 = time.perf_counter()
     for g in range(groups):
-        def progress(done: int, g: int = g) -> None:
-            if on_cycle is not None:
-                on_cycle(g * scenario.cycles + done, total)
+        log = CycleLog(group=g)
 
-        log, s = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
-                           router, log_dir, progress, credentials, connect_timeout_s=connect_timeout_s)
-        columns.append(log.columns(scenario.cycles))
-        sim_s += s
+        def progress(n_done: int, g: int = g, log: CycleLog = log) -> None:
+            if on_cycle is not None:
+                on_cycle(g * scenario.cycles + n_done, total)
+            done.cycle_done(log, n_done, scenario.cycles)
+
+        try:
+            _, s = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
+                             router, log_dir, progress, credentials, log, connect_timeout_s)
+        except BenchFailure as exc:  # what the run did: the groups before and this one's reported cycles
+            exc.columns = merge_columns([*done.columns, exc.columns])
+            exc.sim_s += done.sim_s
+            raise
+        done.group_done(log.columns(scenario.cycles), s)
     wall = time.perf_counter() - t0
-    merged = {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
-    return RunResult(merged, sim_s, wall)
+    return RunResult(merge_columns(done.columns), done.sim_s, wall)
 
 
 __all__ = ["BenchFailure", "Bench", "collect", "free_ports", "join_as_listener", "run_group", "run_zenoh", "start_bench"]
