@@ -167,6 +167,91 @@ def test_kill_9_of_a_zenoh_run_leaves_a_checkpoint_report_and_no_orphan(tmp_path
             proc.kill()
 
 
+# -- outputs that cannot be written ---------------------------------------------------------
+
+
+@contextlib.contextmanager
+def read_only_folder(parent: Path):
+    """A folder nobody may write in: a read-only mount for root (permissions do not stop
+    root), else one without write permission."""
+    folder = parent / "read-only"
+    folder.mkdir()
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        try:
+            yield folder
+        finally:
+            folder.chmod(0o755)
+        return
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(folder)],
+                             capture_output=True).returncode == 0
+    if not mounted:  # no mount here: the immutable attribute stops root as well
+        subprocess.run(["chattr", "+i", str(folder)], check=True, capture_output=True)
+    try:
+        yield folder
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(folder)], check=True)
+        else:
+            subprocess.run(["chattr", "-i", str(folder)], check=True)
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_anything_runs(tmp_path: Path) -> None:
+    with read_only_folder(tmp_path) as folder:
+        for out in (folder, folder / "run"):  # the folder itself, or a new one inside it
+            result = cli("run", "paper-steps-1200", "--out", str(out), "--no-progress")
+            assert result.returncode == 2, result.stderr
+            assert_clear_error(result, str(out))
+            assert result.stdout == ""  # nothing ran: no outcome
+    (tmp_path / "a-file").write_text("")
+    result = cli("run", "paper-steps-1200", "--out", str(tmp_path / "a-file"), "--no-progress")
+    assert result.returncode == 2 and "a-file" in result.stderr and "Traceback" not in result.stderr
+
+
+def _file_size_limit(limit_bytes: int):
+    """preexec_fn: every file this process writes stops at ``limit_bytes`` (EFBIG), as on a full disk."""
+
+    def limit() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a failed write, not a killed process
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return limit
+
+
+def test_a_recording_that_cannot_be_written_loses_only_itself(tmp_path: Path) -> None:
+    """The recording outgrows what may be written; the report, summary, plots and table are kept."""
+    import re
+
+    out = tmp_path / "run"
+    result = cli("run", "paper-steps-1200", "--cycles", "200", "--out", str(out), "--no-progress",
+                 preexec_fn=_file_size_limit(4_000_000))
+    assert result.returncode == 3, result.stderr
+    assert_clear_error(result, "recording.rrd")
+    assert "max_ss_abs_error_mm" in result.stdout  # the verdict is printed
+    report = json.loads((out / "report.json").read_text())
+    assert not report.get("partial") and report["levels"] and report["expectations"]
+    for name in ("summary.md", "cycles.csv", "step_response.png", "zeta_convergence.png", "lift_histograms.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert not (out / "report.json.tmp").exists()
+    # what was written before the limit stays readable by Rerun (up to the message the limit cut)
+    stats = subprocess.run([str(Path(PYTHON).with_name("rerun")), "rrd", "stats", str(out / "recording.rrd")],
+                           capture_output=True, text=True, timeout=120)
+    chunks = re.search(r"num_chunks = ([\d ]+)", stats.stdout)
+    assert stats.returncode == 0 and chunks and int(chunks[1].replace(" ", "")) > 10, stats.stdout + stats.stderr
+
+
+def test_when_no_output_can_be_written_the_run_says_which_and_still_prints_its_verdict(tmp_path: Path) -> None:
+    """Every file stops at 2000 bytes: checkpoints, the report, the plots, the recording all fail."""
+    out = tmp_path / "run"
+    result = cli("run", "paper-steps-1200", "--cycles", "200", "--out", str(out), "--no-progress",
+                 preexec_fn=_file_size_limit(2000))
+    assert result.returncode == 3, result.stderr
+    assert_clear_error(result, "report.json", "recording.rrd", "File too large")
+    assert "max_ss_abs_error_mm" in result.stdout  # the verdict is what can be kept
+    assert not (out / "report.json.tmp").exists() and not (out / "report.json").exists()
+    assert not (out / "cycles.csv").exists()  # no half-written table left behind
+
+
 # -- bad endpoints, ignored options, exit codes --------------------------------------------
 
 

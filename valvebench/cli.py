@@ -44,6 +44,20 @@ def _endpoints(listen: bool = False):
     return check
 
 
+def _writable_folder(folder: Path) -> None:
+    """Exit 2 unless ``folder`` is (or can be made) a folder this process can write in."""
+    import tempfile
+
+    if folder.exists() and not folder.is_dir():
+        _fail_input(f"--out {folder}: is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".valvebench-write-test-"):
+            pass
+    except OSError as exc:
+        _fail_input(f"--out {folder}: cannot write there ({exc.strerror or exc})")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="valvebench")
 def main() -> None:
@@ -92,31 +106,42 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     from valvebench import report as report_mod
     from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
 
+    out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
+    _writable_folder(out)  # before anything runs, not after
     t0 = time.perf_counter()
     if transport == "inproc":
         warm_up()
     startup_s = time.perf_counter() - t0
-    out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
-    out.mkdir(parents=True, exist_ok=True)
 
     def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
         return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
                 "transport": transport, "partial": True, "cycles_done": cycles_done, "error": error,
                 "versions": software_versions()}
 
+    checkpoint_failed: list[OSError] = []
+
     def checkpoint(columns, sim_s: float) -> None:
         """A report of what is done so far, replaced atomically: a killed run leaves it."""
-        report_mod.write_report_json(out, columns, sc, partial_info(sim_s, int(len(columns["cycle"]))))
+        try:
+            report_mod.write_report_json(out, columns, sc, partial_info(sim_s, int(len(columns["cycle"]))))
+        except OSError as exc:  # the run goes on; the outputs at its end say what could be written
+            if not checkpoint_failed:
+                click.echo(f"warning: could not write the checkpoint report.json in {out} "
+                           f"({exc.strerror or exc}); the run goes on", err=True)
+            checkpoint_failed.append(exc)
+
+    from valvebench.rerun_adapter import NULL_TRACER
+
+    tracer = None
+    if transport == "inproc" and record:
+        from valvebench.rerun_adapter import RerunTracer
+
+        tracer = RerunTracer(sc.name, out / "recording.rrd")
 
     def execute(on_cycle=None):
         if transport == "inproc":
-            if not record:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, checkpoint=checkpoint)
-            from valvebench.rerun_adapter import RerunTracer
-
-            with RerunTracer(sc.name, out / "recording.rrd") as tracer:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, tracer=tracer,
-                                  checkpoint=checkpoint)
+            return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, checkpoint=checkpoint,
+                              tracer=NULL_TRACER if tracer is None else tracer)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 
         source = _scenario_argument(sc)
@@ -126,10 +151,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
                              connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S)
         except BenchFailure as exc:
             n = exc.cycles_done
+            failures = {}
             if n:
-                report_mod.write_outputs(out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)))
+                _, failures = _write_outputs(report_mod, out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)))
             click.echo(f"error: {exc}; " + (f"partial report of {n} cycles in {out}" if n else "no cycle was run"),
                        err=True)
+            _echo_failures(failures, out)
             sys.exit(3)
 
     try:
@@ -143,8 +170,17 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         else:
             result = execute()
     except KeyboardInterrupt:
-        click.echo(f"interrupted; the last checkpoint report and the recording are in {out}", err=True)
+        signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)  # the recording is closed whatever comes
+        signal_mod.signal(signal_mod.SIGTERM, signal_mod.SIG_IGN)
+        recording_failure = _close_recording(tracer)
+        kept = [name for name in ("report.json", "recording.rrd") if (out / name).exists()]
+        click.echo("interrupted; " + (f"{' and '.join(kept)} (what was done so far) in {out}" if kept
+                                      else "no report was written yet"), err=True)
+        _echo_failures(recording_failure, out)
         sys.exit(130)
+    except BaseException:
+        _close_recording(tracer)
+        raise
     run_info = {
         "sim_s": result.sim_s,
         "wall_s": result.wall_s,
@@ -157,14 +193,43 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         "rejected_messages": result.rejected,
         "versions": software_versions(),
     }
-    rep = report_mod.write_outputs(out, result.cycles, sc, run_info)
-    _print_outcome(rep, out)
-    sys.exit(0 if rep["passed"] else 1)
+    # the report before the recording is finished: a recording that cannot be written loses only itself
+    rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info)
+    failures.update(_close_recording(tracer))
+    _print_outcome(rep, out, "report.json" not in failures)
+    _echo_failures(failures, out)
+    sys.exit(3 if failures else 0 if rep["passed"] else 1)
 
 
-def _print_outcome(rep: dict, out: Path) -> None:
+def _write_outputs(report_mod, out: Path, cycles, sc, run_info) -> tuple[dict, dict[str, str]]:
+    """Write the run's outputs; the report and the files that could not be written, with why."""
+    try:
+        return report_mod.write_outputs(out, cycles, sc, run_info), {}
+    except report_mod.OutputsNotWritten as exc:
+        return exc.report, exc.failures
+
+
+def _close_recording(tracer) -> dict[str, str]:
+    """Finish the recording (if any); {"recording.rrd": why} if it could not be written to the end."""
+    if tracer is None:
+        return {}
+    try:
+        tracer.close()
+    except (RuntimeError, OSError) as exc:
+        return {"recording.rrd": f"written only in part (the recorder: {exc}; its own message above says why); "
+                                 "Rerun reads it up to where it stops"}
+    return {}
+
+
+def _echo_failures(failures: dict[str, str], out: Path) -> None:
+    for name, why in failures.items():
+        click.echo(f"error: could not write {name} in {out}: {why}", err=True)
+
+
+def _print_outcome(rep: dict, out: Path, report_written: bool = True) -> None:
+    where = f"report in {out}" if report_written else "report.json could not be written"
     click.echo(f"{rep['name']}: {rep['sim_s']:.1f} s simulated in {rep['wall_s']:.2f} s "
-               f"({rep['rtf']:.0f}x real time); report in {out}")
+               f"({rep['rtf']:.0f}x real time); {where}")
     for e in rep["expectations"]:
         mark = "PASS" if e["passed"] else "FAIL"
         where = f" @ {e['ref_mm']} mm" if e.get("ref_mm") is not None else ""

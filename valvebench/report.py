@@ -25,7 +25,7 @@ import copy
 import csv
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -608,7 +608,8 @@ def _versions_section(versions: Mapping[str, Any]) -> list[str]:
 
 
 def write_plots(
-    cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path
+    cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path,
+    attempt: Callable[[str, Callable[[], None]], None] | None = None,
 ) -> list[Path]:
     """Draw the paper-style plots of a run as PNG files.
 
@@ -625,6 +626,9 @@ def write_plots(
         As returned by :func:`compute_report`.
     out_dir : str or Path
         Existing folder the files are written to.
+    attempt : callable or None
+        ``attempt(name, write)`` writes each file (`write_outputs` goes on past a file
+        that cannot be written); by default each is written directly.
 
     Returns
     -------
@@ -651,9 +655,15 @@ def write_plots(
         figure = draw()
         if figure is None:
             continue
-        figure.savefig(out_dir / name, dpi=100)
-        plt.close(figure)
-        written.append(out_dir / name)
+        try:
+            if attempt is None:
+                figure.savefig(out_dir / name, dpi=100)
+            else:
+                attempt(name, lambda: figure.savefig(out_dir / name, dpi=100))
+        finally:
+            plt.close(figure)
+        if (out_dir / name).exists():
+            written.append(out_dir / name)
     return written
 
 
@@ -852,16 +862,37 @@ def write_report_json(
     """Compute the report and replace ``report.json`` atomically (a reader never sees half a file).
 
     Batch runs call this every hundred cycles with ``run_info["partial"]`` set, so
-    that a run killed midway leaves a readable report of what it did.
+    that a run killed midway leaves a readable report of what it did. A write that
+    fails (``OSError``) leaves the previous ``report.json`` and no temporary file.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = compute_report(cycles, scenario, run_info)
+    _replace_report_json(report, out_dir)
+    return report
+
+
+def _replace_report_json(report: Mapping[str, Any], out_dir: Path) -> None:
     text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False)
     tmp = out_dir / "report.json.tmp"
-    tmp.write_text(text + "\n", encoding="utf-8")
-    tmp.replace(out_dir / "report.json")
-    return report
+    try:
+        tmp.write_text(text + "\n", encoding="utf-8")
+        tmp.replace(out_dir / "report.json")
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+class OutputsNotWritten(RuntimeError):
+    """Some outputs of a run could not be written; every other one was.
+
+    ``report`` is the report; ``failures`` maps each file that is missing to why.
+    """
+
+    def __init__(self, report: dict[str, Any], failures: dict[str, str]) -> None:
+        super().__init__("; ".join(f"{name}: {why}" for name, why in failures.items()))
+        self.report = report
+        self.failures = failures
 
 
 def write_outputs(
@@ -871,6 +902,11 @@ def write_outputs(
     run_info: Mapping[str, Any],
 ) -> dict[str, Any]:
     """Write a run's output folder: ``report.json``, ``summary.md``, plots, ``cycles.csv``.
+
+    Each file is attempted whatever became of the others, the report first; a file
+    that could not be written (``OSError``: a full disk, a file size limit) is not left
+    half written (``report.json`` keeps its last checkpoint) and raises
+    `OutputsNotWritten` once the rest are written.
 
     Parameters
     ----------
@@ -885,8 +921,25 @@ def write_outputs(
         The report.
     """
     out_dir = Path(out_dir)
-    report = write_report_json(out_dir, cycles, scenario, run_info)
-    write_summary(report, out_dir / "summary.md")
-    write_plots(cycles, report, out_dir)
-    write_cycles_csv(cycles, out_dir / "cycles.csv")
+    report = compute_report(cycles, scenario, run_info)
+    failures: dict[str, str] = {}
+
+    def attempt(name: str, write) -> None:
+        try:
+            write()
+        except OSError as exc:
+            failures[name] = exc.strerror or str(exc)
+            if name != "report.json":  # the last checkpoint, if any, stays
+                (out_dir / name).unlink(missing_ok=True)
+
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputsNotWritten(report, {str(out_dir): exc.strerror or str(exc)}) from None
+    attempt("report.json", lambda: _replace_report_json(report, out_dir))
+    attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
+    write_plots(cycles, report, out_dir, attempt)
+    attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
+    if failures:
+        raise OutputsNotWritten(report, failures)
     return report
