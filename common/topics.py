@@ -199,6 +199,21 @@ def liveliness_key(bench_id: str, service: str) -> str:
     return f"{ROOT}/{bench_id}/{_LIVELINESS_SUFFIX.replace(_SERVICE_PLACEHOLDER, service)}"
 
 
+def any_bench_liveliness_key() -> str:
+    """Key expression of every liveliness token of every bench: ``valvebench/*/alive/*``
+    (to find out which bench holds an endpoint)."""
+    return f"{ROOT}/*/{_LIVELINESS_SUFFIX.replace(_SERVICE_PLACEHOLDER, ANY_SERVICE)}"
+
+
+def parse_liveliness_key(key_expr: str) -> tuple[str, str] | None:
+    """``"valvebench/bench1/alive/plant"`` → ("bench1", "plant"); None for any other key."""
+    parts = str(key_expr).split("/")
+    prefix = _LIVELINESS_SUFFIX.split("/")[0]
+    if len(parts) != 4 or parts[0] != ROOT or parts[2] != prefix:
+        return None
+    return parts[1], parts[3]
+
+
 def bench_wildcard(bench_id: str) -> str:
     """Key expression matching every key of one bench: ``valvebench/<bench_id>/**``.
 

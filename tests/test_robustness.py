@@ -252,6 +252,60 @@ def test_when_no_output_can_be_written_the_run_says_which_and_still_prints_its_v
     assert not (out / "cycles.csv").exists()  # no half-written table left behind
 
 
+# -- a second bench on the same ports ------------------------------------------------------
+
+
+def test_a_second_up_on_the_ports_or_logs_of_a_running_bench_is_refused_and_touches_nothing(tmp_path: Path) -> None:
+    base = free_ports(1)[0]
+    logs = tmp_path / "logs"
+    first = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "up", "--bench-id", "first", "--port-base", str(base),
+                              "--logs", str(logs), "--scenario", "paper-cl-5000", "--no-viewer"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+    try:
+        def running() -> bool:
+            st = cli("status", "--bench-id", "first", "--json", *connect, timeout=60)
+            return st.returncode == 0 and len(json.loads(st.stdout)["alive"]) == 3
+
+        assert wait_until(running, 90, 0.5)
+        before = {p.name: p.read_bytes() for p in logs.iterdir()}
+        for args in (["--logs", str(logs)], ["--logs", str(tmp_path / "other")]):  # same ports
+            second = cli("up", "--bench-id", "second", "--port-base", str(base), *args, "--no-viewer", timeout=60)
+            assert second.returncode == 2, second.stderr
+            assert_clear_error(second, f"port {base}", "in use", "bench 'first'")
+            assert not (tmp_path / "other").exists()
+        # other ports, the same logs: the first bench's logs would be truncated
+        other_base = free_ports(1)[0]
+        second = cli("up", "--bench-id", "second", "--port-base", str(other_base), "--logs", str(logs),
+                     "--no-viewer", timeout=60)
+        assert second.returncode == 2, second.stderr
+        assert_clear_error(second, str(logs), "in use")
+        for name, text in before.items():
+            now = (logs / name).read_bytes()
+            assert now.startswith(text) and b"\0" not in now, name
+        assert first.poll() is None and running()
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=30)
+
+
+def test_up_writes_whole_status_lines_when_stderr_is_not_a_terminal(tmp_path: Path) -> None:
+    base = free_ports(1)[0]
+    err = tmp_path / "up.err"
+    with err.open("w") as stream:
+        up = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "up", "--bench-id", "lines", "--port-base", str(base),
+                               "--logs", str(tmp_path / "logs"), "--scenario", "paper-cl-5000", "--no-viewer"],
+                              stdout=subprocess.DEVNULL, stderr=stream)
+    try:
+        assert wait_until(lambda: err.read_text().count("\ncycle ") >= 2, 90, 0.5), err.read_text()
+    finally:
+        up.send_signal(signal.SIGTERM)
+        up.wait(timeout=30)
+    text = err.read_text()
+    assert "\r" not in text
+    assert all(line.startswith(("cycle ", "bench ", "stopped")) for line in text.splitlines() if line), text
+
+
 # -- bad endpoints, ignored options, exit codes --------------------------------------------
 
 

@@ -311,14 +311,14 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
     source = _scenario_argument(sc)
-    log_dir.mkdir(parents=True, exist_ok=True)
+    ports = [port_base + i for i in range(3)]
+    logs_lock = _claim_ports_and_logs(bench_id, ports, log_dir)  # noqa: F841 - held while the bench runs
     stopping = {"now": False}
 
     def on_term(signum, frame) -> None:  # noqa: ARG001
         stopping["now"] = True
 
     signal_mod.signal(signal_mod.SIGTERM, on_term)
-    ports = [port_base + i for i in range(3)]
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement)
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
@@ -338,24 +338,67 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     code = 0
     shown = None
     status_out = True  # until writing the status line fails (stderr closed: `up 2>&1 | head`)
+    # on a terminal one line rewritten in place; into a file or a pipe a whole line now and then
+    live = sys.stderr.isatty()
+    end_line = "\n" if live else ""
+    next_line = time.monotonic() + STATUS_LINE_PERIOD_S
     try:
         while not stopping["now"]:
             dead = bench.dead()
             if dead:
-                _echo_quietly(f"\nerror: {', '.join(dead)} exited; see {log_dir}")
-                code = 1
+                why = "; ".join(f"{name}: {_last_words(log_dir / f'{name}.log')}" for name in dead)
+                _echo_quietly(f"{end_line}error: {', '.join(dead)} exited ({why}); see {log_dir}")
+                code, end_line = 3, ""
                 break
             shown = carry_status(shown, gather_status(bus, 0.5))
-            if status_out:  # the bench runs on without it; `valvebench status` still shows it
+            if status_out and live:  # the bench runs on without it; `valvebench status` still shows it
                 status_out = _echo_quietly("\r" + _status_line(shown) + "   ", nl=False)
+            elif status_out and time.monotonic() >= next_line:
+                status_out = _echo_quietly(_status_line(shown))
+                next_line = time.monotonic() + STATUS_LINE_PERIOD_S
     except KeyboardInterrupt:
         pass
     finally:
         signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)  # a second Ctrl-C does not cut the stop short
         bus.close()
         bench.stop()
-        _echo_quietly("\nstopped")
+        _echo_quietly(f"{end_line}stopped")
     sys.exit(code)
+
+
+STATUS_LINE_PERIOD_S = 5.0
+"""`up` with its stderr in a file or a pipe writes a status line this often."""
+
+
+def _claim_ports_and_logs(bench_id: str, ports: list[int], log_dir: Path):
+    """Exit 2, touching nothing, if the ports or the log folder belong to a running bench;
+    else the lock that makes the log folder this bench's (keep it while the bench runs)."""
+    from common.zenoh_conf import loopback_endpoint
+    from valvebench.operator import benches_at
+    from valvebench.zenoh_run import LogsInUse, claim_log_dir, ports_in_use
+
+    taken = ports_in_use(ports)
+    if taken:
+        benches = benches_at(tuple(loopback_endpoint(p) for p in taken))
+        owner = "; ".join(f"bench {b!r} runs there ({', '.join(services)} alive)" for b, services in benches.items())
+        ports_text = ", ".join(f"port {p}" for p in taken)
+        _fail_input(f"{ports_text} {'is' if len(taken) == 1 else 'are'} in use: "
+                    f"{owner or 'not by a valvebench bench'}; stop it first, or choose other ports (--port-base)")
+    try:
+        return claim_log_dir(str(log_dir), f"bench {bench_id!r}, valvebench up")
+    except LogsInUse as exc:
+        _fail_input(f"{exc}: its logs would be overwritten; stop it first, or give another --logs folder")
+    except OSError as exc:
+        _fail_input(f"--logs {log_dir}: cannot write there ({exc.strerror or exc})")
+
+
+def _last_words(log: Path) -> str:
+    """The last line a service logged (why it exited), or a placeholder."""
+    try:
+        lines = [line.strip() for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return "no log"
+    return lines[-1][-200:] if lines else "nothing logged"
 
 
 def _echo_quietly(text: str, nl: bool = True) -> bool:

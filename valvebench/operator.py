@@ -49,6 +49,38 @@ def open_operator(bench_id: str, connect: tuple[str, ...]):
     return bus
 
 
+def benches_at(endpoints: tuple[str, ...], wait_s: float = 1.5) -> dict[str, list[str]]:
+    """The benches whose services are reachable through ``endpoints``: {bench id: services alive}.
+
+    Listens to every bench's liveliness tokens for up to ``wait_s`` (less once some were seen).
+    """
+    import threading
+
+    from common.bus import open_session
+
+    seen: dict[str, set[str]] = {}
+    lock = threading.Lock()
+    first = threading.Event()
+
+    def changed(sample) -> None:
+        parsed = topics.parse_liveliness_key(sample.key_expr)
+        if parsed is not None:
+            with lock:
+                seen.setdefault(parsed[0], set()).add(parsed[1])
+            first.set()
+
+    session = open_session(ZenohOptions(mode="peer", connect=endpoints))
+    try:
+        subscriber = session.liveliness().declare_subscriber(topics.any_bench_liveliness_key(), changed, history=True)
+        if first.wait(wait_s):
+            time.sleep(0.3)  # the rest of the tokens, which come together
+        subscriber.undeclare()
+    finally:
+        session.close()
+    with lock:
+        return {bench: sorted(services) for bench, services in sorted(seen.items())}
+
+
 def _drain(bus, seconds: float):
     """Yield (topic, message) from the bus for ``seconds``."""
     deadline = time.monotonic() + seconds

@@ -89,6 +89,54 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+def ports_in_use(ports: list[int]) -> list[int]:
+    """Those of ``ports`` something already listens on (on loopback)."""
+    taken = []
+    for port in ports:
+        probe = socket.socket()
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed connection's TIME_WAIT is no owner
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            taken.append(port)
+        finally:
+            probe.close()
+    return taken
+
+
+LOGS_LOCK = "up.lock"
+"""In a bench's log folder while `valvebench up` runs: who holds it (a lock, gone with the process)."""
+
+
+class LogsInUse(RuntimeError):
+    """The log folder belongs to a bench that is running."""
+
+
+def claim_log_dir(log_dir: str, holder: str):
+    """Make ``log_dir`` this bench's: the open lock file, to keep while the bench runs.
+
+    The lock (``flock``) goes with the process however it ends, ``kill -9`` included;
+    children do not inherit it. ``LogsInUse`` names the holder if another process has
+    it; nothing in the folder is touched then.
+    """
+    import fcntl
+
+    os.makedirs(log_dir, exist_ok=True)
+    lock = open(os.path.join(log_dir, LOGS_LOCK), "a+", encoding="utf-8")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        held_by = lock.read().strip() or "another process"
+        lock.close()
+        raise LogsInUse(f"{log_dir} is in use: it holds the logs of a running bench ({held_by})") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{holder}, pid {os.getpid()}\n")
+    lock.flush()
+    return lock
+
+
 @dataclass
 class Bench:
     """Child processes of one bench and how to reach them."""
@@ -375,4 +423,5 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
     return RunResult(merge_columns(done.columns), done.sim_s, wall)
 
 
-__all__ = ["BenchFailure", "Bench", "collect", "free_ports", "join_as_listener", "run_group", "run_zenoh", "start_bench"]
+__all__ = ["BenchFailure", "Bench", "LogsInUse", "claim_log_dir", "collect", "die_with_parent", "free_ports",
+           "join_as_listener", "ports_in_use", "run_group", "run_zenoh", "start_bench"]
