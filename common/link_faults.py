@@ -9,7 +9,7 @@ Zenoh's channels): delayed messages leave from a delay line, and none leaves
 before one sent ahead of it on the same topic, so jitter bunches messages up
 behind a late one but never reorders them. (It once did, and every jittered
 frame that overtook another looked like a plant restart to CPU2.) Drops are
-drawn from a seeded generator.
+drawn from a seeded generator. A fault is set at once: a ramp does not apply.
 """
 
 from __future__ import annotations
@@ -180,6 +180,8 @@ def answer_link_injection(bus, msg, t_ns: int = 0):
     if parsed is None or topics.TOPICS[parsed[1]].publisher != bus.service:
         return None
     try:
+        if msg.ramp_s > 0 and not msg.clear:
+            raise ValueError(f"{parsed[0]} is set at once: a ramp ({msg.ramp_s:g} s) does not apply to a link fault")
         detail = bus.faults.clear(msg.quantity) if msg.clear else bus.faults.set(msg.quantity, msg.value)
         accepted = True
     except ValueError as exc:

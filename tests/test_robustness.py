@@ -348,6 +348,22 @@ def test_a_router_that_cannot_listen_says_why(tmp_path: Path) -> None:
     assert_clear_error(result, "in use")
 
 
+def test_options_that_would_be_ignored_are_refused() -> None:
+    result = cli("run", "paper-ol-1200", "--router", unused_endpoint())  # in process: no router
+    assert result.returncode == 2 and "--router" in result.stderr and "zenoh" in result.stderr, result.stderr
+    result = cli("inject", "link-delay", "5", "--topic", "estimates", "--ramp", "10s")
+    assert result.returncode == 2 and "--ramp" in result.stderr, result.stderr
+
+
+def test_no_bench_to_talk_to_exits_3_with_a_clear_message() -> None:
+    endpoint = unused_endpoint()
+    for args in (["status", "--wait", "0.5"], ["status", "--json", "--wait", "0.5"], ["inject", "oil-temp", "50"],
+                 ["set", "lift", "8"], ["inject", "link-delay", "5", "--topic", "estimates"]):
+        result = cli(*args, "--bench-id", "nobody", "--connect", endpoint, timeout=60)
+        assert result.returncode == 3, (args, result.returncode, result.stderr)
+        assert_clear_error(result, "not running", "nobody")
+
+
 # -- a jittered link keeps the order of what it carries --------------------------------------
 
 
@@ -436,3 +452,14 @@ def test_a_jittered_topic_arrives_in_order_even_once_the_jitter_is_cleared() -> 
     assert [c for c in got if c < 200] == list(range(200))
 
 
+def test_a_service_refuses_a_link_fault_with_a_ramp_in_its_acknowledgement() -> None:
+    from common.bus import LocalNetwork
+    from common.link_faults import answer_link_injection
+    from common.messages import Header, Injection
+
+    cpu2 = LocalNetwork().bus("t", "cpu2")
+    ramped = Injection(header=Header(seq=4, sender="operator"), quantity="link_delay_ms:estimates", value=5.0,
+                       ramp_s=10.0, clear=False)
+    ack = answer_link_injection(cpu2, ramped)
+    assert ack is not None and not ack.accepted and "ramp" in ack.detail
+    assert cpu2.faults.active() == {}

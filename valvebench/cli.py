@@ -1,7 +1,10 @@
 """The operator's command line: ``valvebench run``, ``sweep`` and friends.
 
 Exit codes: 0 success, 1 a scenario expectation failed, 2 bad input (a bad
-argument or scenario file; nothing was run).
+argument, scenario file, endpoint or output folder; nothing was run), 3 the
+bench or a service is not running, could not be reached or died during a run,
+or an output could not be written (a partial report and whatever could be
+written are kept).
 """
 
 from __future__ import annotations
@@ -27,6 +30,12 @@ def _scenario_argument(sc) -> str:
 def _fail_input(message: str) -> None:
     click.echo(f"error: {message}", err=True)
     sys.exit(2)
+
+
+def _fail_bench(message: str) -> None:
+    """The bench or a service is not running or could not be reached: exit 3."""
+    click.echo(f"error: {message}", err=True)
+    sys.exit(3)
 
 
 def _endpoints(listen: bool = False):
@@ -426,6 +435,26 @@ def _status_line(st: dict) -> str:
             f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  misses {misses}  alive {','.join(st['alive'])}")
 
 
+def _open_operator(bench_id: str, connect: tuple[str, ...]):
+    """The operator's session on the bench, or exit (2: an endpoint that cannot be used)."""
+    from common.bus import ZenohOpenError
+    from valvebench.operator import open_operator
+
+    try:
+        return open_operator(bench_id, connect)
+    except ValueError as exc:  # a bench id that cannot be one
+        _fail_input(str(exc))
+    except ZenohOpenError as exc:
+        (_fail_bench if exc.unreachable else _fail_input)(str(exc))
+
+
+def _not_running(bench_id: str, services: list[str], connect: tuple[str, ...]) -> str:
+    from valvebench.operator import DEFAULT_CONNECT
+
+    return (f"{', '.join(services)} {'is' if len(services) == 1 else 'are'} not running on bench {bench_id!r} "
+            f"(not seen through {', '.join(connect or DEFAULT_CONNECT)}; `valvebench up` starts a bench)")
+
+
 @main.command()
 @click.option("--bench-id", default="bench", show_default=True)
 @click.option("--connect", multiple=True, callback=_endpoints(),
@@ -433,16 +462,19 @@ def _status_line(st: dict) -> str:
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--wait", "wait_s", type=click.FloatRange(0.2, 30), default=1.5, show_default=True)
 def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float) -> None:
-    """List the live services of a bench with their loop statistics."""
-    from valvebench.operator import gather_status, open_operator
+    """List the live services of a bench with their loop statistics (exit 3 if one is not running)."""
+    from valvebench.operator import gather_status
 
-    bus = open_operator(bench_id, connect)
+    bus = _open_operator(bench_id, connect)
     try:
         st = gather_status(bus, wait_s)
     finally:
         bus.close()
+    missing = [s for s in ("plant", "cpu2", "cpu1") if s not in st["alive"]]
     if as_json:
         click.echo(json.dumps(st, indent=2, default=str))
+        if missing:
+            _fail_bench(_not_running(bench_id, missing, connect))
         return
     click.echo(f"bench {bench_id}: alive {', '.join(st['alive']) or 'none'}")
     for service, snap in sorted(st["stats"].items()):
@@ -452,25 +484,31 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
         click.echo(f"  {service}: {counters}" + (f"\n    {lat}" if lat else ""))
     if "last_event" in st:
         click.echo("  " + _status_line(st))
+    if missing:
+        _fail_bench(_not_running(bench_id, missing, connect))
 
 
 def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: float | None, ramp: str | None,
              clear: bool) -> None:
-    from valvebench.operator import open_operator, parse_duration_s, send_request, validate_request
+    from valvebench.operator import answering_service, parse_duration_s, send_request, validate_request
 
     try:
         validate_request(quantity, value, clear)
         ramp_s = parse_duration_s(ramp) if ramp else 0.0
     except ValueError as exc:
         _fail_input(str(exc))
-    bus = open_operator(bench_id, connect)
+    bus = _open_operator(bench_id, connect)
     try:
         acks = send_request(bus, quantity, value, ramp_s, clear)
+        alive = bus.alive()
     finally:
         bus.close()
     if not acks:
-        click.echo(f"error: no service acknowledged {quantity} (is the bench up?)", err=True)
-        sys.exit(1)
+        wanted = answering_service(quantity)
+        if wanted not in alive:
+            _fail_bench(_not_running(bench_id, [wanted], connect) + f"; {quantity} was not applied")
+        _fail_bench(f"{wanted} on bench {bench_id!r} did not acknowledge {quantity} in time; "
+                    "it may or may not have been applied (`valvebench status` shows it)")
     for ack in acks:
         state = "applied" if ack.accepted else "REFUSED"
         click.echo(f"{ack.header.sender}: {state} at t={ack.header.t_ns * 1e-9:.3f} s (simulated): {ack.detail}")
@@ -501,6 +539,8 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
     name = aliases.get(quantity, quantity)
     if name.startswith("link_") and ":" not in name:
         name = f"{name}:{topic or ''}"
+    if name.startswith("link_") and ramp is not None:
+        _fail_input(f"--ramp does not apply to a link fault ({quantity}): it is set at once")
     _request(bench_id, connect, name, value, ramp, clear)
 
 

@@ -162,14 +162,18 @@ def collect_events(bus, seconds: float, lifts: list[float] | None = None) -> lis
     return [(estimates[c], commands.get(c)) for c in sorted(estimates)]
 
 
+def answering_service(quantity: str) -> str:
+    """The service that applies ``quantity`` and acknowledges it (a link fault: its topic's publisher)."""
+    link = parse_link_quantity(quantity)
+    return "cpu1" if quantity in SETPOINT_QUANTITIES else topics.TOPICS[link[1]].publisher if link else "plant"
+
+
 def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0) -> list[Ack]:
     """Publish an injection or set-point and return the acknowledgements that answer it."""
     seq = int(time.time_ns() % (1 << 62))
     # let the session's routes to the services settle before the one publication
     deadline = time.monotonic() + timeout_s
-    link = parse_link_quantity(quantity)
-    wanted = ("cpu1" if quantity in SETPOINT_QUANTITIES else
-              topics.TOPICS[link[1]].publisher if link else "plant")
+    wanted = answering_service(quantity)
     while wanted not in bus.alive() and time.monotonic() < deadline:
         time.sleep(0.02)
     time.sleep(0.2)
