@@ -1,8 +1,9 @@
-"""The Zenoh options every service shares, in one place (STYLE.md §5).
+"""The Zenoh options every service shares, in one place.
 
 Multicast scouting is always off (it fails in container networks); peers and
 clients find each other through explicit endpoints. Shared memory is off by
-default because containers do not share /dev/shm (../shared/ZENOH_RERUN.md).
+default because containers do not share /dev/shm. Endpoints are checked here
+(`check_endpoint`), and a client gives up on its router after a timeout.
 """
 
 from __future__ import annotations
