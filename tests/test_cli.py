@@ -14,6 +14,8 @@ import pytest
 
 from valvebench.zenoh_run import free_ports
 
+from helpers import wait_until
+
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True,
@@ -102,8 +104,16 @@ def live_bench(tmp_path: Path, request):
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *args[:2], "--port-base", str(base),
                            "--logs", str(tmp_path), "--scenario", "paper-cl-5000", "--no-viewer"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(6.0)
+
+    def running() -> bool:  # the three services up and the loop closed, however loaded the machine
+        status = cli("status", "--json", *args)
+        if status.returncode != 0:
+            return False
+        st = json.loads(status.stdout)
+        return st.get("last_command", {}).get("closed_loop", False) and "plant" in st["stats"]
+
     try:
+        assert wait_until(running, 90, 0.5), "the bench did not come up"
         yield args
     finally:
         up.send_signal(signal.SIGTERM)

@@ -29,7 +29,7 @@ from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
 from valvebench.zenoh_run import BenchFailure, collect, free_ports, realtime_cores, run_zenoh, start_bench
 
-from helpers import SESSION_MARK, alive, assert_same_columns, short_scenario, started_by_this_session
+from helpers import SESSION_MARK, alive, assert_same_columns, short_scenario, started_by_this_session, wait_until
 
 def test_lockstep_over_zenoh_equals_in_process(tmp_path: Path) -> None:
     scenario, arg = short_scenario(tmp_path, rpm=5000, cycles=90)
@@ -139,7 +139,9 @@ def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path:
                 sent[0] += 1
 
     try:
-        time.sleep(6.0)  # warm-up: services up, identified, closed loop at 9 mm
+        # warm-up: services up, identified, closed loop at 9 mm
+        assert wait_until(lambda: any(cmd is not None and cmd.closed_loop and est.valid
+                                      for est, cmd in collect_events(op, 1.0)), 90)
         before = gather_status(op, 1.5)
         flooding.set()
         worker = threading.Thread(target=flood)
@@ -199,15 +201,21 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
                            str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        time.sleep(6.0)
+        connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+        seen: list[dict] = []
+
+        def up_and_running() -> bool:
+            status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest",
+                                     "--json", *connect], capture_output=True, text=True, timeout=60)
+            st = json.loads(status.stdout) if status.stdout.strip() else {}
+            seen[:] = [st]
+            return (status.returncode == 0 and set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
+                    and "plant" in st["stats"] and st["stats"].get("cpu1", {}).get("counters", {}).get("events", 0) > 0)
+
+        assert wait_until(up_and_running, 90, 0.5), seen
+        st = seen[0]
         children = _children_of(up.pid)
         assert len(children) == 4  # plant, cpu2, cpu1 and the viewer bridge
-        connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
-        status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest", "--json",
-                                 *connect], capture_output=True, text=True, timeout=60)
-        assert status.returncode == 0, status.stderr
-        st = json.loads(status.stdout)
-        assert set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
         cores = {Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2].decode(): os.sched_getaffinity(pid)
