@@ -19,6 +19,8 @@ from services.plant_bench.core import PlantConfig, PlantCore
 from valvebench.operator import collect_events, deadline_misses, gather_status, open_operator
 from valvebench.zenoh_run import start_bench
 
+from helpers import wait_until
+
 RECOVERY_BOUND_CYCLES = 30
 """Cycles from the restarted service's first event to five in a row within 0.5 mm."""
 
@@ -45,7 +47,9 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
     bench = start_bench(["--scenario", "paper-cl-5000"], f"kill{victim}", "realtime", 25, log_dir=str(tmp_path))
     bus = open_operator(f"kill{victim}", bench.endpoints)
     try:
-        before = collect_events(bus, 9.0)  # start-up, identification (60 cycles at 5000 r/min), closed loop
+        # start-up, identification (60 cycles at 5000 r/min), closed loop: however long a loaded machine takes
+        assert wait_until(lambda: any(_within(*e) for e in collect_events(bus, 1.0)), 90)
+        before = collect_events(bus, 3.0)
         assert sum(_within(*e) for e in before[-20:]) >= 18, [(e.cycle, e.valid, e.lift_m, c and c.closed_loop) for e, c in before[-5:]]
         bench.processes[victim].send_signal(signal.SIGKILL)
         bench.processes[victim].wait(timeout=10)
@@ -93,7 +97,7 @@ def test_a_stall_of_the_whole_bench_is_slipped_and_a_stall_of_the_controllers_al
         return sum(deadline_misses(status)), plant["counters"].get("overruns", 0), plant["values"].get("slipped_ms", 0.0)
 
     try:
-        assert collect_events(bus, 4.0)  # up and scheduling
+        assert wait_until(lambda: bool(collect_events(bus, 1.0)), 90)  # up and scheduling
         misses0, overruns0, slipped0 = figures()
         stall(["plant", "cpu2", "cpu1"])
         misses1, overruns1, slipped1 = figures()

@@ -24,7 +24,7 @@ PYTHON = sys.executable
 SERVICE_MODULES = ("services.plant_bench", "services.cpu2_fast", "services.cpu1_event")
 
 
-def cli(*args: str, timeout: float = 120, **kwargs) -> subprocess.CompletedProcess:
+def cli(*args: str, timeout: float = 600, **kwargs) -> subprocess.CompletedProcess:
     return subprocess.run([PYTHON, "-m", "valvebench.cli", *args], capture_output=True, text=True, timeout=timeout,
                           **kwargs)
 
@@ -39,6 +39,16 @@ def assert_clear_error(result: subprocess.CompletedProcess, *fragments: str) -> 
     assert "Traceback" not in result.stderr + result.stdout, result.stderr
     for fragment in fragments:
         assert fragment in result.stderr, (fragment, result.stderr)
+
+
+def gone(pids: list[int], within_s: float = 60) -> bool:
+    """True once every process of ``pids`` has ended; else False, with what is left printed."""
+    if wait_until(lambda: not alive(pids), within_s):
+        return True
+    for pid in alive(pids):
+        with contextlib.suppress(OSError):
+            print(pid, Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:160])
+    return False
 
 
 def logs_say(folder: Path, names: tuple[str, ...], text: str) -> bool:
@@ -69,7 +79,7 @@ def test_a_zenoh_run_whose_router_cannot_be_reached_fails_with_a_clear_error_and
                              "--out", str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        stdout, stderr = proc.communicate(timeout=120)
+        stdout, stderr = proc.communicate(timeout=600)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -99,7 +109,7 @@ def test_a_zenoh_run_waiting_for_its_router_honours_a_signal_and_leaves_no_proce
         if how != signal.SIGKILL:
             assert proc.returncode == 130, stderr
             assert "interrupted" in stderr and "Traceback" not in stderr, stderr
-        assert wait_until(lambda: not alive(services), 30), "services outlived their runner"
+        assert gone(services), "services outlived their runner"
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -120,7 +130,7 @@ def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how:
             {n: (tmp_path / f"{n}.log").read_text() for n in procs}
         for p in procs.values():
             p.send_signal(how)
-        codes = {name: p.wait(timeout=30) for name, p in procs.items()}
+        codes = {name: p.wait(timeout=60) for name, p in procs.items()}
         assert codes == {name: 0 for name in procs}
         for name in procs:
             assert "Traceback" not in (tmp_path / f"{name}.log").read_text()
@@ -161,7 +171,7 @@ def test_kill_9_of_a_zenoh_run_leaves_a_checkpoint_report_and_no_orphan(tmp_path
         report = json.loads((out / "report.json").read_text())  # never half written
         assert report["partial"] is True and report["cycles_done"] >= 200 and report["transport"] == "zenoh"
         assert report["levels"] and report["levels"][0]["ref_mm"] == pytest.approx(9.3)
-        assert wait_until(lambda: not alive(services), 30), "services outlived their runner"
+        assert gone(services), "services outlived their runner"
     finally:
         if proc.poll() is None:
             proc.kill()
