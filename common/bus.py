@@ -152,24 +152,20 @@ class ZenohOpenError(RuntimeError):
         self.unreachable = unreachable
 
 
-class OpenInterrupted(Exception):
-    """``stop`` was set while a session was being opened."""
-
-
 def _zenoh_reason(exc: Exception) -> str:
     """Zenoh's error message, on one line, without the Rust source locations in it."""
     text = " ".join(str(exc).split()) or type(exc).__name__
     return re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", text)
 
 
-def open_session(options, stop: threading.Event | None = None):
+def open_session(options):
     """A Zenoh session for ``options`` (``common.zenoh_conf.ZenohOptions``).
 
     ``zenoh.open`` blocks in native code (a client waits up to ``connect_timeout_s``
     for its router) where Python runs no signal handler; it runs on a helper thread
-    while this thread waits in short steps, so that a signal handler runs at once
-    (one that raises, as Ctrl-C's does, ends the wait) and a set ``stop`` ends it
-    with ``OpenInterrupted``. Failures raise ``ZenohOpenError``.
+    while this thread waits in short steps, so that a signal handler runs at once and,
+    if it raises (Ctrl-C, a service's start-up handler), ends the wait. Failures raise
+    ``ZenohOpenError``.
     """
     import zenoh
 
@@ -189,8 +185,7 @@ def open_session(options, stop: threading.Event | None = None):
 
     threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
     while not done.wait(0.05):
-        if stop is not None and stop.is_set():
-            raise OpenInterrupted("stopped while the Zenoh session was opening")
+        pass
     if "error" in result:
         reason = _zenoh_reason(result["error"])
         if reason.startswith("Unable to connect to any of"):
@@ -224,9 +219,9 @@ class ZenohBus(_BusBase):
         self._delay_line: DelayLine | None = None
 
     @classmethod
-    def open(cls, options, bench_id: str, service: str, stop: threading.Event | None = None) -> "ZenohBus":
+    def open(cls, options, bench_id: str, service: str) -> "ZenohBus":
         """Open a session with ``options`` (``common.zenoh_conf.ZenohOptions``); see `open_session`."""
-        return cls(open_session(options, stop), bench_id, service)
+        return cls(open_session(options), bench_id, service)
 
     def _publisher(self, topic_name: str, service: str | None):
         k = topics.key(self.bench_id, topic_name, service)
