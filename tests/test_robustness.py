@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import resource
 import signal
 import subprocess
 import sys
@@ -24,9 +23,8 @@ PYTHON = sys.executable
 SERVICE_MODULES = ("services.plant_bench", "services.cpu2_fast", "services.cpu1_event")
 
 
-def cli(*args: str, timeout: float = 600, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run([PYTHON, "-m", "valvebench.cli", *args], capture_output=True, text=True, timeout=timeout,
-                          **kwargs)
+def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([PYTHON, "-m", "valvebench.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 def unused_endpoint() -> str:
@@ -218,14 +216,17 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_anything_runs
     assert result.returncode == 2 and "a-file" in result.stderr and "Traceback" not in result.stderr
 
 
-def _file_size_limit(limit_bytes: int):
-    """preexec_fn: every file this process writes stops at ``limit_bytes`` (EFBIG), as on a full disk."""
+def cli_with_file_size_limit(limit_bytes: int, *args: str) -> subprocess.CompletedProcess:
+    """The CLI with every file it writes stopped at ``limit_bytes`` (EFBIG), as on a full disk.
 
-    def limit() -> None:
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a failed write, not a killed process
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
-
-    return limit
+    A fresh interpreter sets the limit and execs the CLI (both the limit and an ignored
+    SIGXFSZ, so that a write fails rather than kills, survive exec): no preexec_fn, which
+    is not safe in this test process once Zenoh's threads run in it.
+    """
+    setup = ("import os, resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+             f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit_bytes}, {limit_bytes})); "
+             "os.execv(sys.executable, [sys.executable, '-m', 'valvebench.cli', *sys.argv[1:]])")
+    return subprocess.run([PYTHON, "-c", setup, *args], capture_output=True, text=True, timeout=600)
 
 
 def test_a_recording_that_cannot_be_written_loses_only_itself(tmp_path: Path) -> None:
@@ -233,8 +234,8 @@ def test_a_recording_that_cannot_be_written_loses_only_itself(tmp_path: Path) ->
     import re
 
     out = tmp_path / "run"
-    result = cli("run", "paper-steps-1200", "--cycles", "200", "--out", str(out), "--no-progress",
-                 preexec_fn=_file_size_limit(4_000_000))
+    result = cli_with_file_size_limit(4_000_000, "run", "paper-steps-1200", "--cycles", "200", "--out", str(out),
+                                      "--no-progress")
     assert result.returncode == 3, result.stderr
     assert_clear_error(result, "recording.rrd")
     assert "max_ss_abs_error_mm" in result.stdout  # the verdict is printed
@@ -251,15 +252,65 @@ def test_a_recording_that_cannot_be_written_loses_only_itself(tmp_path: Path) ->
 
 
 def test_when_no_output_can_be_written_the_run_says_which_and_still_prints_its_verdict(tmp_path: Path) -> None:
-    """Every file stops at 2000 bytes: checkpoints, the report, the plots, the recording all fail."""
+    """Every file stops at 2000 bytes: checkpoints, the report, the summary, the plots, the table all fail.
+
+    (Without the recording: Rerun 0.41 can hang opening a file it cannot write from its first
+    kilobytes; on a real disk the run refuses to record on less than 1 MB free, below.)"""
     out = tmp_path / "run"
-    result = cli("run", "paper-steps-1200", "--cycles", "200", "--out", str(out), "--no-progress",
-                 preexec_fn=_file_size_limit(2000))
+    result = cli_with_file_size_limit(2000, "run", "paper-steps-1200", "--cycles", "200", "--out", str(out),
+                                      "--no-progress", "--no-rrd")
     assert result.returncode == 3, result.stderr
-    assert_clear_error(result, "report.json", "recording.rrd", "File too large")
+    assert_clear_error(result, "report.json", "cycles.csv", "File too large", "checkpoint")
     assert "max_ss_abs_error_mm" in result.stdout  # the verdict is what can be kept
     assert not (out / "report.json.tmp").exists() and not (out / "report.json").exists()
     assert not (out / "cycles.csv").exists()  # no half-written table left behind
+
+
+@contextlib.contextmanager
+def small_disk(parent: Path, size: str = "2m"):
+    """A real filesystem of ``size`` (tmpfs), mounted for the test."""
+    disk = parent / "small-disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(disk)], check=True,
+                   capture_output=True)
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+
+
+def test_on_a_full_disk_nothing_is_recorded_and_the_report_comes_first(tmp_path: Path) -> None:
+    """A real full disk (ENOSPC): the recording is refused before the run; without it, the
+    report is written and what does not fit is named, none of it half written."""
+    import shutil
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small disk needs root; the file size limit tests above need nothing")
+    with small_disk(tmp_path) as disk:
+        filler = disk / "filler"
+
+        def leave_free(n_bytes: int) -> None:
+            with filler.open("ab") as stream:
+                stream.write(b"\0" * (shutil.disk_usage(disk).free - n_bytes))
+
+        leave_free(512 * 1024)
+        result = cli("run", "paper-steps-1200", "--cycles", "300", "--out", str(disk / "run"), "--no-progress")
+        assert result.returncode == 2, result.stderr
+        assert_clear_error(result, "free", "--no-rrd")
+        assert not (disk / "run" / "recording.rrd").exists() and result.stdout == ""
+        leave_free(48 * 1024)
+        result = cli("run", "paper-steps-1200", "--cycles", "300", "--out", str(disk / "run"), "--no-progress",
+                     "--no-rrd")
+        assert result.returncode == 3, result.stderr
+        assert_clear_error(result, "No space left on device")
+        assert "max_ss_abs_error_mm" in result.stdout
+        report = json.loads((disk / "run" / "report.json").read_text())  # first, and whole
+        assert report["levels"] and not report.get("partial")
+        missing = [line.split()[3] for line in result.stderr.splitlines() if line.startswith("error: could not write")]
+        assert missing and "report.json" not in missing
+        for name in missing:
+            assert not (disk / "run" / name).exists(), name  # not left half written
+        assert not (disk / "run" / "report.json.tmp").exists()
 
 
 # -- a second bench on the same ports ------------------------------------------------------

@@ -53,6 +53,21 @@ def _endpoints(listen: bool = False):
     return check
 
 
+RECORDING_MIN_FREE_BYTES = 1 << 20
+"""A recording is not started on a disk with less free: it could not hold a second of it
+(about 3 MB each), and Rerun 0.41 can hang opening a file it cannot write from the start."""
+
+
+def _room_for_a_recording(folder: Path) -> None:
+    """Exit 2 if the disk under ``folder`` is (nearly) full: nothing to record on."""
+    import shutil
+
+    free = shutil.disk_usage(folder).free
+    if free < RECORDING_MIN_FREE_BYTES:
+        _fail_input(f"--out {folder}: only {free // 1024} kB free on its disk, too little for a recording "
+                    "(about 3 MB per simulated second); free some space or add --no-rrd")
+
+
 def _writable_folder(folder: Path) -> None:
     """Exit 2 unless ``folder`` is (or can be made) a folder this process can write in."""
     import tempfile
@@ -117,6 +132,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
     out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
     _writable_folder(out)  # before anything runs, not after
+    if transport == "inproc" and record:
+        _room_for_a_recording(out)
     t0 = time.perf_counter()
     if transport == "inproc":
         warm_up()
