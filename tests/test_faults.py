@@ -67,8 +67,17 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
             # CPU2 goes on reporting every cycle (as incomplete: nothing was scheduled)
             assert during and not during[-1][0].valid
         bench.restart(victim)
-        after = collect_events(bus, 8.0)
-        recovered = cycles_to_recover(after)
+        # the restarted process takes ~0.7 s to answer on a quiet machine, much longer on a loaded
+        # one: listen until it has recovered (the bound is on events, not on time) or for a minute
+        by_cycle: dict[int, tuple] = {}
+        deadline = time.monotonic() + 60.0
+        while True:
+            for est, cmd in collect_events(bus, 4.0):
+                by_cycle[est.cycle] = (est, cmd if cmd is not None else by_cycle.get(est.cycle, (None, None))[1])
+            after = [by_cycle[c] for c in sorted(by_cycle)]
+            recovered = cycles_to_recover(after)
+            if recovered is not None or time.monotonic() > deadline:
+                break
         assert recovered is not None and recovered <= RECOVERY_BOUND_CYCLES, (recovered, len(after))
         print(f"\n{victim}: closed-loop accuracy back {recovered} cycles after the restart's first event")
     finally:
