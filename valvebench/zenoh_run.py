@@ -207,15 +207,16 @@ def die_with_parent():
     blocked in ``zenoh.open``, and outlived a killed runner). A parent that died
     before the request was made is noticed too.
     """
+    import ctypes
+
     parent = os.getpid()
+    try:  # looked up here: between fork and exec the child only calls it (no dlopen, whose lock
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # another thread may have held at the fork)
+    except (OSError, AttributeError):
+        return None
 
     def in_child() -> None:
-        import ctypes
-
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        except OSError:
-            return
+        prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
         if os.getppid() != parent:  # gone already: the request came too late to fire
             os._exit(1)
 
