@@ -357,14 +357,14 @@ def test_up_writes_whole_status_lines_when_stderr_is_not_a_terminal(tmp_path: Pa
         up = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "up", "--bench-id", "lines", "--port-base", str(base),
                                "--logs", str(tmp_path / "logs"), "--scenario", "paper-cl-5000", "--no-viewer"],
                               stdout=subprocess.DEVNULL, stderr=stream)
-    try:
-        assert wait_until(lambda: err.read_text().count("\ncycle ") >= 2, 90, 0.5), err.read_text()
+    try:  # bytes: reading text would turn each \r into a newline
+        assert wait_until(lambda: err.read_bytes().count(b"\ncycle ") >= 2, 90, 0.5), err.read_bytes()
     finally:
         up.send_signal(signal.SIGTERM)
         up.wait(timeout=30)
-    text = err.read_text()
-    assert "\r" not in text
-    assert all(line.startswith(("cycle ", "bench ", "stopped")) for line in text.splitlines() if line), text
+    text = err.read_bytes()
+    assert b"\r" not in text
+    assert all(line.startswith((b"cycle ", b"bench ", b"stopped")) for line in text.split(b"\n") if line), text
 
 
 # -- bad endpoints, ignored options, exit codes --------------------------------------------
