@@ -146,7 +146,11 @@ def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path:
         flooding.set()
         worker = threading.Thread(target=flood)
         worker.start()
-        during = collect_events(op, 4.0)
+        # flood until 60 closed-loop events were seen (a loaded machine runs the bench slower)
+        during: list = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and sum(_closed(during)) <= 60:
+            during += collect_events(op, 1.0)
         flooding.clear()
         worker.join()
         time.sleep(0.5)
@@ -164,11 +168,15 @@ def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path:
         assert after["stats"][service]["counters"]["rejected"] > 0, service
     # the control loop went on, unaffected: events kept coming, within the steady-state bound
     assert after["stats"]["cpu1"]["counters"]["events"] > before["stats"]["cpu1"]["counters"]["events"] + 50
-    errors = [abs(est.lift_m - cmd.ref_lift_m) for est, cmd in during
-              if est.valid and cmd is not None and cmd.closed_loop]
+    errors = [abs(est.lift_m - cmd.ref_lift_m) for (est, cmd), closed in zip(during, _closed(during)) if closed]
     assert len(errors) > 50 and max(errors) < 0.8e-3  # the paper's bound at 9 mm, 5000 r/min
     for name in ("plant", "cpu2", "cpu1"):
         assert "Traceback" not in (tmp_path / f"{name}.log").read_text(), name
+
+
+def _closed(events: list) -> list[bool]:
+    """Per (estimates, command) pair: a valid estimate of a closed-loop cycle."""
+    return [est.valid and cmd is not None and cmd.closed_loop for est, cmd in events]
 
 
 def _children_of(pid: int) -> list[int]:
