@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -139,6 +140,72 @@ class _BusBase:
             return set(self._alive)
 
 
+class ZenohOpenError(RuntimeError):
+    """A Zenoh session could not be opened; the message says why, in one line.
+
+    ``unreachable``: no endpoint answered in time (nothing is wrong with the options);
+    otherwise an endpoint could not be used (a port in use, a host that does not resolve).
+    """
+
+    def __init__(self, message: str, unreachable: bool) -> None:
+        super().__init__(message)
+        self.unreachable = unreachable
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's error message, on one line, without the Rust source locations in it."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", text)
+
+
+def open_session(options):
+    """A Zenoh session for ``options`` (``common.zenoh_conf.ZenohOptions``).
+
+    ``zenoh.open`` blocks in native code (a client waits up to ``connect_timeout_s``
+    for its router) where Python runs no signal handler; it runs on a helper thread
+    while this thread waits in short steps, so that a signal handler runs at once and,
+    if it raises (Ctrl-C, a service's start-up handler), ends the wait. Failures raise
+    ``ZenohOpenError``.
+    """
+    import zenoh
+
+    from common.zenoh_conf import build_config
+
+    config = build_config(options)
+    result: dict[str, object] = {}
+    done = threading.Event()
+
+    def opener() -> None:
+        try:
+            result["session"] = zenoh.open(config)
+        except Exception as exc:  # noqa: BLE001 - handed to the waiting thread
+            result["error"] = exc
+        finally:
+            done.set()
+
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    while not done.wait(0.05):
+        pass
+    if "error" in result:
+        reason = _zenoh_reason(result["error"])
+        if reason.startswith("Unable to connect to any of"):
+            raise ZenohOpenError(f"could not reach {', '.join(options.connect)} within "
+                                 f"{options.connect_timeout_s:g} s", unreachable=True)
+        raise ZenohOpenError(_plain_reason(reason), unreachable=False)
+    return result["session"]
+
+
+def _plain_reason(reason: str) -> str:
+    """Zenoh's wording of the usual failures, in the user's terms."""
+    listener = re.match(r"Can not create a new \S+ listener (?:bound to|on) (\S+?):?\s", reason)
+    if listener:
+        detail = re.sub(r"\s*\(os error \d+\)", "", reason).strip(" .[]").rsplit(": ", 1)[-1].strip(" .[]")
+        return f"cannot listen on {listener[1]}: {detail.lower()}"
+    if "failed to lookup address information" in reason:
+        return f"a host name does not resolve ({reason})"
+    return reason
+
+
 class ZenohBus(_BusBase):
     """A service's Zenoh session: publishers, subscribers, liveliness."""
 
@@ -153,12 +220,8 @@ class ZenohBus(_BusBase):
 
     @classmethod
     def open(cls, options, bench_id: str, service: str) -> "ZenohBus":
-        """Open a session with ``options`` (``common.zenoh_conf.ZenohOptions``)."""
-        import zenoh
-
-        from common.zenoh_conf import build_config
-
-        return cls(zenoh.open(build_config(options)), bench_id, service)
+        """Open a session with ``options`` (``common.zenoh_conf.ZenohOptions``); see `open_session`."""
+        return cls(open_session(options), bench_id, service)
 
     def _publisher(self, topic_name: str, service: str | None):
         k = topics.key(self.bench_id, topic_name, service)
@@ -175,7 +238,8 @@ class ZenohBus(_BusBase):
     def publish(self, topic_name: str, msg) -> None:
         """Encode and publish a message on its topic (this service's key of a per-service topic).
 
-        Link faults set on the topic (``faults``) drop or delay it.
+        Link faults set on the topic (``faults``) drop or delay it; a topic's messages
+        stay in order (one sent while earlier ones are still delayed waits behind them).
         """
         service = self.service if topics.TOPICS[topic_name].per_service else None
         publisher = self._publisher(topic_name, service)
@@ -183,10 +247,10 @@ class ZenohBus(_BusBase):
         drop, delay_s = self.faults.plan(topic_name)
         if drop:
             return
-        if delay_s > 0.0:
+        if delay_s > 0.0 or (self._delay_line is not None and self._delay_line.holds(topic_name)):
             if self._delay_line is None:
                 self._delay_line = DelayLine()
-            self._delay_line.after(delay_s, lambda: publisher.put(data))
+            self._delay_line.after(delay_s, lambda: publisher.put(data), lane=topic_name)
             return
         publisher.put(data)
 

@@ -19,6 +19,8 @@ from services.plant_bench.core import PlantConfig, PlantCore
 from valvebench.operator import collect_events, deadline_misses, gather_status, open_operator
 from valvebench.zenoh_run import start_bench
 
+from helpers import wait_until
+
 RECOVERY_BOUND_CYCLES = 30
 """Cycles from the restarted service's first event to five in a row within 0.5 mm."""
 
@@ -45,7 +47,9 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
     bench = start_bench(["--scenario", "paper-cl-5000"], f"kill{victim}", "realtime", 25, log_dir=str(tmp_path))
     bus = open_operator(f"kill{victim}", bench.endpoints)
     try:
-        before = collect_events(bus, 9.0)  # start-up, identification (60 cycles at 5000 r/min), closed loop
+        # start-up, identification (60 cycles at 5000 r/min), closed loop: however long a loaded machine takes
+        assert wait_until(lambda: any(_within(*e) for e in collect_events(bus, 1.0)), 90)
+        before = collect_events(bus, 3.0)
         assert sum(_within(*e) for e in before[-20:]) >= 18, [(e.cycle, e.valid, e.lift_m, c and c.closed_loop) for e, c in before[-5:]]
         bench.processes[victim].send_signal(signal.SIGKILL)
         bench.processes[victim].wait(timeout=10)
@@ -63,7 +67,17 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
             # CPU2 goes on reporting every cycle (as incomplete: nothing was scheduled)
             assert during and not during[-1][0].valid
         bench.restart(victim)
-        after = collect_events(bus, 8.0)
+        # the restarted process takes ~0.7 s to answer on a quiet machine, much longer on a loaded
+        # one: listen until it has recovered (the bound is on events, not on time) or for a minute
+        by_cycle: dict[int, tuple] = {}
+        deadline = time.monotonic() + 60.0
+        while True:
+            for est, cmd in collect_events(bus, 4.0):
+                by_cycle[est.cycle] = (est, cmd if cmd is not None else by_cycle.get(est.cycle, (None, None))[1])
+            after = [by_cycle[c] for c in sorted(by_cycle)]
+            recovered = cycles_to_recover(after)
+            if recovered is not None or time.monotonic() > deadline:
+                break
         if victim == "cpu2":
             # the new CPU2 identifies ζ̂ from scratch; CPU1 holds its last good estimates meanwhile
             # (degraded mode) and so never falls back to open loop
@@ -72,7 +86,6 @@ def test_kill_9_one_service_the_others_survive_and_the_restart_recovers(victim: 
             commands = [cmd for _, cmd in after if cmd is not None]
             assert commands and all(cmd.closed_loop for cmd in commands), \
                 [(cmd.cycle, cmd.closed_loop) for cmd in commands if not cmd.closed_loop][:5]
-        recovered = cycles_to_recover(after)
         assert recovered is not None and recovered <= RECOVERY_BOUND_CYCLES, (recovered, len(after))
         print(f"\n{victim}: closed-loop accuracy back {recovered} cycles after the restart's first event")
     finally:
@@ -101,7 +114,7 @@ def test_a_stall_of_the_whole_bench_is_slipped_and_a_stall_of_the_controllers_al
         return sum(deadline_misses(status)), plant["counters"].get("overruns", 0), plant["values"].get("slipped_ms", 0.0)
 
     try:
-        assert collect_events(bus, 4.0)  # up and scheduling
+        assert wait_until(lambda: bool(collect_events(bus, 1.0)), 90)  # up and scheduling
         misses0, overruns0, slipped0 = figures()
         stall(["plant", "cpu2", "cpu1"])
         misses1, overruns1, slipped1 = figures()

@@ -29,7 +29,7 @@ from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
 from valvebench.zenoh_run import BenchFailure, collect, free_ports, realtime_cores, run_zenoh, start_bench
 
-from helpers import assert_same_columns, short_scenario
+from helpers import SESSION_MARK, alive, assert_same_columns, short_scenario, started_by_this_session, wait_until
 
 def test_lockstep_over_zenoh_equals_in_process(tmp_path: Path) -> None:
     scenario, arg = short_scenario(tmp_path, rpm=5000, cycles=90)
@@ -139,12 +139,18 @@ def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path:
                 sent[0] += 1
 
     try:
-        time.sleep(6.0)  # warm-up: services up, identified, closed loop at 9 mm
+        # warm-up: services up, identified, closed loop at 9 mm
+        assert wait_until(lambda: any(cmd is not None and cmd.closed_loop and est.valid
+                                      for est, cmd in collect_events(op, 1.0)), 90)
         before = gather_status(op, 1.5)
         flooding.set()
         worker = threading.Thread(target=flood)
         worker.start()
-        during = collect_events(op, 4.0)
+        # flood until 60 closed-loop events were seen (a loaded machine runs the bench slower)
+        during: list = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and sum(_closed(during)) <= 60:
+            during += collect_events(op, 1.0)
         flooding.clear()
         worker.join()
         time.sleep(0.5)
@@ -162,16 +168,15 @@ def test_garbage_on_every_topic_is_counted_and_the_bench_keeps_running(tmp_path:
         assert after["stats"][service]["counters"]["rejected"] > 0, service
     # the control loop went on, unaffected: events kept coming, within the steady-state bound
     assert after["stats"]["cpu1"]["counters"]["events"] > before["stats"]["cpu1"]["counters"]["events"] + 50
-    errors = [abs(est.lift_m - cmd.ref_lift_m) for est, cmd in during
-              if est.valid and cmd is not None and cmd.closed_loop]
+    errors = [abs(est.lift_m - cmd.ref_lift_m) for (est, cmd), closed in zip(during, _closed(during)) if closed]
     assert len(errors) > 50 and max(errors) < 0.8e-3  # the paper's bound at 9 mm, 5000 r/min
     for name in ("plant", "cpu2", "cpu1"):
         assert "Traceback" not in (tmp_path / f"{name}.log").read_text(), name
 
 
-def _descendants_alive(pids: list[int]) -> list[int]:
-    return [pid for pid in pids if Path(f"/proc/{pid}").exists() and
-            "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]]
+def _closed(events: list) -> list[bool]:
+    """Per (estimates, command) pair: a valid estimate of a closed-loop cycle."""
+    return [est.valid and cmd is not None and cmd.closed_loop for est, cmd in events]
 
 
 def _children_of(pid: int) -> list[int]:
@@ -192,9 +197,9 @@ def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int)
     up.send_signal(how)
     assert up.wait(timeout=30) == 0
     deadline = time.monotonic() + 10
-    while _descendants_alive(children) and time.monotonic() < deadline:
+    while alive(children) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert _descendants_alive(children) == []
+    assert alive(children) == []
 
 
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
@@ -204,15 +209,21 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
                            str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        time.sleep(6.0)
+        connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+        seen: list[dict] = []
+
+        def up_and_running() -> bool:
+            status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest",
+                                     "--json", *connect], capture_output=True, text=True, timeout=60)
+            st = json.loads(status.stdout) if status.stdout.strip() else {}
+            seen[:] = [st]
+            return (status.returncode == 0 and set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
+                    and "plant" in st["stats"] and st["stats"].get("cpu1", {}).get("counters", {}).get("events", 0) > 0)
+
+        assert wait_until(up_and_running, 90, 0.5), seen
+        st = seen[0]
         children = _children_of(up.pid)
         assert len(children) == 4  # plant, cpu2, cpu1 and the viewer bridge
-        connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
-        status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest", "--json",
-                                 *connect], capture_output=True, text=True, timeout=60)
-        assert status.returncode == 0, status.stderr
-        st = json.loads(status.stdout)
-        assert set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
         cores = {Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2].decode(): os.sched_getaffinity(pid)
@@ -238,7 +249,7 @@ def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp
         up.stderr.close()  # the reader goes away
         time.sleep(4.0)  # several status lines' worth
         children = _children_of(up.pid)
-        assert up.poll() is None and len(_descendants_alive(children)) == 3
+        assert up.poll() is None and len(alive(children)) == 3
         _stop_leaving_no_orphan(up, children, signal.SIGTERM)
     finally:
         if up.poll() is None:
@@ -272,26 +283,12 @@ def test_a_service_refuses_a_bad_scenario_with_a_clear_error(tmp_path: Path) -> 
     assert "Traceback" not in result.stderr
 
 
-# every process this test session starts carries this mark, so the clean-up below can tell
-# its own services from a bench someone else runs on the machine (which it must not touch)
-_SESSION_MARK = ("PYTEST_VALVEBENCH_SESSION", str(os.getpid()))
-os.environ[_SESSION_MARK[0]] = _SESSION_MARK[1]
-
-
-def _started_by_this_session(pid: int) -> bool:
-    try:
-        environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-    except OSError:
-        return False
-    return "=".join(_SESSION_MARK).encode() in environ
-
-
 def _kill_stray_services() -> None:
     """SIGKILL the services this session started that are still running."""
     out = subprocess.run(["pgrep", "-f", "services\\.(plant_bench|cpu2_fast|cpu1_event)"], capture_output=True,
                          text=True)
     for pid in out.stdout.split():
-        if int(pid) != os.getpid() and _started_by_this_session(int(pid)):
+        if int(pid) != os.getpid() and started_by_this_session(int(pid)):
             try:
                 os.kill(int(pid), signal.SIGKILL)
             except ProcessLookupError:
@@ -307,7 +304,7 @@ def _no_stray_services():
 def test_the_clean_up_after_a_test_kills_its_own_services_and_leaves_anyone_elses_alone() -> None:
     """A bench run beside the tests (a benchmark, a user's `valvebench up`) must survive them."""
     sleeper = [sys.executable, "-c", "import time; time.sleep(60)", "services.plant_bench"]
-    foreign_env = {k: v for k, v in os.environ.items() if k != _SESSION_MARK[0]}
+    foreign_env = {k: v for k, v in os.environ.items() if k != SESSION_MARK[0]}
     ours, theirs = subprocess.Popen(sleeper), subprocess.Popen(sleeper, env=foreign_env)
     try:
         time.sleep(0.3)

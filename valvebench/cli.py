@@ -1,7 +1,10 @@
 """The operator's command line: ``valvebench run``, ``sweep`` and friends.
 
 Exit codes: 0 success, 1 a scenario expectation failed, 2 bad input (a bad
-argument or scenario file; nothing was run).
+argument, scenario file, endpoint or output folder; nothing was run), 3 the
+bench or a service is not running, could not be reached or died during a run,
+or an output could not be written (a partial report and whatever could be
+written are kept).
 """
 
 from __future__ import annotations
@@ -30,6 +33,56 @@ def _fail_input(message: str) -> None:
     sys.exit(2)
 
 
+def _fail_bench(message: str) -> None:
+    """The bench or a service is not running or could not be reached: exit 3."""
+    click.echo(f"error: {message}", err=True)
+    sys.exit(3)
+
+
+def _endpoints(listen: bool = False):
+    """A click callback that refuses a malformed Zenoh endpoint (usage error, exit 2)."""
+    from common.zenoh_conf import check_endpoint
+
+    def check(ctx, param, value):  # noqa: ARG001
+        try:
+            for endpoint in (value if isinstance(value, tuple) else (value,) if value else ()):
+                check_endpoint(endpoint, listen=listen)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc)) from None
+        return value
+
+    return check
+
+
+RECORDING_MIN_FREE_BYTES = 1 << 20
+"""A recording is not started on a disk with less free: it could not hold a second of it
+(about 3 MB each), and Rerun 0.41 can hang opening a file it cannot write from the start."""
+
+
+def _room_for_a_recording(folder: Path) -> None:
+    """Exit 2 if the disk under ``folder`` is (nearly) full: nothing to record on."""
+    import shutil
+
+    free = shutil.disk_usage(folder).free
+    if free < RECORDING_MIN_FREE_BYTES:
+        _fail_input(f"--out {folder}: only {free // 1024} kB free on its disk, too little for a recording "
+                    "(about 3 MB per simulated second); free some space or add --no-rrd")
+
+
+def _writable_folder(folder: Path) -> None:
+    """Exit 2 unless ``folder`` is (or can be made) a folder this process can write in."""
+    import tempfile
+
+    if folder.exists() and not folder.is_dir():
+        _fail_input(f"--out {folder}: is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".valvebench-write-test-"):
+            pass
+    except OSError as exc:
+        _fail_input(f"--out {folder}: cannot write there ({exc.strerror or exc})")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="valvebench")
 def main() -> None:
@@ -46,13 +99,24 @@ def main() -> None:
               help="inproc: the three cores in this process; zenoh: three service processes in lockstep.")
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
               help="Ticks per plant frame (default 2500, 100 ms; results do not depend on it).")
-@click.option("--router", default=None, help="With --transport zenoh: join this router instead of peer-to-peer.")
+@click.option("--router", default=None, callback=_endpoints(),
+              help="With --transport zenoh: join this router instead of peer-to-peer.")
+@click.option("--connect-timeout", "connect_timeout_s", type=click.FloatRange(min=0.1, max=86400.0), default=None,
+              help="With --router: give up (exit 3) if it does not answer within this many seconds [default: 10].")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
               help="Write recording.rrd (full-rate traces, about 3 MB per simulated second) in process.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
-        frame_ticks: int | None, router: str | None, record: bool, progress: bool) -> None:
+        frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
+        progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
+    import signal as signal_mod
+
+    def interrupt(signum, frame) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    # SIGTERM ends the run like Ctrl-C, at any stage: the recording is closed, the last checkpoint stays
+    signal_mod.signal(signal_mod.SIGTERM, interrupt)
     try:
         original = load_scenario(scenario)
         sc = original.with_overrides(seed=seed, cycles=cycles)
@@ -60,59 +124,83 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _fail_input(str(exc))
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
+    if transport == "inproc" and router is not None:
+        _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
+    if router is None and connect_timeout_s is not None:
+        _fail_input("--connect-timeout is how long to wait for --router: give a router")
+    from common.zenoh_conf import CONNECT_TIMEOUT_S
     from valvebench import report as report_mod
     from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
 
+    out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
+    _writable_folder(out)  # before anything runs, not after
+    if transport == "inproc" and record:
+        _room_for_a_recording(out)
     t0 = time.perf_counter()
     if transport == "inproc":
         warm_up()
     startup_s = time.perf_counter() - t0
-    out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
-    out.mkdir(parents=True, exist_ok=True)
-    import signal as signal_mod
-
-    def interrupt(signum, frame) -> None:  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    # SIGTERM ends the run like Ctrl-C: the recording is closed, the last checkpoint stays
-    signal_mod.signal(signal_mod.SIGTERM, interrupt)
 
     def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
         return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
                 "transport": transport, "partial": True, "cycles_done": cycles_done, "error": error,
                 "versions": software_versions()}
 
+    checkpoint_failed: list[OSError] = []
+
     def checkpoint(columns, sim_s: float) -> None:
         """A report of what is done so far, replaced atomically: a killed run leaves it."""
-        report_mod.write_report_json(out, columns, sc, partial_info(sim_s, int(len(columns["cycle"]))))
+        try:
+            report_mod.write_report_json(out, columns, sc, partial_info(sim_s, int(len(columns["cycle"]))))
+        except OSError as exc:  # the run goes on; the outputs at its end say what could be written
+            if not checkpoint_failed:
+                click.echo(f"warning: could not write the checkpoint report.json in {out} "
+                           f"({exc.strerror or exc}); the run goes on", err=True)
+            checkpoint_failed.append(exc)
+
+    from valvebench.rerun_adapter import NULL_TRACER
+
+    tracer = None
+    if transport == "inproc" and record:
+        from valvebench.rerun_adapter import RerunTracer
+
+        tracer = RerunTracer(sc.name, out / "recording.rrd")
 
     def execute(on_cycle=None):
         if transport == "inproc":
-            if not record:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, checkpoint=checkpoint)
-            from valvebench.rerun_adapter import RerunTracer
-
-            with RerunTracer(sc.name, out / "recording.rrd") as tracer:
-                return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, tracer=tracer,
-                                  checkpoint=checkpoint)
+            return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, checkpoint=checkpoint,
+                              tracer=NULL_TRACER if tracer is None else tracer)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 
         source = _scenario_argument(sc)
         try:
             return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or INPROC_FRAME_TICKS, router=router,
-                             log_dir=str(out), on_cycle=on_cycle)
+                             log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
+                             connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S)
         except BenchFailure as exc:
-            n = max(exc.log.estimates, default=-1) + 1
+            n = exc.cycles_done
+            failures = {}
             if n:
-                report_mod.write_outputs(out, exc.log.columns(n), sc, partial_info(exc.log.sim_s(), n, str(exc)))
-            click.echo(f"error: {exc}; partial report of {n} cycles in {out}", err=True)
+                _, failures = _write_outputs(report_mod, out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)))
+            click.echo(f"error: {exc}; " + (f"partial report of {n} cycles in {out}" if n else "no cycle was run"),
+                       err=True)
+            _echo_failures(failures, out)
             sys.exit(3)
 
     try:
         result = _with_progress(sc.name, execute) if progress else execute(None)
     except KeyboardInterrupt:
-        click.echo(f"interrupted; the last checkpoint report and the recording are in {out}", err=True)
+        signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)  # the recording is closed whatever comes
+        signal_mod.signal(signal_mod.SIGTERM, signal_mod.SIG_IGN)
+        recording_failure = _close_recording(tracer)
+        kept = [name for name in ("report.json", "recording.rrd") if (out / name).exists()]
+        click.echo("interrupted; " + (f"{' and '.join(kept)} (what was done so far) in {out}" if kept
+                                      else "no report was written yet"), err=True)
+        _echo_failures(recording_failure, out)
         sys.exit(130)
+    except BaseException:
+        _close_recording(tracer)
+        raise
     run_info = {
         "sim_s": result.sim_s,
         "wall_s": result.wall_s,
@@ -126,9 +214,37 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         "versions": software_versions(),
         **_shortening(original, sc),
     }
-    rep = report_mod.write_outputs(out, result.cycles, sc, run_info)
-    _print_outcome(rep, out)
-    sys.exit(0 if rep["passed"] else 1)
+    # the report before the recording is finished: a recording that cannot be written loses only itself
+    rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info)
+    failures.update(_close_recording(tracer))
+    _print_outcome(rep, out, "report.json" not in failures)
+    _echo_failures(failures, out)
+    sys.exit(3 if failures else 0 if rep["passed"] else 1)
+
+
+def _write_outputs(report_mod, out: Path, cycles, sc, run_info) -> tuple[dict, dict[str, str]]:
+    """Write the run's outputs; the report and the files that could not be written, with why."""
+    try:
+        return report_mod.write_outputs(out, cycles, sc, run_info), {}
+    except report_mod.OutputsNotWritten as exc:
+        return exc.report, exc.failures
+
+
+def _close_recording(tracer) -> dict[str, str]:
+    """Finish the recording (if any); {"recording.rrd": why} if it could not be written to the end."""
+    if tracer is None:
+        return {}
+    try:
+        tracer.close()
+    except (RuntimeError, OSError) as exc:
+        return {"recording.rrd": f"written only in part (the recorder: {exc}; its own message above says why); "
+                                 "Rerun reads it up to where it stops"}
+    return {}
+
+
+def _echo_failures(failures: dict[str, str], out: Path) -> None:
+    for name, why in failures.items():
+        click.echo(f"error: could not write {name} in {out}: {why}", err=True)
 
 
 def _shortening(original, shortened) -> dict:
@@ -152,11 +268,12 @@ def _with_progress(label: str, work):
         return work(lambda done, total: bar.update(task, completed=done, total=total))
 
 
-def _print_outcome(rep: dict, out: Path) -> None:
+def _print_outcome(rep: dict, out: Path, report_written: bool = True) -> None:
     from valvebench.report import expectation_lines, run_warnings
 
+    where = f"report in {out}" if report_written else "report.json could not be written"
     click.echo(f"{rep['name']}: {rep['sim_s']:.1f} s simulated in {rep['wall_s']:.2f} s "
-               f"({rep['rtf']:.0f}x real time); report in {out}")
+               f"({rep['rtf']:.0f}x real time); {where}")
     for line in expectation_lines(rep):
         click.echo(f"  {line}")
     for warning in run_warnings(rep):
@@ -335,14 +452,14 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
     source = _scenario_argument(sc)
-    log_dir.mkdir(parents=True, exist_ok=True)
+    ports = [port_base + i for i in range(3)]
+    logs_lock = _claim_ports_and_logs(bench_id, ports, log_dir)  # noqa: F841 - held while the bench runs
     stopping = {"now": False}
 
     def on_term(signum, frame) -> None:  # noqa: ARG001
         stopping["now"] = True
 
     signal_mod.signal(signal_mod.SIGTERM, on_term)
-    ports = [port_base + i for i in range(3)]
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement)
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
@@ -362,24 +479,67 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     code = 0
     shown = None
     status_out = True  # until writing the status line fails (stderr closed: `up 2>&1 | head`)
+    # on a terminal one line rewritten in place; into a file or a pipe a whole line now and then
+    live = sys.stderr.isatty()
+    end_line = "\n" if live else ""
+    next_line = time.monotonic() + STATUS_LINE_PERIOD_S
     try:
         while not stopping["now"]:
             dead = bench.dead()
             if dead:
-                _echo_quietly(f"\nerror: {', '.join(dead)} exited; see {log_dir}")
-                code = 1
+                why = "; ".join(f"{name}: {_last_words(log_dir / f'{name}.log')}" for name in dead)
+                _echo_quietly(f"{end_line}error: {', '.join(dead)} exited ({why}); see {log_dir}")
+                code, end_line = 3, ""
                 break
             shown = carry_status(shown, gather_status(bus, 0.5))
-            if status_out:  # the bench runs on without it; `valvebench status` still shows it
+            if status_out and live:  # the bench runs on without it; `valvebench status` still shows it
                 status_out = _echo_quietly("\r" + _status_line(shown) + "   ", nl=False)
+            elif status_out and time.monotonic() >= next_line:
+                status_out = _echo_quietly(_status_line(shown))
+                next_line = time.monotonic() + STATUS_LINE_PERIOD_S
     except KeyboardInterrupt:
         pass
     finally:
         signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)  # a second Ctrl-C does not cut the stop short
         bus.close()
         bench.stop()
-        _echo_quietly("\nstopped")
+        _echo_quietly(f"{end_line}stopped")
     sys.exit(code)
+
+
+STATUS_LINE_PERIOD_S = 5.0
+"""`up` with its stderr in a file or a pipe writes a status line this often."""
+
+
+def _claim_ports_and_logs(bench_id: str, ports: list[int], log_dir: Path):
+    """Exit 2, touching nothing, if the ports or the log folder belong to a running bench;
+    else the lock that makes the log folder this bench's (keep it while the bench runs)."""
+    from common.zenoh_conf import loopback_endpoint
+    from valvebench.operator import benches_at
+    from valvebench.zenoh_run import LogsInUse, claim_log_dir, ports_in_use
+
+    taken = ports_in_use(ports)
+    if taken:
+        benches = benches_at(tuple(loopback_endpoint(p) for p in taken))
+        owner = "; ".join(f"bench {b!r} runs there ({', '.join(services)} alive)" for b, services in benches.items())
+        ports_text = ", ".join(f"port {p}" for p in taken)
+        _fail_input(f"{ports_text} {'is' if len(taken) == 1 else 'are'} in use: "
+                    f"{owner or 'not by a valvebench bench'}; stop it first, or choose other ports (--port-base)")
+    try:
+        return claim_log_dir(str(log_dir), f"bench {bench_id!r}, valvebench up")
+    except LogsInUse as exc:
+        _fail_input(f"{exc}: its logs would be overwritten; stop it first, or give another --logs folder")
+    except OSError as exc:
+        _fail_input(f"--logs {log_dir}: cannot write there ({exc.strerror or exc})")
+
+
+def _last_words(log: Path) -> str:
+    """The last line a service logged (why it exited), or a placeholder."""
+    try:
+        lines = [line.strip() for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return "no log"
+    return lines[-1][-200:] if lines else "nothing logged"
 
 
 def _echo_quietly(text: str, nl: bool = True) -> bool:
@@ -407,24 +567,48 @@ def _status_line(st: dict) -> str:
             f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  misses {misses}  alive {','.join(st['alive'])}")
 
 
+def _open_operator(bench_id: str, connect: tuple[str, ...]):
+    """The operator's session on the bench, or exit (2: an endpoint that cannot be used)."""
+    from common.bus import ZenohOpenError
+    from valvebench.operator import open_operator
+
+    try:
+        return open_operator(bench_id, connect)
+    except ValueError as exc:  # a bench id that cannot be one
+        _fail_input(str(exc))
+    except ZenohOpenError as exc:
+        (_fail_bench if exc.unreachable else _fail_input)(str(exc))
+
+
+def _not_running(bench_id: str, services: list[str], connect: tuple[str, ...]) -> str:
+    from valvebench.operator import DEFAULT_CONNECT
+
+    return (f"{', '.join(services)} {'is' if len(services) == 1 else 'are'} not running on bench {bench_id!r} "
+            f"(not seen through {', '.join(connect or DEFAULT_CONNECT)}; `valvebench up` starts a bench)")
+
+
 @main.command()
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--connect", multiple=True, help="Zenoh endpoint(s) of the bench (default: valvebench up's ports).")
+@click.option("--connect", multiple=True, callback=_endpoints(),
+              help="Zenoh endpoint(s) of the bench (default: valvebench up's ports).")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--wait", "wait_s", type=click.FloatRange(0.2, 30), default=1.5, show_default=True)
 def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float) -> None:
-    """List the live services of a bench with their loop statistics."""
-    from valvebench.operator import gather_status, open_operator
+    """List the live services of a bench with their loop statistics (exit 3 if one is not running)."""
+    from valvebench.operator import gather_status
 
-    bus = open_operator(bench_id, connect)
+    bus = _open_operator(bench_id, connect)
     try:
         st = gather_status(bus, wait_s)
     finally:
         bus.close()
+    missing = [s for s in ("plant", "cpu2", "cpu1") if s not in st["alive"]]
     if as_json:
         from valvebench.report import json_clean
 
         click.echo(json.dumps(json_clean(st), indent=2, default=str, allow_nan=False))
+        if missing:
+            _fail_bench(_not_running(bench_id, missing, connect))
         return
     click.echo(f"bench {bench_id}: alive {', '.join(st['alive']) or 'none'}")
     for service, snap in sorted(st["stats"].items()):
@@ -436,6 +620,8 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
             click.echo(f"    {line}")
     if "last_event" in st:
         click.echo("  " + _status_line(st))
+    if missing:
+        _fail_bench(_not_running(bench_id, missing, connect))
 
 
 def _changes_in_force(values: dict) -> list[str]:
@@ -456,21 +642,25 @@ def _changes_in_force(values: dict) -> list[str]:
 
 def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: float | None, ramp: str | None,
              clear: bool) -> None:
-    from valvebench.operator import open_operator, parse_duration_s, send_request, validate_request
+    from valvebench.operator import answering_service, parse_duration_s, send_request, validate_request
 
     try:
         validate_request(quantity, value, clear)
         ramp_s = parse_duration_s(ramp) if ramp else 0.0
     except ValueError as exc:
         _fail_input(str(exc))
-    bus = open_operator(bench_id, connect)
+    bus = _open_operator(bench_id, connect)
     try:
         acks = send_request(bus, quantity, value, ramp_s, clear)
+        alive = bus.alive()
     finally:
         bus.close()
     if not acks:
-        click.echo(f"error: no service acknowledged {quantity} (is the bench up?)", err=True)
-        sys.exit(1)
+        wanted = answering_service(quantity)
+        if wanted not in alive:
+            _fail_bench(_not_running(bench_id, [wanted], connect) + f"; {quantity} was not applied")
+        _fail_bench(f"{wanted} on bench {bench_id!r} did not acknowledge {quantity} in time; "
+                    "it may or may not have been applied (`valvebench status` shows it)")
     for ack in acks:
         state = "applied" if ack.accepted else "REFUSED"
         click.echo(f"{ack.header.sender}: {state} at t={ack.header.t_ns * 1e-9:.3f} s (simulated): {ack.detail}")
@@ -486,7 +676,7 @@ def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: floa
 @click.option("--clear", is_flag=True, help="Remove the injection: back to the scenario's value.")
 @click.option("--topic", default=None, help="For link faults (link-delay, link-jitter, link-drop): the topic.")
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--connect", multiple=True)
+@click.option("--connect", multiple=True, callback=_endpoints())
 def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, topic: str | None, bench_id: str,
            connect: tuple[str, ...]) -> None:
     """Inject a quantity on a running bench: oil temperature, supply pressure, engine speed, solenoid
@@ -502,6 +692,8 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
     name = aliases.get(quantity, quantity)
     if name.startswith("link_") and ":" not in name:
         name = f"{name}:{topic or ''}"
+    if name.startswith("link_") and ramp is not None:
+        _fail_input(f"--ramp does not apply to a link fault ({quantity}): it is set at once")
     _request(bench_id, connect, name, value, ramp, clear)
 
 
@@ -510,7 +702,7 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
 @click.argument("value", type=float, required=False)
 @click.option("--clear", is_flag=True, help="Back to the scenario's reference schedule.")
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--connect", multiple=True)
+@click.option("--connect", multiple=True, callback=_endpoints())
 def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, connect: tuple[str, ...]) -> None:
     """Set a reference on a running bench: lift (mm), open or close (crank degrees)."""
     quantity = {"lift": "lift_mm", "open": "open_deg", "close": "close_deg"}[reference]
@@ -518,7 +710,8 @@ def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, con
 
 
 @main.command()
-@click.option("--listen", multiple=True, default=("tcp/0.0.0.0:7447",), show_default=True)
+@click.option("--listen", multiple=True, default=("tcp/0.0.0.0:7447",), show_default=True,
+              callback=_endpoints(listen=True))
 @click.option("--users", "users_file", type=click.Path(exists=True, dir_okay=False), default=None,
               envvar="VALVEBENCH_USERS_FILE",
               help="Require authentication against this user:password file and enforce the bench's access policy.")
@@ -532,9 +725,8 @@ def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> No
     import signal as signal_mod
     import threading
 
-    import zenoh
-
-    from common.zenoh_conf import ZenohOptions, build_config
+    from common.bus import ZenohOpenError, open_session
+    from common.zenoh_conf import ZenohOptions
 
     stop = threading.Event()
     for sig in (signal_mod.SIGINT, signal_mod.SIGTERM):
@@ -550,7 +742,10 @@ def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> No
             _fail_input(str(exc))
         opts = ZenohOptions(mode="router", listen=listen, users_file=str(Path(users_file).resolve()),
                             access_control=topics_bench)
-    session = zenoh.open(build_config(opts))
+    try:
+        session = open_session(opts)
+    except ZenohOpenError as exc:
+        _fail_input(str(exc))
     click.echo(f"zenoh router listening on {', '.join(listen)}"
                + (f", authenticated, access control for bench {bench_id!r}" if users_file else ""), err=True)
     stop.wait()

@@ -49,6 +49,38 @@ def open_operator(bench_id: str, connect: tuple[str, ...]):
     return bus
 
 
+def benches_at(endpoints: tuple[str, ...], wait_s: float = 1.5) -> dict[str, list[str]]:
+    """The benches whose services are reachable through ``endpoints``: {bench id: services alive}.
+
+    Listens to every bench's liveliness tokens for up to ``wait_s`` (less once some were seen).
+    """
+    import threading
+
+    from common.bus import open_session
+
+    seen: dict[str, set[str]] = {}
+    lock = threading.Lock()
+    first = threading.Event()
+
+    def changed(sample) -> None:
+        parsed = topics.parse_liveliness_key(sample.key_expr)
+        if parsed is not None:
+            with lock:
+                seen.setdefault(parsed[0], set()).add(parsed[1])
+            first.set()
+
+    session = open_session(ZenohOptions(mode="peer", connect=endpoints))
+    try:
+        subscriber = session.liveliness().declare_subscriber(topics.any_bench_liveliness_key(), changed, history=True)
+        if first.wait(wait_s):
+            time.sleep(0.3)  # the rest of the tokens, which come together
+        subscriber.undeclare()
+    finally:
+        session.close()
+    with lock:
+        return {bench: sorted(services) for bench, services in sorted(seen.items())}
+
+
 def _drain(bus, seconds: float):
     """Yield (topic, message) from the bus for ``seconds``."""
     deadline = time.monotonic() + seconds
@@ -130,14 +162,18 @@ def collect_events(bus, seconds: float, lifts: list[float] | None = None) -> lis
     return [(estimates[c], commands.get(c)) for c in sorted(estimates)]
 
 
+def answering_service(quantity: str) -> str:
+    """The service that applies ``quantity`` and acknowledges it (a link fault: its topic's publisher)."""
+    link = parse_link_quantity(quantity)
+    return "cpu1" if quantity in SETPOINT_QUANTITIES else topics.TOPICS[link[1]].publisher if link else "plant"
+
+
 def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0) -> list[Ack]:
     """Publish an injection or set-point and return the acknowledgements that answer it."""
     seq = int(time.time_ns() % (1 << 62))
     # let the session's routes to the services settle before the one publication
     deadline = time.monotonic() + timeout_s
-    link = parse_link_quantity(quantity)
-    wanted = ("cpu1" if quantity in SETPOINT_QUANTITIES else
-              topics.TOPICS[link[1]].publisher if link else "plant")
+    wanted = answering_service(quantity)
     while wanted not in bus.alive() and time.monotonic() < deadline:
         time.sleep(0.02)
     time.sleep(0.2)

@@ -173,12 +173,38 @@ def run_group(scenario: Scenario, group: int, frame_ticks: int | None = None,
 
 def merge_groups(groups: list[GroupResult], wall_s: float) -> RunResult:
     """The run of groups 0, 1, … (in that order): columns concatenated, times and counts summed."""
-    merged = {k: np.concatenate([g.cycles[k] for g in groups]) for k in CYCLE_COLUMNS}
+    merged = merge_columns([g.cycles for g in groups])
     sim_s = 0.0
     for g in groups:
         sim_s += g.sim_s
     return RunResult(merged, sim_s, wall_s, sum(g.deadline_misses for g in groups),
                      sum(g.interlock_trips for g in groups), sum(g.rejected for g in groups))
+def merge_columns(columns: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The per-cycle columns of several groups, one after the other."""
+    return {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
+
+
+class Checkpoints:
+    """Hands ``write(columns, sim_s)`` everything a run has done so far, every ``every`` cycles,
+    so that a run killed midway leaves a report (both transports use it).
+
+    Call `cycle_done` as cycles are reported and `group_done` at the end of each group.
+    """
+
+    def __init__(self, write: Callable[[dict[str, np.ndarray], float], None] | None, every: int = 100) -> None:
+        self.write = write
+        self.every = every
+        self.columns: list[dict[str, np.ndarray]] = []
+        self.sim_s = 0.0
+
+    def cycle_done(self, log: CycleLog, done: int, n_cycles: int) -> None:
+        """``done`` cycles of the group ``log`` collects (``n_cycles`` in all) are reported."""
+        if self.write is not None and done % self.every == 0 and done < n_cycles:
+            self.write(merge_columns([*self.columns, log.columns(done)]), self.sim_s + log.sim_s())
+
+    def group_done(self, columns: dict[str, np.ndarray], sim_s: float) -> None:
+        self.columns.append(columns)
+        self.sim_s += sim_s
 
 
 def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
@@ -198,21 +224,21 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
     """
     groups = group_count(scenario)
     total = groups * scenario.cycles
+    done = Checkpoints(checkpoint, checkpoint_every)
     done_groups: list[GroupResult] = []
     t_wall = time.perf_counter()
     for g in range(groups):
         log = CycleLog(group=g)
         done_before = g * scenario.cycles
 
-        def progress(done: int, log: CycleLog = log) -> None:
+        def progress(n_done: int, log: CycleLog = log) -> None:
             if on_cycle is not None:
-                on_cycle(done_before + done, total)
-            if checkpoint is not None and done % checkpoint_every == 0 and done < scenario.cycles:
-                so_far = [*(r.cycles for r in done_groups), log.columns(done)]
-                sim_s = sum((r.sim_s for r in done_groups), 0.0) + log.sim_s()
-                checkpoint({k: np.concatenate([c[k] for c in so_far]) for k in CYCLE_COLUMNS}, sim_s)
+                on_cycle(done_before + n_done, total)
+            done.cycle_done(log, n_done, scenario.cycles)
 
-        done_groups.append(run_group(scenario, g, frame_ticks, progress, tracer, log))
+        group = run_group(scenario, g, frame_ticks, progress, tracer, log)
+        done_groups.append(group)
+        done.group_done(group.cycles, group.sim_s)
     return merge_groups(done_groups, time.perf_counter() - t_wall)
 
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 from common.messages import EventCommand, EventEstimates, GroundTruth
 from common.scenario import Scenario
-from common.zenoh_conf import ZenohOptions, loopback_endpoint
-from valvebench.runner import CYCLE_COLUMNS, CycleLog, RunResult
+from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
+from valvebench.runner import Checkpoints, CycleLog, RunResult, merge_columns
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
 _RUN_NUMBER = itertools.count()
@@ -59,11 +59,21 @@ FINISHED_QUIET_S = 3.0
 
 
 class BenchFailure(RuntimeError):
-    """A service died or the bench stalled; ``log`` holds what was collected."""
+    """A service died, could not be reached, or the bench stalled.
+
+    ``log`` holds what the failing group collected; ``columns`` and ``sim_s`` what the
+    whole run did up to its last reported cycle (earlier groups included, by `run_zenoh`).
+    """
 
     def __init__(self, message: str, log: CycleLog) -> None:
         super().__init__(message)
         self.log = log
+        self.columns = log.columns(max(log.estimates, default=-1) + 1)
+        self.sim_s = log.sim_s()
+
+    @property
+    def cycles_done(self) -> int:
+        return len(self.columns["cycle"])
 
 
 def free_ports(n: int) -> list[int]:
@@ -77,6 +87,54 @@ def free_ports(n: int) -> list[int]:
     for s in socks:
         s.close()
     return ports
+
+
+def ports_in_use(ports: list[int]) -> list[int]:
+    """Those of ``ports`` something already listens on (on loopback)."""
+    taken = []
+    for port in ports:
+        probe = socket.socket()
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed connection's TIME_WAIT is no owner
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            taken.append(port)
+        finally:
+            probe.close()
+    return taken
+
+
+LOGS_LOCK = "up.lock"
+"""In a bench's log folder while `valvebench up` runs: who holds it (a lock, gone with the process)."""
+
+
+class LogsInUse(RuntimeError):
+    """The log folder belongs to a bench that is running."""
+
+
+def claim_log_dir(log_dir: str, holder: str):
+    """Make ``log_dir`` this bench's: the open lock file, to keep while the bench runs.
+
+    The lock (``flock``) goes with the process however it ends, ``kill -9`` included;
+    children do not inherit it. ``LogsInUse`` names the holder if another process has
+    it; nothing in the folder is touched then.
+    """
+    import fcntl
+
+    os.makedirs(log_dir, exist_ok=True)
+    lock = open(os.path.join(log_dir, LOGS_LOCK), "a+", encoding="utf-8")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        held_by = lock.read().strip() or "another process"
+        lock.close()
+        raise LogsInUse(f"{log_dir} is in use: it holds the logs of a running bench ({held_by})") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{holder}, pid {os.getpid()}\n")
+    lock.flush()
+    return lock
 
 
 @dataclass
@@ -118,7 +176,7 @@ class Bench:
         old = self.processes[name]
         self.processes[name] = subprocess.Popen(old.args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                                                 env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                preexec_fn=_die_with_parent)
+                                                preexec_fn=die_with_parent())
 
 
 SOCKET_DIR_PREFIX = "valvebench-"
@@ -141,14 +199,28 @@ def sweep_socket_dirs(root: str | None = None) -> list[str]:
     return removed
 
 
-def _die_with_parent() -> None:
-    """Child side of fork: get SIGTERM if the parent dies, so no service is orphaned."""
+def die_with_parent():
+    """A ``preexec_fn``: the child gets SIGTERM when this process dies, so no service is orphaned.
+
+    The services stop on SIGTERM at every stage, start-up included
+    (``common.service_cli``: a client still waiting for its router used to miss it,
+    blocked in ``zenoh.open``, and outlived a killed runner). A parent that died
+    before the request was made is noticed too.
+    """
     import ctypes
 
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+    parent = os.getpid()
+    try:  # looked up here: between fork and exec the child only calls it (no dlopen, whose lock
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # another thread may have held at the fork)
+    except (OSError, AttributeError):
+        return None
+
+    def in_child() -> None:
+        prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # gone already: the request came too late to fire
+            os._exit(1)
+
+    return in_child
 
 
 def realtime_cores(placement: str, allowed: set[int]) -> dict[str, int]:
@@ -168,8 +240,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
                 router: str | None = None, log_dir: str | None = None,
                 extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
                 credentials: dict[str, str] | None = None, poll_idle: bool = True,
-                placement: str = "shared") -> Bench:
-    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``.
+                placement: str = "shared", connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Bench:
+    """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``
+    (each gives up, exit 3, if the router does not answer within ``connect_timeout_s``).
 
     Realtime benches are pinned, run under SCHED_FIFO and (``poll_idle``) keep idle
     cores polling, each where the system permits it.
@@ -190,7 +263,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             for ep in sockets[:i]:
                 args += ["--connect", ep]
         else:
-            args += ["--zenoh-mode", "client", "--connect", router]
+            args += ["--zenoh-mode", "client", "--connect", router, "--connect-timeout", f"{connect_timeout_s:g}"]
         if name == "plant":
             args += ["--frame-ticks", str(frame_ticks)]
         if mode == "realtime":
@@ -206,7 +279,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             env_name = env
         out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
         bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env_name,
-                                                 preexec_fn=_die_with_parent)
+                                                 preexec_fn=die_with_parent())
     bench.endpoints = tuple(listens) if router is None else (router,)
     return bench
 
@@ -222,7 +295,7 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
     out = open(os.path.join(log_dir, "viewer.log"), "w") if log_dir else subprocess.DEVNULL
     bench.processes["viewer"] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT,
                                                  env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                 preexec_fn=_die_with_parent)
+                                                 preexec_fn=die_with_parent())
 
 
 SETTLE_S = 0.3
@@ -283,50 +356,73 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
 
 def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_ticks: int, bench_id: str,
               router: str | None, log_dir: str | None, on_cycle=None,
-              credentials: dict[str, str] | None = None) -> tuple[CycleLog, float]:
-    """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log and the simulated seconds."""
-    from common.bus import ZenohBus
+              credentials: dict[str, str] | None = None, log: CycleLog | None = None,
+              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> tuple[CycleLog, float]:
+    """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log and the simulated seconds.
+
+    ``on_cycle(done)`` as cycles are reported; ``log``, if given, is filled. A router
+    that does not answer within ``connect_timeout_s`` is a `BenchFailure`.
+    """
+    from common.bus import ZenohBus, ZenohOpenError
 
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
     # the plant also waits for this runner, so that nothing is sent before it listens
     bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
-                        credentials=credentials, extra={"plant": ["--wait-for", "runner"]})
-    log = CycleLog(group=group)
-    opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints,
-                        user="runner" if credentials else None, password=(credentials or {}).get("runner"))
-    bus = ZenohBus.open(opts, bench_id, "runner")
+                        credentials=credentials, extra={"plant": ["--wait-for", "runner"]},
+                        connect_timeout_s=connect_timeout_s)
+    log = log if log is not None else CycleLog(group=group)
     try:
-        join_as_listener(bus, ("estimates", "command", "truth"), bench)
-        collect(bus, log, scenario.cycles, bench, on_cycle)
+        opts = ZenohOptions(mode="client" if router else "peer", connect=bench.endpoints,
+                            user="runner" if credentials else None, password=(credentials or {}).get("runner"),
+                            connect_timeout_s=connect_timeout_s)
+        try:
+            bus = ZenohBus.open(opts, bench_id, "runner")
+        except ZenohOpenError as exc:
+            hint = " (is a Zenoh router, e.g. `valvebench router`, listening there?)" if exc.unreachable else ""
+            raise BenchFailure(f"{'the router: ' if router else ''}{exc}{hint}", log) from None
+        try:
+            join_as_listener(bus, ("estimates", "command", "truth"), bench)
+            collect(bus, log, scenario.cycles, bench, on_cycle)
+        finally:
+            bus.close()
     finally:
-        bus.close()
         bench.stop()
     return log, log.sim_s()
 
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
               router: str | None = None, log_dir: str | None = None, on_cycle=None,
-              credentials: dict[str, str] | None = None) -> RunResult:
-    """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group)."""
-    import numpy as np
+              credentials: dict[str, str] | None = None, checkpoint=None, checkpoint_every: int = 100,
+              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> RunResult:
+    """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group).
 
+    ``checkpoint(columns, sim_s)`` every ``checkpoint_every`` cycles, as in process
+    (`valvebench.runner.run_inproc`): a runner killed midway leaves a report.
+    """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
     bench_id = bench_id or f"run{os.getpid()}n{next(_RUN_NUMBER)}"
-    columns, sim_s = [], 0.0
+    done = Checkpoints(checkpoint, checkpoint_every)
     t0 = time.perf_counter()
     for g in range(groups):
-        def progress(done: int, g: int = g) -> None:
+        log = CycleLog(group=g)
+
+        def progress(n_done: int, g: int = g, log: CycleLog = log) -> None:
             if on_cycle is not None:
-                on_cycle(g * scenario.cycles + done, total)
+                on_cycle(g * scenario.cycles + n_done, total)
+            done.cycle_done(log, n_done, scenario.cycles)
 
-        log, s = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
-                           router, log_dir, progress, credentials)
-        columns.append(log.columns(scenario.cycles))
-        sim_s += s
+        try:
+            _, s = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
+                             router, log_dir, progress, credentials, log, connect_timeout_s)
+        except BenchFailure as exc:  # what the run did: the groups before and this one's reported cycles
+            exc.columns = merge_columns([*done.columns, exc.columns])
+            exc.sim_s += done.sim_s
+            raise
+        done.group_done(log.columns(scenario.cycles), s)
     wall = time.perf_counter() - t0
-    merged = {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
-    return RunResult(merged, sim_s, wall)
+    return RunResult(merge_columns(done.columns), done.sim_s, wall)
 
 
-__all__ = ["BenchFailure", "Bench", "collect", "free_ports", "join_as_listener", "run_group", "run_zenoh", "start_bench"]
+__all__ = ["BenchFailure", "Bench", "LogsInUse", "claim_log_dir", "collect", "die_with_parent", "free_ports",
+           "join_as_listener", "ports_in_use", "run_group", "run_zenoh", "start_bench"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,8 @@ OIL_VARIATION_C = 1.0
 
 
 def write_plots(
-    cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path
+    cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path,
+    attempt: Callable[[str, Callable[[], None]], None] | None = None,
 ) -> list[Path]:
     """Draw the paper-style plots of a run as PNG files.
 
@@ -49,6 +50,9 @@ def write_plots(
         As returned by :func:`compute_report`.
     out_dir : str or Path
         Existing folder the files are written to.
+    attempt : callable or None
+        ``attempt(name, write)`` writes each file (`write_outputs` goes on past a file
+        that cannot be written); by default each is written directly.
 
     Returns
     -------
@@ -75,9 +79,15 @@ def write_plots(
         figure = draw()
         if figure is None:
             continue
-        figure.savefig(out_dir / name, dpi=100)
-        plt.close(figure)
-        written.append(out_dir / name)
+        try:
+            if attempt is None:
+                figure.savefig(out_dir / name, dpi=100)
+            else:
+                attempt(name, lambda: figure.savefig(out_dir / name, dpi=100))
+        finally:
+            plt.close(figure)
+        if (out_dir / name).exists():
+            written.append(out_dir / name)
     return written
 
 
