@@ -9,7 +9,6 @@ to compare two versions of ``common/codec.py`` on the same machine, in the same 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np
@@ -22,7 +21,8 @@ def frame(n: int) -> Frame:
     rng = np.random.default_rng(1)
     return Frame(header=Header(seq=1, t_ns=40_000, sample_t_ns=0, sender="plant"), tick0=0, rpm=1200.0, cycle0=0,
                  lift_m=rng.random(n) * 1e-2, coil1_a=rng.random(n), coil2_a=rng.random(n),
-                 supply_pa=5e5 + rng.random(n), crank_deg=rng.random(n) * 700.0)
+                 supply_pa=5e5 + rng.random(n), crank_abs_deg=np.arange(n) * 0.288,
+                 solenoids=np.zeros(n, dtype=np.uint8))
 
 
 def estimates() -> EventEstimates:

@@ -40,11 +40,9 @@ def plant_rtf(reference: bool, cycles: int) -> float:
     period = 2500
     t0 = time.perf_counter()
     for c in range(cycles):
-        t1 = c * period + 10
         plant.apply_schedule(SolenoidSchedule(
-            header=Header(), cycle=c, edge_tick=np.array([t1, t1 + 125, t1 + 625, t1 + 225], dtype=np.int64),
-            channel=np.array([1, 2, 1, 2], dtype=np.int8), level=np.array([1, 1, 0, 0], dtype=np.int8),
-            horizon_tick=(c + 1) * period))
+            header=Header(), cycle=c, active=True, sol1_on_deg=720.0 * c + 10 * 0.288, lag_ticks=125,
+            sol1_off_deg=720.0 * c + 635 * 0.288, hold_ticks=100, horizon_deg=720.0 * (c + 1) - 120.0))
         for _ in range(period // 25):
             plant.step(25)
     wall = time.perf_counter() - t0

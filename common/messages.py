@@ -14,6 +14,7 @@ SI; names carry their units.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -21,8 +22,6 @@ import numpy as np
 
 FRAME_SAMPLES = (1, 10_000)
 """Samples a frame may carry (10 000 ticks: 0.4 s)."""
-SCHEDULE_EDGES = (0, 64)
-"""Edges a schedule may carry."""
 TEXT = (0, 64)
 """Length of a name on the wire (a sender, a quantity)."""
 
@@ -75,22 +74,27 @@ class Header:
 class Frame:
     """Plant → CPU2, viewer: a block of 40 µs sensor samples.
 
-    Sample ``j`` was taken at tick ``tick0 + j`` (time ``(tick0 + j) * TICK_NS``).
+    Sample ``j`` was taken at tick ``tick0 + j`` (time ``(tick0 + j) * TICK_NS``). The crank
+    angle is absolute: cycle k spans [720·k, 720·(k + 1)) degrees, and the cycle of a sample
+    is ``floor(crank_abs_deg / 720)``.
     """
 
     SCHEMA: ClassVar[str] = "frame"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: Header
     tick0: int = wire()
     rpm: float = wire("r/min", lo=100.0, hi=10_000.0)
+    """Engine speed at the first sample."""
     cycle0: int = wire()
     """Engine cycle index of the first sample."""
     lift_m: np.ndarray = wire("m", dtype="<f8", length=FRAME_SAMPLES)
     coil1_a: np.ndarray = wire("A", dtype="<f8", length=FRAME_SAMPLES)
     coil2_a: np.ndarray = wire("A", dtype="<f8", length=FRAME_SAMPLES)
     supply_pa: np.ndarray = wire("Pa", dtype="<f8", length=FRAME_SAMPLES)
-    crank_deg: np.ndarray = wire("deg", dtype="<f8", length=FRAME_SAMPLES, lo=0.0, hi=720.0, hi_open=True)
-    """Crank angle in the cycle, 0 ≤ θ < 720."""
+    crank_abs_deg: np.ndarray = wire("deg", dtype="<f8", length=FRAME_SAMPLES, lo=0.0)
+    """Crank angle since the start of the run, ≥ 0."""
+    solenoids: np.ndarray = wire(dtype="|u1", length=FRAME_SAMPLES, lo=0, hi=3)
+    """The solenoid commands in force at each sample, read back: bit 0 solenoid 1, bit 1 solenoid 2."""
 
     @property
     def n_ticks(self) -> int:
@@ -99,21 +103,27 @@ class Frame:
 
 @dataclass
 class SolenoidSchedule:
-    """CPU2 → plant: solenoid edges on the 40 µs grid, and a lockstep horizon.
+    """CPU2 → plant: one valve event's solenoid commands, and a lockstep horizon.
 
-    ``edge_tick[i]`` is the tick at which ``channel[i]`` (1 or 2) goes to
-    ``level[i]`` (0 or 1). ``horizon_tick``: CPU2 promises to send no edge for
-    a tick earlier than this one.
+    Solenoid 1 switches on at the first tick whose crank angle is at or past
+    ``sol1_on_deg`` and off at the first at or past ``sol1_off_deg`` (angles absolute, as
+    an engine controller's angle-based output compare); solenoid 2 follows solenoid 1
+    ``lag_ticks`` later and is released ``hold_ticks`` after that (times: the lag is the
+    lift's control variable). ``active`` False: the command was refused, nothing fires.
+    ``horizon_deg``: CPU2 promises no edge before this absolute crank angle.
     """
 
     SCHEMA: ClassVar[str] = "solenoid_schedule"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: Header
     cycle: int = wire()
-    edge_tick: np.ndarray = wire("tick", dtype="<i8", length=SCHEDULE_EDGES, lo=0)
-    channel: np.ndarray = wire(dtype="|i1", length=SCHEDULE_EDGES, lo=1, hi=2)
-    level: np.ndarray = wire(dtype="|i1", length=SCHEDULE_EDGES, lo=0, hi=1)
-    horizon_tick: int = wire("tick")
+    active: bool = wire()
+    sol1_on_deg: float = wire("deg", lo=0.0)
+    lag_ticks: int = wire("tick", lo=1, hi=2500)
+    sol1_off_deg: float = wire("deg", lo=0.0)
+    hold_ticks: int = wire("tick", lo=1, hi=2500)
+    horizon_deg: float = wire("deg", lo=0.0)
+    late: bool = wire(default=False)
 
 
 @dataclass
@@ -126,7 +136,7 @@ class EventEstimates:
     """
 
     SCHEMA: ClassVar[str] = "event_estimates"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: Header
     cycle: int = wire()
     valid: bool = wire()
@@ -150,19 +160,25 @@ class EventEstimates:
     supply_pa: float = wire("Pa", missing=True)
     """Mean supply pressure measured over the opening window."""
     rpm: float = wire("r/min")
-    """Engine speed CPU2 last read from the crank."""
+    """Engine speed CPU2 read from the crank at the end of the event's window."""
+    open_deg: float = wire("deg", missing=True, default=math.nan)
+    """Crank angle, relative to the cycle, at which the valve opened (read from the crank samples)."""
+    close_deg: float = wire("deg", missing=True, default=math.nan)
+    """Crank angle, relative to the cycle, at t_h."""
 
 
 @dataclass
 class EventCommand:
     """CPU1 → CPU2: the command for one valve event, in crank angle and lag.
 
-    The diagnostic fields (mode, reference, feedforward and PI parts; NaN in open loop)
-    are for the viewer and the reports; CPU2 uses only the three timing fields.
+    Angles are relative to the event's cycle (solenoid 1 may switch on before its cycle's
+    0°, in the previous cycle, within the interlock's window). The diagnostic fields (mode,
+    references, feedforward and PI parts; NaN in open loop) are for the viewer and the
+    reports; CPU2 uses only the three timing fields.
     """
 
     SCHEMA: ClassVar[str] = "event_command"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: Header
     cycle: int = wire()
     sol1_on_deg: float = wire("deg", lo=-720.0, hi=1440.0)
@@ -174,6 +190,11 @@ class EventCommand:
     lag_ff_s: float = wire("s", missing=True)
     lag_p_s: float = wire("s", missing=True)
     lag_i_s: float = wire("s", missing=True)
+    ref_open_deg: float = wire("deg", missing=True, default=math.nan)
+    """The valve-opening reference in force (NaN: no timing control)."""
+    ref_close_deg: float = wire("deg", missing=True, default=math.nan)
+    timing_saturated: bool = wire(default=False)
+    """A timing loop hit a limit: its reference cannot be reached now."""
 
 
 @dataclass
@@ -206,6 +227,9 @@ class GroundTruth:
     supply_pa: float = wire("Pa")
     rpm: float = wire("r/min")
     interlock_trips: int = wire(lo=0)
+    """Interlock trips of the run so far."""
+    late_edges: int = wire(lo=0, default=0)
+    """Schedules the plant dropped because they came after their solenoid-1 angle, so far."""
 
 
 SETPOINT_QUANTITIES: tuple[str, ...] = ("lift_mm", "open_deg", "close_deg")

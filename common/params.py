@@ -18,12 +18,15 @@ PSI_PA = 6894.757
 class Interlocks:
     """The actuator's safety limits on solenoid 1: enforced by the plant, respected by CPU1.
 
-    Solenoid 1 may switch on only inside ``on_window_deg`` of the cycle (an intake valve
-    opening near compression or combustion would hit the piston), and is forced off after
-    ``max_on_s`` or ``max_on_fraction`` of a cycle, whichever is shorter.
+    Solenoid 1 may switch on only inside ``on_window_deg`` of its cycle: from 120° before
+    the cycle's 0° (at high speed the valve must be commanded that early to open near 0°:
+    its delay δ1 of about 3.5 ms is 147° of crank at 7000 r/min) to 360° (an intake valve
+    opening later would meet the piston near compression). It is forced off after
+    ``max_on_s`` or ``max_on_fraction`` of a cycle, whichever is shorter, and no event may
+    switch it on before the previous event switched it off.
     """
 
-    on_window_deg: tuple[float, float] = (0.0, 360.0)
+    on_window_deg: tuple[float, float] = (-120.0, 360.0)
     max_on_s: float = 0.06
     max_on_fraction: float = 0.6
 

@@ -67,6 +67,10 @@ LEVEL_METRICS: tuple[str, ...] = (
     "sigma3_mm",
     "area_sigma3_pct",
     "valid_fraction",
+    "max_ss_open_error_deg",
+    "mean_ss_open_error_deg",
+    "max_ss_close_error_deg",
+    "mean_ss_close_error_deg",
 )
 """Metrics reported per reference level (or per statistics group); ``ref_mm`` selects one."""
 
@@ -76,6 +80,7 @@ RUN_METRICS: tuple[str, ...] = (
     "rtf",
     "deadline_misses",
     "interlock_trips",
+    "timing_saturated_cycles",
     "zeta_o_final",
     "zeta_c_final",
 )
@@ -204,6 +209,18 @@ class Disturbance:
 
 
 @dataclass(frozen=True)
+class SpeedPoint:
+    """A point of an engine-speed profile (a dyno table): the speed at simulated time ``at_s``.
+
+    Between two points the speed changes linearly; after the last it holds. Before the
+    first it is the scenario's ``rpm``; a first point away from it is a step.
+    """
+
+    at_s: float = _key(low=0.0)
+    rpm: float = _key(bounds=BY_FILE_KEY["rpm"].bounds)
+
+
+@dataclass(frozen=True)
 class Statistics:
     """Repeat the run ``groups`` times (seeds differ by group); take statistics on the last ``cycles``."""
 
@@ -244,6 +261,7 @@ class Scenario:
     control: Control = field(default_factory=Control)
     references: tuple[ReferenceStep, ...] = ()
     disturbances: tuple[Disturbance, ...] = ()
+    speed: tuple[SpeedPoint, ...] = ()
     statistics: Statistics | None = None
     expectations: tuple[Expectation, ...] = ()
     source: str = "<string>"
@@ -267,6 +285,7 @@ class Scenario:
             document["statistics"] = _set_fields(self.statistics)
         document["reference"] = [_set_fields(step) for step in self.references]
         document["disturbance"] = [_set_fields(disturbance) for disturbance in self.disturbances]
+        document["speed"] = [_set_fields(point) for point in self.speed]
         document["expect"] = [_set_fields(expectation) for expectation in self.expectations]
         document["source"] = self.source
         return document
@@ -476,13 +495,14 @@ def _keys(cls: type) -> dict[str, _Key]:
 
 _TOP_KEYS = _keys(Scenario)
 _TABLES = ("identification", "control", "statistics")
-_ARRAYS = ("reference", "disturbance", "expect")
+_ARRAYS = ("reference", "disturbance", "speed", "expect")
 _IDENTIFICATION_KEYS = _keys(Identification)
 _CONTROL_KEYS = _keys(Control)
 _STATISTICS_KEYS = _keys(Statistics)
 _REFERENCE_KEYS = _keys(ReferenceStep)
 _DISTURBANCE_KEYS = _keys(Disturbance)
 _EXPECT_KEYS = _keys(Expectation)
+_SPEED_KEYS = _keys(SpeedPoint)
 
 _KIND_NAMES = {
     str: "a string",
@@ -536,6 +556,7 @@ def _build(document: Mapping[str, Any], reader: _Reader) -> Scenario:
         control=control,
         references=references,
         disturbances=_read_disturbances(document, reader, cycles, top["rpm"]),
+        speed=_read_speed(document, reader, cycles, top["rpm"]),
         statistics=statistics,
         expectations=_read_expectations(document, reader, references),
         source=reader.source,
@@ -630,9 +651,7 @@ def _read_disturbances(
                 f"'at_cycle' = {disturbance.at_cycle} is past the end of the run (cycles = {cycles})",
             )
         disturbances.append(disturbance)
-    # the run is longest at its slowest speed; a start after that is never reached
-    slowest_rpm = min([rpm, *(item.value for item in disturbances if item.quantity == "rpm")])
-    longest_s = cycles * cycle_period_s(slowest_rpm)
+    longest_s, slowest_rpm = _longest_run_s(cycles, [rpm, *(d.value for d in disturbances if d.quantity == "rpm")])
     for index, disturbance in enumerate(disturbances):
         if disturbance.at_s is not None and disturbance.at_s >= longest_s:
             raise reader.error(
@@ -642,6 +661,43 @@ def _read_disturbances(
                 f" {longest_s:.6g} s, at {slowest_rpm:g} r/min)",
             )
     return tuple(disturbances)
+
+
+def _longest_run_s(cycles: int, rpms: Sequence[float]) -> tuple[float, float]:
+    """How long ``cycles`` last at most (at the slowest of ``rpms``), and that speed: a start
+    after it is never reached."""
+    slowest_rpm = min(rpms)
+    return cycles * cycle_period_s(slowest_rpm), slowest_rpm
+
+
+def _read_speed(document: Mapping[str, Any], reader: _Reader, cycles: int, rpm: float) -> tuple[SpeedPoint, ...]:
+    """Read ``[[speed]]``: points strictly increasing in time, the first within the run."""
+    points: list[SpeedPoint] = []
+    for index, raw in enumerate(reader.items(document, "speed")):
+        point = SpeedPoint(**reader.table(raw, _SPEED_KEYS, ("speed", index)))
+        if points and point.at_s <= points[-1].at_s:
+            raise reader.error(("speed", index), "at_s", f"'at_s' = {point.at_s!r} is not after the previous"
+                                                         f" point's {points[-1].at_s!r} (points must be in time order)")
+        points.append(point)
+    longest_s, slowest_rpm = _longest_run_s(cycles, [rpm, *(point.rpm for point in points)])
+    if points and points[0].at_s >= longest_s:
+        raise reader.error(("speed", 0), "at_s", f"'at_s' = {points[0].at_s!r} is past the end of the run ({cycles}"
+                                                 f" cycles last at most {longest_s:.6g} s, at {slowest_rpm:g} r/min)")
+    return tuple(points)
+
+
+def speed_profile_disturbances(scenario: Scenario) -> tuple[Disturbance, ...]:
+    """The ``[[speed]]`` profile as engine-speed disturbances: a step to its first point (if
+    that differs from ``rpm``), then a ramp between each two points that differ."""
+    points = scenario.speed
+    out = []
+    if points and points[0].rpm != scenario.rpm:
+        out.append(Disturbance(quantity="rpm", value=points[0].rpm, at_s=points[0].at_s))
+    for point, following in zip(points, points[1:]):
+        if following.rpm != point.rpm:
+            out.append(Disturbance(quantity="rpm", value=following.rpm, at_s=point.at_s,
+                                   ramp_s=following.at_s - point.at_s))
+    return tuple(out)
 
 
 def _read_expectations(
@@ -810,7 +866,15 @@ def _fit_to_cycles(document: dict[str, Any], cycles: int) -> None:
             )
         statistics["cycles"] = min(statistics["cycles"], cycles - warm_up_cycles)
     document["reference"] = [step for step in document["reference"] if step["cycle"] < cycles]
-    document["disturbance"] = [item for item in document["disturbance"] if item.get("at_cycle", -1) < cycles]
+    longest_s, _ = _longest_run_s(cycles, [document["rpm"], *(d["value"] for d in document["disturbance"]
+                                                              if d["quantity"] == "rpm")])
+    document["disturbance"] = [item for item in document["disturbance"]
+                               if (item["at_cycle"] < cycles if item.get("at_cycle") is not None
+                                   else item["at_s"] < longest_s)]
+    # a profile is kept whole (its next point shapes the ramp under way at the end) if it starts in the run
+    longest_s, _ = _longest_run_s(cycles, [document["rpm"], *(point["rpm"] for point in document["speed"])])
+    if document["speed"] and document["speed"][0]["at_s"] >= longest_s:
+        document["speed"] = []
     levels_mm = {step["lift_mm"] for step in document["reference"]}
     document["expect"] = [
         item for item in document["expect"] if "ref_mm" not in item or item["ref_mm"] in levels_mm

@@ -84,7 +84,7 @@ TOPICS: MappingProxyType[str, Topic] = MappingProxyType(
         for topic in (
             Topic("frame", "plant/frame", Frame, "plant", ("cpu2", "viewer"), reliable=True),
             Topic("truth", "plant/truth", GroundTruth, "plant", ("viewer", "runner"), reliable=True),
-            Topic("schedule", "cpu2/schedule", SolenoidSchedule, "cpu2", ("plant", "viewer"), reliable=True),
+            Topic("schedule", "cpu2/schedule", SolenoidSchedule, "cpu2", ("plant", "viewer", "runner"), reliable=True),
             Topic("estimates", "cpu2/estimates", EventEstimates, "cpu2", ("cpu1", "viewer", "runner", "operator"),
                   reliable=True),
             Topic("command", "cpu1/command", EventCommand, "cpu1", ("cpu2", "viewer", "runner", "operator"),

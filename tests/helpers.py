@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from common.messages import Header, SolenoidSchedule
+from common.timebase import TICK_S, cycle_period_s
 from common.scenario import Scenario, parse_scenario
 
 SHORT = """
@@ -45,11 +46,6 @@ def assert_same_columns(a: dict, b: dict) -> None:
             assert np.array_equal(x, y), name
 
 
-def solenoid_schedule(ticks, channels, levels, cycle: int = 0, horizon: int = 0) -> SolenoidSchedule:
-    """A schedule of solenoid edges (tick, channel, level), as CPU2 sends the plant."""
-    return SolenoidSchedule(header=Header(sender="test"), cycle=cycle, edge_tick=np.array(ticks, dtype=np.int64),
-                            channel=np.array(channels, dtype=np.int8), level=np.array(levels, dtype=np.int8),
-                            horizon_tick=horizon)
 # -- processes ------------------------------------------------------------------------------
 
 # every process this test session starts carries this mark, so a test can tell its own
@@ -103,3 +99,17 @@ def wait_until(condition, timeout_s: float, interval_s: float = 0.1) -> bool:
         if time.monotonic() > deadline:
             return False
         time.sleep(interval_s)
+def solenoid_schedule(on_tick: int, lag_ticks: int, off_tick: int | None, hold_ticks: int = 100, cycle: int = 0,
+                      rpm: float = 1200.0) -> SolenoidSchedule:
+    """One event as CPU2 schedules it, with its solenoid-1 edges on the given ticks of a run at a
+    constant ``rpm`` (at 1200 r/min a tick is 0.288° and a cycle exactly 2500 ticks): the angles
+    of those ticks as the plant counts them, from the start of their cycle. ``off_tick`` None:
+    solenoid 1 is never switched off."""
+    period = int(round(cycle_period_s(rpm) / TICK_S))
+
+    def angle(tick: int) -> float:
+        return 720.0 * (tick // period) + (tick % period) * (rpm * 6.0 * TICK_S)
+
+    return SolenoidSchedule(header=Header(sender="test"), cycle=cycle, active=True, sol1_on_deg=angle(on_tick),
+                            lag_ticks=lag_ticks, sol1_off_deg=1e9 if off_tick is None else angle(off_tick),
+                            hold_ticks=hold_ticks, horizon_deg=720.0 * (cycle + 1) - 120.0)

@@ -65,7 +65,7 @@ def test_run_returns_the_report_the_table_and_the_paths(example: tuple[Path, str
     pd.testing.assert_frame_equal(result.cycles, earlier.cycles, check_exact=True)
     assert result.cycles["closed_loop"].dtype == bool and result.cycles["valid"].dtype == bool
     assert result.cycles["cycle"].dtype == np.int64 and result.cycles["lift_mm"].dtype == np.float64
-    assert sorted(result.plots) == ["lift_histograms", "step_response", "zeta_convergence"]
+    assert sorted(result.plots) == ["lift_histograms", "step_response", "timing", "zeta_convergence"]
     assert all(path.is_file() and path.parent == result.path for path in result.plots.values())
     assert result.recording is None and result.summary == result.path / "summary.md"
     # the table is the run's: the report's first level from it

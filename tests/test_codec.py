@@ -59,21 +59,22 @@ def frames(draw: st.DrawFn) -> Frame:
         coil1_a=draw(samples(FINITE)),
         coil2_a=draw(samples(FINITE)),
         supply_pa=draw(samples(FINITE)),
-        crank_deg=draw(samples(bounded(0.0, 720.0, exclude_max=True))),
+        crank_abs_deg=draw(samples(st.floats(0.0, allow_infinity=False))),
+        solenoids=draw(arrays(np.uint8, n_ticks, elements=st.integers(0, 3))),
     )
 
 
-@st.composite
-def schedules(draw: st.DrawFn) -> SolenoidSchedule:
-    n_edges = draw(st.integers(0, 64))
-    return SolenoidSchedule(
-        header=draw(headers),
-        cycle=draw(INT64),
-        edge_tick=draw(arrays(np.int64, n_edges, elements=st.integers(0, 2**63 - 1))),
-        channel=draw(arrays(np.int8, n_edges, elements=st.sampled_from([1, 2]))),
-        level=draw(arrays(np.int8, n_edges, elements=st.sampled_from([0, 1]))),
-        horizon_tick=draw(INT64),
-    )
+schedules = st.builds(
+    SolenoidSchedule,
+    header=headers,
+    cycle=INT64,
+    active=st.booleans(),
+    sol1_on_deg=st.floats(0.0, allow_infinity=False),
+    lag_ticks=st.integers(1, 2500),
+    sol1_off_deg=st.floats(0.0, allow_infinity=False),
+    hold_ticks=st.integers(1, 2500),
+    horizon_deg=st.floats(0.0, allow_infinity=False),
+)
 
 
 UNBOUNDED_BY_ANNOTATION: dict[type, st.SearchStrategy] = {
@@ -107,7 +108,7 @@ commands = scalar_messages(
     lag_s=bounded(0.0, 0.02),
     sol1_off_deg=bounded(-720.0, 1440.0),
 )
-truths = scalar_messages(GroundTruth, interlock_trips=st.integers(0, 2**63 - 1))
+truths = scalar_messages(GroundTruth, interlock_trips=st.integers(0, 2**63 - 1), late_edges=st.integers(0, 2**63 - 1))
 injections = scalar_messages(
     Injection, quantity=st.text(min_size=1, max_size=64), ramp_s=st.floats(min_value=0.0, allow_infinity=False)
 )
@@ -123,7 +124,7 @@ acks = scalar_messages(
 MESSAGES = {
     Ack: acks,
     Frame: frames(),
-    SolenoidSchedule: schedules(),
+    SolenoidSchedule: schedules,
     EventEstimates: estimates,
     EventCommand: commands,
     GroundTruth: truths,
@@ -155,7 +156,8 @@ def valid_frame(n_ticks: int = 25) -> Frame:
         coil1_a=np.full(n_ticks, 1.5),
         coil2_a=np.zeros(n_ticks),
         supply_pa=np.full(n_ticks, 6e5),
-        crank_deg=np.linspace(0.0, 7.2, n_ticks),
+        crank_abs_deg=np.linspace(0.0, 7.2, n_ticks),
+        solenoids=np.ones(n_ticks, dtype=np.uint8),
     )
 
 
@@ -163,10 +165,12 @@ def valid_schedule() -> SolenoidSchedule:
     return SolenoidSchedule(
         header=Header(seq=3, t_ns=2_000_000, sample_t_ns=1_000_000, sender="cpu2"),
         cycle=1,
-        edge_tick=np.array([100, 140, 300], dtype=np.int64),
-        channel=np.array([1, 2, 1], dtype=np.int8),
-        level=np.array([1, 1, 0], dtype=np.int8),
-        horizon_tick=400,
+        active=True,
+        sol1_on_deg=730.0,
+        lag_ticks=125,
+        sol1_off_deg=910.0,
+        hold_ticks=100,
+        horizon_deg=1320.0,
     )
 
 
@@ -183,6 +187,9 @@ def valid_command() -> EventCommand:
         lag_ff_s=0.0039,
         lag_p_s=5e-5,
         lag_i_s=5e-5,
+        ref_open_deg=40.0,
+        ref_close_deg=300.0,
+        timing_saturated=False,
     )
 
 
@@ -224,8 +231,9 @@ def test_payload_is_a_map_with_named_keys_and_typed_arrays() -> None:
     assert payload["lift_m"]["dtype"] == "<f8"
     assert payload["lift_m"]["shape"] == [25]
     assert isinstance(payload["lift_m"]["data"], bytes) and len(payload["lift_m"]["data"]) == 25 * 8
+    assert payload["solenoids"]["dtype"] == "|u1"
     schedule = msgpack.unpackb(encode(valid_schedule()))
-    assert [schedule[name]["dtype"] for name in ("edge_tick", "channel", "level")] == ["<i8", "|i1", "|i1"]
+    assert (schedule["sol1_on_deg"], schedule["lag_ticks"], schedule["active"]) == (730.0, 125, True)
 
 
 def test_encode_converts_numpy_scalars_and_lossless_arrays() -> None:
@@ -233,12 +241,10 @@ def test_encode_converts_numpy_scalars_and_lossless_arrays() -> None:
     frame.tick0 = np.int64(25)
     frame.rpm = np.float32(1200.0)
     frame.coil2_a = np.zeros(25, dtype=np.float32)
-    schedule = valid_schedule()
-    schedule.channel = [1, 2, 1]
+    frame.solenoids = [1] * 25
     decoded = decode(encode(frame), Frame)
     assert type(decoded.tick0) is int and type(decoded.rpm) is float
-    assert decoded.coil2_a.dtype == np.float64
-    assert decode(encode(schedule), SolenoidSchedule).channel.dtype == np.int8
+    assert decoded.coil2_a.dtype == np.float64 and decoded.solenoids.dtype == np.uint8
 
 
 @pytest.mark.parametrize(
@@ -248,7 +254,7 @@ def test_encode_converts_numpy_scalars_and_lossless_arrays() -> None:
         (valid_frame(), "rpm", True, TypeError),
         (valid_command(), "closed_loop", 1, TypeError),
         (valid_injection(), "quantity", b"oil", TypeError),
-        (valid_schedule(), "edge_tick", np.array([1.5, 2.0, 3.0]), ValueError),
+        (valid_frame(), "solenoids", np.full(25, 1.5), ValueError),
         (valid_frame(), "lift_m", np.zeros((5, 5)), ValueError),
     ],
 )
@@ -277,10 +283,7 @@ def test_unknown_extra_fields_are_ignored() -> None:
 
 def test_array_length_limits_are_inclusive() -> None:
     assert decode(encode(valid_frame(10_000)), Frame).n_ticks == 10_000
-    empty = dataclasses.replace(
-        valid_schedule(), edge_tick=np.zeros(0, np.int64), channel=np.zeros(0, np.int8), level=np.zeros(0, np.int8)
-    )
-    assert decode(encode(empty), SolenoidSchedule).edge_tick.shape == (0,)
+    assert decode(encode(valid_frame(1)), Frame).n_ticks == 1
 
 
 def reject(payload: bytes, expected: type | None, field: str, reason: str, id: str) -> object:
@@ -289,9 +292,9 @@ def reject(payload: bytes, expected: type | None, field: str, reason: str, id: s
 
 
 _lift = valid_frame().lift_m
-FRAME_ARRAYS = ("lift_m", "coil1_a", "coil2_a", "supply_pa", "crank_deg")
+FRAME_ARRAYS = ("lift_m", "coil1_a", "coil2_a", "supply_pa", "crank_abs_deg", "solenoids")
 REJECTIONS = [
-    reject(tampered(valid_frame(), version=2), Frame, "version", "wrong_version", id="wrong-version"),
+    reject(tampered(valid_frame(), version=Frame.VERSION + 1), Frame, "version", "wrong_version", id="wrong-version"),
     reject(tampered(valid_frame(), version=True), Frame, "version", "wrong_version", id="bool-version"),
     reject(tampered(valid_command(), lag_s=float("nan")), EventCommand, "lag_s", "non_finite", id="nan"),
     reject(tampered(valid_command(), ref_lift_m=float("-inf")), EventCommand, "ref_lift_m", "non_finite", id="inf"),
@@ -300,7 +303,7 @@ REJECTIONS = [
         Frame, "lift_m", "non_finite", id="inf-in-array",
     ),
     reject(
-        tampered(valid_frame(), crank_deg=typed_array(np.full(25, np.nan))), Frame, "crank_deg", "non_finite",
+        tampered(valid_frame(), crank_abs_deg=typed_array(np.full(25, np.nan))), Frame, "crank_abs_deg", "non_finite",
         id="nan-in-bounded-array",
     ),
     reject(
@@ -326,7 +329,8 @@ REJECTIONS = [
     ),
     reject(encode(valid_frame(10_001)), Frame, "lift_m", "out_of_range", id="frame-too-long"),
     reject(
-        tampered(valid_frame(), **{name: typed_array(np.zeros(0)) for name in FRAME_ARRAYS}),
+        tampered(valid_frame(), **{name: typed_array(np.zeros(0, getattr(valid_frame(), name).dtype))
+                                   for name in FRAME_ARRAYS}),
         Frame, "lift_m", "out_of_range", id="frame-empty",
     ),
     reject(tampered(valid_command(), lag_s=0.021), EventCommand, "lag_s", "out_of_range", id="lag-too-long"),
@@ -340,33 +344,31 @@ REJECTIONS = [
     reject(tampered(valid_frame(), cycle0=2**64 - 1), Frame, "cycle0", "out_of_range", id="beyond-int64"),
     reject(tampered(valid_frame(), rpm=99.0), Frame, "rpm", "out_of_range", id="rpm-low"),
     reject(
-        tampered(valid_frame(), crank_deg=typed_array(np.full(25, 720.0))), Frame, "crank_deg", "out_of_range",
-        id="crank-720",
+        tampered(valid_frame(), crank_abs_deg=typed_array(np.full(25, -0.1))), Frame, "crank_abs_deg",
+        "out_of_range", id="crank-negative",
     ),
     reject(tampered(valid_frame(), seq=-1), Frame, "seq", "out_of_range", id="negative-seq"),
     reject(tampered(valid_frame(), sender=None), Frame, "sender", "wrong_type", id="sender-none"),
     reject(tampered(valid_frame(), rpm=...), Frame, "rpm", "missing_field", id="missing-field"),
     reject(tampered(valid_frame(), t_ns=...), Frame, "t_ns", "missing_field", id="missing-header-field"),
     reject(
-        tampered(valid_schedule(), channel=typed_array(np.array([1, 3, 1], np.int8))), SolenoidSchedule, "channel",
-        "out_of_range", id="channel-3",
+        tampered(valid_frame(), solenoids=typed_array(np.full(25, 4, np.uint8))), Frame, "solenoids", "out_of_range",
+        id="solenoid-bits",
     ),
     reject(
-        tampered(valid_schedule(), level=typed_array(np.array([1, -1, 0], np.int8))), SolenoidSchedule, "level",
-        "out_of_range", id="level-negative",
+        tampered(valid_frame(), solenoids=typed_array(np.ones(25, np.int8))), Frame, "solenoids", "wrong_dtype",
+        id="solenoids-int8",
     ),
     reject(
-        tampered(valid_schedule(), edge_tick=typed_array(np.array([1, -2, 3]))), SolenoidSchedule, "edge_tick",
-        "out_of_range", id="edge-tick-negative",
+        tampered(valid_frame(), solenoids=typed_array(np.ones(24, np.uint8))), Frame, "solenoids", "length_mismatch",
+        id="frame-solenoids-length",
     ),
-    reject(
-        tampered(valid_schedule(), channel=typed_array(np.array([1, 2, 1], np.int64))), SolenoidSchedule, "channel",
-        "wrong_dtype", id="channel-int64",
-    ),
-    reject(
-        tampered(valid_schedule(), level=typed_array(np.array([1, 0], np.int8))), SolenoidSchedule, "level",
-        "length_mismatch", id="schedule-lengths-mismatch",
-    ),
+    reject(tampered(valid_schedule(), lag_ticks=0), SolenoidSchedule, "lag_ticks", "out_of_range", id="lag-ticks-0"),
+    reject(tampered(valid_schedule(), sol1_on_deg=-1.0), SolenoidSchedule, "sol1_on_deg", "out_of_range",
+           id="angle-negative"),
+    reject(tampered(valid_schedule(), horizon_deg=float("nan")), SolenoidSchedule, "horizon_deg", "non_finite",
+           id="horizon-nan"),
+    reject(tampered(valid_schedule(), active=1), SolenoidSchedule, "active", "wrong_type", id="active-int"),
     reject(tampered(valid_injection(), quantity=""), Injection, "quantity", "out_of_range", id="empty-quantity"),
     reject(tampered(valid_injection(), quantity="q" * 65), Injection, "quantity", "out_of_range", id="long-quantity"),
     reject(tampered(valid_injection(), ramp_s=-1.0), Injection, "ramp_s", "out_of_range", id="negative-ramp"),

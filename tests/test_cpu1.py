@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from common import com
 from common.messages import EventCommand, EventEstimates, Header
-from common.params import ActuatorParams
+from common.params import ActuatorParams, Interlocks
 from common.timebase import CRANK_RESOLUTION_DEG, TICK_S
 from services.cpu1_event import control
 from services.cpu1_event.core import Cpu1Config, Cpu1Core, Reference
@@ -48,7 +48,9 @@ def test_pi_anti_windup(ff, error, integral, kp, ki, gain, lo, width):
     assert double.proportional == pytest.approx(2.0 * out.proportional, rel=1e-12, abs=1e-300)
     assert out.proportional * error >= 0.0 and (out.integral - integral) * error >= 0.0
     if not out.saturated and not double.saturated:
-        assert double.integral - integral == pytest.approx(2.0 * (out.integral - integral), rel=1e-9, abs=1e-18)
+        # (to the rounding of adding a step to the integral: a few of its ulps)
+        assert double.integral - integral == pytest.approx(2.0 * (out.integral - integral), rel=1e-9,
+                                                           abs=4.0 * math.ulp(integral) + 1e-18)
     # no error: nothing moves
     still = control.pi_step(ff, 0.0, integral, kp, ki, gain, lo, hi)
     assert still.proportional == 0.0 and still.integral == integral
@@ -271,11 +273,12 @@ def test_event_filter_converges_to_a_constant_and_ignores_nan():
 
 def _estimates(cycle: int, converged: bool = True, lift_m: float = 9e-3, lag_s: float = 5e-3, valid: bool = True,
                zeta_open: float = 1.14, zeta_close: float = 1.34, delta1_s: float = 3.5e-3,
-               delta2_s: float = 1.0e-3, rpm: float = 1200.0) -> EventEstimates:
+               delta2_s: float = 1.0e-3, rpm: float = 1200.0, event_rpm: float = 1200.0) -> EventEstimates:
     return EventEstimates(
         header=Header(seq=cycle + 1, t_ns=cycle * 100_000_000 + 35_000_000, sample_t_ns=cycle * 100_000_000,
                       sender="cpu2"),
         cycle=cycle, valid=valid, lift_m=lift_m, area_m_s=1.8e-4, open_s=3.81e-3, close_s=30.2e-3,
+        open_deg=10.0 + 3.81e-3 * 6.0 * event_rpm, close_deg=10.0 + 30.2e-3 * 6.0 * event_rpm,
         zeta_open_hat=zeta_open, zeta_close_hat=zeta_close, zeta_open_converged=converged,
         zeta_close_converged=converged, delta1_hat_s=delta1_s, delta2_hat_s=delta2_s, delta1_off_hat_s=1.8e-3,
         lag_s=lag_s, sol1_on_deg=10.0, supply_pa=NOMINAL.supply_pressure_pa, rpm=rpm)
@@ -504,9 +507,10 @@ def test_an_invalid_event_acts_as_one_measured_on_target():
     for wild in (dict(delta1_s=6e-3, delta2_s=0.2e-3), dict(lift_m=math.nan, lag_s=math.nan)):
         core, cmd = _closed_at_9mm()
         twin, twin_cmd = _closed_at_9mm()
-        est = replace(_estimates(62, valid=False, **wild), delta1_off_hat_s=4e-3, open_s=math.nan, close_s=9e-3)
+        est = replace(_estimates(62, valid=False, **wild), delta1_off_hat_s=4e-3, open_s=math.nan, close_s=9e-3,
+                      open_deg=math.nan, close_deg=10.0 + 9e-3 * dps)
         on_target = replace(_estimates(62, lift_m=9e-3, lag_s=twin_cmd.lag_s), open_s=(30.0 - 10.0) / dps,
-                            close_s=(230.0 - 10.0) / dps)
+                            close_s=(230.0 - 10.0) / dps, open_deg=30.0, close_deg=230.0)
         got, want = core.on_estimates(est), twin.on_estimates(on_target)
         assert got.closed_loop and got.cycle == 63
         assert got == replace(want, header=got.header, lift_error_m=got.lift_error_m)
@@ -524,20 +528,23 @@ def test_estimates_without_a_usable_engine_speed_are_read_at_the_configured_one(
 
 
 def test_open_loop_learns_where_the_valve_opened_and_closed_from_the_last_identification_events():
-    """Measured angle = solenoid-1 angle + measured time × crank speed (7200°/s at 1200 r/min):
-    10° + 3.91 ms → 38.152°, 10° + 30.2 ms → 227.44°, averaged over the last ten of the 60
-    identification events; the event after identification is not one of them."""
+    """The angles CPU2 read from the crank (at 1200 r/min, 7200°/s: 10° + 3.91 ms is 38.152°,
+    10° + 30.2 ms 227.44°), averaged over the last ten of the 60 identification events; the
+    event after identification is not one of them."""
     core = _core(open_loop_lag_s=5e-3)
     cmd = core.start()
     for c in range(61):
         open_s = 3.81e-3 if c < 50 else 3.91e-3 if c < 60 else 5.0e-3
-        cmd = core.on_estimates(replace(_estimates(c, converged=False, lag_s=cmd.lag_s), open_s=open_s))
+        cmd = core.on_estimates(replace(_estimates(c, converged=False, lag_s=cmd.lag_s), open_s=open_s,
+                                        open_deg=10.0 + open_s * 7200.0))
         assert not cmd.closed_loop
     _, open_deg, close_deg = core.reference(100)
     assert open_deg == pytest.approx(38.152, abs=1e-9) and close_deg == pytest.approx(227.44, abs=1e-9)
-    # the opening is 5 ms × 7200°/s = 36° after its command now: the window [0, 360) moves with it
+    # the opening is 5 ms × 7200°/s = 36° after its command now: solenoid 1's window moves with it
     lo, hi = core.reachable("open_deg")
-    assert lo == pytest.approx(36.0, abs=1e-9) and hi == pytest.approx(360.0 - CRANK_RESOLUTION_DEG + 36.0, abs=1e-9)
+    window = Interlocks().on_window_deg
+    assert lo == pytest.approx(window[0] + 36.0, abs=1e-9)
+    assert hi == pytest.approx(window[1] - CRANK_RESOLUTION_DEG + 36.0, abs=1e-9)
 
 
 def test_a_reference_step_in_closed_loop_is_followed_and_a_plant_restart_keeps_the_last_one():

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from common import com
 from common.messages import EventCommand, Header
-from common.params import ActuatorParams
+from common.params import ActuatorParams, Interlocks
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, quantise_deg
 from services.cpu2_fast import mras
 from services.cpu2_fast.core import COIL1_WINDOW_S, Cpu2Config, Cpu2Core
@@ -228,7 +228,7 @@ def _command(cycle: int, lag_s: float = 5e-3, on_deg: float = 10.0, off_deg: flo
     nan = math.nan
     return EventCommand(header=Header(sender="test"), cycle=cycle, sol1_on_deg=on_deg, lag_s=lag_s,
                         sol1_off_deg=off_deg, closed_loop=False, ref_lift_m=nan, lift_error_m=nan, lag_ff_s=nan,
-                        lag_p_s=nan, lag_i_s=nan)
+                        lag_p_s=nan, lag_i_s=nan, ref_open_deg=nan, ref_close_deg=nan, timing_saturated=False)
 
 
 def _lockstep(n_events: int, rpm: float = 1200.0, lag_s: float = 5e-3, frame_ticks: int = 500):
@@ -250,13 +250,14 @@ def _drive(plant: PlantCore, cpu2: Cpu2Core, n_events: int, lag_s: float = 5e-3,
     """
     off_deg = 10.0 + 0.25 * DEG_PER_CYCLE
     estimates, truths, reasons = [], {}, {}
-    horizon = plant.tick + frame_ticks
+    horizon = math.inf  # no command yet: nothing to wait for, the plant runs frame by frame
     if first_command is not None:
         schedule = cpu2.on_command(_command(first_command, lag_s, off_deg=off_deg))
         plant.apply_schedule(schedule)
-        horizon = schedule.horizon_tick
+        horizon = schedule.horizon_deg
     while len(estimates) < n_events:
-        n = min([frame_ticks, horizon - plant.tick] + [c - plant.tick for c in cuts if c > plant.tick])
+        limit = min([frame_ticks] + [c - plant.tick for c in cuts if c > plant.tick])
+        n = limit if horizon == math.inf else plant.ticks_before(horizon, limit)
         assert n > 0, "CPU2 stopped granting the plant a horizon"
         tick0 = plant.tick
         frame, done = plant.step(n)
@@ -267,9 +268,10 @@ def _drive(plant: PlantCore, cpu2: Cpu2Core, n_events: int, lag_s: float = 5e-3,
             estimates.append(est)
             schedule = cpu2.on_command(_command(est.cycle + 1, lag_s, off_deg=off_deg))
             plant.apply_schedule(schedule)
-            horizon = max(horizon, schedule.horizon_tick)
+            horizon = max(horizon, schedule.horizon_deg) if horizon != math.inf else schedule.horizon_deg
         reasons.update(cpu2.invalid_reasons)
-    truths.update((t.cycle, t) for t in plant.step(max(horizon - plant.tick, 1))[1])  # the last truth
+    last = frame_ticks if horizon == math.inf else max(plant.ticks_before(horizon, frame_ticks), 1)
+    truths.update((t.cycle, t) for t in plant.step(last)[1])  # the last truth
     return estimates, truths, reasons
 
 
@@ -332,55 +334,45 @@ def _cpu2_with_crank(rpm: float):
 
 
 @pytest.mark.parametrize("bad", [dict(on_deg=200.0, off_deg=150.0), dict(on_deg=720.0, off_deg=800.0),
-                                 dict(on_deg=-1.0, off_deg=190.0), dict(lag_s=0.2e-3), dict(lag_s=13e-3),
-                                 dict(on_deg=10.0, off_deg=1081.0)])
+                                 dict(on_deg=-121.0, off_deg=190.0), dict(lag_s=0.2e-3), dict(lag_s=13e-3),
+                                 dict(on_deg=10.0, off_deg=731.0)])
 def test_senseless_command_is_refused_but_the_horizon_is_granted(bad):
     cpu2, _ = _cpu2_with_crank(1200.0)
     good = cpu2.on_command(_command(1))
     refused = cpu2.on_command(_command(2, **bad))
     assert cpu2.rejected_commands == 1 and cpu2.late_commands == 0
-    assert refused.edge_tick.shape == (0,) and refused.channel.shape == (0,) and refused.level.shape == (0,)
-    assert refused.horizon_tick == cpu2.cycle_start_tick(3)
-    assert refused.horizon_tick > good.horizon_tick == cpu2.cycle_start_tick(2)
+    assert good.active and not refused.active
+    # no edge before 120° ahead of the next cycle: the interlock's window opens there
+    assert (good.horizon_deg, refused.horizon_deg) == (2 * 720.0 - 120.0, 3 * 720.0 - 120.0)
 
 
 @settings(max_examples=40, deadline=None)
-@given(rpm=st.sampled_from([1200.0, 5000.0]), on_steps=st.integers(0, 1079), lag_ticks=st.integers(63, 200),
+@given(rpm=st.sampled_from([1200.0, 5000.0]), on_steps=st.integers(-360, 1079), lag_ticks=st.integers(63, 200),
        duty_steps=st.integers(30, 700))
-def test_edges_land_on_the_tick_of_the_requested_crank_angle(rpm, on_steps, lag_ticks, duty_steps):
+def test_a_command_becomes_its_angles_in_the_crank_domain_and_its_lag_in_ticks(rpm, on_steps, lag_ticks,
+                                                                              duty_steps):
     on_deg = quantise_deg(on_steps / 3.0)
     off_deg = quantise_deg(on_deg + duty_steps / 3.0)
     lag_s = lag_ticks * TICK_S
     cpu2, _ = _cpu2_with_crank(rpm)
     sched = cpu2.on_command(_command(1, lag_s, on_deg, off_deg))
-    # the crank as the plant turns it from tick 0 (0°): rpm·6 degrees a second, 40 µs a tick
-    deg_per_tick = rpm * 6.0 * TICK_S
-
-    def first_tick_at(angle_deg: float) -> int:
-        """The first tick whose crank angle (absolute, from tick 0) is at or past ``angle_deg``."""
-        tick = int(angle_deg / deg_per_tick) - 2
-        while tick * deg_per_tick < angle_deg - 1e-9:
-            tick += 1
-        return tick
-
-    start = first_tick_at(DEG_PER_CYCLE)
-    assert cpu2.cycle_start_tick(1) == start
-    t1, t3, t5, t2_off = sched.edge_tick.tolist()
-    assert sched.channel.tolist() == [1, 2, 1, 2] and sched.level.tolist() == [1, 1, 0, 0]
-    assert t1 == first_tick_at(DEG_PER_CYCLE + on_deg)
-    assert t3 - t1 == lag_ticks
-    assert t5 == max(first_tick_at(DEG_PER_CYCLE + off_deg), t3 + 1)
-    assert t2_off - t3 == 100  # solenoid 2 held 4 ms
-    assert sched.horizon_tick == first_tick_at(2 * DEG_PER_CYCLE)
+    assert sched.active and sched.cycle == 1
+    assert sched.sol1_on_deg == pytest.approx(720.0 + on_deg, abs=1e-9)  # absolute: cycle 1 begins at 720°
+    assert sched.sol1_off_deg == pytest.approx(720.0 + off_deg, abs=1e-9)
+    assert sched.lag_ticks == lag_ticks and sched.hold_ticks == 100  # solenoid 2 held 4 ms
+    assert sched.horizon_deg == 1440.0 - 120.0
 
 
-def test_plant_crank_and_cpu2_agree_on_the_cycle_start():
-    for rpm in (1200.0, 5000.0):
-        cpu2, plant = _cpu2_with_crank(rpm)
-        start = cpu2.cycle_start_tick(1)
-        frame, _ = plant.step(start - plant.tick + 5)
-        assert frame.crank_deg[start - frame.tick0 - 1] > 700.0
-        assert frame.crank_deg[start - frame.tick0] == pytest.approx(0.0, abs=1e-9)
+@pytest.mark.parametrize("rpm", [1200.0, 5000.0, 7000.0])
+def test_the_plant_publishes_its_absolute_crank_with_each_cycle_starting_at_its_0_degrees(rpm):
+    plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
+    frame, _ = plant.step(2 * int(120.0 / rpm / TICK_S) + 5)
+    crank = frame.crank_abs_deg
+    start = int(np.argmax(crank >= 720.0))  # the first tick at or past 720°
+    assert crank[start] == 720.0 and crank[start - 1] < 720.0
+    steps = np.diff(crank)
+    into_a_cycle_start = crank[1:] % 720.0 == 0.0  # the start is its cycle's 0°, not where the crank was
+    assert np.all(steps > 0) and np.allclose(steps[~into_a_cycle_start], rpm * 6.0 * TICK_S)
 
 
 # -- latch release ----------------------------------------------------------------------
@@ -497,49 +489,54 @@ def test_positive_area_and_interpolate_agree_with_numpy():
         assert interpolate(x, k) == pytest.approx(float(np.interp(k, np.arange(57), x)), rel=1e-14, abs=1e-15)
 
 
-def test_an_event_reported_without_measurements_says_why() -> None:
-    """A cycle with nothing scheduled is reported at once, invalid, with its reason."""
+def _idle_frame(tick0: int, n: int = 25, rpm: float = 5000.0, seq: int = 0):
+    """A frame of a plant at ``rpm`` whose valve stays shut (a cycle is 600 ticks at 5000 r/min)."""
     from common.messages import Frame
 
-    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
-    n = 25
     zeros = np.zeros(n)
+    crank = np.arange(tick0, tick0 + n) * rpm * 6.0 * TICK_S
+    return Frame(header=Header(seq=seq), tick0=tick0, rpm=rpm, cycle0=int(crank[0] // DEG_PER_CYCLE), lift_m=zeros,
+                 coil1_a=zeros, coil2_a=zeros, supply_pa=zeros + 6e5, crank_abs_deg=crank,
+                 solenoids=np.zeros(n, dtype=np.uint8))
+
+
+def test_an_event_reported_without_measurements_says_why() -> None:
+    """A cycle with nothing scheduled is reported at once, invalid, with its reason."""
+    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
     out = []
     for k in range(40):  # 1 ms frames over 40 ms: cycle 0 (24 ms at 5000 r/min) ends unscheduled
-        tick0 = k * n
-        crank = (np.arange(tick0, tick0 + n) * DEG_PER_CYCLE / 600.0) % DEG_PER_CYCLE
-        out += core.on_frame(Frame(header=Header(seq=k), tick0=tick0, rpm=5000.0, cycle0=tick0 // 600,
-                                   lift_m=zeros, coil1_a=zeros, coil2_a=zeros, supply_pa=zeros + 6e5,
-                                   crank_deg=crank))
+        out += core.on_frame(_idle_frame(k * 25, seq=k))
         if out:
             break
     assert [e.cycle for e in out] == [0] and not out[0].valid
     assert core.invalid_reasons == {0: "nothing scheduled"}
 
 
+def test_a_scheduled_event_the_plant_did_not_fire_is_reported_at_its_angle() -> None:
+    """The read-back shows solenoid 1 never switched on: CPU2 says so once the crank passes its angle."""
+    core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
+    assert core.on_command(_command(0, on_deg=30.0)).active  # due at 25 ticks (1.2° a tick)
+    assert core.on_frame(_idle_frame(0, n=25)) == []  # the crank is at 28.8°
+    reported = core.on_frame(_idle_frame(25, n=25, seq=1))
+    assert [e.cycle for e in reported] == [0] and not reported[0].valid
+    assert "did not switch solenoid 1 on" in core.invalid_reasons[0]
+
+
 def test_a_command_for_a_cycle_already_reported_is_a_late_command() -> None:
     """Its cycle was reported unscheduled (no command by its start: none came before); the command is refused and counted late."""
-    from common.messages import Frame
-
     core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
-    zeros = np.zeros(25)
-    crank = np.arange(25) * DEG_PER_CYCLE / 600.0
-    reported = core.on_frame(Frame(header=Header(seq=0), tick0=0, rpm=5000.0, cycle0=0, lift_m=zeros, coil1_a=zeros,
-                                   coil2_a=zeros, supply_pa=zeros + 6e5, crank_deg=crank))
+    reported = core.on_frame(_idle_frame(0))
     assert [e.cycle for e in reported] == [0]
     refused = core.on_command(_command(0))
-    assert refused.edge_tick.shape == (0,) and core.late_commands == 1 and core.rejected_commands == 0
-    assert core.on_command(_command(1)).edge_tick.shape == (4,) and core.late_commands == 1
+    assert not refused.active and core.late_commands == 1 and core.rejected_commands == 0
+    assert core.on_command(_command(1)).active and core.late_commands == 1
 
 
 def test_a_command_is_due_by_its_first_edge_not_by_the_start_of_its_cycle() -> None:
     """CPU2 waits for a cycle's command until its first edge would be due (at the last
     command's solenoid-1 angle); a command that comes after its cycle began but before
     its first edge still applies, one that comes after is a late command."""
-    from common.messages import Frame
-
     core = Cpu2Core(Cpu2Config(nominal=NOMINAL, rpm=5000.0))
-    zeros = np.zeros(25)
     reported: dict[int, str] = {}
     last_tick = [-1]
 
@@ -547,27 +544,24 @@ def test_a_command_is_due_by_its_first_edge_not_by_the_start_of_its_cycle() -> N
         """1 ms frames (25 ticks) up to ``tick``; a cycle is 600 ticks (24 ms) at 5000 r/min."""
         while last_tick[0] < tick:
             tick0 = last_tick[0] + 1
-            crank = (np.arange(tick0, tick0 + 25) * DEG_PER_CYCLE / 600.0) % DEG_PER_CYCLE
-            for est in core.on_frame(Frame(header=Header(seq=tick0 // 25), tick0=tick0, rpm=5000.0,
-                                           cycle0=tick0 // 600, lift_m=zeros, coil1_a=zeros, coil2_a=zeros,
-                                           supply_pa=zeros + 6e5, crank_deg=crank)):
+            for est in core.on_frame(_idle_frame(tick0, seq=tick0 // 25)):
                 reported[est.cycle] = core.invalid_reasons[est.cycle]
             last_tick[0] = tick0 + 24
 
     run_to(24)
     assert reported == {0: "nothing scheduled"}  # no command yet: due at the cycle's start
-    assert core.on_command(_command(1, on_deg=180.0)).edge_tick[0] == 600 + 150  # 180° = 150 ticks
+    assert core.on_command(_command(1, on_deg=180.0)).sol1_on_deg == 720.0 + 180.0
     run_to(1299)  # cycle 2 began at 1200; its first edge is due at 1350 (180°, as the last command)
     assert 2 not in reported
     schedule = core.on_command(_command(2, on_deg=180.0))
-    assert list(schedule.edge_tick[:1]) == [1350] and core.late_commands == 0
+    assert schedule.active and schedule.sol1_on_deg == 1440.0 + 180.0 and core.late_commands == 0
     run_to(1949)  # cycle 3: due at 1950
     assert 3 not in reported
     run_to(1974)
     assert reported[3] == "nothing scheduled"
-    assert core.on_command(_command(3, on_deg=180.0)).edge_tick.shape == (0,) and core.late_commands == 1
+    assert not core.on_command(_command(3, on_deg=180.0)).active and core.late_commands == 1
     run_to(2449)  # cycle 4 began at 2400: a command whose own first edge (30°: 2425) has passed is late
-    assert core.on_command(_command(4, on_deg=30.0)).edge_tick.shape == (0,) and core.late_commands == 2
+    assert not core.on_command(_command(4, on_deg=30.0)).active and core.late_commands == 2
     assert core.rejected_commands == 0
 
 
@@ -626,28 +620,33 @@ def test_a_restarted_plant_resumes_reporting_from_its_first_cycle_and_keeps_the_
         assert abs(est.lift_m - truths[est.cycle].lift_m) <= 7.5e-6 + 1e-12
 
 
-def test_an_event_whose_window_never_ends_is_reported_at_690_degrees():
-    """Solenoid 1 held to 700°: the valve is still latched open when the cycle reaches 690°
-    (the 2396th tick of a cycle: 690/0.288 = 2395.8), where CPU2 gives up on the event."""
-    plant = PlantCore(PlantConfig(noise=False))
+def test_an_event_whose_window_never_ends_is_reported_at_590_degrees():
+    """Solenoid 1 held to 700°: the valve is still latched open when the cycle reaches 590°
+    (the 2049th tick of a cycle: 590/0.288 = 2048.6), where CPU2 gives up on the event, 10°
+    before the earliest angle of the next (120° before its 0°). (The plant's on-time interlock,
+    which would force solenoid 1 off at 60 % of the cycle, is lifted.)"""
+    plant = PlantCore(PlantConfig(noise=False, interlocks=Interlocks(max_on_s=1.0, max_on_fraction=1.0)))
     cpu2 = Cpu2Core(Cpu2Config(nominal=NOMINAL))
     plant.apply_schedule(cpu2.on_command(_command(0, off_deg=700.0)))
     reported = []
-    for stop in (2393, 2396, 2397):  # frames end just before 689°, 690° and on 690°
+    for stop in (2046, 2049, 2050):  # frames end just before 589°, 590° and on 590°
         reported += [(e, plant.tick - 1) for e in cpu2.on_frame(plant.step(stop - plant.tick)[0])]
-        if stop < 2397:
+        if stop < 2050:
             assert reported == [], stop
     (est, last_tick), = reported
     assert est.cycle == 0 and not est.valid and cpu2.invalid_reasons == {0: "no window end by the timeout"}
-    assert last_tick == 2396
+    assert last_tick == 2049
+
+
 def _silent_frame(tick0: int, seq: int | None = None):
     """A 1 ms frame (25 ticks) at 5000 r/min (600 ticks a cycle) with the valve shut."""
     from common.messages import Frame
 
     zeros = np.zeros(25)
-    crank = (np.arange(tick0, tick0 + 25) * DEG_PER_CYCLE / 600.0) % DEG_PER_CYCLE
+    crank = np.arange(tick0, tick0 + 25) * DEG_PER_CYCLE / 600.0
     return Frame(header=Header(seq=tick0 // 25 if seq is None else seq), tick0=tick0, rpm=5000.0, cycle0=tick0 // 600,
-                 lift_m=zeros, coil1_a=zeros, coil2_a=zeros, supply_pa=zeros + 6e5, crank_deg=crank)
+                 lift_m=zeros, coil1_a=zeros, coil2_a=zeros, supply_pa=zeros + 6e5, crank_abs_deg=crank,
+                 solenoids=np.zeros(25, dtype=np.uint8))
 
 
 def test_a_late_frame_is_dropped_and_only_a_new_plant_run_restarts_the_timeline() -> None:

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-import numpy as np
 
 from common.messages import EventCommand, EventEstimates, Header, SolenoidSchedule
 from services.plant_bench.core import PlantConfig, PlantCore
@@ -134,9 +133,8 @@ def test_a_stall_of_the_whole_bench_is_slipped_and_a_stall_of_the_controllers_al
 def test_the_plant_watchdog_switches_off_a_solenoid_left_on_and_the_valve_closes() -> None:
     plant = PlantCore(PlantConfig(noise=False))
     # solenoid 1 on, solenoid 2 never: the air stays on and the valve stays open
-    plant.apply_schedule(SolenoidSchedule(header=Header(), cycle=0, edge_tick=np.array([10], dtype=np.int64),
-                                          channel=np.array([1], dtype=np.int8), level=np.array([1], dtype=np.int8),
-                                          horizon_tick=2500))
+    plant.apply_schedule(SolenoidSchedule(header=Header(), cycle=0, active=True, sol1_on_deg=10 * 0.288,
+                                          lag_ticks=2500, sol1_off_deg=1e9, hold_ticks=100, horizon_deg=600.0))
     frame, _ = plant.step(500)
     assert frame.lift_m.max() > 5e-3
     assert plant.watchdog_off() is True

@@ -13,8 +13,7 @@ from valvebench.runner import run_inproc
 def report_of(name: str) -> dict:
     scenario = load_scenario(name)
     result = run_inproc(scenario)
-    return compute_report(result.cycles, scenario, {"sim_s": result.sim_s, "wall_s": result.wall_s,
-                                                    "rtf": result.rtf, "seed": scenario.seed})
+    return compute_report(result.cycles, scenario, {**result.run_info(), "seed": scenario.seed})
 
 
 @pytest.mark.parametrize("name", builtin_names())

@@ -133,8 +133,7 @@ def _single_event_frame(lag_s: float, rpm: float = 1200.0):
     plant = PlantCore(PlantConfig(rpm=rpm, noise=False))
     period = int(round(cycle_period_s(rpm) / TICK_S))
     lag_ticks = int(round(lag_s / TICK_S))
-    plant.apply_schedule(_schedule([10, 10 + lag_ticks, 10 + period // 4, 10 + lag_ticks + 100], [1, 2, 1, 2],
-                                   [1, 1, 0, 0]))
+    plant.apply_schedule(_schedule(10, lag_ticks, 10 + period // 4, rpm=rpm))
     frame, truths = plant.step(period)
     return plant, frame, truths
 
@@ -167,7 +166,7 @@ def test_long_lag_latches_at_the_stop_and_seats():
 
 def test_no_solenoid_2_runs_to_the_stop_and_interlock_ends_the_event():
     plant = PlantCore(PlantConfig(noise=False))
-    plant.apply_schedule(_schedule([10], [1], [1]))  # solenoid 1 on, no off edge
+    plant.apply_schedule(_schedule(10, 2500, None))  # solenoid 1 on, never off; solenoid 2 only after the trip
     frame, truths = plant.step(2500)
     limit_ticks = 1500  # 60 ms: the interlock's max_on_s, shorter than 0.6 of the 100 ms cycle
     assert plant.interlock_trips == 1
@@ -182,23 +181,19 @@ def test_no_solenoid_2_runs_to_the_stop_and_interlock_ends_the_event():
 # -- the plant core -------------------------------------------------------------------
 
 
-def _two_cycle_schedule(rpm: float = 1200.0) -> SolenoidSchedule:
+def _two_cycle_schedule(rpm: float = 1200.0) -> list[SolenoidSchedule]:
     period = int(round(cycle_period_s(rpm) / TICK_S))
-    ticks, channels, levels = [], [], []
-    for c, lag in ((0, 125), (1, 100)):
-        t1 = 10 + c * period
-        ticks += [t1, t1 + lag, t1 + period // 4, t1 + lag + 100]
-        channels += [1, 2, 1, 2]
-        levels += [1, 1, 0, 0]
-    return _schedule(ticks, channels, levels, horizon=2 * period)
+    return [_schedule(10 + c * period, lag, 10 + c * period + period // 4, cycle=c, rpm=rpm)
+            for c, lag in ((0, 125), (1, 100))]
 
 
-FRAME_FIELDS = ("lift_m", "coil1_a", "coil2_a", "supply_pa", "crank_deg")
+FRAME_FIELDS = ("lift_m", "coil1_a", "coil2_a", "supply_pa", "crank_abs_deg", "solenoids")
 
 
 def _run_plant(frame_ticks: int, seed: int = 1, noise: bool = True, total: int = 5000):
     plant = PlantCore(PlantConfig(seed=seed, noise=noise))
-    plant.apply_schedule(_two_cycle_schedule())
+    for schedule in _two_cycle_schedule():
+        plant.apply_schedule(schedule)
     chunks = {name: [] for name in FRAME_FIELDS}
     truths = []
     while plant.tick < total:
@@ -258,7 +253,7 @@ def test_noise_on_lift_is_quantised_but_noisy():
 
 def test_sol1_interlock_trips_once_and_is_counted():
     plant = PlantCore(PlantConfig(noise=False))
-    plant.apply_schedule(_schedule([10, 135, 235], [1, 2, 2], [1, 1, 0]))  # no solenoid-1 off edge
+    plant.apply_schedule(_schedule(10, 125, None))  # no solenoid-1 off edge
     plant.step(1000)
     assert plant.interlock_trips == 0
     frame, _ = plant.step(1500)
@@ -272,14 +267,16 @@ def test_sol1_interlock_trips_once_and_is_counted():
 def test_a_schedule_that_arrives_after_its_first_edge_is_a_miss_and_is_dropped():
     plant = PlantCore(PlantConfig(noise=False))
     plant.step(100)
-    plant.apply_schedule(_schedule([50, 175, 675, 275], [1, 2, 1, 2], [1, 1, 0, 0]))
+    plant.apply_schedule(_schedule(50, 125, 675))  # its solenoid-1 angle, 14.4°, is behind the crank
     assert plant.late_edges == 1
     frame, truths = plant.step(2400)
     assert not frame.coil1_a.any() and not frame.coil2_a.any()  # nothing fires, not even shifted
     assert frame.lift_m.max() == 0.0 and truths == []
-    plant.apply_schedule(_schedule([2510], [1], [1]))  # an in-time schedule still works
+    assert not frame.solenoids.any()
+    plant.apply_schedule(_schedule(2510, 125, 3000, cycle=1))  # an in-time schedule still works
     frame, _ = plant.step(20)
     assert plant.late_edges == 1 and frame.coil1_a[-1] > 0.0
+    assert list(frame.solenoids[:10]) == [0] * 10 and list(frame.solenoids[10:]) == [1] * 10  # on at tick 2510
 
 
 def _injection(quantity: str, value: float, ramp_s: float = 0.0) -> Injection:
@@ -292,7 +289,8 @@ def _injection(quantity: str, value: float, ramp_s: float = 0.0) -> Injection:
 def test_bad_injection_is_refused_and_changes_nothing(quantity, value):
     def run(inject: bool):
         plant = PlantCore(PlantConfig(seed=3))
-        plant.apply_schedule(_two_cycle_schedule())
+        for schedule in _two_cycle_schedule():
+            plant.apply_schedule(schedule)
         first, _ = plant.step(100)
         if inject:
             before = dict(plant.values)
@@ -311,7 +309,8 @@ def test_bad_injection_is_refused_and_changes_nothing(quantity, value):
 
 def test_oil_temperature_injection_takes_effect_at_the_next_cycle_start():
     plant = PlantCore(PlantConfig(noise=False))
-    plant.apply_schedule(_two_cycle_schedule())
+    for schedule in _two_cycle_schedule():
+        plant.apply_schedule(schedule)
     plant.step(100)
     ack = plant.apply_injection(_injection("oil_temp_c", 80.0))
     assert "oil_temp_c" in ack
@@ -331,8 +330,8 @@ def test_oil_temperature_injection_takes_effect_at_the_next_cycle_start():
 def test_truth_of_a_late_published_event_carries_its_own_conditions():
     plant = PlantCore(PlantConfig(noise=False))
     # cycle 0: a 2 ms lag never opens the valve; cycle 1: a normal event
-    plant.apply_schedule(_schedule([10, 60, 635, 160, 2510, 2635, 3135, 2735], [1, 2, 1, 2, 1, 2, 1, 2],
-                                   [1, 1, 0, 0, 1, 1, 0, 0]))
+    plant.apply_schedule(_schedule(10, 50, 635))
+    plant.apply_schedule(_schedule(2510, 125, 3135, cycle=1))
     plant.step(100)
     plant.apply_injection(_injection("oil_temp_c", 80.0))
     _, early = plant.step(2400)
@@ -344,53 +343,56 @@ def test_truth_of_a_late_published_event_carries_its_own_conditions():
 
 
 def test_solenoid_1_outside_the_crank_window_is_refused_and_counted():
-    plant = PlantCore(PlantConfig(noise=False))  # 1200 r/min: 0.288 deg per tick; window 0..360 deg
+    plant = PlantCore(PlantConfig(noise=False))  # 1200 r/min: 0.288 deg per tick; window -120..360 deg
     outside = int(400 / 0.288)  # 400 deg into cycle 0
-    plant.apply_schedule(_schedule([outside, outside + 125, outside + 400, outside + 225], [1, 2, 1, 2],
-                                   [1, 1, 0, 0]))
+    plant.apply_schedule(_schedule(outside, 125, outside + 400))
     assert plant.interlock_trips == 1
+    too_early = 2500 - int(130 / 0.288)  # 130 deg before cycle 1's 0 deg
+    plant.apply_schedule(_schedule(too_early, 125, 2900, cycle=1))
+    assert plant.interlock_trips == 2
     frame, truths = plant.step(2500)
     assert not frame.coil1_a.any() and frame.lift_m.max() == 0.0
-    plant.apply_schedule(_schedule([2510, 2635, 3135, 2735], [1, 2, 1, 2], [1, 1, 0, 0]))  # 2.9 deg: inside
+    plant.apply_schedule(_schedule(2510, 125, 3135, cycle=1))  # 2.9 deg: inside
     frame, truths = plant.step(2500)
-    assert plant.interlock_trips == 1 and frame.lift_m.max() > 8e-3
+    assert plant.interlock_trips == 2 and frame.lift_m.max() > 8e-3
 
 
 def test_at_speed_the_on_time_limit_is_the_share_of_the_cycle():
     """At 5000 r/min a cycle is 24 ms: 0.6 of it (14.4 ms, 360 ticks) is shorter than 60 ms."""
     plant = PlantCore(PlantConfig(rpm=5000.0, noise=False))
-    plant.apply_schedule(_schedule([10, 135, 235], [1, 2, 2], [1, 1, 0]))  # no solenoid-1 off edge
+    plant.apply_schedule(_schedule(10, 125, None, rpm=5000.0))  # no solenoid-1 off edge
     frame, _ = plant.step(600)
     assert plant.interlock_trips == 1
     assert frame.coil1_a[10 + 360 - 1] > 0.9 and frame.coil1_a[10 + 360 + 50] < 0.01
 
 
 def test_a_schedule_whose_first_edge_is_the_current_tick_is_in_time():
-    """Edges act at the start of the tick they name: one naming the plant's next tick has not passed."""
+    """Edges act at the start of the tick they fall on: one at the plant's next tick has not passed."""
     plant = PlantCore(PlantConfig(noise=False))
     plant.step(100)
-    plant.apply_schedule(_schedule([100, 225, 725, 325], [1, 2, 1, 2], [1, 1, 0, 0]))
+    plant.apply_schedule(_schedule(100, 125, 725))
     assert plant.late_edges == 0
     frame, truths = plant.step(2400)
     assert frame.coil1_a[1] > 0.0 and frame.lift_m.max() > 8e-3
 
 
 def test_the_crank_window_holds_solenoid_1_switching_on_only():
-    """Solenoid 1 on at 355° (inside [0, 360)): its off edge and solenoid 2's edges fall past 360°
+    """Solenoid 1 on at 355° (inside [-120, 360)): its off edge and solenoid 2's edges fall past 360°
     and are accepted; the window guards the opening, not the rest of the event."""
     plant = PlantCore(PlantConfig(noise=False))  # 0.288° per tick at 1200 r/min
     t1 = int(355 / 0.288) + 1  # 355.1°
-    plant.apply_schedule(_schedule([t1, t1 + 125, t1 + 625, t1 + 225], [1, 2, 1, 2], [1, 1, 0, 0]))
+    plant.apply_schedule(_schedule(t1, 125, t1 + 625))
     assert plant.interlock_trips == 0
     frame, _ = plant.step(2500)
     assert frame.lift_m.max() > 8e-3 and plant.interlock_trips == 0
 
 
-@pytest.mark.parametrize(("tick", "allowed"), [(0, True), (1249, True), (1250, False), (2499, False), (2500, True)])
-def test_the_crank_window_is_0_to_360_degrees_half_open(tick, allowed):
-    """At 1200 r/min a tick is 0.288°: tick 1249 is 359.712°, 1250 is 360° (outside), 2500 is 0° again."""
+@pytest.mark.parametrize(("tick", "allowed"), [(2083, False), (2084, True), (3749, True), (3750, False)])
+def test_the_crank_window_is_minus_120_to_360_degrees_half_open(tick, allowed):
+    """For cycle 1 at 1200 r/min (0.288° a tick): tick 2083 is 120.1° before its 0° (outside), 2084
+    119.8° (inside), 3749 is 359.7° into it and 3750 is 360° (outside)."""
     plant = PlantCore(PlantConfig(noise=False))
-    plant.apply_schedule(_schedule([tick], [1], [1]))
+    plant.apply_schedule(_schedule(tick, 125, tick + 625, cycle=1))
     assert plant.interlock_trips == (0 if allowed else 1)
 
 
@@ -398,13 +400,9 @@ def _events_truths(lag_ticks: int, n: int, rpm: float = 5000.0, noise: bool = Tr
     """``n`` events at one lag, solenoid 1 on at 10 ticks into each cycle for a quarter of it."""
     period = int(round(cycle_period_s(rpm) / TICK_S))
     plant = PlantCore(PlantConfig(rpm=rpm, noise=noise, seed=11))
-    ticks, channels, levels = [], [], []
     for c in range(n):
         t1 = 10 + c * period
-        ticks += [t1, t1 + lag_ticks, t1 + period // 4, t1 + lag_ticks + 100]
-        channels += [1, 2, 1, 2]
-        levels += [1, 1, 0, 0]
-    plant.apply_schedule(_schedule(ticks, channels, levels))
+        plant.apply_schedule(_schedule(t1, lag_ticks, t1 + period // 4, cycle=c, rpm=rpm))
     frames, truths = [], []
     for _ in range(n + 1):
         frame, done = plant.step(period)
@@ -460,12 +458,26 @@ def test_resting_on_the_stroke_stop_the_valve_does_not_move():
     assert state[physics.S_V] == 0.0
 
 
-def test_a_senseless_edge_is_refused_alone_and_the_rest_of_its_schedule_applies():
+def test_a_schedule_whose_solenoid_1_off_is_not_after_its_on_is_refused_whole():
     plant = PlantCore(PlantConfig(noise=False))
-    plant.apply_schedule(_schedule([10, 20, 135, 635, 235], [1, 3, 2, 1, 2], [1, 1, 1, 0, 0]))  # channel 3
-    assert plant.rejected_commands == 1 and plant.interlock_trips == 0
+    plant.apply_schedule(_schedule(300, 125, 200))
+    assert plant.interlock_trips == 1
     frame, _ = plant.step(2500)
-    # the edges after it came through: a 5 ms lag (9 mm, not the 11.5 mm stop), solenoid 1 off
-    # by its own edge (no interlock trip)
-    assert frame.lift_m.max() == pytest.approx(8.99e-3, abs=0.15e-3)
+    assert not frame.solenoids.any() and frame.lift_m.max() == 0.0
+
+
+def test_solenoid_1_may_switch_on_in_the_previous_cycle_within_the_window():
+    plant = PlantCore(PlantConfig(noise=False))
+    early = 2500 - int(100 / 0.288)  # 100 deg before cycle 1's 0 deg, still in cycle 0
+    plant.apply_schedule(_schedule(early, 125, early + 625, cycle=1))
     assert plant.interlock_trips == 0
+    frame, truths = plant.step(5000)
+    assert frame.solenoids[early - 1] == 0 and frame.solenoids[early] == 1  # at its angle, in cycle 0
+    assert len(truths) == 1 and truths[0].cycle == 1 and truths[0].lift_m > 8e-3  # the event is cycle 1's
+
+
+def test_an_event_may_not_switch_on_before_the_previous_one_switched_off():
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_schedule(_schedule(10, 125, 2300))  # solenoid 1 on to 662 deg of cycle 0
+    plant.apply_schedule(_schedule(2500 - int(100 / 0.288), 125, 2800, cycle=1))  # on at 620 deg: overlaps
+    assert plant.interlock_trips == 1

@@ -3,10 +3,12 @@ closed-loop steps, and the lockstep rule with fakes that fail on purpose."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 
-from common.messages import SolenoidSchedule
 from common.scenario import load_scenario, parse_scenario
 from valvebench.runner import CYCLE_COLUMNS, CycleLog, LockstepError, build_cores, run_cores, run_inproc
 
@@ -122,9 +124,7 @@ def test_lockstep_error_when_cpu2_never_grants_a_horizon():
     real = cores.cpu2.on_command
 
     def no_horizon(cmd):
-        sched = real(cmd)
-        return SolenoidSchedule(header=sched.header, cycle=sched.cycle, edge_tick=sched.edge_tick,
-                                channel=sched.channel, level=sched.level, horizon_tick=0)
+        return dataclasses.replace(real(cmd), horizon_deg=0.0)
 
     cores.cpu2.on_command = no_horizon
     with pytest.raises(LockstepError):
@@ -137,8 +137,9 @@ def test_lockstep_error_when_cpu2_never_reports():
     cores.cpu2.on_frame = lambda frame: []  # swallows every frame
     with pytest.raises(LockstepError):
         run_cores(cores, CycleLog(), 5, 300)
-    # the plant stopped exactly at the horizon granted for cycle 0
-    assert cores.plant.tick == cores.cpu2.cycle_start_tick(1)
+    # the plant stopped exactly at the horizon granted for cycle 0: 120° before cycle 1's 0°,
+    # the first tick at or past 600° at 1200 r/min (0.288° a tick)
+    assert cores.plant.tick == math.ceil(600.0 / (1200 * 6 * 40e-6))
 
 
 def test_lockstep_holds_the_plant_at_the_horizon_with_any_frame_size():

@@ -98,8 +98,9 @@ def assert_located(error: ScenarioError, key: str, line: int | None) -> None:
 # --- built-ins -------------------------------------------------------------------------
 
 
-def test_builtin_names_are_the_paper_protocols_and_the_oil_scenarios() -> None:
+def test_builtin_names_are_the_paper_protocols_the_oil_and_the_speed_scenarios() -> None:
     assert builtin_names() == [
+        "drive-profile",
         "oil-ramp",
         "oil-ramp-open",
         "paper-cl-1200",
@@ -109,6 +110,8 @@ def test_builtin_names_are_the_paper_protocols_and_the_oil_scenarios() -> None:
         "paper-ol-5000",
         "paper-steps-1200",
         "paper-steps-5000",
+        "speed-ramp",
+        "speed-steps",
         "warmup",
     ]
 
@@ -362,7 +365,7 @@ def test_load_scenario_reports_a_missing_file_and_an_unknown_builtin(tmp_path: P
         load_scenario(str(missing))
     assert caught.value.source == str(missing)
     with pytest.raises(
-        ScenarioError, match=r"unknown built-in scenario 'paper-steps-9000' \(built-ins: oil-ramp, oil-ramp-open, paper-cl-1200"
+        ScenarioError, match=r"unknown built-in scenario 'paper-steps-9000' \(built-ins: drive-profile, oil-ramp, oil-ramp-open"
     ):
         load_scenario("paper-steps-9000")
 
@@ -709,6 +712,14 @@ def test_with_overrides_shrinks_the_statistics_window() -> None:
 def test_with_overrides_drops_disturbances_after_the_end() -> None:
     assert load_scenario("warmup").with_overrides(cycles=100).disturbances == ()
     assert len(load_scenario("warmup").with_overrides(cycles=101).disturbances) == 1
+    # by time: 400 cycles last at most 40 s (at 1200 r/min, the slowest): the step at 40 s is never reached
+    steps = load_scenario("speed-steps")
+    assert [d.at_s for d in steps.with_overrides(cycles=400).disturbances] == [d.at_s for d in steps.disturbances
+                                                                              if d.at_s < 40.0]
+    assert len(steps.with_overrides(cycles=400).disturbances) == len(steps.disturbances) - 1
+    # a speed profile that starts in the run is kept whole: its next point shapes the ramp under way
+    profile = load_scenario("drive-profile")
+    assert profile.with_overrides(cycles=100).speed == profile.speed
 
 
 @pytest.mark.parametrize(

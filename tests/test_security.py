@@ -95,7 +95,7 @@ def test_only_the_plant_publishes_frames_and_controllers_never_get_the_truth(sec
     time.sleep(0.5)
     zeros = np.zeros(5)
     frame = Frame(header=Header(sender="x"), tick0=0, rpm=1200.0, cycle0=0, lift_m=zeros, coil1_a=zeros,
-                  coil2_a=zeros, supply_pa=zeros, crank_deg=zeros)
+                  coil2_a=zeros, supply_pa=zeros, crank_abs_deg=zeros, solenoids=zeros.astype(np.uint8))
     plant.put(topics.key(BENCH, "frame"), encode(frame))
     operator.put(topics.key(BENCH, "frame"), encode(frame))
     truth = GroundTruth(header=Header(sender="plant"), cycle=0, t1_tick=0, lift_m=9e-3, area_m_s=0.0, open_s=0.0,

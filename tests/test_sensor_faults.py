@@ -25,13 +25,8 @@ N_CYCLES = 3
 
 def _every_cycle_schedule():
     """A 5 ms lag event in each of cycles 0, 1 and 2 (solenoid 1 on 25 % of the cycle)."""
-    ticks, channels, levels = [], [], []
-    for c in range(N_CYCLES):
-        t1 = 10 + c * CYCLE_TICKS
-        ticks += [t1, t1 + 125, t1 + CYCLE_TICKS // 4, t1 + 225]
-        channels += [1, 2, 1, 2]
-        levels += [1, 1, 0, 0]
-    return solenoid_schedule(ticks, channels, levels)
+    return [solenoid_schedule(10 + c * CYCLE_TICKS, 125, 10 + c * CYCLE_TICKS + CYCLE_TICKS // 4, cycle=c)
+            for c in range(N_CYCLES)]
 
 
 def _run(faults: dict[str, float] | None = None, frame_ticks: int = CYCLE_TICKS, noise: bool = True):
@@ -40,7 +35,8 @@ def _run(faults: dict[str, float] | None = None, frame_ticks: int = CYCLE_TICKS,
     Returns the lift readings by cycle and the truths.
     """
     plant = PlantCore(PlantConfig(seed=5, noise=noise))
-    plant.apply_schedule(_every_cycle_schedule())
+    for schedule in _every_cycle_schedule():
+        plant.apply_schedule(schedule)
     inject, clear, end = 100, CYCLE_TICKS + 100, N_CYCLES * CYCLE_TICKS
     lift, truths = [], []
     while plant.tick < end:

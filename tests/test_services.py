@@ -98,20 +98,21 @@ def _garbage(bench_id: str, rng: np.random.Generator) -> list[tuple[str, bytes]]
     out: list[tuple[str, bytes]] = []
     header = Header(seq=1, sender="fuzz")
     good_frame = encode(Frame(header=header, tick0=0, rpm=1200.0, cycle0=0, lift_m=np.zeros(4), coil1_a=np.zeros(4),
-                              coil2_a=np.zeros(4), supply_pa=np.zeros(4), crank_deg=np.zeros(4)))
+                              coil2_a=np.zeros(4), supply_pa=np.zeros(4), crank_abs_deg=np.zeros(4),
+                              solenoids=np.zeros(4, dtype=np.uint8)))
     wrong_version = msgpack.unpackb(good_frame)
     wrong_version["version"] = 99
     nan_frame = msgpack.unpackb(good_frame)
     nan_frame["rpm"] = float("nan")
     bad_command = encode(EventCommand(header=header, cycle=5, sol1_on_deg=10.0, lag_s=5e-3, sol1_off_deg=190.0,
                                       closed_loop=True, ref_lift_m=9e-3, lift_error_m=0.0, lag_ff_s=5e-3, lag_p_s=0.0,
-                                      lag_i_s=0.0))
+                                      lag_i_s=0.0, ref_open_deg=40.0, ref_close_deg=300.0, timing_saturated=False))
     out_of_range = msgpack.unpackb(bad_command)
     out_of_range["lag_s"] = 1.0
     bad_schedule = msgpack.unpackb(encode(SolenoidSchedule(
-        header=header, cycle=0, edge_tick=np.array([5], dtype=np.int64), channel=np.array([1], dtype=np.int8),
-        level=np.array([1], dtype=np.int8), horizon_tick=0)))
-    bad_schedule["channel"] = {"dtype": "|i1", "shape": [1], "data": b"\x07"}
+        header=header, cycle=0, active=True, late=False, sol1_on_deg=5.0, lag_ticks=125, sol1_off_deg=200.0,
+        hold_ticks=100, horizon_deg=600.0)))
+    bad_schedule["lag_ticks"] = 0
     bad_injection = msgpack.unpackb(encode(Injection(header=header, quantity="oil_temp_c", value=90.0)))
     bad_injection["value"] = "hot"
     for name in ("frame", "schedule", "estimates", "command", "injection", "truth"):

@@ -124,7 +124,8 @@ def test_the_recording_holds_every_entity_and_a_blueprint(recorded):
         "cpu2/estimates/open", "cpu2/estimates/close",
         "plant/truth/zeta_open", "plant/truth/zeta_close", "plant/truth/delta1", "plant/truth/delta2",
         "plant/truth/delta1_off", "plant/truth/oil_temp", "plant/truth/seat_speed",
-        "cpu2/schedule/sol1", "cpu2/schedule/sol2", "operator/run",
+        "plant/frame/sol1", "plant/frame/sol2", "cpu2/schedule/sol1_on", "cpu2/schedule/sol1_off",
+        "cpu2/estimates/open_deg", "cpu2/estimates/close_deg", "cpu1/command/timing_saturated", "operator/run",
     }
     assert expected <= set(rec.batches), sorted(expected - set(rec.batches))
     blueprints = rec.reader.blueprints()
@@ -148,6 +149,7 @@ def test_frames_are_recorded_at_full_rate_on_both_timelines(recorded):
     assert len(lift_mm) == n
     assert np.array_equal(t_ns, np.arange(n, dtype=np.int64) * TICK_NS)
     _, _, crank_deg = rec.scalars("plant/frame/crank")
+    assert np.all((0.0 <= crank_deg) & (crank_deg < 720.0))  # the angle within its cycle
     wraps = np.flatnonzero(np.diff(crank_deg) < 0) + 1
     assert np.array_equal(np.flatnonzero(np.diff(cycle)) + 1, wraps)
     assert cycle[0] == 0 and cycle[-1] >= CYCLES - 1
@@ -166,11 +168,11 @@ def test_reference_steps_at_cycle_60_and_edges_alternate(recorded):
     ref = rec.by_cycle("cpu1/command/ref_lift")
     assert all(np.isnan(ref[c]) for c in range(60))
     assert all(ref[c] == pytest.approx(9.0) for c in range(60, CYCLES))
-    for channel in (1, 2):
-        _, cycle, level = rec.scalars(f"cpu2/schedule/sol{channel}")
+    for channel in (1, 2):  # the solenoid commands as the plant read them back, one sample a tick
+        _, cycle, level = rec.scalars(f"plant/frame/sol{channel}")
         assert set(level.tolist()) == {0.0, 1.0}
-        assert np.all(np.diff(level) != 0), "edges of one solenoid must alternate on and off"
-        assert len(level) >= 2 * (CYCLES - 1)
+        assert np.count_nonzero(np.diff(level) > 0) >= CYCLES - 1, "a switch-on every event"
+        assert np.count_nonzero(np.diff(level) > 0) == np.count_nonzero(np.diff(level) < 0) + level[-1]
 
 
 def test_oil_step_changes_the_truth_at_its_cycle_and_zeta_hat_follows(recorded):
@@ -214,11 +216,12 @@ def test_groups_follow_one_another_on_the_timelines(tmp_path):
 
 
 def _frame(tick0: int, n: int) -> Frame:
-    crank = (np.arange(tick0, tick0 + n) * 0.288) % 720.0
+    crank = np.arange(tick0, tick0 + n) * 0.288
     return Frame(header=Header(seq=1 + tick0 // n, t_ns=(tick0 + n) * TICK_NS, sample_t_ns=tick0 * TICK_NS,
                                sender="plant"),
                  tick0=tick0, rpm=1200.0, cycle0=0, lift_m=np.full(n, 1e-3), coil1_a=np.zeros(n),
-                 coil2_a=np.ones(n), supply_pa=np.full(n, 551.6e3), crank_deg=crank)
+                 coil2_a=np.ones(n), supply_pa=np.full(n, 551.6e3), crank_abs_deg=crank,
+                 solenoids=np.zeros(n, dtype=np.uint8))
 
 
 def test_the_viewer_logs_hand_made_messages_and_survives_garbage(tmp_path):

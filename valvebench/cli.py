@@ -202,15 +202,10 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _close_recording(tracer)
         raise
     run_info = {
-        "sim_s": result.sim_s,
-        "wall_s": result.wall_s,
-        "rtf": result.rtf,
+        **result.run_info(),
         "startup_s": startup_s,
         "seed": sc.seed,
         "transport": transport,
-        "deadline_misses": result.deadline_misses,
-        "interlock_trips": result.interlock_trips,
-        "rejected_messages": result.rejected,
         "versions": software_versions(),
         **_shortening(original, sc),
     }
@@ -376,20 +371,20 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of objects instead of a table.")
 def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
     """The actuator's open-loop map, noise off: lift and timings against lag, speed, oil temperature."""
-    from common.scenario import DISTURBANCE_BOUNDS
-    from valvebench.sweep import LAG_BOUNDS_MS, MAX_POINTS, parse_range, sweep as run_sweep
+    from common.quantities import BY_FILE_KEY, LAG_COMMAND_MS
+    from valvebench.sweep import MAX_POINTS, parse_range, sweep as run_sweep
 
-    axes = (("--rpm", rpm, DISTURBANCE_BOUNDS["rpm"]), ("--oil-temp", oil_temp, DISTURBANCE_BOUNDS["oil_temp_c"]),
-            ("--lag-ms", lag_ms, LAG_BOUNDS_MS))
+    axes = (("--rpm", rpm, BY_FILE_KEY["rpm"].bounds), ("--oil-temp", oil_temp, BY_FILE_KEY["oil_temp_c"].bounds),
+            ("--lag-ms", lag_ms, LAG_COMMAND_MS))
     values = []
-    for name, text, (lo, hi) in axes:
+    for name, text, bounds in axes:
         try:
             axis = parse_range(text)
         except ValueError as exc:
             _fail_input(f"{name} {exc}")
-        bad = [v for v in axis if not (lo <= v <= hi)]
+        bad = [v for v in axis if not bounds.contains(v)]
         if bad:
-            _fail_input(f"{name} {bad[0]:g} is outside [{lo:g}, {hi:g}]")
+            _fail_input(f"{name} {bad[0]:g} is outside {bounds.text()}")
         values.append(axis)
     rpms, temps, lags = values
     n_points = len(rpms) * len(temps) * len(lags)
@@ -554,6 +549,7 @@ def _echo_quietly(text: str, nl: bool = True) -> bool:
 def _status_line(st: dict) -> str:
     ev, cmd = st.get("last_event", {}), st.get("last_command", {})
     plant = st.get("stats", {}).get("plant", {}).get("values", {})
+    cpu1_counters = st.get("stats", {}).get("cpu1", {}).get("counters", {})
     from valvebench.operator import deadline_misses
 
     misses = sum(deadline_misses(st))
@@ -564,7 +560,8 @@ def _status_line(st: dict) -> str:
     return (f"cycle {ev.get('cycle', '–')}  {'closed' if cmd.get('closed_loop') else 'open'}  "
             f"ref {f(cmd.get('ref_mm'), '.2f')} mm  lift {f(ev.get('lift_mm'), '.2f')} mm  "
             f"ζ̂o {f(ev.get('zeta_open_hat'), '.3f')} ζ̂c {f(ev.get('zeta_close_hat'), '.3f')}  "
-            f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  misses {misses}  alive {','.join(st['alive'])}")
+            f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  {f(plant.get('rpm'), '.0f')} r/min  misses {misses}  "
+            f"timing saturated {cpu1_counters.get('timing_saturated', 0)}  alive {','.join(st['alive'])}")
 
 
 def _open_operator(bench_id: str, connect: tuple[str, ...]):

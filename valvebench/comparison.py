@@ -30,8 +30,9 @@ from valvebench.report.paper import paper_figures, paper_max_ss_abs_error_mm
 COMPARISON_VERSION = 1
 """Layout version of the comparison (``--json``, ``comparison.json``); raised when a field changes meaning."""
 
-LOWER, HIGHER, CLOSER = "lower", "higher", "closer"
-"""Which way a metric is better: a lower value, a higher one, or closer to the subject's reference."""
+LOWER, HIGHER, CLOSER, NEARER_ZERO = "lower", "higher", "closer", "nearer zero"
+"""Which way a metric is better: a lower value, a higher one, closer to the subject's reference, or
+nearer zero (a signed error: a bias)."""
 
 
 @dataclass(frozen=True)
@@ -49,11 +50,16 @@ METRICS: Mapping[str, Metric] = {
     "sigma3_mm": Metric("mm", LOWER),
     "area_sigma3_pct": Metric("%", LOWER),
     "valid_fraction": Metric("", HIGHER),
+    "max_ss_open_error_deg": Metric("deg", LOWER),
+    "mean_ss_open_error_deg": Metric("deg", NEARER_ZERO),
+    "max_ss_close_error_deg": Metric("deg", LOWER),
+    "mean_ss_close_error_deg": Metric("deg", NEARER_ZERO),
     "zeta_o_cycles_to_90pct": Metric("cycles", LOWER),
     "zeta_c_cycles_to_90pct": Metric("cycles", LOWER),
     "rtf": Metric("", HIGHER),
     "deadline_misses": Metric("count", LOWER),
     "interlock_trips": Metric("count", LOWER),
+    "timing_saturated_cycles": Metric("count", LOWER),
     "zeta_o_final": Metric("", None),
     "zeta_c_final": Metric("", None),
 }
@@ -69,6 +75,7 @@ The lift sensor is quantised, so one error recurs computed from different lifts 
 and 9.54 − 9.3 differ in their last bits); such a difference is neither better nor worse."""
 
 _BETTER_TEXT = {LOWER: "lower is better", HIGHER: "higher is better", CLOSER: "closer to the reference is better",
+                NEARER_ZERO: "nearer zero is better",
                 None: "neither better nor worse"}
 
 WORST_GROUP = "worst group"
@@ -231,6 +238,8 @@ def _worse_by(better: str | None, base: float, value: float, base_ref: float | N
         return base - value
     if better == CLOSER and base_ref is not None and ref is not None:
         return abs(value - ref) - abs(base - base_ref)
+    if better == NEARER_ZERO:
+        return abs(value) - abs(base)
     return None
 
 

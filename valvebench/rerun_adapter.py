@@ -90,6 +90,8 @@ _FRAME_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
     f"{FRAME_ROOT}/coil2": ("coil 2 [A]", _GREEN),
     f"{FRAME_ROOT}/supply": ("supply pressure [kPa]", _PURPLE),
     f"{FRAME_ROOT}/crank": ("crank angle [deg]", _BROWN),
+    f"{FRAME_ROOT}/sol1": ("solenoid 1 command, read back (0/1)", _ORANGE),
+    f"{FRAME_ROOT}/sol2": ("solenoid 2 command, read back (0/1)", _GREEN),
 }
 _EVENT_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
     f"{COMMAND_ROOT}/lift_error": ("lift error, reference − measured [mm]", _RED),
@@ -100,6 +102,13 @@ _EVENT_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
     f"{COMMAND_ROOT}/closed_loop": ("closed loop (0/1)", _GREY),
     f"{COMMAND_ROOT}/sol1_on": ("solenoid 1 on [deg]", _ORANGE),
     f"{COMMAND_ROOT}/sol1_off": ("solenoid 1 off [deg]", _GREEN),
+    f"{COMMAND_ROOT}/timing_saturated": ("timing loop at a limit (0/1)", _RED),
+    f"{COMMAND_ROOT}/ref_open": ("opening reference [deg]", _RED),
+    f"{COMMAND_ROOT}/ref_close": ("closing reference [deg]", _RED),
+    f"{ESTIMATES_ROOT}/open_deg": ("measured opening angle [deg]", _BLUE),
+    f"{ESTIMATES_ROOT}/close_deg": ("measured closing angle [deg]", _BLUE),
+    f"{SCHEDULE_ROOT}/sol1_on": ("scheduled solenoid 1 on [deg]", _ORANGE),
+    f"{SCHEDULE_ROOT}/sol1_off": ("scheduled solenoid 1 off [deg]", _GREEN),
     f"{ESTIMATES_ROOT}/lift": ("measured lift [mm]", _BLUE),
     f"{ESTIMATES_ROOT}/area": ("measured lift integral [mm·ms]", _BLUE),
     f"{ESTIMATES_ROOT}/open": ("measured opening [ms]", _BLUE),
@@ -130,8 +139,6 @@ _EVENT_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
 }
 _STEP_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
     REF_LIFT: ("lift reference [mm]", _RED),
-    f"{SCHEDULE_ROOT}/sol1": ("solenoid 1 command (0/1)", _ORANGE),
-    f"{SCHEDULE_ROOT}/sol2": ("solenoid 2 command (0/1)", _GREEN),
 }
 """Series drawn as steps: the value holds until the next change."""
 
@@ -233,7 +240,7 @@ def blueprint():
     est, tru, cmd = ESTIMATES_ROOT, TRUTH_ROOT, COMMAND_ROOT
     tabs = rrb.Tabs(
         rrb.Vertical(series("coil currents", f"{FRAME_ROOT}/coil1", f"{FRAME_ROOT}/coil2"),
-                     series("solenoid edges", f"{SCHEDULE_ROOT}/**"),
+                     series("solenoid commands", f"{FRAME_ROOT}/sol1", f"{FRAME_ROOT}/sol2"),
                      series("crank angle", f"{FRAME_ROOT}/crank"), name="coils"),
         rrb.Vertical(series("lift per event", f"{est}/lift", f"{tru}/lift", REF_LIFT),
                      series("lift error", f"{cmd}/lift_error"),
@@ -248,7 +255,9 @@ def blueprint():
                      name="delays"),
         rrb.Vertical(series("opening time from solenoid 1 on", f"{est}/open", f"{tru}/open"),
                      series("closing time from solenoid 1 on", f"{est}/close", f"{tru}/close"),
-                     series("solenoid 1 angles", f"{cmd}/sol1_on", f"{cmd}/sol1_off"),
+                     series("opening angle against its reference", f"{est}/open_deg", f"{cmd}/ref_open"),
+                     series("closing angle against its reference", f"{est}/close_deg", f"{cmd}/ref_close"),
+                     series("solenoid 1 angles", f"{cmd}/sol1_on", f"{cmd}/sol1_off", f"{cmd}/timing_saturated"),
                      series("seating speed", f"{tru}/seat_speed"), name="timing"),
         rrb.Vertical(series("oil temperature", f"{tru}/oil_temp"),
                      series("supply pressure", f"{FRAME_ROOT}/supply", f"{est}/supply", f"{tru}/supply"),
@@ -489,24 +498,21 @@ class RerunTracer:
     def _frame_columns(self) -> tuple[np.ndarray, ...]:
         """Recorded ticks and cycles, and the value columns in `_FRAME_SERIES` order, of the buffered frames.
 
-        A sample's cycle is its frame's ``cycle0`` plus the crank wraps (720° → 0°)
-        before it in the frame.
+        A sample's cycle is ``floor(crank_abs_deg / 720)``; the crank series is the angle
+        within it.
         """
         frames = self._frames
         lengths = np.array([f.n_ticks for f in frames])
         starts = np.cumsum(lengths) - lengths
         first_tick = np.repeat(np.array([f.tick0 for f in frames], dtype=np.int64) + self._tick_offset, lengths)
         ticks = first_tick + np.arange(lengths.sum(), dtype=np.int64) - np.repeat(starts, lengths)
-        crank = np.concatenate([f.crank_deg for f in frames])
-        wrap = np.zeros(crank.shape, dtype=bool)
-        wrap[1:] = crank[1:] < crank[:-1]
-        wrap[starts] = False
-        wraps = np.cumsum(wrap)
-        first_cycle = np.array([f.cycle0 for f in frames], dtype=np.int64) + self._cycle_offset
-        cycles = np.repeat(first_cycle, lengths) + wraps - np.repeat(wraps[starts], lengths)
-        return (ticks, cycles, np.concatenate([f.lift_m for f in frames]) * 1e3,
+        crank_abs = np.concatenate([f.crank_abs_deg for f in frames])
+        run_cycles = np.floor(crank_abs / 720.0).astype(np.int64)
+        solenoids = np.concatenate([f.solenoids for f in frames])
+        return (ticks, run_cycles + self._cycle_offset, np.concatenate([f.lift_m for f in frames]) * 1e3,
                 np.concatenate([f.coil1_a for f in frames]), np.concatenate([f.coil2_a for f in frames]),
-                np.concatenate([f.supply_pa for f in frames]) * 1e-3, crank)
+                np.concatenate([f.supply_pa for f in frames]) * 1e-3, crank_abs - 720.0 * run_cycles,
+                (solenoids & 1).astype(np.float64), ((solenoids >> 1) & 1).astype(np.float64))
 
     def _cycle_starts(self, ticks: np.ndarray, cycles: np.ndarray) -> None:
         """Step the held lift reference at each cycle's first sample in this batch."""
@@ -542,6 +548,9 @@ class RerunTracer:
             (f"{root}/closed_loop", float(cmd.closed_loop)),
             (f"{root}/sol1_on", cmd.sol1_on_deg),
             (f"{root}/sol1_off", cmd.sol1_off_deg),
+            (f"{root}/timing_saturated", float(cmd.timing_saturated)),
+            (f"{root}/ref_open", cmd.ref_open_deg),
+            (f"{root}/ref_close", cmd.ref_close_deg),
         ))
 
     def _on_estimates(self, est: EventEstimates) -> None:
@@ -552,6 +561,8 @@ class RerunTracer:
             (f"{root}/area", est.area_m_s * 1e6),
             (f"{root}/open", est.open_s * 1e3),
             (f"{root}/close", est.close_s * 1e3),
+            (f"{root}/open_deg", est.open_deg),
+            (f"{root}/close_deg", est.close_deg),
             (f"{root}/zeta_open_hat", est.zeta_open_hat),
             (f"{root}/zeta_close_hat", est.zeta_close_hat),
             (f"{root}/zeta_open_converged", float(est.zeta_open_converged)),
@@ -584,15 +595,13 @@ class RerunTracer:
         ))
 
     def _on_schedule(self, sched: SolenoidSchedule) -> None:
-        cycle = int(sched.cycle) + self._cycle_offset
-        order = np.argsort(np.asarray(sched.edge_tick), kind="stable")
-        for i in order:
-            channel = int(sched.channel[i])
-            if channel not in (1, 2):
-                continue
-            tick = int(sched.edge_tick[i]) + self._tick_offset
-            self._row(f"{SCHEDULE_ROOT}/sol{channel}", cycle, tick * TICK_NS, float(sched.level[i]))
-            self._extend(tick, cycle)
+        """The commanded solenoid-1 angles, relative to their cycle (the edges as fired are the
+        frames' read-back)."""
+        t_ns, cycle = self._event_time(sched.header.t_ns, sched.cycle)
+        if sched.active:
+            start = 720.0 * sched.cycle
+            self._rows_at(cycle, t_ns, ((f"{SCHEDULE_ROOT}/sol1_on", sched.sol1_on_deg - start),
+                                        (f"{SCHEDULE_ROOT}/sol1_off", sched.sol1_off_deg - start)))
 
     def _on_injection(self, inj: Injection) -> None:
         who = f"{inj.header.sender or '?'} #{inj.header.seq}"
@@ -674,7 +683,7 @@ class RerunTracer:
             self._pending_ticks = 0
             for stream in self._streams:
                 keep = slice(None) if stream.every_n == 1 else ticks % stream.every_n == 0
-                crank_abs = np.rint((cycles[keep] * 720.0 + values[-1][keep]) * 3.0).astype(np.int64)
+                crank_abs = np.rint((cycles[keep] * 720.0 + values[4][keep]) * 3.0).astype(np.int64)
                 indexes = [rr.TimeColumn(SIM_TIME, duration=(ticks[keep] * TICK_NS).astype("timedelta64[ns]")),
                            rr.TimeColumn(CYCLE, sequence=cycles[keep]),
                            rr.TimeColumn(CRANK, sequence=crank_abs)]

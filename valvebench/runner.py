@@ -2,9 +2,10 @@
 
 The cores exchange the very message objects that the Zenoh services carry;
 only the middleware is missing. The loop is the lockstep rule of the bench:
-the plant never simulates a tick at or past the horizon CPU2 has granted
-(the start of the cycle after the last one it scheduled), so each engine cycle
-costs one round trip plant → CPU2 → CPU1 → CPU2 → plant, whatever the frame size.
+the plant never simulates a tick whose crank angle is at or past the horizon CPU2
+has granted (the earliest angle at which the next event may begin), so each engine
+cycle costs one round trip plant → CPU2 → CPU1 → CPU2 → plant, whatever the frame
+size and however the engine speed changes.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import EventCommand, EventEstimates, GroundTruth
+from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.params import ActuatorParams
 from common.scenario import Scenario
 from services.cpu1_event.core import Cpu1Core, cpu1_from_scenario
@@ -32,7 +33,8 @@ CYCLE_COLUMNS = (
     "lag_ms", "lag_ff_ms", "lag_p_ms", "lag_i_ms", "error_mm", "zeta_o_hat", "zeta_c_hat", "zeta_o_converged",
     "zeta_c_converged", "zeta_o_true", "zeta_c_true", "delta1_hat_ms", "delta2_hat_ms", "delta1_true_ms",
     "delta2_true_ms", "delta1_off_hat_ms", "delta1_off_true_ms", "oil_temp_c", "supply_kpa", "open_deg",
-    "close_deg", "sol1_on_deg", "sol1_off_deg", "valid", "seat_speed_m_s", "rpm",
+    "close_deg", "ref_open_deg", "ref_close_deg", "timing_saturated", "sol1_on_deg", "sol1_off_deg", "valid",
+    "seat_speed_m_s", "rpm",
 )
 """Per-cycle columns a run produces (units in the names)."""
 
@@ -61,6 +63,16 @@ class CycleLog:
     commands: dict[int, EventCommand] = field(default_factory=dict)
     estimates: dict[int, EventEstimates] = field(default_factory=dict)
     truths: dict[int, GroundTruth] = field(default_factory=dict)
+    schedules: dict[int, SolenoidSchedule] = field(default_factory=dict)
+
+    def counts(self) -> tuple[int, int, int]:
+        """(deadline misses, interlock trips, refused commands) of the run, from its messages alone,
+        so that every transport counts them the same way: commands CPU2 refused as late plus
+        schedules the plant dropped as late; the plant's trips; commands CPU2 refused as senseless."""
+        last = self.truths[max(self.truths)] if self.truths else None
+        late = sum(schedule.late for schedule in self.schedules.values())
+        refused = sum(not schedule.active and not schedule.late for schedule in self.schedules.values())
+        return (late + (last.late_edges if last else 0), last.interlock_trips if last else 0, refused)
 
     def sim_s(self) -> float:
         """Simulated time at which the last event was reported (transport-independent)."""
@@ -76,7 +88,6 @@ class CycleLog:
     def _row(self, c: int) -> dict[str, float]:
         nan = math.nan
         cmd, est, tru = self.commands.get(c), self.estimates.get(c), self.truths.get(c)
-        dps = 6.0 * (est.rpm if est is not None else nan)
         return {
             "group": self.group,
             "cycle": c,
@@ -105,8 +116,11 @@ class CycleLog:
             "delta1_off_true_ms": tru.delta1_off_s * 1e3 if tru else nan,
             "oil_temp_c": tru.oil_temp_c if tru else nan,
             "supply_kpa": tru.supply_pa / 1e3 if tru else nan,
-            "open_deg": est.sol1_on_deg + est.open_s * dps if est else nan,
-            "close_deg": est.sol1_on_deg + est.close_s * dps if est else nan,
+            "open_deg": est.open_deg if est else nan,
+            "close_deg": est.close_deg if est else nan,
+            "ref_open_deg": cmd.ref_open_deg if cmd else nan,
+            "ref_close_deg": cmd.ref_close_deg if cmd else nan,
+            "timing_saturated": bool(cmd.timing_saturated) if cmd else False,
             "sol1_on_deg": cmd.sol1_on_deg if cmd else nan,
             "sol1_off_deg": cmd.sol1_off_deg if cmd else nan,
             "valid": bool(est.valid) if est else False,
@@ -130,6 +144,11 @@ class RunResult:
     def rtf(self) -> float:
         """Real-time factor: simulated seconds per wall second."""
         return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    def run_info(self) -> dict[str, float | int]:
+        """What the run measured, in the report's terms (``valvebench.report.compute_report``)."""
+        return {"sim_s": self.sim_s, "wall_s": self.wall_s, "rtf": self.rtf, "deadline_misses": self.deadline_misses,
+                "interlock_trips": self.interlock_trips, "rejected_messages": self.rejected}
 
 
 class LockstepError(RuntimeError):
@@ -167,8 +186,7 @@ def run_group(scenario: Scenario, group: int, frame_ticks: int | None = None,
     log = log if log is not None else CycleLog(group=group)
     tracer.begin_run(f"group {group}, seed {seed}")
     run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
-    return GroupResult(log.columns(scenario.cycles), log.sim_s(), cores.plant.late_edges + cores.cpu2.late_commands,
-                       cores.plant.interlock_trips, cores.plant.rejected_commands + cores.cpu2.rejected_commands)
+    return GroupResult(log.columns(scenario.cycles), log.sim_s(), *log.counts())
 
 
 def merge_groups(groups: list[GroupResult], wall_s: float) -> RunResult:
@@ -252,13 +270,14 @@ def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
     log.commands[cmd.cycle] = cmd
     sched = cpu2.on_command(cmd)
     trace("schedule", sched)
+    log.schedules[sched.cycle] = sched
     plant.apply_schedule(sched)
-    horizon = sched.horizon_tick
+    horizon_deg = sched.horizon_deg
     reported = 0
     while reported < n_cycles:
-        n = min(frame_ticks, horizon - plant.tick)
+        n = plant.ticks_before(horizon_deg, frame_ticks)
         if n <= 0:
-            raise LockstepError(f"plant at tick {plant.tick} reached horizon {horizon} with no answer")
+            raise LockstepError(f"plant at tick {plant.tick} reached its horizon at {horizon_deg:.1f}° with no answer")
         frame, truths = plant.step(n)
         trace("frame", frame)
         for t in truths:
@@ -277,10 +296,11 @@ def run_cores(cores: BenchCores, log: CycleLog, n_cycles: int, frame_ticks: int,
             log.commands[cmd.cycle] = cmd
             sched = cpu2.on_command(cmd)
             trace("schedule", sched)
+            log.schedules[sched.cycle] = sched
             plant.apply_schedule(sched)
-            horizon = max(horizon, sched.horizon_tick)
+            horizon_deg = max(horizon_deg, sched.horizon_deg)
     # let the last event's truth arrive
-    frame, truths = plant.step(min(frame_ticks, max(horizon - plant.tick, 1)))
+    frame, truths = plant.step(max(plant.ticks_before(horizon_deg, frame_ticks), 1))
     trace("frame", frame)
     for t in truths:
         trace("truth", t)

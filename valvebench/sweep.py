@@ -10,22 +10,20 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-import numpy as np
-
 from common.messages import Header, SolenoidSchedule
-from common.timebase import TICK_S, cycle_period_s
+from common.timebase import DEG_PER_CYCLE, TICK_S, cycle_period_s, deg_per_tick
 from services.plant_bench.core import PlantConfig, PlantCore
 
 SWEEP_FIELDS = ("rpm", "oil_temp_c", "lag_ms", "lift_mm", "open_ms", "peak_ms", "dwell_ms", "close_ms", "seat_ms",
                 "seat_speed_m_s")
 T1_TICK = 10
 """Solenoid 1 is commanded at this tick of the first cycle."""
+SOL2_HOLD_TICKS = 100
+"""Solenoid 2 is released 4 ms after it switched on."""
 MAX_AXIS_POINTS = 1000
 """Values one axis of a sweep may take."""
 MAX_POINTS = 20_000
 """Points a whole sweep may take (each simulates one valve event: about 10 ms here)."""
-LAG_BOUNDS_MS = (0.5, 12.0)
-"""Lags the plant is swept over: CPU2's accepted command range."""
 
 
 def sweep_point(rpm: float, oil_temp_c: float, lag_s: float, duty: float = 0.25) -> dict[str, float]:
@@ -34,11 +32,10 @@ def sweep_point(rpm: float, oil_temp_c: float, lag_s: float, duty: float = 0.25)
     period_ticks = int(round(cycle_period_s(rpm) / TICK_S))
     lag_ticks = int(round(lag_s / TICK_S))
     off_tick = T1_TICK + int(round(duty * period_ticks))
+    step_deg = deg_per_tick(rpm)
     plant.apply_schedule(SolenoidSchedule(
-        header=Header(sender="sweep"), cycle=0,
-        edge_tick=np.array([T1_TICK, T1_TICK + lag_ticks, off_tick, T1_TICK + lag_ticks + 100], dtype=np.int64),
-        channel=np.array([1, 2, 1, 2], dtype=np.int8), level=np.array([1, 1, 0, 0], dtype=np.int8),
-        horizon_tick=period_ticks))
+        header=Header(sender="sweep"), cycle=0, active=True, sol1_on_deg=T1_TICK * step_deg, lag_ticks=lag_ticks,
+        sol1_off_deg=off_tick * step_deg, hold_ticks=SOL2_HOLD_TICKS, horizon_deg=DEG_PER_CYCLE))
     truths = []
     while not truths and plant.tick < 2 * period_ticks:
         truths = plant.step(period_ticks)[1]

@@ -26,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 
-from common.messages import EventCommand, EventEstimates, GroundTruth
+from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.scenario import Scenario
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
 from valvebench.runner import Checkpoints, CycleLog, RunResult, merge_columns
@@ -349,6 +349,8 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
             log.commands[msg.cycle] = msg
         elif isinstance(msg, GroundTruth):
             log.truths[msg.cycle] = msg
+        elif isinstance(msg, SolenoidSchedule):
+            log.schedules[msg.cycle] = msg
         last = n_cycles - 1
         if last in log.estimates and last in log.truths and all(c in log.commands for c in range(n_cycles)):
             return
@@ -381,7 +383,7 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
             hint = " (is a Zenoh router, e.g. `valvebench router`, listening there?)" if exc.unreachable else ""
             raise BenchFailure(f"{'the router: ' if router else ''}{exc}{hint}", log) from None
         try:
-            join_as_listener(bus, ("estimates", "command", "truth"), bench)
+            join_as_listener(bus, ("estimates", "command", "truth", "schedule"), bench)
             collect(bus, log, scenario.cycles, bench, on_cycle)
         finally:
             bus.close()
@@ -403,6 +405,7 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
     total = groups * scenario.cycles
     bench_id = bench_id or f"run{os.getpid()}n{next(_RUN_NUMBER)}"
     done = Checkpoints(checkpoint, checkpoint_every)
+    counts = [0, 0, 0]  # deadline misses, interlock trips, refused commands
     t0 = time.perf_counter()
     for g in range(groups):
         log = CycleLog(group=g)
@@ -420,8 +423,9 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
             exc.sim_s += done.sim_s
             raise
         done.group_done(log.columns(scenario.cycles), s)
+        counts = [total + n for total, n in zip(counts, log.counts())]
     wall = time.perf_counter() - t0
-    return RunResult(merge_columns(done.columns), done.sim_s, wall)
+    return RunResult(merge_columns(done.columns), done.sim_s, wall, *counts)
 
 
 __all__ = ["BenchFailure", "Bench", "LogsInUse", "claim_log_dir", "collect", "die_with_parent", "free_ports",

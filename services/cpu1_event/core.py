@@ -114,10 +114,14 @@ class Cpu1Core:
         self._seq = 0
         self._stamp = Header()
         self._rpm = self.config.rpm
+        """Engine speed of the last estimates."""
+        self._started = False
+        self._slowest_dps = deg_per_s(self.config.rpm)
         self._zeta_close = math.nan
         self._open_offset_deg = math.nan
         """Measured opening angle minus the solenoid-1 angle of the last valid event."""
         self._held: tuple[float, float] | None = None
+        self._timing_saturated = False
         self.closed_loop = False
         self.degraded = False
         """True while CPU1 runs on held estimates because CPU2's are not (or no longer) converged."""
@@ -186,12 +190,18 @@ class Cpu1Core:
         """Command for the event after ``est.cycle``."""
         cfg = self.config
         self._stamp = est.header
+        self._timing_saturated = False
         cycle = est.cycle + 1
-        rpm = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else cfg.rpm
+        measured = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else cfg.rpm
+        # the next event runs a cycle later: if the engine is changing speed, it will have gone on
+        rpm = min(max(2.0 * measured - self._rpm, 0.5 * measured), 2.0 * measured) if self._started else measured
+        self._started = True
         dps = deg_per_s(rpm)
-        open_meas = est.sol1_on_deg + est.open_s * dps if est.valid else math.nan
-        close_meas = est.sol1_on_deg + est.close_s * dps if est.valid else math.nan
-        self._rpm = rpm
+        # the on-time limit is a time: at the slower of the two speeds an angle lasts longer
+        self._slowest_dps = deg_per_s(min(rpm, measured))
+        open_meas = est.open_deg if est.valid else math.nan
+        close_meas = est.close_deg if est.valid else math.nan
+        self._rpm = measured
         if math.isfinite(open_meas):
             self._open_offset_deg = open_meas - est.sol1_on_deg
         if not self.closed_loop and est.valid and est.cycle < cfg.identification_cycles:
@@ -250,7 +260,9 @@ class Cpu1Core:
         sol1_on = self._opening_angle(est, open_ref, open_meas, dps)
         sol1_off = self._closing_angle(est, zeta_close, close_ref, close_meas, lift_ref, sol1_on, lag, dps)
         self.closed_loop = True
-        return self._command(cycle, sol1_on, lag, sol1_off, True, lift_ref, error_m, ff, pi.proportional, pi.integral)
+        return self._command(cycle, sol1_on, lag, sol1_off, True, lift_ref, error_m, ff, pi.proportional, pi.integral,
+                             open_ref if cfg.timing_control else None, close_ref if cfg.timing_control else None,
+                             self._timing_saturated)
 
     def _opening_angle(self, est: EventEstimates, ref: float | None, meas: float, dps: float) -> float:
         """t1 = t_open,desired − δ̂1 (feedforward) + PI on the measured opening angle."""
@@ -307,7 +319,7 @@ class Cpu1Core:
         """t5 = t_close,desired − t_r − δ̂1,off (feedforward) + PI on the measured closing angle."""
         cfg = self.config
         lo = sol1_on + (lag_s + 1.0e-3) * dps
-        hi = sol1_on + self._max_on_deg(dps)
+        hi = sol1_on + self._max_on_deg(self._slowest_dps)
         if not cfg.timing_control or ref is None:
             return quantise_deg(min(max(sol1_on + cfg.sol1_duty_deg, lo), hi))
         t_r = control.return_time_s(lift_ref, zeta_close, cfg.nominal)
@@ -320,21 +332,24 @@ class Cpu1Core:
         return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, lo, hi)
 
     def _timing_pi(self, loop: _Loop, ff: float, error_deg: float, lo: float, hi: float) -> float:
-        """Timing PI on a crank-angle error, with the lift loop's anti-windup."""
+        """Timing PI on a crank-angle error, with the lift loop's anti-windup; a command held at
+        a limit marks the event's timing saturated (its reference is out of reach)."""
         cfg = self.config
         out = control.pi_step(ff, error_deg, loop.integral, cfg.kp_timing, cfg.ki_timing, 1.0, lo, hi)
         loop.integral = out.integral
+        self._timing_saturated |= out.saturated
         return quantise_deg(out.command)
 
     def _open_loop_command(self, cycle: int, lag_s: float) -> EventCommand:
         cfg = self.config
         lag = quantise_s_to_tick(lag_s)
-        duty_deg = min(cfg.sol1_duty_deg, self._max_on_deg(deg_per_s(cfg.rpm if cycle == 0 else self._rpm)))
+        duty_deg = min(cfg.sol1_duty_deg, self._max_on_deg(self._slowest_dps))
         return self._command(cycle, cfg.sol1_on_deg, lag, cfg.sol1_on_deg + duty_deg, False, math.nan,
                              math.nan, math.nan, math.nan, math.nan)
 
     def _command(self, cycle: int, sol1_on: float, lag: float, sol1_off: float, closed: bool, ref: float,
-                 error: float, ff: float, p: float, i: float) -> EventCommand:
+                 error: float, ff: float, p: float, i: float, ref_open: float | None = None,
+                 ref_close: float | None = None, saturated: bool = False) -> EventCommand:
         self._seq += 1
         cmd = EventCommand(
             header=Header(seq=self._seq, t_ns=self._stamp.t_ns, sample_t_ns=self._stamp.sample_t_ns, sender=self.sender),
@@ -348,6 +363,9 @@ class Cpu1Core:
             lag_ff_s=ff,
             lag_p_s=p,
             lag_i_s=i,
+            ref_open_deg=math.nan if ref_open is None else ref_open,
+            ref_close_deg=math.nan if ref_close is None else ref_close,
+            timing_saturated=saturated,
         )
         self._last = cmd
         return cmd

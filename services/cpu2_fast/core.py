@@ -7,23 +7,30 @@ small lifts). At that sample it reads the event's delays from the coil
 currents, runs the MRAS windows for ζ_o ([t2, t_p]) and ζ_c ([t6, t_h]), and
 publishes the estimates to CPU1 at once (within the frame, ≤ 1 ms).
 
-It also turns CPU1's per-event command (crank angles and lag) into solenoid
-edges on the 40 µs grid and grants the plant a lockstep horizon: no edge of
-its will fall before the start of the next engine cycle.
+It also turns CPU1's per-event command (crank angles relative to the cycle, and
+the lag) into one event's schedule in the crank-angle domain (solenoid 1 on and
+off at absolute crank angles, solenoid 2 after it in time) and grants the plant a
+lockstep horizon: no edge of its before the earliest angle at which the next
+event may begin (the interlock's window opens 120° before the next cycle's 0°).
+It reports every event by 590° of its cycle, before that horizon, so a lockstep
+plant never waits for an event that cannot end.
 
-Every decision is taken from sample values and tick numbers only, never from
-arrival times, so results do not depend on the frame size or the transport.
+The ticks at which solenoid 1 actually switched on and off come from the frames'
+read-back of the solenoid commands; the engine speed from the crank samples. Every
+decision is taken from sample values and tick numbers only, never from arrival
+times, so results do not depend on the frame size or the transport.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from common.messages import EventCommand, EventEstimates, Frame, Header, SolenoidSchedule
-from common.params import NominalModel
+from common.params import Interlocks, NominalModel
+from common.quantities import LAG_COMMAND_MS
 from common.scenario import Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, ticks_to_reach
 from services.cpu2_fast import mras, windows
@@ -34,19 +41,30 @@ COIL1_WINDOW_S = 8e-3
 COIL2_TICKS = int(round(3.5e-3 / TICK_S))
 PEAK_WINDOW_TICKS = int(round(4e-3 / TICK_S))
 """The peak lift is sought up to 4 ms after solenoid 2 (the air force is gone ~1 ms after it)."""
-SOL2_HOLD_S = 4e-3
-"""Solenoid 2 is released this long after it was turned on."""
+SOL2_HOLD_TICKS = int(round(4e-3 / TICK_S))
+"""Solenoid 2 is released 4 ms after it was turned on."""
 MIN_LIFT_M = 0.3e-3
+
+
+REPORT_MARGIN_DEG = 10.0
+"""CPU2 reports an event at the latest this far before the horizon it granted."""
+SPEED_SPAN_TICKS = 25
+"""The engine speed is read from the crank over this many samples (1 ms), to 0.01 r/min."""
 
 
 @dataclass(frozen=True)
 class Cpu2Config:
-    """CPU2 configuration: the nominal model and the start-up engine speed."""
+    """CPU2 configuration: the nominal model, the start-up engine speed and the interlocks."""
 
     nominal: NominalModel
     rpm: float = 1200.0
-    timeout_deg: float = 690.0
-    """An event not finished by this crank angle is reported invalid."""
+    interlocks: Interlocks = field(default_factory=Interlocks)
+
+    @property
+    def report_by_deg(self) -> float:
+        """An event not finished by this crank angle of its cycle is reported invalid: before
+        the next event's earliest switch-on angle, the lockstep horizon."""
+        return DEG_PER_CYCLE + self.interlocks.on_window_deg[0] - REPORT_MARGIN_DEG
 
 
 @dataclass(frozen=True)
@@ -60,14 +78,27 @@ class _Opening:
     open_s: float
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Plan:
+    """One scheduled event: its angles and lag, and the ticks its solenoid 1 switched at."""
+
     cycle: int
-    t1_tick: int
-    t3_tick: int
-    t5_tick: int
-    lag_s: float
+    on_deg: float
+    """Absolute crank angle of solenoid 1 on."""
+    off_deg: float
+    lag_ticks: int
     sol1_on_deg: float
+    """Solenoid 1 on, relative to the cycle (as commanded)."""
+    t1_tick: int | None = None
+    t5_tick: int | None = None
+
+    @property
+    def t3_tick(self) -> int:
+        return self.t1_tick + self.lag_ticks
+
+    @property
+    def lag_s(self) -> float:
+        return self.lag_ticks * TICK_S
 
 
 class Cpu2Core:
@@ -84,21 +115,22 @@ class Cpu2Core:
         self._ring_reset()
         self._last_tick = -1
         self._last_cycle0 = -1
+        self._newest_deg = -math.inf
+        """Crank angle of the newest sample."""
+        self._last_solenoids = 0
         self._gaps: list[tuple[int, int]] = []
         self.restarts = 0
         self.late_frames = 0
         """Frames that came after newer ones (a link that reordered them): dropped, counted."""
         self._behind_ticks = 0
         """Samples of the frames in a row that came from behind the newest (see `on_frame`)."""
-        self._ref_tick = 0
-        self._ref_crank_abs = 0.0
         self._rpm = self.config.rpm
         self._plans: dict[int, _Plan] = {}
         self._report_cycle: int | None = None
         """Next cycle to report; set from the first frame seen."""
         self._expected_on_deg = 0.0
-        """Solenoid-1 angle of the last command: where the next command's first edge is
-        expected, so how long CPU2 waits for it before reporting its cycle unscheduled."""
+        """Solenoid-1 angle (relative) of the last command: where the next command's first edge
+        is expected, so how long CPU2 waits for it before reporting its cycle unscheduled."""
         self._opening: _Opening | None = None
         self._end_scan: tuple[_Plan, int, float] | None = None
         """(plan, next tick to scan, running maximum) of the search for the window end."""
@@ -112,12 +144,10 @@ class Cpu2Core:
         self._seq = 0
         self.rejected_commands = 0
         self.late_commands = 0
-        """Commands that came too late to apply: their first edge's tick had passed, or CPU2
-        had reported their cycle unscheduled. Deadline misses."""
+        """Commands that came too late to apply: the crank had passed their solenoid-1 angle,
+        or CPU2 had reported their cycle unscheduled. Deadline misses."""
         self.invalid_reasons: dict[int, str] = {}
         """Why each event reported without measurements by the last ``on_frame`` was so, by cycle."""
-
-    # -- commands from CPU1 -------------------------------------------------
 
     def _has_gap(self, first_tick: int, last_tick: int) -> bool:
         """True if samples between the two ticks were lost with a frame."""
@@ -128,58 +158,60 @@ class Cpu2Core:
         self._coil1 = np.zeros(RING_TICKS)
         self._coil2 = np.zeros(RING_TICKS)
         self._supply = np.zeros(RING_TICKS)
+        self._crank = np.zeros(RING_TICKS)
+
+    def time_to_angle_s(self, angle_deg: float) -> float:
+        """Simulated time from the newest sample until the crank reaches ``angle_deg``, at the speed
+        last read (negative: passed)."""
+        return (angle_deg - self._newest_deg) / (6.0 * self._rpm)
 
     @property
     def last_tick(self) -> int:
         """Tick of the newest sample seen (−1 before the first frame)."""
         return self._last_tick
 
-    def cycle_start_tick(self, cycle: int) -> int:
-        """Tick at which engine cycle ``cycle`` starts, from the latest crank sample."""
-        return self._ref_tick + ticks_to_reach(self._ref_crank_abs, DEG_PER_CYCLE * cycle, self._rpm)
+    # -- commands from CPU1 -------------------------------------------------
+
+    def horizon_deg(self, cycle: int) -> float:
+        """The earliest absolute crank angle at which an event after ``cycle`` may begin."""
+        return DEG_PER_CYCLE * (cycle + 1) + self.config.interlocks.on_window_deg[0]
 
     def on_command(self, cmd: EventCommand) -> SolenoidSchedule:
-        """Solenoid edges for ``cmd``'s cycle, crank-synchronised on the 40 µs grid.
+        """The schedule of ``cmd``'s event in the crank-angle domain.
 
-        A command that is not physically sensible (solenoid 1 off before
-        solenoid 2 on, angles outside the cycle: ``rejected_commands``), or that
-        came too late to apply (CPU2 has seen its first edge's tick pass, or has
-        reported its cycle unscheduled: a deadline miss, ``late_commands``), is
-        refused: the schedule then has no edges (the valve stays shut) but still
-        grants the horizon.
+        A command that is not physically sensible (solenoid 1 outside the interlock's
+        window, off before solenoid 2 on, a lag outside what CPU2 turns into edges:
+        ``rejected_commands``), or that came too late to apply (the crank has passed its
+        solenoid-1 angle, or CPU2 has reported its cycle unscheduled: a deadline miss,
+        ``late_commands``), is refused: the schedule is inactive (the valve stays shut)
+        but still grants the horizon.
         """
         self._seq += 1
         header = Header(seq=self._seq, t_ns=max(self._last_tick + 1, 0) * TICK_NS,
                         sample_t_ns=cmd.header.sample_t_ns, sender=self.sender)
-        horizon = self.cycle_start_tick(cmd.cycle + 1)
+        horizon = self.horizon_deg(cmd.cycle)
+        lag_ticks = int(round(cmd.lag_s / TICK_S))
+        on_deg = DEG_PER_CYCLE * cmd.cycle + cmd.sol1_on_deg
+        off_deg = max(DEG_PER_CYCLE * cmd.cycle + cmd.sol1_off_deg, on_deg)
 
-        def refused() -> SolenoidSchedule:  # no edges (the valve stays shut), the horizon still granted
-            empty = np.zeros(0, dtype=np.int64)
-            return SolenoidSchedule(header=header, cycle=cmd.cycle, edge_tick=empty, channel=empty.astype(np.int8),
-                                    level=empty.astype(np.int8), horizon_tick=horizon)
+        def schedule(active: bool, late: bool = False) -> SolenoidSchedule:
+            return SolenoidSchedule(header=header, cycle=cmd.cycle, active=active, late=late,
+                                    sol1_on_deg=max(on_deg, 0.0),
+                                    lag_ticks=min(max(lag_ticks, 1), 2500), sol1_off_deg=max(off_deg, 0.0),
+                                    hold_ticks=SOL2_HOLD_TICKS, horizon_deg=horizon)
 
-        if not (0.0 <= cmd.sol1_on_deg < DEG_PER_CYCLE and cmd.sol1_on_deg < cmd.sol1_off_deg <= 1.5 * DEG_PER_CYCLE
-                and 0.5e-3 <= cmd.lag_s <= 12e-3):
+        window_lo, window_hi = self.config.interlocks.on_window_deg
+        if not (window_lo <= cmd.sol1_on_deg < window_hi and cmd.sol1_on_deg < cmd.sol1_off_deg
+                and cmd.sol1_off_deg <= cmd.sol1_on_deg + DEG_PER_CYCLE and LAG_COMMAND_MS.contains(cmd.lag_s * 1e3)
+                and on_deg >= 0.0):
             self.rejected_commands += 1
-            return refused()
-        start = self.cycle_start_tick(cmd.cycle)
-        t1 = start + ticks_to_reach(0.0, cmd.sol1_on_deg, self._rpm)
-        if (self._report_cycle is not None and cmd.cycle < self._report_cycle) or self._last_tick >= t1:
+            return schedule(False)
+        if (self._report_cycle is not None and cmd.cycle < self._report_cycle) or self._newest_deg >= on_deg:
             self.late_commands += 1
-            return refused()
+            return schedule(False, late=True)
         self._expected_on_deg = cmd.sol1_on_deg
-        t3 = t1 + int(round(cmd.lag_s / TICK_S))
-        t5 = max(start + ticks_to_reach(0.0, cmd.sol1_off_deg, self._rpm), t3 + 1)
-        t_release2 = t3 + int(round(SOL2_HOLD_S / TICK_S))
-        self._plans[cmd.cycle] = _Plan(cmd.cycle, t1, t3, t5, (t3 - t1) * TICK_S, cmd.sol1_on_deg)
-        return SolenoidSchedule(
-            header=header,
-            cycle=cmd.cycle,
-            edge_tick=np.array([t1, t3, t5, t_release2], dtype=np.int64),
-            channel=np.array([1, 2, 1, 2], dtype=np.int8),
-            level=np.array([1, 1, 0, 0], dtype=np.int8),
-            horizon_tick=horizon,
-        )
+        self._plans[cmd.cycle] = _Plan(cmd.cycle, on_deg, off_deg, lag_ticks, cmd.sol1_on_deg)
+        return schedule(True)
 
     # -- samples from the plant ---------------------------------------------
 
@@ -191,6 +223,8 @@ class Cpu2Core:
         """
         self._ring_reset()
         self._last_tick = -1
+        self._newest_deg = -math.inf
+        self._last_solenoids = 0
         self._gaps.clear()
         self._plans.clear()
         self._expected_on_deg = 0.0
@@ -226,56 +260,101 @@ class Cpu2Core:
         if self._report_cycle is None:
             self._report_cycle = frame.cycle0
         n = frame.n_ticks
-        windows.ring_write(self._lift, frame.tick0, frame.lift_m)
-        windows.ring_write(self._coil1, frame.tick0, frame.coil1_a)
-        windows.ring_write(self._coil2, frame.tick0, frame.coil2_a)
-        windows.ring_write(self._supply, frame.tick0, frame.supply_pa)
+        for ring, samples in ((self._lift, frame.lift_m), (self._coil1, frame.coil1_a), (self._coil2, frame.coil2_a),
+                              (self._supply, frame.supply_pa), (self._crank, frame.crank_abs_deg)):
+            windows.ring_write(ring, frame.tick0, samples)
+        self._read_back(frame, self._last_tick + 1 if self._last_tick >= 0 and frame.tick0 > self._last_tick + 1
+                        else None)
         self._last_tick = frame.tick0 + n - 1
-        self._rpm = frame.rpm
-        self._ref_tick = frame.tick0
-        self._ref_crank_abs = float(frame.crank_deg[0]) + DEG_PER_CYCLE * frame.cycle0
+        self._newest_deg = float(frame.crank_abs_deg[-1])
         out: list[EventEstimates] = []
         while True:
-            est = self._scan(frame)
+            est = self._scan()
             if est is None:
                 return out
             out.append(est)
 
-    def _scan(self, frame: Frame) -> EventEstimates | None:
-        """Report the pending cycle if its closing window ended or it timed out."""
+    def _read_back(self, frame: Frame, gap_from: int | None) -> None:
+        """Date solenoid 1's switching from the frame's read-back, for the scheduled events.
+
+        A switch seen at the first sample after lost samples (``gap_from``: the first tick
+        lost) happened somewhere in them unless its angle lies between that sample and the
+        one before it: then it is dated at the gap, so the event counts as one with samples
+        lost.
+        """
+        bit1 = (frame.solenoids & 1).astype(np.int8)
+        changes = np.flatnonzero(np.diff(bit1, prepend=np.int8(self._last_solenoids & 1)))
+        crank = frame.crank_abs_deg
+        step_deg = float(crank[1] - crank[0]) if len(crank) > 1 else 0.0
+        for index in changes.tolist():
+            if bit1[index]:  # on: the earliest scheduled event not yet begun
+                waiting = [plan for plan in self._plans.values() if plan.t1_tick is None]
+                plan = min(waiting, key=lambda p: p.on_deg) if waiting else None
+                angle = plan.on_deg if plan else math.nan
+            else:  # off: the event under way
+                running = [plan for plan in self._plans.values() if plan.t1_tick is not None and plan.t5_tick is None]
+                plan = min(running, key=lambda p: p.on_deg) if running else None
+                angle = plan.off_deg if plan else math.nan
+            if plan is None:
+                continue
+            tick = frame.tick0 + index
+            if index == 0 and gap_from is not None and not crank[0] - step_deg < angle <= crank[0]:
+                tick = gap_from  # it switched in the lost samples
+            if bit1[index]:
+                plan.t1_tick = tick
+            else:
+                plan.t5_tick = tick
+        self._last_solenoids = int(frame.solenoids[-1])
+
+    def _speed_rpm(self, tick: int) -> float:
+        """Engine speed (r/min) read from the crank over the samples up to ``tick``."""
+        span = min(SPEED_SPAN_TICKS, tick - max(self._last_tick - RING_TICKS + 1, 0))
+        if span < 1:
+            return self._rpm
+        turned = self._crank[tick & (RING_TICKS - 1)] - self._crank[(tick - span) & (RING_TICKS - 1)]
+        if turned <= 0.0:
+            return self._rpm
+        # read to 0.01 r/min, a tachometer's resolution: the float noise of the difference goes
+        self._rpm = round(turned / (span * TICK_S) / 6.0, 2)
+        return self._rpm
+
+    def _scan(self) -> EventEstimates | None:
+        """Report the pending cycle if its closing window ended, its event did not fire, or it timed out."""
         cycle = self._report_cycle
         if cycle is None:
             return None
         plan = self._plans.get(cycle)
-        timeout_tick = self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self.config.timeout_deg, self._rpm)
-        if plan is not None and self._last_tick >= plan.t1_tick:
-            if self._opening is None and self._last_tick >= self._opening_ready_tick(plan):
-                if self._has_gap(plan.t1_tick, self._opening_ready_tick(plan)):
+        timeout_deg = DEG_PER_CYCLE * cycle + self.config.report_by_deg
+        if plan is not None and plan.t1_tick is None and self._newest_deg >= plan.on_deg:
+            return self._finish(plan, None, "the plant did not switch solenoid 1 on (late or refused)")
+        if plan is not None and plan.t1_tick is not None:
+            ready = self._opening_ready_tick(plan)
+            if self._opening is None and ready is not None and self._last_tick >= ready:
+                if self._has_gap(plan.t1_tick, ready):
                     return self._finish(plan, None, "samples lost")  # measure nothing from this event
                 self._opening = self._analyse_opening(plan)
                 if self._opening.peak < MIN_LIFT_M:
-                    # the valve never opened (e.g. its schedule was lost): say so now, not at 690°
+                    # the valve never opened: say so now, not at the timeout
                     return self._finish(plan, None, "the valve never opened")
             end = self._find_window_end(plan)
-            if end is not None and end <= timeout_tick and self._opening is not None:
+            if end is not None and self._crank[end & (RING_TICKS - 1)] < timeout_deg and self._opening is not None:
                 lost = self._has_gap(plan.t1_tick, end)
                 return self._finish(plan, None if lost else end, "samples lost" if lost else "")
-        if self._last_tick >= timeout_tick or (plan is None and self._last_tick >= self._command_due_tick(cycle)):
+        due_deg = DEG_PER_CYCLE * cycle + self._expected_on_deg
+        if self._newest_deg >= timeout_deg or (plan is None and self._newest_deg >= due_deg):
             # nothing was scheduled for this cycle by the time its first edge was due: say so
             # at once, leaving CPU1 most of a cycle to command the next one (a bench joining or
             # recovering starts here)
             return self._finish(plan, None, "nothing scheduled" if plan is None else "no window end by the timeout")
         return None
 
-    def _command_due_tick(self, cycle: int) -> int:
-        """Tick by which ``cycle``'s command is due: its first edge, at the last command's angle."""
-        return self.cycle_start_tick(cycle) + ticks_to_reach(0.0, self._expected_on_deg, self._rpm)
-
     def _find_window_end(self, plan: _Plan) -> int | None:
         """First tick after t5 where the lift falls through the closing threshold.
 
         Each call scans only the samples that arrived since the last one.
         """
+        if plan.t5_tick is None:
+            return None
         scan = self._end_scan
         if scan is None or scan[0] is not plan:
             scan = (plan, plan.t1_tick, -math.inf)
@@ -298,13 +377,14 @@ class Cpu2Core:
         self._plans.pop(cycle, None)
         opening, self._opening = self._opening, None
         self._end_scan = None
-        lift_m = area = open_s = close_s = supply = math.nan
+        lift_m = area = open_s = close_s = supply = open_deg = close_deg = math.nan
         valid = plan is not None and end_tick is not None and opening is not None
         if not valid:
             self.invalid_reasons[cycle] = why_invalid or "incomplete"
         if valid:
             close_s, area = self._analyse_closing(plan, opening, end_tick)
             lift_m, open_s, supply = opening.peak, opening.open_s, opening.supply_pa
+            open_deg, close_deg = (self._crank_at(plan, t_s) for t_s in (open_s, close_s))
         self._seq += 1
         sample_tick = end_tick if end_tick is not None else self._last_tick
         return EventEstimates(
@@ -316,6 +396,8 @@ class Cpu2Core:
             area_m_s=area,
             open_s=open_s,
             close_s=close_s,
+            open_deg=open_deg,
+            close_deg=close_deg,
             zeta_open_hat=self.zeta_open.zeta,
             zeta_close_hat=self.zeta_close.zeta,
             zeta_open_converged=self.zeta_open.converged,
@@ -326,16 +408,39 @@ class Cpu2Core:
             lag_s=plan.lag_s if plan is not None else math.nan,
             sol1_on_deg=plan.sol1_on_deg if plan is not None else math.nan,
             supply_pa=supply,
-            rpm=self._rpm,
+            rpm=self._speed_rpm(sample_tick) if sample_tick >= 0 else self._rpm,
         )
 
-    def _opening_ready_tick(self, plan: _Plan) -> int:
-        """Last sample the opening stage needs: the peak window and both coil windows."""
-        return max(plan.t3_tick + PEAK_WINDOW_TICKS, plan.t1_tick + self._coil1_ticks(plan) - 1,
-                   plan.t3_tick + COIL2_TICKS - 1)
+    def _crank_at(self, plan: _Plan, t_s: float) -> float:
+        """Crank angle, relative to the event's cycle, ``t_s`` after solenoid 1 switched on:
+        read from the crank samples around it, as an engine controller reads an event's angle."""
+        if not math.isfinite(t_s):
+            return math.nan
+        position = t_s / TICK_S
+        sample = int(math.floor(position))
+        mask = RING_TICKS - 1
+        before = self._crank[(plan.t1_tick + sample) & mask]
+        after = self._crank[(plan.t1_tick + sample + 1) & mask]
+        return before + (position - sample) * (after - before) - DEG_PER_CYCLE * plan.cycle
 
-    def _coil1_ticks(self, plan: _Plan) -> int:
-        return min(int(COIL1_WINDOW_S / TICK_S), plan.t5_tick - plan.t1_tick)
+    def _opening_ready_tick(self, plan: _Plan) -> int | None:
+        """Last sample the opening stage needs: the peak window and both coil windows
+        (None while solenoid 1's coil window is not known yet)."""
+        coil1_ticks = self._coil1_ticks(plan)
+        if coil1_ticks is None:
+            return None
+        return max(plan.t3_tick + PEAK_WINDOW_TICKS, plan.t1_tick + coil1_ticks - 1, plan.t3_tick + COIL2_TICKS - 1)
+
+    def _coil1_ticks(self, plan: _Plan) -> int | None:
+        """Samples of solenoid 1's current the delays are read from: 8 ms, or until it switched off.
+
+        Once 8 ms of samples are in, a switch-off inside them has been read back, so the
+        answer does not depend on how the samples arrived.
+        """
+        full = int(COIL1_WINDOW_S / TICK_S)
+        if plan.t5_tick is not None:
+            return min(full, plan.t5_tick - plan.t1_tick)
+        return full if self._last_tick >= plan.t1_tick + full - 1 else None
 
     def _analyse_opening(self, plan: _Plan) -> _Opening:
         """Delays from this event's coil currents and the MRAS step for ζ_o over [t2, t_p].

@@ -23,7 +23,7 @@ from common.clock import MonotonicClock
 from common.link_faults import answer_link_injection
 from common.messages import EventCommand, Frame, Injection
 from common.stats import LoopStats
-from common.timebase import TICK_NS, TICK_S
+from common.timebase import TICK_NS
 from services.cpu2_fast.core import Cpu2Core
 
 log = logging.getLogger("cpu2")
@@ -85,8 +85,8 @@ class _Handlers:
             schedule.header.wall_ns = self.clock.wall_ns()  # the plant measures the link from here
             self.bus.publish("schedule", schedule)
             self.stats.count("schedules")
-            if schedule.edge_tick.size:  # how long before its first edge the command came (CPU2's view)
-                self.stats.latency("command_margin", (int(schedule.edge_tick[0]) - self.core.last_tick) * TICK_S)
+            if schedule.active:  # how long before its first edge the command came (CPU2's view)
+                self.stats.latency("command_margin", max(self.core.time_to_angle_s(schedule.sol1_on_deg), 0.0))
             if self.core.late_commands != late:
                 self.stats.count("late_commands")
                 log.warning("deadline miss: the command of cycle %d came too late to apply", msg.cycle)

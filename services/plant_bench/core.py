@@ -20,10 +20,11 @@ import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams, Interlocks
-from common.scenario import DISTURBANCE_BOUNDS, Scenario
-from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick, ticks_to_reach
+from common.scenario import DISTURBANCE_BOUNDS, Scenario, speed_profile_disturbances
+from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s
 from services.plant_bench import physics
 from services.plant_bench.coils import CoilActivation, coil_current
+from services.plant_bench.crank import Segment
 from services.plant_bench.oil import at_temperature
 from services.plant_bench.variation import VariationModel, short_lag_sigma_s
 
@@ -70,6 +71,22 @@ class _Ramp:
         return self.start_value + frac * (self.end_value - self.start_value)
 
 
+@dataclass(frozen=True)
+class _Start:
+    """A scheduled event waiting for its solenoid-1 angle."""
+
+    on_deg: float
+    cycle: int
+    lag_ticks: int
+    off_deg: float
+    hold_ticks: int
+
+
+def _tick_at_or_after(t_s: float) -> int:
+    """The first tick at or after simulated time ``t_s``."""
+    return int(math.ceil(t_s / TICK_S - 1e-9))
+
+
 @dataclass
 class _Event:
     """The valve event under way (from one solenoid-1 on to the next)."""
@@ -104,17 +121,27 @@ class PlantCore:
         cfg = self.config
         self.tick = 0
         self.cycle = 0
-        self._crank_abs_deg = 0.0
-        self._crank_tick0 = 0
-        self._crank_deg0 = 0.0
+        self._segment = Segment(0, 0.0, cfg.rpm)
+        self._speed_target = cfg.rpm
+        """The speed a ramp of the segment ends at (its end re-anchors there exactly)."""
+        self._last_angle = -math.inf
+        """Crank angle of the last tick simulated: an edge at or before it has passed."""
         self.state = physics.new_state()
         self.events = physics.new_events()
         self._edges: list[tuple[int, int, int, int]] = []
+        """Time-based edges: (tick, order, channel, level) of solenoid 2."""
         self._edge_order = 0
+        self._starts: list[_Start] = []
+        """Scheduled events whose solenoid 1 has not switched on yet, in crank order."""
+        self._off: tuple[float, int] | None = None
+        """(angle, earliest tick) at which solenoid 1 of the event under way switches off."""
+        self._last_off_deg = -math.inf
+        """Solenoid-1 off angle of the last event scheduled: the next may not switch on before it."""
         self._sol = {1: 0, 2: 0}
         self._coil: dict[int, CoilActivation | None] = {1: None, 2: None}
         self._forced_off_tick: int | None = None
         self._event: _Event | None = None
+        self._event_cycle = 0
         self._variation = VariationModel(cfg.seed, cfg.noise)
         seeds = np.random.SeedSequence([cfg.seed, 2]).spawn(5)
         self._sensor_rng = [np.random.Generator(np.random.PCG64(s)) for s in seeds]
@@ -124,7 +151,6 @@ class PlantCore:
         self.values = self._defaults()
         self._ramps: dict[str, _Ramp] = {}
         self._pending: list[tuple[float | None, int | None, Injection]] = []
-        self.rpm = cfg.rpm
         self._cycle_values = dict(self.values)
         self._started = False
         self._idle_prm = physics.param_vector(at_temperature(cfg.actuator, cfg.oil_temp_c).params)
@@ -133,33 +159,45 @@ class PlantCore:
         self.interlock_trips = 0
         self.watchdog_trips = 0
         self.late_edges = 0
-        self.rejected_commands = 0
 
     # -- inputs -------------------------------------------------------------
 
     def apply_schedule(self, msg: SolenoidSchedule) -> None:
-        """Queue the edges of ``msg`` for their ticks.
+        """Queue the event ``msg`` schedules: solenoid 1 on and off at its crank angles.
 
-        A schedule whose first edge is already past arrived too late: it is a
-        deadline miss, counted in ``late_edges`` and dropped whole, so the valve
-        stays shut for that event rather than firing shifted (as an output
-        compare set after its time never fires).
+        A schedule whose solenoid-1 angle the crank has already passed arrived too late:
+        it is a deadline miss, counted in ``late_edges`` and dropped whole, so the valve
+        stays shut for that event rather than firing shifted (as an output compare set
+        after its angle never fires). One outside the interlock's switch-on window, or
+        that would switch on before the previous event switched off, is refused whole
+        (``interlock_trips``).
         """
-        ticks = msg.edge_tick.tolist()
-        if ticks and min(ticks) < self.tick:
+        if not msg.active:
+            return
+        if msg.sol1_on_deg <= self._last_angle:
             self.late_edges += 1
             return
         lo, hi = self.config.interlocks.on_window_deg
-        for tick, channel, level in zip(ticks, msg.channel.tolist(), msg.level.tolist()):
-            if channel == 1 and level == 1 and not lo <= self.crank_angle_at(tick) < hi:
-                self.interlock_trips += 1  # refused whole: the valve stays shut
-                return
-        for tick, channel, level in zip(ticks, msg.channel.tolist(), msg.level.tolist()):
-            if channel not in (1, 2) or level not in (0, 1):
-                self.rejected_commands += 1
-                continue
-            heapq.heappush(self._edges, (int(tick), self._edge_order, int(channel), int(level)))
-            self._edge_order += 1
+        relative_deg = msg.sol1_on_deg - DEG_PER_CYCLE * msg.cycle
+        if not lo <= relative_deg < hi or msg.sol1_on_deg <= self._last_off_deg or msg.sol1_off_deg <= msg.sol1_on_deg:
+            self.interlock_trips += 1  # refused whole: the valve stays shut
+            return
+        self._last_off_deg = msg.sol1_off_deg
+        self._starts.append(_Start(msg.sol1_on_deg, msg.cycle, msg.lag_ticks, msg.sol1_off_deg, msg.hold_ticks))
+        self._starts.sort(key=lambda start: start.on_deg)
+
+    def ticks_before(self, angle_deg: float, limit: int) -> int:
+        """Ticks the plant may simulate, at most ``limit``, before its crank reaches ``angle_deg``.
+
+        A lockstep horizon: 0 when the next tick is at or past the angle. Within the present
+        speed segment: at its end, or at a speed change, the count stops short and the next
+        call goes on from there.
+        """
+        self._speed_now()
+        ends = [tick for tick in (self._segment.first_tick_at_or_past(angle_deg), self._segment.end_tick,
+                                  self._next_speed_change_tick()) if tick is not None]
+        stop = min(ends) if ends else self.tick + limit
+        return max(min(stop - self.tick, limit), 0)
 
     def apply_injection(self, msg: Injection, at_cycle: int | None = None, at_s: float | None = None) -> str:
         """Set, ramp or clear a plant quantity; returns a one-line acknowledgement.
@@ -179,17 +217,23 @@ class PlantCore:
         what = "clear" if msg.clear else f"{msg.value:g}" + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else "")
         return f"{msg.quantity} -> {what} from the next cycle start after t={self.tick * TICK_S:.3f} s"
 
-    def crank_angle_at(self, tick: int) -> float:
-        """Crank angle in its cycle (0 ≤ θ < 720) at ``tick``, at the present engine speed."""
-        return (self._crank_deg0 + (tick - self._crank_tick0) * deg_per_tick(self.rpm)) % DEG_PER_CYCLE
+    def time_to_angle_s(self, angle_deg: float) -> float:
+        """Simulated time until the crank reaches ``angle_deg`` at the present speed (negative: passed)."""
+        return (angle_deg - self._last_angle_now()) / (6.0 * self.rpm)
+
+    @property
+    def rpm(self) -> float:
+        """Engine speed (r/min) at the next tick."""
+        return self._segment.rpm_at(self.tick)
 
     def watchdog_off(self) -> bool:
         """Solenoids off now and pending edges dropped (the controllers went quiet).
 
         Returns True if that changed anything (a solenoid was on or an edge pending).
         """
-        changed = bool(self._edges) or any(self._sol.values())
+        changed = bool(self._edges) or bool(self._starts) or any(self._sol.values())
         self._edges.clear()
+        self._starts.clear()
         for channel in (1, 2):
             self._set_solenoid(channel, 0)
         if changed:
@@ -205,6 +249,11 @@ class PlantCore:
                 out[name] = {"value": value, "state": "applied"}
         for name, ramp in self._ramps.items():
             out[name] = {"value": self.values[name], "target": ramp.end_value, "state": "ramping"}
+        rpm = self.rpm
+        if self._segment.rpm_per_s != 0.0:
+            out["rpm"] = {"value": rpm, "target": self._speed_target, "state": "ramping"}
+        elif rpm != self.config.rpm:
+            out["rpm"] = {"value": rpm, "state": "applied"}
         for _, _, msg in self._pending:
             out[msg.quantity] = {"target": msg.value, "state": "clear pending" if msg.clear else "pending"}
         return out
@@ -218,31 +267,33 @@ class PlantCore:
         truths: list[GroundTruth] = []
         self._apply_due(truths)
         out = {name: np.empty(n) for name in ("lift", "coil1", "coil2", "supply", "crank")}
+        solenoids = np.empty(n, dtype=np.uint8)
         cycle0 = self.cycle
         rpm0 = self.rpm
         j = 0
         while j < n:
             self._apply_due(truths)
-            # run until the next edge, interlock, cycle start or the frame end
-            stop = min(tick0 + n, self._next_cycle_tick())
-            if self._edges:
-                stop = min(stop, self._edges[0][0])
-            if self._forced_off_tick is not None:
-                stop = min(stop, self._forced_off_tick)
+            # run until the next edge, interlock, cycle start, speed change or the frame end
+            stop = min(tick for tick in (tick0 + n, self._next_cycle_tick(), self._segment.end_tick,
+                                         self._next_speed_change_tick(), self._forced_off_tick,
+                                         self._edges[0][0] if self._edges else None, self._next_angle_edge_tick())
+                       if tick is not None)
             count = max(stop - self.tick, 1)
             part = slice(j, j + count)
             x = out["lift"][part]
             self._advance(self.state, self._event_params(), self.events, self._record(), self.tick,
                           count, TICK_S, self.config.substeps, x)
-            ticks = np.arange(self.tick, self.tick + count)
             out["lift"][part] = self._lift_sensor(x)
             out["coil1"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[1]), 1)
             out["coil2"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[2]), 2)
             out["supply"][part] = self._supply_sensor(count)
-            out["crank"][part] = self._crank_deg0 + (ticks - self._crank_tick0) * deg_per_tick(self.rpm) - DEG_PER_CYCLE * self.cycle
+            out["crank"][part] = self._segment.angle_at(np.arange(self.tick, self.tick + count))
+            solenoids[part] = self._sol[1] | (self._sol[2] << 1)
+            self._last_angle = float(out["crank"][j + count - 1])
             self.tick += count
             j += count
             self._finish_event_if_seated(truths)
+        self._speed_now()  # so that `ticks_before` sees the segment the next tick is in
         frame = Frame(
             header=self._header("frame", tick0),
             tick0=tick0,
@@ -252,7 +303,8 @@ class PlantCore:
             coil1_a=out["coil1"],
             coil2_a=out["coil2"],
             supply_pa=out["supply"],
-            crank_deg=np.clip(out["crank"], 0.0, np.nextafter(DEG_PER_CYCLE, 0.0)),
+            crank_abs_deg=out["crank"],
+            solenoids=solenoids,
         )
         return frame, truths
 
@@ -263,13 +315,42 @@ class PlantCore:
         self._seq[stream] += 1
         return Header(seq=self._seq[stream], t_ns=self.tick * TICK_NS, sample_t_ns=tick0 * TICK_NS, sender=self.sender)
 
-    def _next_cycle_tick(self) -> int:
-        ticks = ticks_to_reach(self._crank_deg0, DEG_PER_CYCLE * (self.cycle + 1), self.rpm)
-        return self._crank_tick0 + max(ticks, 0)
+    def _next_cycle_tick(self) -> int | None:
+        """Where the next cycle starts, if within the present speed segment."""
+        return self._segment.first_tick_at_or_past(DEG_PER_CYCLE * (self.cycle + 1))
+
+    def _next_angle_edge_tick(self) -> int | None:
+        """Where the next solenoid-1 edge at a crank angle fires, if within the present segment."""
+        ticks = []
+        if self._starts:
+            ticks.append(self._segment.first_tick_at_or_past(self._starts[0].on_deg))
+        if self._off is not None:
+            tick = self._segment.first_tick_at_or_past(self._off[0])
+            ticks.append(None if tick is None else max(tick, self._off[1]))
+        ticks = [tick for tick in ticks if tick is not None]
+        return min(ticks) if ticks else None
+
+    def _next_speed_change_tick(self) -> int | None:
+        """The tick of the next engine-speed change that is timed in seconds (``at_s``)."""
+        ticks = [_tick_at_or_after(at_s) for at_s, at_cycle, msg in self._pending
+                 if msg.quantity == "rpm" and at_s is not None and at_cycle is None]
+        return max(min(ticks), self.tick) if ticks else None
+
+    def _speed_now(self) -> None:
+        """The speed segment of the current tick: a ramp that ends here, a timed change due here."""
+        segment = self._segment
+        if segment.end_tick is not None and self.tick >= segment.end_tick:
+            self._segment = segment.at(self.tick, rpm=self._speed_target, rpm_per_s=0.0, end_tick=None)
+        due = self._next_speed_change_tick()
+        if due is not None and self.tick >= due:
+            self._apply_pending(lambda at_s, at_cycle, msg: msg.quantity == "rpm" and at_cycle is None
+                                and at_s is not None and _tick_at_or_after(at_s) <= self.tick)
 
     def _apply_due(self, truths: list[GroundTruth]) -> None:
-        """Cycle start, interlock and edges due at the current tick."""
-        if self.tick >= self._next_cycle_tick() and self.tick > 0:
+        """Speed changes, cycle start, interlock and edges due at the current tick."""
+        self._speed_now()
+        start = self._next_cycle_tick()
+        if start is not None and self.tick >= start and self.tick > 0:
             self._start_cycle()
         elif not self._started:
             self._started = True
@@ -279,33 +360,71 @@ class PlantCore:
             if self._sol[1]:
                 self.interlock_trips += 1
                 self._set_solenoid(1, 0)
+        if self._off is not None and self.tick >= self._off[1] and self._last_angle_now() >= self._off[0]:
+            self._off = None
+            self._set_solenoid(1, 0)
+        if self._starts and self._last_angle_now() >= self._starts[0].on_deg:
+            start_event = self._starts.pop(0)
+            if self._sol[1]:  # still on from the previous event (forced off later than planned)
+                self.interlock_trips += 1
+            else:
+                self._fire(start_event, truths)
         while self._edges and self._edges[0][0] <= self.tick:
             _, _, channel, level = heapq.heappop(self._edges)
             self._set_solenoid(channel, level, truths)
 
+    def _last_angle_now(self) -> float:
+        """The crank angle of the tick about to be simulated."""
+        return float(self._segment.angle_at(self.tick))
+
+    def _fire(self, start: _Start, truths: list[GroundTruth]) -> None:
+        """Solenoid 1 on for ``start``'s event; solenoid 2 on and off after it, in time."""
+        self._event_cycle = start.cycle
+        self._set_solenoid(1, 1, truths)
+        sol2_on = self.tick + start.lag_ticks
+        for tick, level in ((sol2_on, 1), (sol2_on + start.hold_ticks, 0)):
+            heapq.heappush(self._edges, (tick, self._edge_order, 2, level))
+            self._edge_order += 1
+        self._off = (start.off_deg, sol2_on + 1)
+
     def _start_cycle(self, first: bool = False) -> None:
         if not first:
-            self._crank_deg0 = DEG_PER_CYCLE * (self.cycle + 1)
-            self._crank_tick0 = self.tick
+            self._segment = self._segment.at(self.tick, deg=DEG_PER_CYCLE * (self.cycle + 1))
             self.cycle += 1
+        t_s = self.tick * TICK_S
+        self._apply_pending(lambda at_s, at_cycle, msg: not ((at_s is not None and t_s < at_s)
+                                                            or (at_cycle is not None and self.cycle < at_cycle)))
+        for name, ramp in list(self._ramps.items()):
+            self.values[name] = ramp.value(t_s)
+            if t_s >= ramp.start_s + ramp.duration_s:
+                del self._ramps[name]
+        self._cycle_values = dict(self.values)
+
+    def _apply_pending(self, due) -> None:
+        """Start the pending injections ``due(at_s, at_cycle, msg)`` selects."""
         t_s = self.tick * TICK_S
         still: list[tuple[float | None, int | None, Injection]] = []
         for at_s, at_cycle, msg in self._pending:
-            if (at_s is not None and t_s < at_s) or (at_cycle is not None and self.cycle < at_cycle):
+            if not due(at_s, at_cycle, msg):
                 still.append((at_s, at_cycle, msg))
-                continue
-            if msg.clear:
+            elif msg.quantity == "rpm":
+                self._change_speed(self.config.rpm if msg.clear else msg.value, 0.0 if msg.clear else msg.ramp_s)
+            elif msg.clear:
                 self._ramps.pop(msg.quantity, None)
                 self.values[msg.quantity] = self._defaults()[msg.quantity]
             else:
                 self._ramps[msg.quantity] = _Ramp(t_s, self.values[msg.quantity], msg.value, msg.ramp_s)
         self._pending = still
-        for name, ramp in list(self._ramps.items()):
-            self.values[name] = ramp.value(t_s)
-            if t_s >= ramp.start_s + ramp.duration_s:
-                del self._ramps[name]
-        self.rpm = self.values["rpm"]
-        self._cycle_values = dict(self.values)
+
+    def _change_speed(self, rpm: float, ramp_s: float) -> None:
+        """The engine speed goes to ``rpm`` from this tick on, at once or over ``ramp_s`` seconds."""
+        self._speed_target = rpm
+        ticks = int(round(ramp_s / TICK_S))
+        if ticks < 1:
+            self._segment = self._segment.at(self.tick, rpm=rpm, rpm_per_s=0.0, end_tick=None)
+        else:
+            rate = (rpm - self._segment.rpm_at(self.tick)) / (ticks * TICK_S)
+            self._segment = self._segment.at(self.tick, rpm_per_s=rate, end_tick=self.tick + ticks)
 
     def _defaults(self) -> dict[str, float]:
         cfg = self.config
@@ -313,7 +432,6 @@ class PlantCore:
             "oil_temp_c": cfg.oil_temp_c,
             "supply_pressure_kpa": cfg.actuator.supply_pressure_pa / 1e3,
             "oil_pressure_kpa": cfg.actuator.oil_pressure_pa / 1e3,
-            "rpm": cfg.rpm,
             "delay1_offset_ms": 0.0,
             "delay2_offset_ms": 0.0,
             "lift_sensor_offset_mm": 0.0,
@@ -363,7 +481,7 @@ class PlantCore:
         var = self._variation.draw(self.tick * TICK_S)
         p = replace(oil.params, oil_pressure_pa=v["oil_pressure_kpa"] * 1e3)
         self._event = _Event(
-            cycle=self.cycle,
+            cycle=self._event_cycle,
             t1_tick=self.tick,
             params=p,
             delta1_s=p.delta1_electrical_s + p.delta1_magnetic_s + var.delta1_offset_s + v["delay1_offset_ms"] * 1e-3,
@@ -420,6 +538,7 @@ class PlantCore:
             supply_pa=ev.supply_pa,
             rpm=ev.rpm,
             interlock_trips=self.interlock_trips,
+            late_edges=self.late_edges,
         )
 
     def _lift_sensor(self, x: np.ndarray) -> np.ndarray:
@@ -448,7 +567,7 @@ def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
     actuator = ActuatorParams()
     plant = PlantCore(PlantConfig(rpm=scenario.rpm, oil_temp_c=scenario.oil_temp_c, seed=seed, noise=scenario.noise,
                                   actuator=actuator))
-    for d in scenario.disturbances:
+    for d in (*scenario.disturbances, *speed_profile_disturbances(scenario)):
         plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
                                         ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
     return plant

@@ -14,6 +14,7 @@ simulator reports an overrun rather than compressing physics.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 from dataclasses import dataclass
@@ -55,7 +56,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
     """The plant loop; returns when ``stop`` is set or ``max_cycles`` are done."""
     bus.join(subscriptions())
     stats = LoopStats("plant")
-    horizon = 0
+    horizon = -math.inf  # lockstep: no tick may be simulated before the first schedule
     t_start = clock.now_ns()
     epoch_wall = clock.wall_ns()
     next_stats = t_start + int(settings.stats_period_s * 1e9)
@@ -71,9 +72,9 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
             # CPU2's publication → this process, and → taken from the inbox (between frames)
             arrived = stats.link("schedule_transport", msg.header, now_wall)
             stats.latency("schedule_wait", max(now_wall - arrived, 0) * 1e-9)
-            if msg.edge_tick.shape[0]:
+            if msg.active:
                 # simulated time to spare before the schedule's first edge (negative: a miss)
-                margin_ms = (int(msg.edge_tick.min()) - core.tick) * TICK_NS * 1e-6
+                margin_ms = core.time_to_angle_s(msg.sol1_on_deg) * 1e3
                 stats.latency("schedule_margin", max(margin_ms, 0.0) * 1e-3)
                 low = stats.values.get("schedule_margin_min_ms")
                 stats.values["schedule_margin_min_ms"] = margin_ms if low is None else min(low, margin_ms)
@@ -85,7 +86,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                             "(it left CPU2 %.2f ms ago, reached this process %.2f ms ago)", msg.cycle, -margin_ms,
                             (now_wall - msg.header.wall_ns) * 1e-6 if msg.header.wall_ns else float("nan"),
                             (now_wall - arrived) * 1e-6)
-            horizon = max(horizon, msg.horizon_tick)
+            horizon = max(horizon, msg.horizon_deg)
         elif topic == "injection" and isinstance(msg, Injection) and msg.quantity.startswith("link_"):
             ack = answer_link_injection(bus, msg, core.tick * TICK_NS)
             if ack is not None:
@@ -117,7 +118,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
     if settings.mode == "lockstep":
         # the run starts when the controllers are up and the first edges are in
         _wait_for(bus, settings.participants, settings.start_timeout_s, stop)
-        while horizon <= 0 and not stop.is_set():
+        while horizon == -math.inf and not stop.is_set():
             drain(block_s=0.05)
     else:
         # realtime: give the controllers a moment to come up, then run whatever happens
@@ -135,7 +136,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         if settings.max_cycles is not None and core.cycle >= settings.max_cycles:
             break
         if settings.mode == "lockstep":
-            n = min(settings.frame_ticks, horizon - core.tick)
+            n = core.ticks_before(horizon, settings.frame_ticks)
             if n <= 0:
                 waited = clock.now_ns()
                 got = drain(block_s=0.05)

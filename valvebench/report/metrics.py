@@ -51,13 +51,17 @@ REF_TOLERANCE_MM = 1e-6
 
 _REQUIRED_COLUMNS = (
     "group", "cycle", "closed_loop", "ref_mm", "lift_mm", "area_mm_ms", "valid",
-    "zeta_o_hat", "zeta_c_hat", "zeta_o_converged", "zeta_c_converged", "zeta_o_true", "zeta_c_true",
+    "zeta_o_hat", "zeta_c_hat", "zeta_o_converged", "zeta_c_converged", "zeta_o_true", "zeta_c_true", "rpm",
 )
 _RUN_INFO_KEYS = (
     "sim_s", "wall_s", "rtf", "transport", "deadline_misses", "interlock_trips", "rejected_messages",
     "partial", "cycles_done", "error", "scenario_cycles",
 )
 GROUP_METRICS = ("mean_mm", "sigma3_mm", "area_sigma3_pct")
+TIMING_METRICS = ("max_ss_open_error_deg", "mean_ss_open_error_deg", "max_ss_close_error_deg",
+                  "mean_ss_close_error_deg")
+SPEED_HELD_RPM = 1.0
+"""A speed within this of the cycles before it counts as held (steady state needs a held speed)."""
 _EVERYWHERE_METRICS = ("valid_fraction",)
 """Level metrics that, without ``ref_mm``, apply to every level and every group."""
 
@@ -114,6 +118,8 @@ def compute_report(
         "not_checked": list(run_info.get("not_checked", [])),
         "n_cycles": len(cycles["cycle"]),
         "levels": _levels(group0, scenario),
+        "speeds": _speeds(group0),
+        "timing_saturated_cycles": int(np.count_nonzero(np.asarray(cycles["timing_saturated"], dtype=bool))),
         "groups": _groups(cycles, scenario) if scenario.statistics is not None else [],
         "zeta_o_cycles_to_90pct": zeta_o.cycles,
         "zeta_c_cycles_to_90pct": zeta_c.cycles,
@@ -203,6 +209,7 @@ def _levels(view: Mapping[str, np.ndarray], scenario: Scenario) -> list[dict[str
     """
     closed = np.asarray(view["closed_loop"], dtype=bool)
     lift_measured = measured(view, "lift_mm")
+    held = speed_held(view)
     levels = []
     for ref_mm, first_cycle, stop_cycle in _scheduled_levels(scenario):
         start, stop = (int(index) for index in np.searchsorted(view["cycle"], [first_cycle, stop_cycle]))
@@ -213,35 +220,99 @@ def _levels(view: Mapping[str, np.ndarray], scenario: Scenario) -> list[dict[str
         abs_error_mm = np.where(lift_ok, np.abs(view["lift_mm"][start:stop] - ref_mm), ref_mm)
         within = lift_ok & (abs_error_mm <= WITHIN_MM)
         n_cycles = stop - start
-        n_ss_cycles = max(n_cycles - STEADY_STATE_FROM_INDEX, 0)
+        steady = np.zeros(len(closed), dtype=bool)
+        steady[start + STEADY_STATE_FROM_INDEX:stop] = True
+        steady &= held
         level = {
             "ref_mm": round(ref_mm, 6),
             "first_cycle": int(view["cycle"][start]),
             "n_cycles": n_cycles,
-            "n_ss_cycles": n_ss_cycles,
+            "n_ss_cycles": int(np.count_nonzero(steady)),
             "n_invalid_cycles": int(np.count_nonzero(~lift_ok)),
             "n_open_loop_cycles": int(np.count_nonzero(~controlled)),
             "valid_fraction": float(np.count_nonzero(lift_ok & controlled)) / n_cycles,
             "entered_from_open_loop": start == 0 or not closed[start - 1],
             "cycles_to_within_0p5mm": _cycles_to_within(within),
-            "max_ss_abs_error_mm": _max(abs_error_mm[STEADY_STATE_FROM_INDEX:]),
-            **_lift_statistics(view, slice(start + STEADY_STATE_FROM_INDEX, stop)),
+            "max_ss_abs_error_mm": _max(abs_error_mm[steady[start:stop]]),
+            **_lift_statistics(view, steady),
+            **_timing_errors(view, steady),
         }
         level["unevaluated"] = _level_reasons(level)
         levels.append(level)
     return levels
 
 
+def speed_held(view: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Mask of the cycles whose engine speed and references had been held (the speed within
+    ``SPEED_HELD_RPM``) for ``STEADY_STATE_FROM_INDEX`` cycles before: a speed change, like a
+    reference step, restarts the steady state."""
+    rpm = np.asarray(view["rpm"], dtype=float)
+    held = np.isfinite(rpm)
+    refs = [np.nan_to_num(np.asarray(view[name], dtype=float), nan=-1.0)
+            for name in ("ref_mm", "ref_open_deg", "ref_close_deg")]
+    held[:-1] &= np.abs(rpm[1:] - rpm[:-1]) <= SPEED_HELD_RPM  # nor did it change during the event
+    for back in range(1, min(STEADY_STATE_FROM_INDEX, len(rpm)) + 1):
+        held[:back] = False
+        held[back:] &= np.abs(rpm[back:] - rpm[:-back]) <= SPEED_HELD_RPM
+        for ref in refs:
+            held[back:] &= ref[back:] == ref[:-back]
+    return held
+
+
+def _timing_errors(view: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, float | None]:
+    """Opening and closing angle against their references over the measured ``rows``: the largest
+    error and the mean (signed: a bias). None without timing references."""
+    out: dict[str, float | None] = {}
+    for edge in ("open", "close"):
+        error = view[f"{edge}_deg"] - view[f"ref_{edge}_deg"]
+        taken = error[rows & measured(view, f"{edge}_deg") & np.isfinite(error)]
+        out[f"max_ss_{edge}_error_deg"] = _max(np.abs(taken))
+        out[f"mean_ss_{edge}_error_deg"] = mean_of(taken)
+    return out
+
+
+def _speeds(view: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
+    """One entry per stretch of closed-loop cycles at one held speed, in group 0: lift against its
+    reference and the timing errors there, so a speed profile shows how each speed was held."""
+    held = speed_held(view) & np.asarray(view["closed_loop"], dtype=bool) & np.isfinite(view["ref_mm"])
+    rpm = np.asarray(view["rpm"], dtype=float)
+    entries = []
+    index = 0
+    while index < len(held):
+        if not held[index]:
+            index += 1
+            continue
+        stop = index
+        while stop < len(held) and held[stop] and abs(rpm[stop] - rpm[index]) <= SPEED_HELD_RPM:
+            stop += 1
+        rows = np.zeros(len(held), dtype=bool)
+        rows[index:stop] = True
+        lift_ok = rows & measured(view, "lift_mm")
+        error_mm = np.abs(view["lift_mm"] - view["ref_mm"])
+        entries.append({
+            "rpm": round(float(rpm[index]), 3),
+            "first_cycle": int(view["cycle"][index]),
+            "n_cycles": stop - index,
+            "max_abs_error_mm": _max(np.where(lift_ok, error_mm, view["ref_mm"])[rows]),
+            **_timing_errors(view, rows),
+        })
+        index = stop
+    return entries
+
+
 def _level_reasons(level: Mapping[str, Any]) -> dict[str, str]:
     """Why each metric of a level that is None could not be evaluated."""
     reasons = {}
+    for key in TIMING_METRICS:
+        if level[key] is None:
+            reasons[key] = "no timing reference (timing control off, or open loop) in the steady state"
     if level["cycles_to_within_0p5mm"] is None:
         reasons["cycles_to_within_0p5mm"] = (
             f"never within {WITHIN_MM:g} mm for {WITHIN_HOLD_CYCLES} measured cycles in a row"
         )
     if level["n_ss_cycles"] == 0:
         reason = (f"no steady state: the level has {level['n_cycles']} cycles, steady state starts at its"
-                  f" {STEADY_STATE_FROM_INDEX + 1}th")
+                  f" {STEADY_STATE_FROM_INDEX + 1}th, and {STEADY_STATE_FROM_INDEX} cycles after a speed change")
         for key in ("max_ss_abs_error_mm", *GROUP_METRICS):
             reasons[key] = reason
     else:

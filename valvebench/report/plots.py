@@ -39,7 +39,8 @@ def write_plots(
 
     ``lift_histograms.png`` (Figs. 12-13), ``step_response.png`` (Figs. 15-16, when
     group 0 has closed-loop cycles), ``zeta_convergence.png`` (Fig. 14) and
-    ``oil_temperature.png`` (when group 0's oil temperature spans more than 1 °C);
+    ``oil_temperature.png`` (when group 0's oil temperature spans more than 1 °C),
+    ``timing.png`` (when group 0 has timing references);
     a plot without data is skipped.
 
     Parameters
@@ -73,6 +74,7 @@ def write_plots(
         ("step_response.png", lambda: _plot_step_response(plt, group0)),
         ("zeta_convergence.png", lambda: _plot_zeta(plt, group0, identification_cycles)),
         ("oil_temperature.png", lambda: _plot_oil(plt, group0)),
+        ("timing.png", lambda: _plot_timing(plt, group0)),
     )
     written = []
     for name, draw in drawers:
@@ -230,6 +232,29 @@ def _plot_zeta(plt: Any, view: Mapping[str, np.ndarray], identification_cycles: 
         axes.legend(fontsize=8)
     all_axes[-1].set_xlabel("engine cycle (identification ends at the grey line)")
     figure.suptitle("Damping-ratio identification, group 0 (cf. paper Fig. 14)")
+    figure.tight_layout()
+    return figure
+
+
+def _plot_timing(plt: Any, view: Mapping[str, np.ndarray]) -> Any:
+    """Opening and closing angle against their references, the engine speed beneath."""
+    if not np.any(np.isfinite(view["ref_open_deg"])):
+        return None
+    cycle = view["cycle"]
+    saturated = np.asarray(view["timing_saturated"], dtype=bool)
+    figure, (open_axes, close_axes, speed_axes) = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
+    for axes, edge, name in ((open_axes, "open", "opening"), (close_axes, "close", "closing")):
+        axes.plot(cycle, view[f"{edge}_deg"], lw=0.8, label=f"measured {name} angle")
+        axes.step(cycle, view[f"ref_{edge}_deg"], where="post", color="k", ls="--", lw=1.0, label="reference")
+        if saturated.any():
+            axes.plot(cycle[saturated], view[f"{edge}_deg"][saturated], "x", color="tab:red", ms=4,
+                      label="a timing loop at its limit")
+        axes.set_ylabel(f"{name} (crank °)")
+        axes.legend(fontsize=8, loc="upper right")
+    speed_axes.plot(cycle, view["rpm"], color="tab:brown")
+    speed_axes.set_ylabel("engine speed (r/min)")
+    speed_axes.set_xlabel("engine cycle")
+    figure.suptitle("Valve timing against its references, group 0 (the paper shows no timing results)")
     figure.tight_layout()
     return figure
 
