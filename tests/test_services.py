@@ -275,12 +275,12 @@ def test_a_service_refuses_a_bad_endpoint_with_a_clear_error() -> None:
 
 def test_a_service_refuses_a_bad_scenario_with_a_clear_error(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text('name = "x"\nrpm = 1200\nspeed = 3\n')
+    bad.write_text('name = "x"\nrpm = 1200\nsede = 3\n')
     result = subprocess.run([sys.executable, "-m", "services.cpu2_fast", "--scenario", str(bad)],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     # file, line, key and the suggestion, in one message; no traceback
-    assert f"{bad}:3: unknown key 'speed'; did you mean 'seed'?" in result.stderr
+    assert f"{bad}:3: unknown key 'sede'; did you mean 'seed'?" in result.stderr
     assert "Traceback" not in result.stderr
 
 
