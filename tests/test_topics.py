@@ -110,7 +110,7 @@ def test_publishers_and_subscribers_by_service() -> None:
     assert [topic.name for topic in topics_subscribed_by("plant")] == ["schedule", "injection"]
     assert [topic.name for topic in topics_subscribed_by("cpu2")] == ["frame", "command", "injection"]
     assert [topic.name for topic in topics_subscribed_by("cpu1")] == ["estimates", "injection"]
-    assert [topic.name for topic in topics_subscribed_by("runner")] == ["truth", "estimates", "command"]
+    assert [topic.name for topic in topics_subscribed_by("runner")] == ["truth", "schedule", "estimates", "command"]
     assert [topic.name for topic in topics_subscribed_by("operator")] == ["estimates", "command", "ack", "stats"]
 
 
