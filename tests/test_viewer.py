@@ -9,7 +9,10 @@ must never change what the bench computes.
 from __future__ import annotations
 
 import inspect
+import signal
+import subprocess
 import threading
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -21,7 +24,12 @@ from common.bus import LocalNetwork
 from common.messages import Ack, EventCommand, Frame, Header, Injection
 from common.scenario import parse_scenario
 from common.timebase import TICK_NS
-from valvebench.rerun_adapter import NULL_TRACER, RerunSinks, RerunTracer
+from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, ESTIMATES_ROOT,
+                                      FRAME_ROOT, FRAME_SERIES, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S, LIVE_FAST_WINDOW_S,
+                                      NULL_TRACER, PLOTS,
+                                      SIM_TIME, SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope)
+from valvebench.viewer import _listening, find_rerun
+from valvebench.zenoh_run import free_ports
 from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
 from valvebench import viewer
 
@@ -101,6 +109,51 @@ class _Recording:
     def texts(self, entity: str) -> list[str]:
         return self.column(entity, "TextLog:text").flatten().to_pylist()
 
+    def styles(self) -> dict[str, dict[str, list]]:
+        """The static components of every entity (its ``SeriesLines``), by entity path."""
+        out: dict[str, dict[str, list]] = {}
+        for chunk in self.reader.stream().filter(is_static=True).to_chunks():
+            batch = chunk.to_record_batch()
+            out.setdefault(chunk.entity_path.lstrip("/"), {}).update(
+                {name: batch.column(name)[0].as_py() for name in batch.schema.names if ":" in name})
+        return out
+
+
+class StoredBlueprint:
+    """The blueprint stored in a recording: container and view names, each view's contents and properties."""
+
+    def __init__(self, reader) -> None:
+        blueprints = reader.blueprints()
+        assert len(blueprints) == 1, "no blueprint in the file"
+        by_path: dict[str, dict[str, list]] = defaultdict(dict)
+        for chunk in reader.stream(store=blueprints[0]).to_chunks():
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                if ":" in name:
+                    by_path[chunk.entity_path][name] = batch.column(name)[0].as_py()
+        self.names = {v["ContainerBlueprint:display_name"][0] for v in by_path.values()
+                      if "ContainerBlueprint:display_name" in v} | {
+                     v["ViewBlueprint:display_name"][0] for v in by_path.values() if "ViewBlueprint:display_name" in v}
+        self.timelines = {v["TimePanelBlueprint:timeline"][0] for v in by_path.values()
+                          if "TimePanelBlueprint:timeline" in v}
+        self.views: dict[str, dict] = {}
+        for path, view in by_path.items():
+            if "ViewBlueprint:display_name" not in view or view.get("ViewBlueprint:class_identifier") != ["TimeSeries"]:
+                continue
+            props = {"contents": {q.lstrip("/") for q in by_path[f"{path}/ViewContents"].get("ViewContents:query", [])},
+                     "link": by_path.get(f"{path}/TimeAxis", {}).get("TimeAxis:link"),
+                     "legend": by_path.get(f"{path}/PlotLegend", {}),
+                     "time_ranges": by_path.get(f"{path}/VisibleTimeRanges", {}).get("VisibleTimeRanges:ranges"),
+                     "visible": {}}
+            prefix = f"{path}/ViewContents/overrides/"
+            for other, comps in by_path.items():  # per-entity overrides: which series of a live entity it shows
+                if other.startswith(prefix) and "SeriesLines:visible_series" in comps:
+                    props["visible"][other[len(prefix):].split("/visualizers")[0]] = comps["SeriesLines:visible_series"]
+            axis = by_path.get(f"{path}/ScalarAxis", {}).get("ScalarAxis:range")
+            if axis:
+                props["range"] = tuple(axis[0])
+            self.views[view["ViewBlueprint:display_name"][0]] = props
+
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
@@ -127,17 +180,40 @@ def test_the_recording_holds_every_entity_and_a_blueprint(recorded):
         "cpu2/schedule/sol1", "cpu2/schedule/sol2", "operator/run",
     }
     assert expected <= set(rec.batches), sorted(expected - set(rec.batches))
-    blueprints = rec.reader.blueprints()
-    assert len(blueprints) == 1, "no blueprint in the file"
-    names = set()
-    for chunk in rec.reader.stream(store=blueprints[0]).to_chunks():
-        batch = chunk.to_record_batch()
-        for column in batch.schema.names:
-            if column.endswith(":display_name") or column == "TimePanelBlueprint:timeline":
-                names.update(batch.column(column).flatten().to_pylist())
-    assert {"valve: lift and reference", "coils", "per event", "identification", "delays", "timing",
-            "oil & supply", "operator log", "stats", "sim_time"} <= names
+    bp = StoredBlueprint(rec.reader)
+    assert {"overview", "coils", "per event", "identification", "delays", "timing", "oil & supply",
+            "operator log"} <= bp.names
+    assert "stats" not in bp.names, "a batch recording has no statistics: no stats tab"
+    assert bp.timelines == {"sim_time"}
     assert rec.texts("operator/run") == ["run 1: group 0, seed 1"]
+
+
+def test_every_series_tells_its_peaks_zoomed_out_and_every_plot_has_its_own_range(recorded):
+    """Zoomed out, Rerun aggregates the points of a pixel column; the default averages the
+    peaks away (a 9.3 mm lift read 4.5 mm). Every series must ask for min/max, every
+    comparison plot carries a range that holds the estimate and the truth apart from its edges."""
+    import rerun as rr
+
+    styles = recorded["recording"].styles()
+    min_max = rr.components.AggregationPolicy.MinMax.value
+    for series in (*FRAME_SERIES, *ESTIMATE_SERIES, *TRUTH_SERIES, *COMMAND_SERIES, *SOLENOID_SERIES):
+        assert styles[series.entity]["SeriesLines:aggregation_policy"] == [min_max], series.entity
+        assert styles[series.entity]["SeriesLines:names"] == [series.label]
+    bp = StoredBlueprint(recorded["recording"].reader)
+    rec = recorded["recording"]
+    for key, plot in PLOTS.items():
+        view = bp.views[plot.name]
+        assert view["contents"] == {s.entity for s in plot.series}, key
+        assert view.get("link") == [rr.blueprint.components.LinkAxis.LinkToGlobal.value], key  # aligned time axes
+        if plot.y is None:
+            continue
+        low, high = view["range"]
+        margin = 0.025 * (high - low)
+        for series in plot.series:  # the run's values (after the first cycles of identification) inside, off the edges
+            _, cycle, value = rec.scalars(series.entity)
+            value = value[(cycle >= 20) & np.isfinite(value)]
+            assert low + margin <= value.min() and value.max() <= high - margin, (key, series.entity, value.min(),
+                                                                                   value.max())
 
 
 def test_frames_are_recorded_at_full_rate_on_both_timelines(recorded):
@@ -313,11 +389,230 @@ def test_the_null_tracer_is_the_default_and_does_nothing():
 def test_sinks_are_checked():
     with pytest.raises(ValueError, match="no Rerun sink"):
         RerunSinks()
-    with pytest.raises(ValueError, match="live_every_n"):
-        RerunSinks(serve_web=True, live_every_n=0)
+    with pytest.raises(ValueError, match="is not rerun"):
+        RerunSinks(live_url="http://localhost:9876")
 
 
 def test_the_viewer_subscribes_to_what_the_wiring_says():
     from common.topics import topics_subscribed_by
 
     assert viewer.subscriptions() == tuple(topic.name for topic in topics_subscribed_by("viewer"))
+
+
+# -- the envelope and the live stream ------------------------------------------------------
+
+
+def test_the_envelope_keeps_each_buckets_least_and_greatest_sample_in_order():
+    rng = np.random.default_rng(5)
+    ticks = np.concatenate([np.arange(37, 400), np.arange(460, 1003)])  # a gap, buckets cut at both ends
+    values = rng.normal(size=(len(ticks), 3))
+    values[100:160, 1] = np.nan  # part of a bucket, and a whole one, missing
+    rows, out = envelope(ticks, values, 50)
+    buckets = ticks // 50
+    assert np.all(np.diff(rows) >= 0) and len(rows) == 2 * len(np.unique(buckets))
+    for b, (first, second) in zip(np.unique(buckets), zip(range(0, len(rows), 2), range(1, len(rows), 2))):
+        mine = np.flatnonzero(buckets == b)
+        assert set(rows[[first, second]]) <= set(mine)  # the rows sit at samples of their own bucket
+        for k in range(3):
+            v = values[mine, k]
+            if np.all(np.isnan(v)):
+                assert np.isnan(out[first, k]) and np.isnan(out[second, k])
+                continue
+            lo, hi = np.nanargmin(v), np.nanargmax(v)
+            expected = (v[lo], v[hi]) if lo <= hi else (v[hi], v[lo])
+            assert (out[first, k], out[second, k]) == expected, (b, k)
+    same_rows, same = envelope(ticks, values, 1)
+    assert np.array_equal(same_rows, np.arange(len(ticks))) and same is values
+
+
+def _rerun_saving(tmp_path, name: str):
+    """A real Rerun process serving gRPC on a free port, saving what it receives to an .rrd file."""
+    port = free_ports(1)[0]
+    path = tmp_path / f"{name}.rrd"
+    process = subprocess.Popen([find_rerun(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
+                                "--save", str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 30
+    while not _listening("127.0.0.1", port):
+        assert process.poll() is None and time.monotonic() < deadline, "rerun --serve-grpc did not listen"
+        time.sleep(0.05)
+    return process, f"rerun+http://127.0.0.1:{port}/proxy", path
+
+
+def _stop_saving(process) -> None:
+    process.send_signal(signal.SIGINT)
+    try:
+        process.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+@pytest.fixture(scope="module")
+def live_recorded(tmp_path_factory):
+    """The oil-step scenario traced to a live viewer (a Rerun process saving what it got) and to a file."""
+    tmp = tmp_path_factory.mktemp("live")
+    saver, url, saved = _rerun_saving(tmp, "live")
+    try:
+        tracer = RerunTracer("live test", RerunSinks(rrd_path=tmp / "file.rrd", live_url=url, bench_stats=True),
+                             batch_s=0.5)
+        result = run_inproc(SCENARIO, frame_ticks=FRAME_TICKS, tracer=tracer)
+        tracer.on_message("stats", {"service": "cpu2", "latency": {"frame_exec": {"p50_ms": 0.1, "p99_ms": 0.2,
+                                                                                "max_ms": 0.3}}})
+        sent = tracer.live_stats()
+        tracer.close()
+        sent_after = tracer.live_stats()
+    finally:
+        _stop_saving(saver)
+    return {"live": _Recording(saved), "file": _Recording(tmp / "file.rrd"), "sent": sent, "sent_after": sent_after,
+            "result": result}
+
+
+def test_the_live_stream_is_one_row_per_topic_and_few_messages(live_recorded):
+    live, sent = live_recorded["live"], live_recorded["sent_after"]
+    for root, table in LIVE_ENTITIES.items():
+        widths = {len(row) for row in live.column(root, "Scalars:scalars").to_pylist()}
+        assert widths == {len(table)}, root
+    sim_s = CYCLES * 0.1
+    messages = sum(len(b) for b in live.batches.values())
+    # four per half second of the bench (frames, estimates, truth, command), plus the markers: what the web
+    # viewer keeps up with; one message per quantity was about 300 a second and it fell ever further behind
+    assert messages <= 4 * sim_s / 0.5 + 10, messages
+    assert messages <= sent["live_messages"] <= messages + 1  # and the style of the statistics' entity
+    assert sent["live_dropped_frames"] == sent["live_dropped_other"] == 0
+    assert not any(e.startswith(("plant/frame/", "cpu2/estimates/")) for e in live.batches)
+
+
+def test_the_live_envelope_keeps_every_peak_and_the_references_and_edges(live_recorded):
+    live, file = live_recorded["live"], live_recorded["file"]
+    t_ns, cycle, rows = _rows(live, FRAME_ROOT)
+    names = [s.entity for s in LIVE_ENTITIES[FRAME_ROOT]]
+    lift = rows[:, names.index("plant/frame/lift")]
+    _, f_cycle, f_lift = file.scalars("plant/frame/lift")  # the file at full rate: every sample
+    for c in range(1, CYCLES - 1):
+        assert lift[cycle == c].max() == f_lift[f_cycle == c].max(), c  # the peak of every event, exactly
+    assert len(lift) <= 2 * len(f_lift) / ENVELOPE_BUCKET_TICKS + 4
+    ref = rows[:, names.index("cpu1/command/ref_lift")]
+    file_ref = file.by_cycle("cpu1/command/ref_lift")
+    for c in range(CYCLES):
+        mine = ref[cycle == c]
+        assert np.all(np.isnan(mine)) if np.isnan(file_ref[c]) else np.all(mine == file_ref[c]), c
+    for channel in (1, 2):
+        level = rows[:, names.index(f"cpu2/schedule/sol{channel}")]
+        _, e_cycle, e_level = file.scalars(f"cpu2/schedule/sol{channel}")
+        for c in range(2, CYCLES - 1):  # on and off in every cycle with its edges
+            assert set(level[cycle == c].tolist()) == {0.0, 1.0}, (channel, c)
+    est_t, est_cycle, est = _rows(live, ESTIMATES_ROOT)
+    assert sorted(est_cycle.tolist()) == sorted(file.by_cycle("cpu2/estimates/lift"))
+    zeta = [s.entity for s in ESTIMATE_SERIES].index("cpu2/estimates/zeta_close_hat")
+    assert dict(zip(est_cycle.tolist(), est[:, zeta].tolist())) == pytest.approx(
+        file.by_cycle("cpu2/estimates/zeta_close_hat"))
+    assert live.column("stats/cpu2/latency", "Scalars:scalars").to_pylist() == [[0.1, 0.2, 0.3]]
+
+
+def test_the_live_blueprint_follows_the_newest_data_and_names_its_series(live_recorded):
+    import rerun as rr
+
+    bp = StoredBlueprint(live_recorded["live"].reader)
+    assert "stats" in bp.names and "overview" in bp.names
+    valve = next(v for name, v in bp.views.items() if name.startswith(PLOTS["valve"].name))
+    assert valve["contents"] == {FRAME_ROOT}
+    assert valve["legend"].get("PlotLegend:visible") == [False]  # the title names the two series shown
+    shown = valve["visible"][FRAME_ROOT]
+    assert [s for s, v in zip(LIVE_ENTITIES[FRAME_ROOT], shown) if v] == list(PLOTS["valve"].series)
+    assert valve["time_ranges"] == [{"timeline": SIM_TIME, "range": {"start": -int(LIVE_FAST_WINDOW_S * 1e9),
+                                                                      "end": 0}}]  # the last second, up to the cursor
+    lift = next(v for name, v in bp.views.items() if name.startswith(PLOTS["lift"].name))
+    assert lift["time_ranges"][0]["range"] == {"start": -int(LIVE_EVENT_WINDOW_S * 1e9), "end": 0}
+    assert [s for s, v in zip(LIVE_ENTITIES[ESTIMATES_ROOT], lift["visible"][ESTIMATES_ROOT]) if v] == \
+        [s for s in PLOTS["lift"].series if s.live == ESTIMATES_ROOT]
+    styles = live_recorded["live"].styles()
+    assert styles[FRAME_ROOT]["SeriesLines:names"] == [s.label for s in LIVE_ENTITIES[FRAME_ROOT]]
+    assert styles[ESTIMATES_ROOT]["SeriesLines:aggregation_policy"] == [rr.components.AggregationPolicy.MinMax.value]
+
+
+def _rows(rec: _Recording, entity: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sim_time ns, cycle, rows) of a multi-series entity, in time order."""
+    t_ns = rec.column(entity, "sim_time").cast(pa.int64()).to_numpy()
+    cycle = rec.column(entity, "cycle").to_numpy()
+    rows = np.array(rec.column(entity, "Scalars:scalars").to_pylist(), dtype=float)
+    order = np.argsort(t_ns, kind="stable")
+    return t_ns[order], cycle[order], rows[order]
+
+
+def test_the_operator_log_shows_an_ack_after_the_injection_it_answers(tmp_path):
+    path = tmp_path / "log.rrd"
+    with RerunTracer("log", path) as tracer:
+        tracer.on_message("frame", _frame(0, 25_000))  # one simulated second
+        # the plant's ack can overtake the operator's injection on the way to the bridge
+        tracer.on_message("ack", Ack(header=Header(seq=1, t_ns=12_500 * TICK_NS, sender="plant"), request_seq=7,
+                                     request_sender="operator", quantity="oil_temp_c", accepted=True,
+                                     detail="ramp to 90 °C over 30 s"))
+        tracer.on_message("frame", _frame(25_000, 25_000))
+        tracer.on_message("injection", Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c",
+                                                 value=90.0, ramp_s=30.0))
+        # CPU1 acks a set-point without a simulated time of its own
+        tracer.on_message("injection", Injection(header=Header(seq=8, sender="operator"), quantity="lift_mm",
+                                                 value=7.0))
+        tracer.on_message("ack", Ack(header=Header(seq=2, sender="cpu1"), request_seq=8, request_sender="operator",
+                                     quantity="lift_mm", accepted=True, detail="lift 7 mm from cycle 21"))
+    rec = _Recording(path)
+    rows = []
+    for entity in ("operator/injection", "operator/ack"):
+        for batch in rec.batches[entity]:
+            times = batch.column("sim_time").cast(pa.int64()).to_pylist()
+            row_ids = batch.column("rerun.controls.RowId").to_pylist()
+            rows += [(t, r, text) for t, r, text in zip(times, row_ids, batch.column("TextLog:text").flatten()
+                                                       .to_pylist())]
+    in_view_order = [text.split(" ")[0:2] for _, _, text in sorted(rows)]  # what the text log view lists
+    assert in_view_order == [["set", "oil_temp_c"], ["plant", "accepted"], ["set", "lift_mm"], ["cpu1", "accepted"]]
+
+
+def test_a_stalled_viewer_loses_frames_and_never_holds_up_the_bridge(tmp_path):
+    """A viewer that stops reading (here: its process stopped): the SDK takes some 4000 more
+    messages, then blocks its caller; the bridge's sender waits on its own thread and its bounded
+    queue drops the oldest frames. Whatever queues for the viewer never waits."""
+    import rerun as rr
+
+    from valvebench.rerun_adapter import _LiveSender
+
+    saver, url, _ = _rerun_saving(tmp_path, "stalled")
+    rec = rr.RecordingStream("valvebench-stall-test")
+    rec.set_sinks(rr.GrpcSink(url))
+    sender = _LiveSender(rec, max_items=8)
+    count = [0]
+    slowest = [0.0]
+
+    def put() -> None:
+        n = count[0]
+        indexes = [rr.TimeColumn(SIM_TIME, duration=(np.arange(100) + n * 100).astype("timedelta64[ns]"))]
+        columns = rr.Scalars.columns(scalars=np.zeros((100, 8)))
+        t0 = time.monotonic()
+        sender.put("frames", lambda: rec.send_columns("stall", indexes=indexes, columns=columns), 6400, n * 1e-5)
+        slowest[0] = max(slowest[0], time.monotonic() - t0)
+        count[0] += 1
+        time.sleep(0.001)
+
+    try:
+        for _ in range(300):  # a viewer that reads: everything goes through
+            put()
+        deadline = time.monotonic() + 30
+        while sender.sent_messages < count[0] and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sender.sent_messages == count[0] and sender.dropped == {"frames": 0, "other": 0}
+        saver.send_signal(signal.SIGSTOP)
+        deadline = time.monotonic() + 120
+        while sender.dropped["frames"] < 50 and time.monotonic() < deadline:
+            put()
+        stuck_at = sender.sent_messages
+        for _ in range(100):
+            put()
+        items, behind_s = sender.backlog()
+        assert sender.dropped["frames"] >= 150, "the stalled viewer never held the sender up"
+        assert sender.sent_messages <= stuck_at + 1, "the sender went on sending to a stalled viewer"
+        assert items <= 8 and behind_s > 0 and slowest[0] < 0.5, (items, behind_s, slowest[0])
+        assert sender.sent_messages + sender.dropped["frames"] + items in (count[0], count[0] - 1)  # one in the SDK
+        sender.abandon()
+    finally:
+        saver.send_signal(signal.SIGCONT)
+        saver.kill()
+        saver.wait()

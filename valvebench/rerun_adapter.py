@@ -1,4 +1,4 @@
-"""The one adapter to Rerun (STYLE.md §10): bench messages in, a Rerun recording out.
+"""The one adapter to Rerun: bench messages in, Rerun recordings and a live stream out.
 
 Nothing else in the project imports ``rerun``; this module imports it only when a
 `RerunTracer` is made, so `NullTracer` (the default of the batch runner) costs
@@ -7,37 +7,47 @@ neither the import nor any logging.
 A tracer receives every message of the bench as it flows, as
 ``on_message(topic_name, msg)``: the very objects of ``common.messages`` (frames,
 truths, schedules, estimates, commands, injections, acks) and the plain maps of
-the ``stats`` topic. `RerunTracer` turns them into
+the ``stats`` topic. `RerunTracer` sends them to up to two streams of one recording
+(same application and recording id):
 
-- entities that mirror the topics (``plant/frame/lift``, ``cpu2/estimates/zeta_close_hat``,
-  ``plant/truth/oil_temp``, ``cpu1/command/lag/integral``, ``operator/injection``,
-  ``stats/cpu2/latency/frame_exec``, …; docs/viewer.md lists them with their units);
-- timelines: ``sim_time`` (a duration, simulated seconds of the 40 µs tick grid),
-  ``cycle`` (a sequence, the engine cycle) and, for the 40 µs samples,
-  ``crank_third_deg`` (the absolute crank angle since the start in 1/3°, so that it only
-  never goes back; the angle within the cycle is the value series ``plant/frame/crank``);
-- a blueprint (`blueprint`) and static series styles, sent once.
+- a **file** (``.rrd``), in the *file layout*: one entity per quantity, mirroring the
+  topics (``plant/frame/lift``, ``cpu2/estimates/zeta_close_hat``, ``plant/truth/oil_temp``,
+  ``cpu1/command/lag/integral``, ``stats/cpu2/latency/frame_exec``, …; docs/viewer.md
+  lists them). Frames go in at every 40 µs sample, or reduced to the envelope below;
+- a **live viewer** (a gRPC address), in the *live layout*: one entity per topic whose
+  series are that topic's quantities (``cpu2/estimates`` holds all thirteen estimates of
+  an event in one row), and the frames reduced to their envelope. The web viewer spends
+  a fixed slice of each frame it draws taking in messages, and on this project's machine
+  it draws about one frame a second (software WebGL): a message per quantity (about 300 a
+  second) left it ever further behind, a handful a second keeps it current. Its sends go
+  through a bounded queue on a thread of their own (`_LiveSender`), so a viewer that is
+  slow or gone loses frames of the picture and never holds up the file or the bridge.
 
-Frames (40 µs samples) and per-event values are buffered and sent in columns
-(``send_columns``) every ``batch_s`` simulated seconds, because one ``log`` call per
-sample would be slower than the bench. Statistics and operator markers are rare and
-logged one by one, at the latest simulated time the tracer has seen (they carry no
-simulated time of their own).
+The envelope (`envelope`): per bucket of samples (2 ms), the least and the greatest
+sample of each series, in the order they came, as two rows at two of the bucket's own
+ticks. Peaks survive exactly; the shape is kept to the bucket.
 
-Live decimation: a file sink keeps every sample. When a live sink (spawned native
-viewer or served web viewer) is asked for with ``live_every_n > 1``, the live sink
-gets its own recording stream (same application and recording id) that receives
-only frame samples whose tick is a multiple of ``live_every_n``; per-event values,
-markers and statistics go to both streams in full.
+Timelines: ``sim_time`` (a duration, simulated seconds of the 40 µs tick grid),
+``cycle`` (a sequence, the engine cycle) and, for frame samples, ``crank_third_deg``
+(the absolute crank angle since the start in 1/3°, so that it never goes back; the angle
+within the cycle is the series ``plant/frame/crank``).
+
+Each stream carries a blueprint (`blueprint`): an overview tab (valve lift against the
+reference, lift per event, oil temperature, operator log) and tabs of details, every plot
+with its own axis range, min/max aggregation so that a zoomed-out series shows its true
+peaks, and in the live layout a window that follows the newest data.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import os
 import re
 import sys
+import threading
+import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,11 +68,11 @@ APPLICATION_ID = "valvebench"
 SIM_TIME = "sim_time"
 """Timeline of simulated time (duration, seconds of the 40 µs grid)."""
 CYCLE = "cycle"
+"""Timeline of the engine cycle (sequence)."""
 CRANK = "crank_third_deg"
-"""Timeline of the 40 µs samples in crank angle: absolute since the start, in 1/3° (CPU1's
+"""Timeline of the frame samples in crank angle: absolute since the start, in 1/3° (CPU1's
 output resolution), so that it only grows; crank angle in the cycle is the series
 ``plant/frame/crank``."""
-"""Timeline of the engine cycle (sequence)."""
 
 FRAME_ROOT = TOPICS["frame"].suffix
 TRUTH_ROOT = TOPICS["truth"].suffix
@@ -73,70 +83,117 @@ OPERATOR_ROOT = "operator"
 STATS_ROOT = "stats"
 
 REF_LIFT = f"{COMMAND_ROOT}/ref_lift"
-"""The lift reference in force, stepped at every cycle start seen in the frames."""
+"""File layout: the lift reference in force, stepped at every cycle start seen in the frames."""
+
+ENVELOPE_BUCKET_TICKS = 50
+"""Frame samples per envelope bucket: 2 ms of 40 µs ticks, so 500 buckets across the live view's
+one-second window (about a point per pixel column), and half the data of 1 ms buckets."""
+LIVE_BATCH_S = 0.5
+"""Simulated seconds between two sends to a live viewer (four messages each, and fewer bytes per second
+than at shorter intervals for the same data, which a slow viewer takes in more easily)."""
+LIVE_FAST_WINDOW_S = 1.0
+"""Live layout: the 40 µs traces show the last second (10 events at 1200 r/min)."""
+LIVE_EVENT_WINDOW_S = 60.0
+"""Live layout: the per-event plots show the last minute."""
+LIVE_QUEUE_ITEMS = 48
+"""Sends the live queue holds (about 3 s of the bench) before it drops the oldest frames."""
+LIVE_STATS_EVERY = 5
+"""The live viewer gets every 5th statistics map of a service (each service sends one a second)."""
+SERVER_MEMORY_LIMIT = "1MiB"
+"""History the live viewer's gRPC server keeps for a browser that connects late (about a minute
+of the live stream); a late viewer gets the newest first."""
+VIEWER_MEMORY_LIMIT = "1GiB"
+"""Memory limit of a spawned native viewer (it drops the oldest data beyond it; Rerun's web
+viewer has its own fixed limit of about 2.3 GB)."""
 
 _MAX_PENDING_ROWS = 4096
 """Per-event rows sent at once even when no frames arrive to push them out."""
-_KEEP_CYCLES = 16
-"""Cycles of references and cycle-start times kept for late commands."""
+_KEEP_CYCLES = 32
+"""Cycles of references and cycle-start times kept for late commands and live sends."""
 
-_BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY, _BROWN = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (127, 127, 127), (140, 86, 75))
+PALETTE: dict[str, tuple[int, int, int]] = {
+    "blue": (31, 119, 180), "orange": (255, 127, 14), "green": (44, 160, 44), "red": (214, 39, 40),
+    "purple": (148, 103, 189), "grey": (127, 127, 127), "brown": (140, 86, 75), "pink": (227, 119, 194),
+}
+"""Series colours by name; estimates in colour, the plant's truth in grey."""
 
-# entity → (legend label with unit, colour); "hat" values in colour, the plant's truth in grey
-_FRAME_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
-    f"{FRAME_ROOT}/lift": ("lift [mm]", _BLUE),
-    f"{FRAME_ROOT}/coil1": ("coil 1 [A]", _ORANGE),
-    f"{FRAME_ROOT}/coil2": ("coil 2 [A]", _GREEN),
-    f"{FRAME_ROOT}/supply": ("supply pressure [kPa]", _PURPLE),
-    f"{FRAME_ROOT}/crank": ("crank angle [deg]", _BROWN),
-}
-_EVENT_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
-    f"{COMMAND_ROOT}/lift_error": ("lift error, reference − measured [mm]", _RED),
-    f"{COMMAND_ROOT}/lag/total": ("lag Δt_s [ms]", _BLUE),
-    f"{COMMAND_ROOT}/lag/feedforward": ("feedforward [ms]", _ORANGE),
-    f"{COMMAND_ROOT}/lag/proportional": ("P part [ms]", _GREEN),
-    f"{COMMAND_ROOT}/lag/integral": ("I part [ms]", _PURPLE),
-    f"{COMMAND_ROOT}/closed_loop": ("closed loop (0/1)", _GREY),
-    f"{COMMAND_ROOT}/sol1_on": ("solenoid 1 on [deg]", _ORANGE),
-    f"{COMMAND_ROOT}/sol1_off": ("solenoid 1 off [deg]", _GREEN),
-    f"{ESTIMATES_ROOT}/lift": ("measured lift [mm]", _BLUE),
-    f"{ESTIMATES_ROOT}/area": ("measured lift integral [mm·ms]", _BLUE),
-    f"{ESTIMATES_ROOT}/open": ("measured opening [ms]", _BLUE),
-    f"{ESTIMATES_ROOT}/close": ("measured closing [ms]", _BLUE),
-    f"{ESTIMATES_ROOT}/zeta_open_hat": ("ζ̂_o", _BLUE),
-    f"{ESTIMATES_ROOT}/zeta_close_hat": ("ζ̂_c", _BLUE),
-    f"{ESTIMATES_ROOT}/zeta_open_converged": ("ζ̂_o converged (0/1)", _ORANGE),
-    f"{ESTIMATES_ROOT}/zeta_close_converged": ("ζ̂_c converged (0/1)", _GREEN),
-    f"{ESTIMATES_ROOT}/delta1_hat": ("δ̂1 [ms]", _BLUE),
-    f"{ESTIMATES_ROOT}/delta2_hat": ("δ̂2 [ms]", _BLUE),
-    f"{ESTIMATES_ROOT}/delta1_off_hat": ("δ̂1,off [ms]", _BLUE),
-    f"{ESTIMATES_ROOT}/supply": ("measured supply, opening window [kPa]", _ORANGE),
-    f"{ESTIMATES_ROOT}/valid": ("event valid (0/1)", _GREY),
-    f"{TRUTH_ROOT}/lift": ("true lift [mm]", _GREY),
-    f"{TRUTH_ROOT}/area": ("true lift integral [mm·ms]", _GREY),
-    f"{TRUTH_ROOT}/open": ("true opening [ms]", _GREY),
-    f"{TRUTH_ROOT}/close": ("true closing [ms]", _GREY),
-    f"{TRUTH_ROOT}/seat_speed": ("seating speed [m/s]", _RED),
-    f"{TRUTH_ROOT}/zeta_open": ("true ζ_o", _GREY),
-    f"{TRUTH_ROOT}/zeta_close": ("true ζ_c", _GREY),
-    f"{TRUTH_ROOT}/delta1": ("true δ1 [ms]", _GREY),
-    f"{TRUTH_ROOT}/delta2": ("true δ2 [ms]", _GREY),
-    f"{TRUTH_ROOT}/delta1_off": ("true δ1,off [ms]", _GREY),
-    f"{TRUTH_ROOT}/oil_temp": ("oil temperature [°C]", _RED),
-    f"{TRUTH_ROOT}/supply": ("true supply [kPa]", _GREY),
-    f"{TRUTH_ROOT}/rpm": ("engine speed [r/min]", _BROWN),
-    f"{TRUTH_ROOT}/interlock_trips": ("interlock trips", _RED),
-}
-_STEP_SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
-    REF_LIFT: ("lift reference [mm]", _RED),
-    f"{SCHEDULE_ROOT}/sol1": ("solenoid 1 command (0/1)", _ORANGE),
-    f"{SCHEDULE_ROOT}/sol2": ("solenoid 2 command (0/1)", _GREEN),
-}
-"""Series drawn as steps: the value holds until the next change."""
 
+@dataclass(frozen=True)
+class Series:
+    """One quantity of a recording.
+
+    Parameters
+    ----------
+    entity : str
+        Its entity in the file layout (``plant/frame/lift``); its topic root in the
+        live layout is ``live``.
+    label : str
+        Legend label, with the unit.
+    color : str
+        A name of `PALETTE`.
+    live : str
+        The live-layout entity (a topic root) whose row holds it.
+    step : bool
+        Drawn as steps: the value holds until the next change.
+    """
+
+    entity: str
+    label: str
+    color: str
+    live: str
+    step: bool = False
+
+
+def _series(root: str, *specs: tuple[str, str, str]) -> tuple[Series, ...]:
+    return tuple(Series(f"{root}/{name}", label, color, root) for name, label, color in specs)
+
+
+FRAME_SERIES = _series(
+    FRAME_ROOT, ("lift", "lift [mm]", "blue"), ("coil1", "coil 1 [A]", "orange"), ("coil2", "coil 2 [A]", "green"),
+    ("supply", "supply pressure [kPa]", "purple"), ("crank", "crank angle [deg]", "brown"))
+"""The 40 µs traces of `Frame`, in the order of `_frame_columns`."""
+REF_HELD = Series(REF_LIFT, "lift reference [mm]", "red", FRAME_ROOT, step=True)
+"""The reference in force at each sample (live: a series of the frame grid)."""
+SOLENOID_SERIES = (Series(f"{SCHEDULE_ROOT}/sol1", "solenoid 1 command (0/1)", "orange", FRAME_ROOT, step=True),
+                   Series(f"{SCHEDULE_ROOT}/sol2", "solenoid 2 command (0/1)", "green", FRAME_ROOT, step=True))
+"""The solenoid commands of `SolenoidSchedule` (live: the level at each sample of the frame grid)."""
+ESTIMATE_SERIES = _series(
+    ESTIMATES_ROOT, ("lift", "measured lift [mm]", "blue"), ("area", "measured lift integral [mm·ms]", "blue"),
+    ("open", "measured opening [ms]", "blue"), ("close", "measured closing [ms]", "blue"),
+    ("zeta_open_hat", "ζ̂_o", "blue"), ("zeta_close_hat", "ζ̂_c", "blue"),
+    ("zeta_open_converged", "ζ̂_o converged (0/1)", "orange"), ("zeta_close_converged", "ζ̂_c converged (0/1)", "green"),
+    ("delta1_hat", "δ̂1 [ms]", "blue"), ("delta2_hat", "δ̂2 [ms]", "blue"), ("delta1_off_hat", "δ̂1,off [ms]", "blue"),
+    ("supply", "measured supply, opening window [kPa]", "orange"), ("valid", "event valid (0/1)", "grey"))
+"""Per-event values of `EventEstimates`, in the order of `_estimate_values`."""
+TRUTH_SERIES = _series(
+    TRUTH_ROOT, ("lift", "true lift [mm]", "grey"), ("area", "true lift integral [mm·ms]", "grey"),
+    ("open", "true opening [ms]", "grey"), ("close", "true closing [ms]", "grey"),
+    ("seat_speed", "seating speed [m/s]", "red"), ("zeta_open", "true ζ_o", "grey"), ("zeta_close", "true ζ_c", "grey"),
+    ("delta1", "true δ1 [ms]", "grey"), ("delta2", "true δ2 [ms]", "grey"), ("delta1_off", "true δ1,off [ms]", "grey"),
+    ("oil_temp", "oil temperature [°C]", "red"), ("supply", "true supply [kPa]", "grey"),
+    ("rpm", "engine speed [r/min]", "brown"), ("interlock_trips", "interlock trips", "red"))
+"""Per-event values of `GroundTruth`, in the order of `_truth_values`."""
+COMMAND_SERIES = _series(
+    COMMAND_ROOT, ("lift_error", "lift error, reference − measured [mm]", "red"), ("lag/total", "lag Δt_s [ms]", "blue"),
+    ("lag/feedforward", "feedforward [ms]", "orange"), ("lag/proportional", "P part [ms]", "green"),
+    ("lag/integral", "I part [ms]", "purple"), ("closed_loop", "closed loop (0/1)", "grey"),
+    ("sol1_on", "solenoid 1 on [deg]", "orange"), ("sol1_off", "solenoid 1 off [deg]", "green"))
+"""Per-event values of `EventCommand`, in the order of `_command_values`."""
+REF_EVENT = Series(REF_LIFT, "lift reference [mm]", "red", COMMAND_ROOT, step=True)
+"""The reference of each command (live: a series of the command row; file: `REF_LIFT`)."""
+
+LIVE_ENTITIES: dict[str, tuple[Series, ...]] = {
+    FRAME_ROOT: (*FRAME_SERIES, REF_HELD, *SOLENOID_SERIES),
+    ESTIMATES_ROOT: ESTIMATE_SERIES,
+    TRUTH_ROOT: TRUTH_SERIES,
+    COMMAND_ROOT: (*COMMAND_SERIES, REF_EVENT),
+}
+"""Live layout: each entity and its series, in the column order of its rows."""
+
+_STATS_GROUPS = ("latency", "counters", "values")
 _LATENCY_NAMES = ("p50 [ms]", "p99 [ms]", "max [ms]")
 _LATENCY_KEYS = ("p50_ms", "p99_ms", "max_ms")
+_LATENCY_COLORS = ("blue", "orange", "red")
 _PATH_UNSAFE = re.compile(r"[^A-Za-z0-9_-]")
 
 
@@ -177,90 +234,175 @@ class RerunSinks:
     Parameters
     ----------
     rrd_path : str, path-like or None
-        Write a ``.rrd`` file here (overwritten), at full rate.
-    spawn : bool
-        Start the native Rerun viewer and stream to it (needs a display).
-    serve_web : bool
-        Host a gRPC server on ``grpc_port`` and Rerun's web viewer on ``web_port``.
-    web_port : int
-        HTTP port of the web viewer.
-    grpc_port : int
-        Port of the gRPC server the web viewer reads from; a spawned viewer
-        listens on it too, or on ``grpc_port + 1`` when both live sinks are on.
-    live_every_n : int
-        Live sinks get every Nth frame sample (those whose tick is a multiple of
-        N); 1 sends every sample. The file always keeps every sample.
+        Write a ``.rrd`` file here (overwritten), in the file layout.
+    rrd_full_rate : bool
+        The file keeps every 40 µs sample (about 3 MB per simulated second); otherwise
+        the frames are reduced to their envelope (about a fortieth of that).
+    live_url : str or None
+        Stream the live layout to the Rerun gRPC server at this address
+        (``rerun+http://127.0.0.1:9876/proxy``: a web viewer's server or a native viewer).
+    bench_stats : bool
+        The recording will carry the services' statistics (a live bench): its
+        blueprint gets the stats tab.
     """
 
     rrd_path: str | os.PathLike[str] | None = None
-    spawn: bool = False
-    serve_web: bool = False
-    web_port: int = 9090
-    grpc_port: int = 9876
-    live_every_n: int = 5
+    rrd_full_rate: bool = True
+    live_url: str | None = None
+    bench_stats: bool = False
 
     def __post_init__(self) -> None:
-        if self.rrd_path is None and not (self.spawn or self.serve_web):
-            raise ValueError("no Rerun sink: give an .rrd path, spawn or serve_web")
-        if self.live_every_n < 1:
-            raise ValueError(f"live_every_n must be >= 1, got {self.live_every_n}")
-        for name in ("web_port", "grpc_port"):
-            port = getattr(self, name)
-            if not 0 < port < 65535:
-                raise ValueError(f"{name} {port} is not a TCP port")
-
-    @property
-    def live(self) -> bool:
-        """True when a viewer is fed while the bench runs."""
-        return self.spawn or self.serve_web
+        if self.rrd_path is None and self.live_url is None:
+            raise ValueError("no Rerun sink: give an .rrd path or a live viewer address")
+        if self.live_url is not None and not re.fullmatch(r"rerun(\+https?)?://[^/]+/proxy", self.live_url):
+            raise ValueError(f"live viewer address {self.live_url!r} is not rerun+http://HOST:PORT/proxy")
 
 
-def blueprint():
-    """The layout of a bench recording: the valve lift on top, tabs of details below.
+def web_viewer_address(bind: str, web_port: int, grpc_port: int) -> str:
+    """The address that opens Rerun's web viewer on the live bench (not on its welcome screen).
+
+    Parameters
+    ----------
+    bind : str
+        The address both servers listen on; a browser reaches every interface
+        (``0.0.0.0``, ``::``) as ``localhost``, any other address as itself.
+    web_port, grpc_port : int
+        Ports of the web viewer's HTTP server and of the gRPC server it reads from.
+    """
+    host = "localhost" if bind in ("0.0.0.0", "::", "") else bind
+    host = f"[{host}]" if ":" in host else host
+    return f"http://{host}:{web_port}/?url={quote(f'rerun+http://{host}:{grpc_port}/proxy', safe='')}"
+
+
+# -- blueprint ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Plot:
+    """One time-series view: its series, its own y range, its time window."""
+
+    name: str
+    series: tuple[Series, ...]
+    y: tuple[float, float] | None = None
+    fast: bool = False
+    """A view of 40 µs traces (its live window is `LIVE_FAST_WINDOW_S`, else `LIVE_EVENT_WINDOW_S`)."""
+    legend: str = "RightTop"
+
+
+def _find(table: tuple[Series, ...], entity: str) -> Series:
+    return next(s for s in table if s.entity == entity)
+
+
+def _est(name: str) -> Series:
+    return _find(ESTIMATE_SERIES, f"{ESTIMATES_ROOT}/{name}")
+
+
+def _tru(name: str) -> Series:
+    return _find(TRUTH_SERIES, f"{TRUTH_ROOT}/{name}")
+
+
+def _cmd(name: str) -> Series:
+    return _find(COMMAND_SERIES, f"{COMMAND_ROOT}/{name}")
+
+
+def _frame(name: str) -> Series:
+    return _find(FRAME_SERIES, f"{FRAME_ROOT}/{name}")
+
+
+LIFT_RANGE_MM = (-0.5, 13.0)
+"""Lift axis: the seat to above the highest reference (11.5 mm), room for the legend."""
+PLOTS = {
+    "valve": _Plot("valve: lift and reference", (_frame("lift"), REF_HELD), LIFT_RANGE_MM, fast=True),
+    "coils": _Plot("coil currents", (_frame("coil1"), _frame("coil2")), (-0.2, 4.8), fast=True),
+    "edges": _Plot("solenoid commands", SOLENOID_SERIES, (-0.1, 1.6), fast=True),
+    "crank": _Plot("crank angle", (_frame("crank"),), (-40.0, 820.0), fast=True, legend="LeftTop"),
+    "lift": _Plot("lift per event", (_est("lift"), _tru("lift"), REF_EVENT), LIFT_RANGE_MM, legend="RightBottom"),
+    "error": _Plot("lift error", (_cmd("lift_error"),), (-2.0, 2.0)),
+    "lag": _Plot("lag command", tuple(_cmd(n) for n in ("lag/total", "lag/feedforward", "lag/proportional",
+                                                       "lag/integral", "closed_loop")), (-1.0, 8.0)),
+    "zeta_o": _Plot("opening damping ζ_o", (_est("zeta_open_hat"), _tru("zeta_open")), (0.3, 2.1)),
+    "zeta_c": _Plot("closing damping ζ_c", (_est("zeta_close_hat"), _tru("zeta_close")), (0.3, 2.1)),
+    "converged": _Plot("converged", (_est("zeta_open_converged"), _est("zeta_close_converged")), (-0.1, 1.5)),
+    "delta1": _Plot("δ1: solenoid 1 on delay", (_est("delta1_hat"), _tru("delta1")), (2.0, 5.0)),
+    "delta2": _Plot("δ2: solenoid 2 delay", (_est("delta2_hat"), _tru("delta2")), (0.0, 2.5)),
+    "delta1_off": _Plot("δ1,off: solenoid 1 off delay", (_est("delta1_off_hat"), _tru("delta1_off")), (0.0, 3.5)),
+    "open": _Plot("opening time from solenoid 1 on", (_est("open"), _tru("open")), (2.0, 6.0)),
+    "close": _Plot("closing time from solenoid 1 on", (_est("close"), _tru("close")), (26.0, 35.0)),
+    "angles": _Plot("solenoid 1 angles", (_cmd("sol1_on"), _cmd("sol1_off")), (-10.0, 260.0)),
+    "seat": _Plot("seating speed", (_tru("seat_speed"),), (0.0, 1.2)),
+    "oil": _Plot("oil temperature", (_tru("oil_temp"),), (0.0, 120.0), legend="LeftTop"),
+    "supply": _Plot("supply pressure (per event)", (_est("supply"), _tru("supply")), None),
+    "rpm": _Plot("engine speed", (_tru("rpm"),), None),
+}
+"""Every time-series view of the blueprint, with its own y range (None: fitted to the data)."""
+STAT_SERVICES = ("plant", "cpu2", "cpu1", "viewer")
+
+
+def blueprint(live: bool = False, stats: bool = False):
+    """The layout of a bench recording: an overview tab, then tabs of details.
+
+    Parameters
+    ----------
+    live : bool
+        The live layout (entities per topic, windows that follow the newest data) rather
+        than the file layout (entities per quantity, the whole run, linked time axes).
+    stats : bool
+        Add the stats tab (only a live bench has statistics).
 
     Returns
     -------
     rerun.blueprint.Blueprint
-        Top: lift against the reference (``sim_time``). Tabs: coils, per event,
-        identification, delays, timing, oil & supply, operator log, stats. The time
-        panel starts on ``sim_time``; per-event views read best on ``cycle``.
+        Tabs: overview (valve lift and reference; lift per event; oil temperature;
+        operator log), coils, per event, identification, delays, timing, oil & supply,
+        operator log, and with ``stats`` the services' statistics.
     """
+    import rerun as rr
     import rerun.blueprint as rrb
 
-    def series(name: str, *entities: str):
-        return rrb.TimeSeriesView(name=name, origin="/", contents=list(entities))
+    def view(key: str):
+        plot = PLOTS[key]
+        kwargs = {}
+        if plot.y is not None:
+            kwargs["axis_y"] = rrb.ScalarAxis(range=plot.y, zoom_lock=False)
+        if not live:
+            kwargs["axis_x"] = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+            return rrb.TimeSeriesView(name=plot.name, origin="/", contents=[s.entity for s in plot.series],
+                                      plot_legend=rrb.PlotLegend(plot.legend), **kwargs)
+        window = LIVE_FAST_WINDOW_S if plot.fast else LIVE_EVENT_WINDOW_S
+        kwargs["time_ranges"] = [rrb.VisibleTimeRange(SIM_TIME, start=rrb.TimeRangeBoundary.cursor_relative(
+            seconds=-window), end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0))]
+        roots = list(dict.fromkeys(s.live for s in plot.series))
+        overrides = {}
+        for root in roots:
+            shown = [s in plot.series for s in LIVE_ENTITIES[root]]
+            overrides[f"/{root}"] = rr.SeriesLines.from_fields(visible_series=shown).visualizer()
+        # a live entity holds more series than one plot shows: the title names them, not a legend
+        title = f"{plot.name}: " + ", ".join(f"{s.label} ({s.color})" for s in plot.series)
+        return rrb.TimeSeriesView(name=title, origin="/", contents=[f"/{r}" for r in roots], overrides=overrides,
+                                  plot_legend=rrb.PlotLegend(visible=False), **kwargs)
 
-    est, tru, cmd = ESTIMATES_ROOT, TRUTH_ROOT, COMMAND_ROOT
-    tabs = rrb.Tabs(
-        rrb.Vertical(series("coil currents", f"{FRAME_ROOT}/coil1", f"{FRAME_ROOT}/coil2"),
-                     series("solenoid edges", f"{SCHEDULE_ROOT}/**"),
-                     series("crank angle", f"{FRAME_ROOT}/crank"), name="coils"),
-        rrb.Vertical(series("lift per event", f"{est}/lift", f"{tru}/lift", REF_LIFT),
-                     series("lift error", f"{cmd}/lift_error"),
-                     series("lag command", f"{cmd}/lag/**", f"{cmd}/closed_loop"), name="per event"),
-        rrb.Vertical(series("opening damping ζ_o", f"{est}/zeta_open_hat", f"{tru}/zeta_open"),
-                     series("closing damping ζ_c", f"{est}/zeta_close_hat", f"{tru}/zeta_close"),
-                     series("converged", f"{est}/zeta_open_converged", f"{est}/zeta_close_converged"),
-                     row_shares=[2, 2, 1], name="identification"),
-        rrb.Vertical(series("δ1: solenoid 1 on delay", f"{est}/delta1_hat", f"{tru}/delta1"),
-                     series("δ2: solenoid 2 delay", f"{est}/delta2_hat", f"{tru}/delta2"),
-                     series("δ1,off: solenoid 1 off delay", f"{est}/delta1_off_hat", f"{tru}/delta1_off"),
-                     name="delays"),
-        rrb.Vertical(series("opening time from solenoid 1 on", f"{est}/open", f"{tru}/open"),
-                     series("closing time from solenoid 1 on", f"{est}/close", f"{tru}/close"),
-                     series("solenoid 1 angles", f"{cmd}/sol1_on", f"{cmd}/sol1_off"),
-                     series("seating speed", f"{tru}/seat_speed"), name="timing"),
-        rrb.Vertical(series("oil temperature", f"{tru}/oil_temp"),
-                     series("supply pressure", f"{FRAME_ROOT}/supply", f"{est}/supply", f"{tru}/supply"),
-                     series("engine speed", f"{tru}/rpm"), name="oil & supply"),
-        rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT),
-        rrb.Grid(*(rrb.TimeSeriesView(name=f"{service} statistics", origin=f"{STATS_ROOT}/{service}")
-                   for service in ("plant", "cpu2", "cpu1", "viewer")), name="stats"),
-        name="details",
-    )
-    valve = series("valve: lift and reference", f"{FRAME_ROOT}/lift", REF_LIFT)
-    return rrb.Blueprint(rrb.Vertical(valve, tabs, row_shares=[1, 2]), rrb.TimePanel(timeline=SIM_TIME),
-                         collapse_panels=False)
+    operator_log = rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT)
+    tabs = [
+        rrb.Vertical(view("valve"),
+                     rrb.Horizontal(view("lift"), view("zeta_c"), column_shares=[3, 2]),
+                     rrb.Horizontal(view("oil"), rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT),
+                                    column_shares=[2, 3]),
+                     row_shares=[3, 2, 2], name="overview"),
+        rrb.Vertical(view("valve"), view("coils"), view("edges"), view("crank"), row_shares=[3, 3, 2, 2],
+                     name="coils"),
+        rrb.Vertical(view("lift"), view("error"), view("lag"), name="per event"),
+        rrb.Vertical(view("zeta_o"), view("zeta_c"), view("converged"), row_shares=[2, 2, 1], name="identification"),
+        rrb.Vertical(view("delta1"), view("delta2"), view("delta1_off"), name="delays"),
+        rrb.Grid(view("open"), view("close"), view("angles"), view("seat"), grid_columns=2, name="timing"),
+        rrb.Vertical(view("oil"), view("supply"), view("rpm"), name="oil & supply"),
+        operator_log,
+    ]
+    if stats:
+        tabs.append(rrb.Grid(*(rrb.TimeSeriesView(name=f"{service}: {'data rate and backlog' if service == 'viewer' else 'latency'}",
+                                                  origin=f"{STATS_ROOT}/{service}/{'values' if service == 'viewer' else 'latency'}")
+                               for service in STAT_SERVICES), grid_columns=2, name="stats"))
+    panel = rrb.TimePanel(timeline=SIM_TIME, state="collapsed", play_state="following" if live else None)
+    return rrb.Blueprint(rrb.Tabs(*tabs, name="valvebench"), panel, collapse_panels=True)
 
 
 def has_display() -> bool:
@@ -270,70 +412,198 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-@dataclass
-class _Stream:
-    """One Rerun recording stream and the frame decimation it gets."""
+# -- the envelope ----------------------------------------------------------------------------
 
-    rec: object
-    every_n: int
+
+def envelope(ticks: np.ndarray, values: np.ndarray, bucket_ticks: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce samples to two rows per bucket: each column's least and greatest sample, in the order they came.
+
+    Parameters
+    ----------
+    ticks : ndarray of int64, shape (n,)
+        Increasing sample ticks (gaps allowed); buckets are ``tick // bucket_ticks``.
+    values : ndarray of float, shape (n, k)
+        The samples; NaN is ignored (a bucket of NaN only gives NaN).
+    bucket_ticks : int
+        Samples per bucket; 1 returns the input.
+
+    Returns
+    -------
+    rows : ndarray of int64, shape (2m,)
+        Indices into ``ticks`` of the two samples that carry each bucket's rows: a
+        quarter and three quarters through the bucket (its first and last sample in a
+        bucket of one or two), so the rows sit at real ticks, in order.
+    out : ndarray of float, shape (2m, k)
+        Per bucket and column, the earlier of (least, greatest) in the first row and
+        the later one in the second.
+    """
+    if bucket_ticks <= 1 or len(ticks) == 0:
+        return np.arange(len(ticks)), values
+    bucket = ticks // bucket_ticks
+    starts = np.flatnonzero(np.diff(bucket, prepend=bucket[0] - 1))
+    lengths = np.diff(np.append(starts, len(ticks)))
+    n, k = values.shape
+    index = np.arange(n)[:, None]
+    low = np.where(np.isnan(values), np.inf, values)
+    high = np.where(np.isnan(values), -np.inf, values)
+    low_min = np.minimum.reduceat(low, starts, axis=0)
+    high_max = np.maximum.reduceat(high, starts, axis=0)
+    owner = np.repeat(np.arange(len(starts)), lengths)
+    at_low = np.minimum.reduceat(np.where(low == low_min[owner], index, n), starts, axis=0)
+    at_high = np.minimum.reduceat(np.where(high == high_max[owner], index, n), starts, axis=0)
+    low_min = np.where(np.isinf(low_min), np.nan, low_min)
+    high_max = np.where(np.isinf(high_max), np.nan, high_max)
+    low_first = at_low <= at_high
+    out = np.empty((2 * len(starts), k))
+    out[0::2] = np.where(low_first, low_min, high_max)
+    out[1::2] = np.where(low_first, high_max, low_min)
+    rows = np.empty(2 * len(starts), dtype=np.int64)
+    rows[0::2] = starts + lengths // 4
+    rows[1::2] = starts + (3 * lengths) // 4
+    return rows, out
+
+
+# -- the live stream ---------------------------------------------------------------------------
+
+
+class _LiveSender:
+    """Sends to a live viewer from a thread of its own, through a bounded queue.
+
+    The SDK blocks the caller once a viewer stops reading (after buffering some 100 MB);
+    here only this thread waits. A full queue drops its oldest frame batch (or, with none
+    left, its oldest item): the viewer loses frames of the picture, the bench loses nothing.
+    """
+
+    def __init__(self, rec, max_items: int = LIVE_QUEUE_ITEMS) -> None:
+        self.rec = rec
+        self.max_items = max_items
+        self._items: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self._closing = False
+        self.sent_messages = 0
+        self.sent_bytes = 0
+        self.dropped = {"frames": 0, "other": 0}
+        self.failures = 0
+        self.newest_sent_s = 0.0
+        self._thread = threading.Thread(target=self._run, name="rerun-live", daemon=True)
+        self._thread.start()
+
+    def put(self, kind: str, send, nbytes: int, end_s: float) -> None:
+        """Queue ``send()`` (one call into the SDK); ``kind`` "frames" is dropped first; ``end_s``: its newest sim time."""
+        with self._cond:
+            if self._closing:
+                return
+            while len(self._items) >= self.max_items:
+                victim = next((i for i, item in enumerate(self._items) if item[0] == "frames"), 0)
+                dropped = self._items[victim]
+                del self._items[victim]
+                self.dropped["frames" if dropped[0] == "frames" else "other"] += 1
+            self._items.append((kind, send, nbytes, end_s))
+            self._cond.notify()
+
+    def backlog(self) -> tuple[int, float]:
+        """(items queued, simulated seconds between the newest queued and the newest sent)."""
+        with self._cond:
+            newest = max((item[3] for item in self._items), default=self.newest_sent_s)
+            return len(self._items), max(newest - self.newest_sent_s, 0.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._items and not self._closing:
+                    self._cond.wait()
+                if not self._items:
+                    return
+                kind, send, nbytes, end_s = self._items.popleft()
+            try:
+                send()
+            except Exception:  # noqa: BLE001 - a live viewer's trouble must not stop the bridge
+                if not self.failures:
+                    log.exception("live viewer: could not send %s (later failures are only counted)", kind)
+                self.failures += 1
+                continue
+            self.sent_messages += 1
+            self.sent_bytes += nbytes
+            self.newest_sent_s = max(self.newest_sent_s, end_s)
+
+    def close(self, timeout_s: float = 3.0) -> bool:
+        """Send what is queued within ``timeout_s``, then disconnect; False if the viewer held it up."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            return False  # stuck in the SDK on a viewer that stopped reading; the thread dies with the process
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+            self.rec.disconnect()
+        except Exception:  # noqa: BLE001
+            log.exception("live viewer: could not finish the stream")
+        return True
+
+    def abandon(self) -> None:
+        """The viewer is gone: drop what is queued and take nothing more."""
+        with self._cond:
+            self._closing = True
+            self.dropped["other"] += len(self._items)
+            self._items.clear()
+            self._cond.notify()
 
 
 class RerunTracer:
-    """Logs the bench's messages to Rerun (file, native viewer, web viewer).
+    """Logs the bench's messages to Rerun: a file, a live viewer, or both.
 
     Parameters
     ----------
     recording_name : str
         Name shown in the viewer's recording list.
     sinks : RerunSinks, str or path-like
-        Where to send the recording; a path alone means a ``.rrd`` file only.
+        Where to send the recording; a path alone means a full-rate ``.rrd`` file only.
     recording_id : str or None
-        Rerun recording id; a fresh UUID when None. Processes that log with the
-        same application and recording id share one recording.
+        Rerun recording id; a fresh UUID when None.
     batch_s : float
-        Simulated seconds of frames buffered before they are sent in columns;
-        per-event values are sent with them.
+        Simulated seconds of frames buffered before they are sent; per-event values
+        are sent with them.
+    bucket_ticks : int
+        Samples per envelope bucket (the live stream, and a file that is not full rate).
 
     Attributes
     ----------
-    web_address : str or None
-        Address of the served web viewer, when ``serve_web``.
     frame_samples : int
-        Frame samples taken so far (each one goes to the file).
+        Frame samples taken so far.
     """
 
     def __init__(self, recording_name: str, sinks: RerunSinks | str | os.PathLike[str], *,
-                 recording_id: str | None = None, batch_s: float = 0.25) -> None:
+                 recording_id: str | None = None, batch_s: float = 0.25,
+                 bucket_ticks: int = ENVELOPE_BUCKET_TICKS) -> None:
         import rerun as rr
 
         if not isinstance(sinks, RerunSinks):
             sinks = RerunSinks(rrd_path=sinks)
         if not batch_s > 0:
             raise ValueError(f"batch_s must be > 0, got {batch_s}")
+        if bucket_ticks < 1:
+            raise ValueError(f"bucket_ticks must be >= 1, got {bucket_ticks}")
         self.sinks = sinks
-        self.web_address: str | None = None
         self.frame_samples = 0
         self._batch_ticks = max(int(round(batch_s / TICK_S)), 1)
+        self._bucket = bucket_ticks
         recording_id = recording_id or uuid.uuid4().hex
-        bp = blueprint()
-        self._streams: list[_Stream] = []
-        # one stream can feed file and viewer only when both get every sample
-        shared = sinks.rrd_path is not None and sinks.live and sinks.live_every_n == 1
+        self._file = None
+        self._file_envelope = not sinks.rrd_full_rate
         if sinks.rrd_path is not None:
+            self._file = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+            self._file.set_sinks(rr.FileSink(Path(sinks.rrd_path)),
+                                 default_blueprint=blueprint(live=False, stats=sinks.bench_stats))
+            self._file.send_recording_name(recording_name)
+            self._file_styles(self._file)
+        self._live: _LiveSender | None = None
+        if sinks.live_url is not None:
             rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-            rec.set_sinks(rr.FileSink(Path(sinks.rrd_path)), *(self._live_sinks(rec) if shared else ()),
-                          default_blueprint=bp)
-            self._streams.append(_Stream(rec, 1))
-        if sinks.live and not shared:
-            rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-            rec.set_sinks(*self._live_sinks(rec), default_blueprint=bp)
-            self._streams.append(_Stream(rec, sinks.live_every_n))
-        if self.web_address is not None:
-            rr.serve_web_viewer(web_port=sinks.web_port, open_browser=False,
-                                connect_to=f"rerun+http://localhost:{sinks.grpc_port}/proxy")
-        for stream in self._streams:
-            stream.rec.send_recording_name(recording_name)
-            self._log_styles(stream.rec)
+            rec.set_sinks(rr.GrpcSink(sinks.live_url), default_blueprint=blueprint(live=True, stats=sinks.bench_stats))
+            rec.send_recording_name(recording_name)
+            self._live_styles(rec)
+            self._live = _LiveSender(rec)
         self._closed = False
         # where the current run sits on the recorded timelines (begin_run shifts it)
         self._tick_offset = 0
@@ -343,42 +613,44 @@ class RerunTracer:
         self._now_tick = 0
         self._now_cycle = 0
         self._runs = 0
-        # frame columns waiting to be sent
+        # frame columns waiting to be sent; samples of an unfinished envelope bucket held over
         self._frames: list[Frame] = []
         self._pending_ticks = 0
+        self._carry: tuple[np.ndarray, ...] | None = None
         self._last_frame_cycle: int | None = None
-        # per-event rows waiting to be sent: entity → (cycles, times in ns, values)
+        # file layout: per-event rows waiting, entity → (cycles, times in ns, values)
         self._rows: dict[str, tuple[list[int], list[int], list[float]]] = {}
         self._pending_rows = 0
+        # live layout: per-event rows waiting, root → (cycles, times in ns, value tuples)
+        self._live_rows: dict[str, tuple[list[int], list[int], list[tuple[float, ...]]]] = {}
+        # live layout: solenoid edges not yet drawn, and each solenoid's level before them
+        self._edges: dict[int, list[tuple[int, float]]] = {1: [], 2: []}
+        self._level = {1: 0.0, 2: 0.0}
         # lift references by cycle, and cycle start times, for the held reference
         self._refs: dict[int, float] = {}
         self._cycle_start_ns: dict[int, int] = {}
         self._styled_stats: set[str] = set()
+        self._live_stats: dict[tuple[str, str], list[str]] = {}
+        self._stats_seen: dict[str, int] = {}
+        # operator log: injections logged (sender, seq) → tick, acks waiting for their injection
+        self._injections: dict[tuple[str, int], int] = {}
+        self._held_acks: list[tuple[Ack, int]] = []
 
-    def _live_sinks(self, rec) -> list:
-        """The gRPC sinks of the live viewers (spawning the native one)."""
-        import rerun as rr
-
-        sinks, out = self.sinks, []
-        if sinks.serve_web:
-            out.append(rr.GrpcServerSink(port=sinks.grpc_port))
-            viewer_url = quote(f"rerun+http://localhost:{sinks.grpc_port}/proxy", safe="")
-            self.web_address = f"http://localhost:{sinks.web_port}/?url={viewer_url}"
-        if sinks.spawn:
-            port = sinks.grpc_port + 1 if sinks.serve_web else sinks.grpc_port
-            rec.spawn(port=port, connect=False)
-            out.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
-        return out
+    # -- styles (static) ----------------------------------------------------------------
 
     @staticmethod
-    def _log_styles(rec) -> None:
+    def _file_styles(rec) -> None:
         import rerun as rr
 
-        for entity, (name, color) in {**_FRAME_SERIES, **_EVENT_SERIES}.items():
-            rec.log(entity, rr.SeriesLines(names=name, colors=[color]), static=True)
-        for entity, (name, color) in _STEP_SERIES.items():
-            rec.log(entity, rr.SeriesLines(names=name, colors=[color], interpolation_mode="StepAfter"),
-                    static=True)
+        for series in (*FRAME_SERIES, REF_HELD, *SOLENOID_SERIES, *ESTIMATE_SERIES, *TRUTH_SERIES, *COMMAND_SERIES):
+            rec.log(series.entity, _series_lines(rr, (series,), step=series.step), static=True)
+
+    @staticmethod
+    def _live_styles(rec) -> None:
+        import rerun as rr
+
+        for root, table in LIVE_ENTITIES.items():
+            rec.log(root, _series_lines(rr, table), static=True)
 
     # -- Tracer -------------------------------------------------------------------
 
@@ -428,31 +700,54 @@ class RerunTracer:
         """
         if self._closed:
             return
-        self._flush()
+        self._flush(final=True)
         if self._end_tick or self._end_cycle:  # something is recorded: start after it
             self._tick_offset, self._cycle_offset = self._end_tick, self._end_cycle
             self._refs.clear()
             self._cycle_start_ns.clear()
             self._last_frame_cycle = None
+            self._edges = {1: [], 2: []}
+            self._level = {1: 0.0, 2: 0.0}
         self._runs += 1
         self._now_tick, self._now_cycle = self._tick_offset, self._cycle_offset
-        self._text(f"{OPERATOR_ROOT}/run", f"run {self._runs}: {label}", "INFO")
+        self._text(f"{OPERATOR_ROOT}/run", f"run {self._runs}: {label}", "INFO", self._now_tick)
 
     def close(self) -> None:
-        """Send the buffered columns, flush and finish every sink (the file gets its footer)."""
+        """Send what is buffered, then finish the file (its footer) and the live stream."""
         if self._closed:
             return
-        self._flush()
+        self._flush(final=True)
+        for ack, tick in self._held_acks:  # acks whose injection never came by
+            self._log_ack(ack, tick)
+        self._held_acks.clear()
         self._closed = True
-        for stream in self._streams:
-            stream.rec.flush()
-            stream.rec.disconnect()
+        if self._file is not None:
+            self._file.flush()
+            self._file.disconnect()
+        if self._live is not None and not self._live.close():
+            log.warning("live viewer: it stopped reading; what was still queued for it is lost")
 
     def __enter__(self) -> RerunTracer:
         return self
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+    # -- the live viewer ------------------------------------------------------------
+
+    def drop_live(self) -> None:
+        """The live viewer is gone: stop feeding it (the file goes on)."""
+        if self._live is not None:
+            self._live.abandon()
+
+    def live_stats(self) -> dict[str, float]:
+        """What went to the live viewer: messages and bytes sent, batches dropped, the queue's backlog."""
+        if self._live is None:
+            return {}
+        items, behind_s = self._live.backlog()
+        return {"live_messages": self._live.sent_messages, "live_bytes": self._live.sent_bytes,
+                "live_dropped_frames": self._live.dropped["frames"], "live_dropped_other": self._live.dropped["other"],
+                "live_queue_items": items, "live_queue_s": behind_s}
 
     # -- timelines ------------------------------------------------------------------
 
@@ -487,7 +782,7 @@ class RerunTracer:
         self._see(frame.tick0 + self._tick_offset + n - 1, frame.cycle0 + self._cycle_offset)
 
     def _frame_columns(self) -> tuple[np.ndarray, ...]:
-        """Recorded ticks and cycles, and the value columns in `_FRAME_SERIES` order, of the buffered frames.
+        """Recorded ticks and cycles, and the value columns in `FRAME_SERIES` order, of the buffered frames.
 
         A sample's cycle is its frame's ``cycle0`` plus the crank wraps (720° → 0°)
         before it in the frame.
@@ -520,7 +815,7 @@ class RerunTracer:
         """Step the held reference at the first sample of ``cycle`` (recorded cycle)."""
         self._cycle_start_ns[cycle] = t_ns
         known = [c for c in self._refs if c <= cycle]
-        if known:
+        if known and self._file is not None:
             self._row(REF_LIFT, cycle, t_ns, self._refs[max(known)])
         for old in [c for c in self._cycle_start_ns if c < cycle - _KEEP_CYCLES]:
             del self._cycle_start_ns[old]
@@ -530,58 +825,39 @@ class RerunTracer:
     def _on_command(self, cmd: EventCommand) -> None:
         t_ns, cycle = self._event_time(cmd.header.sample_t_ns, cmd.cycle)
         self._refs[cycle] = cmd.ref_lift_m * 1e3
-        if cycle in self._cycle_start_ns:  # came after its cycle had started
+        if self._file is not None and cycle in self._cycle_start_ns:  # came after its cycle had started
             self._row(REF_LIFT, cycle, self._cycle_start_ns[cycle], cmd.ref_lift_m * 1e3)
-        root = COMMAND_ROOT
-        self._rows_at(cycle, t_ns, (
-            (f"{root}/lift_error", cmd.lift_error_m * 1e3),
-            (f"{root}/lag/total", cmd.lag_s * 1e3),
-            (f"{root}/lag/feedforward", cmd.lag_ff_s * 1e3),
-            (f"{root}/lag/proportional", cmd.lag_p_s * 1e3),
-            (f"{root}/lag/integral", cmd.lag_i_s * 1e3),
-            (f"{root}/closed_loop", float(cmd.closed_loop)),
-            (f"{root}/sol1_on", cmd.sol1_on_deg),
-            (f"{root}/sol1_off", cmd.sol1_off_deg),
-        ))
+        values = (cmd.lift_error_m * 1e3, cmd.lag_s * 1e3, cmd.lag_ff_s * 1e3, cmd.lag_p_s * 1e3, cmd.lag_i_s * 1e3,
+                  float(cmd.closed_loop), cmd.sol1_on_deg, cmd.sol1_off_deg)
+        self._event_rows(COMMAND_SERIES, cycle, t_ns, values, (*values, cmd.ref_lift_m * 1e3))
 
     def _on_estimates(self, est: EventEstimates) -> None:
         t_ns, cycle = self._event_time(est.header.sample_t_ns, est.cycle)
-        root = ESTIMATES_ROOT
-        self._rows_at(cycle, t_ns, (
-            (f"{root}/lift", est.lift_m * 1e3),
-            (f"{root}/area", est.area_m_s * 1e6),
-            (f"{root}/open", est.open_s * 1e3),
-            (f"{root}/close", est.close_s * 1e3),
-            (f"{root}/zeta_open_hat", est.zeta_open_hat),
-            (f"{root}/zeta_close_hat", est.zeta_close_hat),
-            (f"{root}/zeta_open_converged", float(est.zeta_open_converged)),
-            (f"{root}/zeta_close_converged", float(est.zeta_close_converged)),
-            (f"{root}/delta1_hat", est.delta1_hat_s * 1e3),
-            (f"{root}/delta2_hat", est.delta2_hat_s * 1e3),
-            (f"{root}/delta1_off_hat", est.delta1_off_hat_s * 1e3),
-            (f"{root}/supply", est.supply_pa * 1e-3),
-            (f"{root}/valid", float(est.valid)),
-        ))
+        values = (est.lift_m * 1e3, est.area_m_s * 1e6, est.open_s * 1e3, est.close_s * 1e3, est.zeta_open_hat,
+                  est.zeta_close_hat, float(est.zeta_open_converged), float(est.zeta_close_converged),
+                  est.delta1_hat_s * 1e3, est.delta2_hat_s * 1e3, est.delta1_off_hat_s * 1e3, est.supply_pa * 1e-3,
+                  float(est.valid))
+        self._event_rows(ESTIMATE_SERIES, cycle, t_ns, values)
 
     def _on_truth(self, tru: GroundTruth) -> None:
         t_ns, cycle = self._event_time(tru.header.sample_t_ns, tru.cycle)
-        root = TRUTH_ROOT
-        self._rows_at(cycle, t_ns, (
-            (f"{root}/lift", tru.lift_m * 1e3),
-            (f"{root}/area", tru.area_m_s * 1e6),
-            (f"{root}/open", tru.open_s * 1e3),
-            (f"{root}/close", tru.close_s * 1e3),
-            (f"{root}/seat_speed", tru.seat_speed_m_s),
-            (f"{root}/zeta_open", tru.zeta_open),
-            (f"{root}/zeta_close", tru.zeta_close),
-            (f"{root}/delta1", tru.delta1_s * 1e3),
-            (f"{root}/delta2", tru.delta2_s * 1e3),
-            (f"{root}/delta1_off", tru.delta1_off_s * 1e3),
-            (f"{root}/oil_temp", tru.oil_temp_c),
-            (f"{root}/supply", tru.supply_pa * 1e-3),
-            (f"{root}/rpm", tru.rpm),
-            (f"{root}/interlock_trips", float(tru.interlock_trips)),
-        ))
+        values = (tru.lift_m * 1e3, tru.area_m_s * 1e6, tru.open_s * 1e3, tru.close_s * 1e3, tru.seat_speed_m_s,
+                  tru.zeta_open, tru.zeta_close, tru.delta1_s * 1e3, tru.delta2_s * 1e3, tru.delta1_off_s * 1e3,
+                  tru.oil_temp_c, tru.supply_pa * 1e-3, tru.rpm, float(tru.interlock_trips))
+        self._event_rows(TRUTH_SERIES, cycle, t_ns, values)
+
+    def _event_rows(self, table: tuple[Series, ...], cycle: int, t_ns: int, values: tuple[float, ...],
+                    live_values: tuple[float, ...] | None = None) -> None:
+        """One event's values: a row per quantity for the file, one row of all of them for the live viewer."""
+        if self._file is not None:
+            for series, value in zip(table, values):
+                self._row(series.entity, cycle, t_ns, value)
+        if self._live is not None:
+            cycles, times, rows = self._live_rows.setdefault(table[0].live, ([], [], []))
+            cycles.append(cycle)
+            times.append(t_ns)
+            rows.append(live_values or values)
+            self._pending_rows += 1
 
     def _on_schedule(self, sched: SolenoidSchedule) -> None:
         cycle = int(sched.cycle) + self._cycle_offset
@@ -591,7 +867,10 @@ class RerunTracer:
             if channel not in (1, 2):
                 continue
             tick = int(sched.edge_tick[i]) + self._tick_offset
-            self._row(f"{SCHEDULE_ROOT}/sol{channel}", cycle, tick * TICK_NS, float(sched.level[i]))
+            if self._file is not None:
+                self._row(f"{SCHEDULE_ROOT}/sol{channel}", cycle, tick * TICK_NS, float(sched.level[i]))
+            if self._live is not None:
+                self._edges[channel].append((tick, float(sched.level[i])))
             self._extend(tick, cycle)
 
     def _on_injection(self, inj: Injection) -> None:
@@ -601,13 +880,35 @@ class RerunTracer:
         else:
             ramp = f" over {inj.ramp_s:g} s" if inj.ramp_s > 0 else " (step)"
             text = f"set {inj.quantity} = {inj.value:g}{ramp} ({who})"
-        self._text(f"{OPERATOR_ROOT}/injection", text, "INFO")
+        key = (inj.header.sender or "?", int(inj.header.seq))
+        self._injections[key] = self._now_tick
+        while len(self._injections) > 256:
+            del self._injections[next(iter(self._injections))]
+        self._text(f"{OPERATOR_ROOT}/injection", text, "INFO", self._now_tick)
+        waiting = [(ack, tick) for ack, tick in self._held_acks if (ack.request_sender, ack.request_seq) == key]
+        self._held_acks = [item for item in self._held_acks if item not in waiting]
+        for ack, tick in waiting:
+            self._log_ack(ack, max(tick, self._now_tick))
 
     def _on_ack(self, ack: Ack) -> None:
+        """Log an ack after the injection it answers; one that comes first waits for it."""
+        tick = max(int(ack.header.t_ns) // TICK_NS + self._tick_offset, self._now_tick)
+        asked = self._injections.get((ack.request_sender or "?", int(ack.request_seq)))
+        if asked is not None:
+            self._log_ack(ack, max(tick, asked))
+            return
+        self._held_acks.append((ack, tick))
+        # one whose injection this bridge never saw (it started later) waits a second at most
+        limit = self._now_tick - int(1.0 / TICK_S)
+        for item in [item for item in self._held_acks if item[1] < limit]:
+            self._held_acks.remove(item)
+            self._log_ack(*item)
+
+    def _log_ack(self, ack: Ack, tick: int) -> None:
         verdict = "accepted" if ack.accepted else "refused"
         text = (f"{ack.header.sender or '?'} {verdict} {ack.quantity} "
                 f"({ack.request_sender or '?'} #{ack.request_seq}): {ack.detail}")
-        self._text(f"{OPERATOR_ROOT}/ack", text, "INFO" if ack.accepted else "WARN")
+        self._text(f"{OPERATOR_ROOT}/ack", text, "INFO" if ack.accepted else "WARN", tick)
 
     def _on_stats(self, snapshot: dict) -> None:
         """Latency p50/p99/max, counters and numeric values of one service's statistics map."""
@@ -616,28 +917,50 @@ class RerunTracer:
         service = snapshot.get("service")
         if not isinstance(service, str) or not service:
             return
-        root = f"{STATS_ROOT}/{_path_part(service)}"
-        scalars: list[tuple[str, list[float]]] = []
+        service = _path_part(service)
+        groups: dict[str, list[tuple[str, float]]] = {group: [] for group in _STATS_GROUPS}
         latency = snapshot.get("latency")
         for name, summary in (latency.items() if isinstance(latency, dict) else ()):
             if isinstance(summary, dict):
                 values = [_number(summary.get(k)) for k in _LATENCY_KEYS]
                 if any(math.isfinite(v) for v in values):
-                    scalars.append((f"{root}/latency/{_path_part(name)}", values))
+                    groups["latency"] += [(f"{_path_part(name)} {n}", v) for n, v in zip(_LATENCY_NAMES, values)]
         for group in ("counters", "values"):
             table = snapshot.get(group)
             for name, value in (table.items() if isinstance(table, dict) else ()):
                 number = _number(value)
                 if math.isfinite(number):
-                    scalars.append((f"{root}/{group}/{_path_part(name)}", [number]))
-        for stream in self._streams:
-            self._set_now(stream.rec)
-            for entity, values in scalars:
-                if entity not in self._styled_stats and "/latency/" in entity:
-                    stream.rec.log(entity, rr.SeriesLines(names=list(_LATENCY_NAMES),
-                                                          colors=[_BLUE, _ORANGE, _RED]), static=True)
-                stream.rec.log(entity, rr.Scalars(values))
-        self._styled_stats.update(entity for entity, _ in scalars)
+                    groups[group].append((_path_part(name), number))
+        tick_ns = self._now_tick * TICK_NS
+        if self._file is not None:
+            indexes = self._indexes([self._now_cycle], [tick_ns])
+            for group, pairs in groups.items():
+                size = 3 if group == "latency" else 1
+                for i in range(0, len(pairs), size):
+                    name = pairs[i][0].split(" ")[0]
+                    entity = f"{STATS_ROOT}/{service}/{group}/{name}"
+                    if entity not in self._styled_stats and group == "latency":
+                        self._file.log(entity, rr.SeriesLines(names=list(_LATENCY_NAMES),
+                                                              colors=[PALETTE[c] for c in _LATENCY_COLORS]), static=True)
+                        self._styled_stats.add(entity)
+                    row = np.array([[v for _, v in pairs[i:i + size]]])
+                    self._file.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=row))
+        seen = self._stats_seen.get(service, 0)
+        self._stats_seen[service] = seen + 1
+        if self._live is None or seen % LIVE_STATS_EVERY:
+            return
+        for group, pairs in groups.items():
+            if not pairs:
+                continue
+            entity = f"{STATS_ROOT}/{service}/{group}"
+            names = self._live_stats.setdefault((service, group), [])
+            values = dict(pairs)
+            if any(name not in names for name in values):
+                names += [name for name in values if name not in names]
+                style = rr.SeriesLines(names=list(names))
+                self._live.put("style", lambda e=entity, st=style: self._live.rec.log(e, st, static=True), 0, 0.0)
+            row = np.array([[values.get(name, math.nan) for name in names]])
+            self._live_put("stats", entity, [self._now_cycle], [tick_ns], row)
 
     # -- sending --------------------------------------------------------------------
 
@@ -648,47 +971,122 @@ class RerunTracer:
         values.append(float(value))
         self._pending_rows += 1
 
-    def _rows_at(self, cycle: int, t_ns: int, pairs: tuple[tuple[str, float], ...]) -> None:
-        for entity, value in pairs:
-            self._row(entity, cycle, t_ns, value)
-
-    def _set_now(self, rec) -> None:
-        rec.set_time(SIM_TIME, duration=np.timedelta64(self._now_tick * TICK_NS, "ns"))
-        rec.set_time(CYCLE, sequence=self._now_cycle)
-
-    def _text(self, entity: str, text: str, level: str) -> None:
+    @staticmethod
+    def _indexes(cycles, times_ns, crank=None) -> list:
         import rerun as rr
 
-        for stream in self._streams:
-            self._set_now(stream.rec)
-            stream.rec.log(entity, rr.TextLog(text, level=level))
+        indexes = [rr.TimeColumn(SIM_TIME, duration=np.asarray(times_ns, dtype=np.int64).astype("timedelta64[ns]")),
+                   rr.TimeColumn(CYCLE, sequence=np.asarray(cycles, dtype=np.int64))]
+        if crank is not None:
+            indexes.append(rr.TimeColumn(CRANK, sequence=crank))
+        return indexes
 
-    def _flush(self) -> None:
+    def _live_put(self, kind: str, entity: str, cycles, times_ns, rows: np.ndarray, crank=None) -> None:
+        import rerun as rr
+
+        indexes, columns = self._indexes(cycles, times_ns, crank), rr.Scalars.columns(scalars=rows)
+        self._live.put(kind, lambda: self._live.rec.send_columns(entity, indexes=indexes, columns=columns),
+                       rows.nbytes + len(times_ns) * (24 if crank is not None else 16), float(np.max(times_ns)) * 1e-9)
+
+    def _text(self, entity: str, text: str, level: str, tick: int) -> None:
+        import rerun as rr
+
+        cycles, times = [self._now_cycle], [tick * TICK_NS]
+        if self._file is not None:
+            self._file.send_columns(entity, indexes=self._indexes(cycles, times),
+                                    columns=rr.TextLog.columns(text=[text], level=[level]))
+        if self._live is not None:
+            indexes, columns = self._indexes(cycles, times), rr.TextLog.columns(text=[text], level=[level])
+            self._live.put("text", lambda: self._live.rec.send_columns(entity, indexes=indexes, columns=columns),
+                           len(text), tick * TICK_S)
+
+    def _flush(self, final: bool = False) -> None:
         """Send the buffered frame samples and per-event rows in columns."""
         import rerun as rr
 
         if self._frames:
             ticks, cycles, *values = self._frame_columns()
             self._frames.clear()
-            self._cycle_starts(ticks, cycles)
             self._pending_ticks = 0
-            for stream in self._streams:
-                keep = slice(None) if stream.every_n == 1 else ticks % stream.every_n == 0
-                crank_abs = np.rint((cycles[keep] * 720.0 + values[-1][keep]) * 3.0).astype(np.int64)
-                indexes = [rr.TimeColumn(SIM_TIME, duration=(ticks[keep] * TICK_NS).astype("timedelta64[ns]")),
-                           rr.TimeColumn(CYCLE, sequence=cycles[keep]),
-                           rr.TimeColumn(CRANK, sequence=crank_abs)]
-                for entity, column in zip(_FRAME_SERIES, values):
-                    stream.rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=column[keep]))
+            live_extra = self._live_frame_extras(ticks, cycles) if self._live is not None else None
+            self._cycle_starts(ticks, cycles)
+            if self._file is not None and not self._file_envelope:
+                crank_abs = _crank_timeline(cycles, values[-1])
+                indexes = self._indexes(cycles, ticks * TICK_NS, crank_abs)
+                for series, column in zip(FRAME_SERIES, values):
+                    self._file.send_columns(series.entity, indexes=indexes, columns=rr.Scalars.columns(scalars=column))
+            if self._live is not None or (self._file_envelope and self._file is not None):
+                self._send_envelope(ticks, cycles, np.column_stack(values if live_extra is None
+                                                                   else (*values, *live_extra)), final)
+        elif final and self._carry is not None:
+            self._send_envelope(*self._carry, final=True)
         if self._rows:
             for entity, (cycles, times, values) in self._rows.items():
-                indexes = [rr.TimeColumn(SIM_TIME, duration=np.asarray(times, dtype="timedelta64[ns]")),
-                           rr.TimeColumn(CYCLE, sequence=cycles)]
-                for stream in self._streams:
-                    stream.rec.send_columns(entity, indexes=indexes,
-                                            columns=rr.Scalars.columns(scalars=np.asarray(values)))
+                self._file.send_columns(entity, indexes=self._indexes(cycles, times),
+                                        columns=rr.Scalars.columns(scalars=np.asarray(values)))
             self._rows.clear()
-            self._pending_rows = 0
+        if self._live_rows:
+            for root, (cycles, times, rows) in self._live_rows.items():
+                self._live_put("events", root, cycles, times, np.asarray(rows, dtype=float))
+            self._live_rows.clear()
+        self._pending_rows = 0
+
+    def _live_frame_extras(self, ticks: np.ndarray, cycles: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The reference in force and both solenoid levels at each sample, for the live frame row."""
+        unique = np.unique(cycles)
+        known = sorted(self._refs)
+        ref_of = {}
+        for c in unique.tolist():
+            before = [k for k in known if k <= c]
+            ref_of[c] = self._refs[before[-1]] if before else math.nan
+        ref = np.array([ref_of[c] for c in unique.tolist()])[np.searchsorted(unique, cycles)]
+        levels = []
+        last_tick = int(ticks[-1])
+        for channel in (1, 2):
+            edges = sorted(self._edges[channel])
+            edge_ticks = np.array([t for t, _ in edges], dtype=np.int64)
+            edge_levels = np.array([self._level[channel], *(lv for _, lv in edges)])
+            levels.append(edge_levels[np.searchsorted(edge_ticks, ticks, side="right")])
+            done = [e for e in edges if e[0] <= last_tick]
+            if done:
+                self._level[channel] = done[-1][1]
+            self._edges[channel] = [e for e in edges if e[0] > last_tick]
+        return ref, levels[0], levels[1]
+
+    def _send_envelope(self, ticks, cycles, columns, final: bool) -> None:
+        """Reduce frame columns to their envelope and send it (file, live); hold back an unfinished bucket."""
+        import rerun as rr
+
+        if self._carry is not None:
+            held, self._carry = self._carry, None
+            ticks, cycles, columns = (np.concatenate([a, b]) for a, b in zip(held, (ticks, cycles, columns)))
+        bucket = self._bucket
+        if not final and bucket > 1 and (int(ticks[-1]) + 1) % bucket:
+            keep = ticks // bucket == ticks[-1] // bucket
+            if not keep.all():
+                self._carry = (ticks[keep], cycles[keep], columns[keep])
+                ticks, cycles, columns = ticks[~keep], cycles[~keep], columns[~keep]
+        rows, out = envelope(ticks, columns, bucket)
+        row_ticks, row_cycles = ticks[rows], cycles[rows]
+        if self._file_envelope and self._file is not None:
+            crank_abs = _crank_timeline(row_cycles, columns[rows, len(FRAME_SERIES) - 1])
+            indexes = self._indexes(row_cycles, row_ticks * TICK_NS, crank_abs)
+            for i, series in enumerate(FRAME_SERIES):
+                self._file.send_columns(series.entity, indexes=indexes, columns=rr.Scalars.columns(scalars=out[:, i]))
+        if self._live is not None:  # the live viewer follows sim_time: no crank timeline, fewer bytes
+            self._live_put("frames", FRAME_ROOT, row_cycles, row_ticks * TICK_NS, out)
+
+
+def _crank_timeline(cycles: np.ndarray, crank_deg: np.ndarray) -> np.ndarray:
+    """The absolute crank angle in 1/3° (the ``crank_third_deg`` timeline)."""
+    return np.rint((np.asarray(cycles) * 720.0 + crank_deg) * 3.0).astype(np.int64)
+
+
+def _series_lines(rr, table: tuple[Series, ...], step: bool = False):
+    """Static style of an entity's series: names, colours, min/max aggregation when zoomed out."""
+    kwargs = {"interpolation_mode": "StepAfter"} if step else {}
+    return rr.SeriesLines(names=[s.label for s in table], colors=[PALETTE[s.color] for s in table],
+                          aggregation_policy="MinMax", **kwargs)
 
 
 def _path_part(name: object) -> str:
@@ -701,5 +1099,6 @@ def _number(value: object) -> float:
     return float(value) if isinstance(value, (bool, int, float)) else math.nan
 
 
-__all__ = ["APPLICATION_ID", "CYCLE", "NULL_TRACER", "NullTracer", "RerunSinks", "RerunTracer", "SIM_TIME",
-           "Tracer", "blueprint", "has_display"]
+__all__ = ["APPLICATION_ID", "CYCLE", "ENVELOPE_BUCKET_TICKS", "LIVE_ENTITIES", "NULL_TRACER", "NullTracer",
+           "PLOTS", "RerunSinks", "RerunTracer", "SIM_TIME", "Series", "Tracer", "blueprint", "envelope",
+           "has_display", "web_viewer_address"]
