@@ -578,7 +578,7 @@ def test_a_stalled_viewer_loses_frames_and_never_holds_up_the_bridge(tmp_path):
     saver, url, _ = _rerun_saving(tmp_path, "stalled")
     rec = rr.RecordingStream("valvebench-stall-test")
     rec.set_sinks(rr.GrpcSink(url))
-    sender = _LiveSender(rec, max_items=8)
+    sender = _LiveSender(lambda: rec, max_items=8)
     count = [0]
     slowest = [0.0]
 

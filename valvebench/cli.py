@@ -197,9 +197,16 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Plant, CPU2 and CPU1 listen on loopback at this port and the next two.")
 @click.option("--viewer/--no-viewer", default=True, show_default=True,
               help="Start the Rerun viewer bridge: the native viewer with a display, else the web viewer.")
+@click.option("--web", is_flag=True, help="Serve the web viewer even with a display, and open it in the browser.")
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also record the bench to this .rrd file.")
+              help="Also record the bench to this .rrd file (1 ms min/max envelopes of the 40 µs traces, "
+                   "about 0.1 MB per second; --rrd-full-rate keeps every sample, 3 MB per second).")
+@click.option("--rrd-full-rate", is_flag=True, help="The --rrd file keeps every 40 µs sample.")
+@click.option("--bind", default="127.0.0.1", show_default=True,
+              help="Address the viewer's ports listen on (0.0.0.0: every interface).")
 @click.option("--web-port", type=click.IntRange(1, 65534), default=9090, show_default=True)
+@click.option("--grpc-port", type=click.IntRange(1, 65534), default=9876, show_default=True,
+              help="Port the viewer reads the live stream from.")
 @click.option("--poll-idle/--no-poll-idle", default=True, show_default=True,
               help="Realtime: while the bench runs, idle cores poll instead of halting (PM QoS; needs root). "
                    "On a VM this keeps the host from waking the bench's core late; it costs the cores' "
@@ -208,11 +215,13 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
                    "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
-       rrd_path: Path | None, web_port: int, poll_idle: bool, placement: str) -> None:
+       web: bool, rrd_path: Path | None, rrd_full_rate: bool, bind: str, web_port: int, grpc_port: int,
+       poll_idle: bool, placement: str) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
     from valvebench.operator import carry_status, gather_status, open_operator
+    from valvebench.rerun_adapter import has_display
     from valvebench.zenoh_run import start_bench
 
     try:
@@ -233,28 +242,29 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
+    address = None
     if viewer:
-        from valvebench.rerun_adapter import has_display
-        from valvebench.zenoh_run import start_viewer
-
-        sink = ["--spawn"] if has_display() else ["--serve-web", "--web-port", str(web_port)]
-        if rrd_path is not None:
-            sink += ["--rrd", str(rrd_path)]
-        start_viewer(bench, bench_id, sink, str(log_dir))
-        if "--serve-web" in sink:
-            click.echo(f"Rerun web viewer: http://localhost:{web_port} (no display here)", err=True)
+        address = _start_viewer_bridge(bench, bench_id, log_dir, web, rrd_path, rrd_full_rate, bind, web_port,
+                                       grpc_port)
     bus = open_operator(bench_id, bench.endpoints)
     code = 0
     shown = None
+    viewer_told = None
     status_out = True  # until writing the status line fails (stderr closed: `up 2>&1 | head`)
     try:
         while not stopping["now"]:
             dead = bench.dead()
-            if dead:
+            if [name for name in dead if name != "viewer"]:
                 _echo_quietly(f"\nerror: {', '.join(dead)} exited; see {log_dir}")
                 code = 1
                 break
             shown = carry_status(shown, gather_status(bus, 0.5))
+            news = _viewer_news(bench, shown, log_dir, address)
+            if news and news != viewer_told:  # told once: the address when it serves, a viewer that fails or is
+                viewer_told = news            # closed (the bench goes on)
+                _echo_quietly(f"\n{news}")
+                if news.startswith("Rerun web viewer: ") and has_display():
+                    _open_browser(address)
             if status_out:  # the bench runs on without it; `valvebench status` still shows it
                 status_out = _echo_quietly("\r" + _status_line(shown) + "   ", nl=False)
     except KeyboardInterrupt:
@@ -265,6 +275,59 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
         bench.stop()
         _echo_quietly("\nstopped")
     sys.exit(code)
+
+
+def _start_viewer_bridge(bench, bench_id: str, log_dir: Path, web: bool, rrd_path: Path | None, rrd_full_rate: bool,
+                         bind: str, web_port: int, grpc_port: int) -> str | None:
+    """Start the viewer bridge; return the address that will show the live bench in a browser (web viewer)."""
+    from valvebench.rerun_adapter import has_display, web_viewer_address
+    from valvebench.zenoh_run import start_viewer
+
+    serve_web = web or not has_display()
+    sink = ["--serve-web", "--web-port", str(web_port)] if serve_web else ["--spawn"]
+    sink += ["--bind", bind, "--grpc-port", str(grpc_port)]
+    if rrd_path is not None:
+        sink += ["--rrd", str(rrd_path)] + (["--rrd-full-rate"] if rrd_full_rate else [])
+    start_viewer(bench, bench_id, sink, str(log_dir))
+    if not serve_web:
+        click.echo("Rerun viewer: the native viewer opens in a window (--web serves the web viewer instead)", err=True)
+        return None
+    return web_viewer_address(bind, web_port, grpc_port)
+
+
+def _open_browser(address: str) -> bool:
+    """Open ``address`` in a graphical browser if there is one; never raises, never waits for it."""
+    import threading
+    import webbrowser
+
+    try:
+        browser = webbrowser.get()
+    except Exception:  # noqa: BLE001 - no browser: the address is printed anyway
+        return False
+    if getattr(browser, "name", "") in ("www-browser", "lynx", "w3m", "links", "elinks"):
+        return False  # a text browser would take over the terminal of the status line
+    threading.Thread(target=lambda: _quietly(browser.open, address), daemon=True).start()
+    return True
+
+
+def _quietly(call, *args) -> None:
+    try:
+        call(*args)
+    except Exception:  # noqa: BLE001
+        pass
+
+
+def _viewer_news(bench, status: dict, log_dir: Path, address: str | None) -> str | None:
+    """What to tell the user about the viewer: its address once it serves, or that it failed or went away."""
+    process = bench.processes.get("viewer")
+    if process is not None and process.poll() is not None:
+        return f"viewer bridge exited (code {process.returncode}); the bench runs on; see {log_dir / 'viewer.log'}"
+    state = status.get("stats", {}).get("viewer", {}).get("values", {}).get("live_viewer")
+    if isinstance(state, str) and state.startswith(("failed", "exited")):
+        return f"Rerun viewer {state}; the bench runs on; see {log_dir / 'viewer.log'}"
+    if state == "web" and address is not None:
+        return f"Rerun web viewer: {address}"
+    return None
 
 
 def _echo_quietly(text: str, nl: bool = True) -> bool:
@@ -317,6 +380,13 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
         click.echo(f"  {service}: {counters}" + (f"\n    {lat}" if lat else ""))
     if "last_event" in st:
         click.echo("  " + _status_line(st))
+    viewer = st["stats"].get("viewer", {}).get("values", {})
+    if viewer:
+        where = f" at {viewer['web_address']}" if viewer.get("web_address") else ""
+        rate = (f"; live {viewer.get('live_kB_s', 0):g} kB/s in {viewer.get('live_msgs_s', 0):g} messages/s, "
+                f"{viewer.get('live_queue_s', 0):g} s queued"
+                if "live_kB_s" in viewer and viewer.get("live_viewer") in ("web", "native") else "")
+        click.echo(f"  Rerun viewer: {viewer.get('live_viewer', '?')}{where}{rate}")
 
 
 def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: float | None, ramp: str | None,

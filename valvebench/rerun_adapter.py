@@ -474,8 +474,11 @@ class _LiveSender:
     left, its oldest item): the viewer loses frames of the picture, the bench loses nothing.
     """
 
-    def __init__(self, rec, max_items: int = LIVE_QUEUE_ITEMS) -> None:
-        self.rec = rec
+    def __init__(self, connect, max_items: int = LIVE_QUEUE_ITEMS) -> None:
+        self._connect = connect
+        self.rec = None
+        """The live recording stream, made by ``connect()`` on the sender's thread (the SDK's
+        ``set_sinks`` waits for a gRPC server that does not answer)."""
         self.max_items = max_items
         self._items: collections.deque = collections.deque()
         self._cond = threading.Condition()
@@ -508,6 +511,12 @@ class _LiveSender:
             return len(self._items), max(newest - self.newest_sent_s, 0.0)
 
     def _run(self) -> None:
+        try:
+            self.rec = self._connect()
+        except Exception:  # noqa: BLE001 - no live viewer; the bridge goes on
+            log.exception("live viewer: could not connect")
+            self.abandon()
+            return
         while True:
             with self._cond:
                 while not self._items and not self._closing:
@@ -532,8 +541,8 @@ class _LiveSender:
             self._closing = True
             self._cond.notify()
         self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            return False  # stuck in the SDK on a viewer that stopped reading; the thread dies with the process
+        if self._thread.is_alive() or self.rec is None:
+            return self.rec is not None  # stuck in the SDK on a viewer that stopped reading: dies with the process
         try:
             self.rec.flush(timeout_sec=timeout_s)
             self.rec.disconnect()
@@ -599,11 +608,16 @@ class RerunTracer:
             self._file_styles(self._file)
         self._live: _LiveSender | None = None
         if sinks.live_url is not None:
-            rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-            rec.set_sinks(rr.GrpcSink(sinks.live_url), default_blueprint=blueprint(live=True, stats=sinks.bench_stats))
-            rec.send_recording_name(recording_name)
-            self._live_styles(rec)
-            self._live = _LiveSender(rec)
+            live_blueprint = blueprint(live=True, stats=sinks.bench_stats)
+
+            def connect():
+                rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+                rec.set_sinks(rr.GrpcSink(sinks.live_url), default_blueprint=live_blueprint)
+                rec.send_recording_name(recording_name)
+                self._live_styles(rec)
+                return rec
+
+            self._live = _LiveSender(connect)
         self._closed = False
         # where the current run sits on the recorded timelines (begin_run shifts it)
         self._tick_offset = 0
