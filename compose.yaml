@@ -1,4 +1,5 @@
-# A virtual valve bench: `docker compose up`, then open http://localhost:9090 (Rerun web viewer).
+# A virtual valve bench: `docker compose up`, then open the address the viewer prints,
+# http://localhost:9090/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A9876%2Fproxy (Rerun's web viewer on the live bench).
 # Every service connects to the Zenoh router by its service name; nothing assumes one host.
 
 x-service: &service
@@ -57,11 +58,13 @@ services:
       <<: *realtime_env
       VALVEBENCH_RT_PRIORITY: "30"
 
-  # the Rerun web viewer: open http://localhost:9090 (ports published 1:1, the viewer's address uses localhost)
+  # the Rerun web viewer; its servers listen on every interface of the container (outside one they keep to
+  # loopback) so that the published ports reach them; ports 1:1, as the printed address names them on localhost
   viewer:
     <<: *service
     entrypoint: ["python", "-m", "valvebench.viewer"]
-    command: ["--serve-web", "--web-port", "9090", "--grpc-port", "9876", "--rrd", "/data/bench.rrd"]
+    command: ["--serve-web", "--bind", "0.0.0.0", "--web-port", "9090", "--grpc-port", "9876",
+              "--rrd", "/data/bench.rrd"]
     ports: ["9090:9090", "9876:9876"]
     volumes: ["./runs:/data"]
 

@@ -236,3 +236,18 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
         assert {"plant", "cpu2", "cpu1", "viewer"} <= set(up.status()["alive"])
     finally:
         assert up.stop() == 0
+
+
+def test_compose_asks_the_viewer_for_every_interface_and_publishes_its_ports_one_to_one():
+    """In a container the published ports reach the container's interface, not its loopback."""
+    from test_deployment import compose_config
+
+    from valvebench import viewer
+
+    svc = compose_config()["services"]["viewer"]
+    assert svc["entrypoint"] == ["python", "-m", "valvebench.viewer"]
+    context = viewer.main.make_context("viewer", list(svc["command"]))  # the bridge takes these options
+    assert context.params["serve_web"] and context.params["bind"] == "0.0.0.0"
+    ports = {(str(p["published"]), str(p["target"])) for p in svc["ports"]}
+    web, grpc = str(context.params["web_port"]), str(context.params["grpc_port"])
+    assert ports == {(web, web), (grpc, grpc)}  # the printed address names the same ports on localhost
