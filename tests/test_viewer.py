@@ -24,7 +24,7 @@ from common.bus import LocalNetwork
 from common.messages import Ack, EventCommand, Frame, Header, Injection
 from common.scenario import parse_scenario
 from common.timebase import TICK_NS
-from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, ESTIMATES_ROOT,
+from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT,
                                       FRAME_ROOT, FRAME_SERIES, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S, LIVE_FAST_WINDOW_S,
                                       NULL_TRACER, PLOTS,
                                       SIM_TIME, SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope)
@@ -141,7 +141,7 @@ class StoredBlueprint:
             if "ViewBlueprint:display_name" not in view or view.get("ViewBlueprint:class_identifier") != ["TimeSeries"]:
                 continue
             props = {"contents": {q.lstrip("/") for q in by_path[f"{path}/ViewContents"].get("ViewContents:query", [])},
-                     "link": by_path.get(f"{path}/TimeAxis", {}).get("TimeAxis:link"),
+                     "x": by_path.get(f"{path}/TimeAxis", {}),
                      "legend": by_path.get(f"{path}/PlotLegend", {}),
                      "time_ranges": by_path.get(f"{path}/VisibleTimeRanges", {}).get("VisibleTimeRanges:ranges"),
                      "visible": {}}
@@ -204,7 +204,7 @@ def test_every_series_tells_its_peaks_zoomed_out_and_every_plot_has_its_own_rang
     for key, plot in PLOTS.items():
         view = bp.views[plot.name]
         assert view["contents"] == {s.entity for s in plot.series}, key
-        assert view.get("link") == [rr.blueprint.components.LinkAxis.LinkToGlobal.value], key  # aligned time axes
+        assert "TimeAxis:view_range" in view["x"] and "TimeAxis:link" not in view["x"], key  # each view: the whole run
         if plot.y is None:
             continue
         low, high = view["range"]
@@ -467,19 +467,19 @@ def live_recorded(tmp_path_factory):
             "result": result}
 
 
-def test_the_live_stream_is_one_row_per_topic_and_few_messages(live_recorded):
+def test_the_live_stream_is_two_entities_of_few_rows_in_few_messages(live_recorded):
     live, sent = live_recorded["live"], live_recorded["sent_after"]
     for root, table in LIVE_ENTITIES.items():
         widths = {len(row) for row in live.column(root, "Scalars:scalars").to_pylist()}
         assert widths == {len(table)}, root
     sim_s = CYCLES * 0.1
     messages = sum(len(b) for b in live.batches.values())
-    # four per half second of the bench (frames, estimates, truth, command), plus the markers: what the web
-    # viewer keeps up with; one message per quantity was about 300 a second and it fell ever further behind
-    assert messages <= 4 * sim_s / 0.5 + 10, messages
+    # two per half second of the bench (the frame grid, the events), plus the markers and statistics: what
+    # the web viewer keeps up with; one message per quantity was about 300 a second and it fell ever behind
+    assert messages <= 2 * sim_s / 0.5 + 6, messages
     assert messages <= sent["live_messages"] <= messages + 1  # and the style of the statistics' entity
     assert sent["live_dropped_frames"] == sent["live_dropped_other"] == 0
-    assert not any(e.startswith(("plant/frame/", "cpu2/estimates/")) for e in live.batches)
+    assert set(live.batches) == {FRAME_ROOT, EVENT_ROOT, "stats/cpu2/latency", "operator/run"}
 
 
 def test_the_live_envelope_keeps_every_peak_and_the_references_and_edges(live_recorded):
@@ -501,11 +501,15 @@ def test_the_live_envelope_keeps_every_peak_and_the_references_and_edges(live_re
         _, e_cycle, e_level = file.scalars(f"cpu2/schedule/sol{channel}")
         for c in range(2, CYCLES - 1):  # on and off in every cycle with its edges
             assert set(level[cycle == c].tolist()) == {0.0, 1.0}, (channel, c)
-    est_t, est_cycle, est = _rows(live, ESTIMATES_ROOT)
-    assert sorted(est_cycle.tolist()) == sorted(file.by_cycle("cpu2/estimates/lift"))
-    zeta = [s.entity for s in ESTIMATE_SERIES].index("cpu2/estimates/zeta_close_hat")
-    assert dict(zip(est_cycle.tolist(), est[:, zeta].tolist())) == pytest.approx(
-        file.by_cycle("cpu2/estimates/zeta_close_hat"))
+    _, event_cycle, events = _rows(live, EVENT_ROOT)
+    assert sorted(event_cycle.tolist()) == sorted(file.by_cycle("cpu2/estimates/lift"))  # a row per cycle
+    columns = [s.entity for s in LIVE_ENTITIES[EVENT_ROOT]]
+    for entity in ("cpu2/estimates/zeta_close_hat", "plant/truth/zeta_close", "cpu1/command/lag/integral",
+                   "cpu2/estimates/delta1_hat", "plant/truth/oil_temp"):
+        got = dict(zip(event_cycle.tolist(), events[:, columns.index(entity)].tolist()))
+        assert got == pytest.approx(file.by_cycle(entity), nan_ok=True), entity
+    reference = events[:, len(columns) - 1]  # the command's reference, last
+    assert dict(zip(event_cycle.tolist(), reference.tolist())) == pytest.approx(file_ref, nan_ok=True)
     assert live.column("stats/cpu2/latency", "Scalars:scalars").to_pylist() == [[0.1, 0.2, 0.3]]
 
 
@@ -523,11 +527,11 @@ def test_the_live_blueprint_follows_the_newest_data_and_names_its_series(live_re
                                                                       "end": 0}}]  # the last second, up to the cursor
     lift = next(v for name, v in bp.views.items() if name.startswith(PLOTS["lift"].name))
     assert lift["time_ranges"][0]["range"] == {"start": -int(LIVE_EVENT_WINDOW_S * 1e9), "end": 0}
-    assert [s for s, v in zip(LIVE_ENTITIES[ESTIMATES_ROOT], lift["visible"][ESTIMATES_ROOT]) if v] == \
-        [s for s in PLOTS["lift"].series if s.live == ESTIMATES_ROOT]
+    assert lift["contents"] == {EVENT_ROOT}
+    assert [s for s, v in zip(LIVE_ENTITIES[EVENT_ROOT], lift["visible"][EVENT_ROOT]) if v] == list(PLOTS["lift"].series)
     styles = live_recorded["live"].styles()
     assert styles[FRAME_ROOT]["SeriesLines:names"] == [s.label for s in LIVE_ENTITIES[FRAME_ROOT]]
-    assert styles[ESTIMATES_ROOT]["SeriesLines:aggregation_policy"] == [rr.components.AggregationPolicy.MinMax.value]
+    assert styles[EVENT_ROOT]["SeriesLines:aggregation_policy"] == [rr.components.AggregationPolicy.MinMax.value]
 
 
 def _rows(rec: _Recording, entity: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -81,6 +81,8 @@ ESTIMATES_ROOT = TOPICS["estimates"].suffix
 COMMAND_ROOT = TOPICS["command"].suffix
 OPERATOR_ROOT = "operator"
 STATS_ROOT = "stats"
+EVENT_ROOT = "event"
+"""Live layout: one row per engine cycle with its estimates, truth and command."""
 
 REF_LIFT = f"{COMMAND_ROOT}/ref_lift"
 """File layout: the lift reference in force, stepped at every cycle start seen in the frames."""
@@ -99,8 +101,8 @@ LIVE_QUEUE_ITEMS = 48
 """Sends the live queue holds (about 3 s of the bench) before it drops the oldest frames."""
 LIVE_STATS_EVERY = 5
 """The live viewer gets every 5th statistics map of a service (each service sends one a second)."""
-SERVER_MEMORY_LIMIT = "1MiB"
-"""History the live viewer's gRPC server keeps for a browser that connects late (about a minute
+SERVER_MEMORY_LIMIT = "512KiB"
+"""History the live viewer's gRPC server keeps for a browser that connects late (about five seconds
 of the live stream); a late viewer gets the newest first."""
 VIEWER_MEMORY_LIMIT = "1GiB"
 """Memory limit of a spawned native viewer (it drops the oldest data beyond it; Rerun's web
@@ -144,13 +146,13 @@ class Series:
     step: bool = False
 
 
-def _series(root: str, *specs: tuple[str, str, str]) -> tuple[Series, ...]:
-    return tuple(Series(f"{root}/{name}", label, color, root) for name, label, color in specs)
+def _series(root: str, *specs: tuple[str, str, str], live: str = EVENT_ROOT) -> tuple[Series, ...]:
+    return tuple(Series(f"{root}/{name}", label, color, live) for name, label, color in specs)
 
 
 FRAME_SERIES = _series(
     FRAME_ROOT, ("lift", "lift [mm]", "blue"), ("coil1", "coil 1 [A]", "orange"), ("coil2", "coil 2 [A]", "green"),
-    ("supply", "supply pressure [kPa]", "purple"), ("crank", "crank angle [deg]", "brown"))
+    ("supply", "supply pressure [kPa]", "purple"), ("crank", "crank angle [deg]", "brown"), live=FRAME_ROOT)
 """The 40 µs traces of `Frame`, in the order of `_frame_columns`."""
 REF_HELD = Series(REF_LIFT, "lift reference [mm]", "red", FRAME_ROOT, step=True)
 """The reference in force at each sample (live: a series of the frame grid)."""
@@ -179,16 +181,23 @@ COMMAND_SERIES = _series(
     ("lag/integral", "I part [ms]", "purple"), ("closed_loop", "closed loop (0/1)", "grey"),
     ("sol1_on", "solenoid 1 on [deg]", "orange"), ("sol1_off", "solenoid 1 off [deg]", "green"))
 """Per-event values of `EventCommand`, in the order of `_command_values`."""
-REF_EVENT = Series(REF_LIFT, "lift reference [mm]", "red", COMMAND_ROOT, step=True)
+REF_EVENT = Series(REF_LIFT, "lift reference [mm]", "red", EVENT_ROOT, step=True)
 """The reference of each command (live: a series of the command row; file: `REF_LIFT`)."""
 
 LIVE_ENTITIES: dict[str, tuple[Series, ...]] = {
     FRAME_ROOT: (*FRAME_SERIES, REF_HELD, *SOLENOID_SERIES),
-    ESTIMATES_ROOT: ESTIMATE_SERIES,
-    TRUTH_ROOT: TRUTH_SERIES,
-    COMMAND_ROOT: (*COMMAND_SERIES, REF_EVENT),
+    EVENT_ROOT: (*ESTIMATE_SERIES, *TRUTH_SERIES, *COMMAND_SERIES, REF_EVENT),
 }
-"""Live layout: each entity and its series, in the column order of its rows."""
+"""Live layout: each entity and its series, in the column order of its rows. The frame grid
+holds the 40 µs traces with the reference and solenoid commands in force at each sample; an
+event row holds one cycle's estimates, truth and command (at the time of its estimates)."""
+_EVENT_PARTS = {ESTIMATES_ROOT: (0, len(ESTIMATE_SERIES)),
+                TRUTH_ROOT: (len(ESTIMATE_SERIES), len(ESTIMATE_SERIES) + len(TRUTH_SERIES)),
+                COMMAND_ROOT: (len(ESTIMATE_SERIES) + len(TRUTH_SERIES), len(LIVE_ENTITIES[EVENT_ROOT]))}
+"""Where each message's values sit in an event row."""
+_EVENT_TABLES = {ESTIMATES_ROOT: ESTIMATE_SERIES, TRUTH_ROOT: TRUTH_SERIES, COMMAND_ROOT: COMMAND_SERIES}
+_EVENT_WAIT_CYCLES = 2
+"""An event row is sent once its three parts have come, or two cycles later with what has."""
 
 _STATS_GROUPS = ("latency", "counters", "values")
 _LATENCY_NAMES = ("p50 [ms]", "p99 [ms]", "max [ms]")
@@ -345,16 +354,17 @@ def blueprint(live: bool = False, stats: bool = False):
     ----------
     live : bool
         The live layout (entities per topic, windows that follow the newest data) rather
-        than the file layout (entities per quantity, the whole run, linked time axes).
+        than the file layout (entities per quantity, every view on the whole run).
     stats : bool
         Add the stats tab (only a live bench has statistics).
 
     Returns
     -------
     rerun.blueprint.Blueprint
-        Tabs: overview (valve lift and reference; lift per event; oil temperature;
-        operator log), coils, per event, identification, delays, timing, oil & supply,
-        operator log, and with ``stats`` the services' statistics.
+        Tabs: overview (valve lift and reference; lift per event; closing damping; oil
+        temperature; operator log); in a file coils, per event, identification, delays,
+        timing, oil & supply, operator log; live coils and control only (a viewer takes in
+        the whole blueprint before it shows any data); with ``stats`` the services' statistics.
     """
     import rerun as rr
     import rerun.blueprint as rrb
@@ -364,8 +374,10 @@ def blueprint(live: bool = False, stats: bool = False):
         kwargs = {}
         if plot.y is not None:
             kwargs["axis_y"] = rrb.ScalarAxis(range=plot.y, zoom_lock=False)
-        if not live:
-            kwargs["axis_x"] = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+        if not live:  # the whole run, in every view alike (linking them to the global range would open on a
+            #           minute around the cursor, hiding the run)
+            kwargs["axis_x"] = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                                     end=rrb.TimeRangeBoundary.infinite()))
             return rrb.TimeSeriesView(name=plot.name, origin="/", contents=[s.entity for s in plot.series],
                                       plot_legend=rrb.PlotLegend(plot.legend), **kwargs)
         window = LIVE_FAST_WINDOW_S if plot.fast else LIVE_EVENT_WINDOW_S
@@ -381,26 +393,34 @@ def blueprint(live: bool = False, stats: bool = False):
         return rrb.TimeSeriesView(name=title, origin="/", contents=[f"/{r}" for r in roots], overrides=overrides,
                                   plot_legend=rrb.PlotLegend(visible=False), **kwargs)
 
-    operator_log = rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT)
-    tabs = [
-        rrb.Vertical(view("valve"),
-                     rrb.Horizontal(view("lift"), view("zeta_c"), column_shares=[3, 2]),
-                     rrb.Horizontal(view("oil"), rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT),
-                                    column_shares=[2, 3]),
-                     row_shares=[3, 2, 2], name="overview"),
-        rrb.Vertical(view("valve"), view("coils"), view("edges"), view("crank"), row_shares=[3, 3, 2, 2],
-                     name="coils"),
-        rrb.Vertical(view("lift"), view("error"), view("lag"), name="per event"),
-        rrb.Vertical(view("zeta_o"), view("zeta_c"), view("converged"), row_shares=[2, 2, 1], name="identification"),
-        rrb.Vertical(view("delta1"), view("delta2"), view("delta1_off"), name="delays"),
-        rrb.Grid(view("open"), view("close"), view("angles"), view("seat"), grid_columns=2, name="timing"),
-        rrb.Vertical(view("oil"), view("supply"), view("rpm"), name="oil & supply"),
-        operator_log,
-    ]
+    overview = rrb.Vertical(view("valve"),
+                            rrb.Horizontal(view("lift"), view("zeta_c"), column_shares=[3, 2]),
+                            rrb.Horizontal(view("oil"), rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT),
+                                           column_shares=[2, 3]),
+                            row_shares=[3, 2, 2], name="overview")
+    if live:
+        # every view is six or seven blueprint messages, all taken in before the first frame of data is
+        # shown: the detail tabs of a file (147 messages) kept a slow viewer on its welcome screen for a minute
+        tabs = [overview,
+                rrb.Vertical(view("coils"), view("edges"), row_shares=[3, 2], name="coils"),
+                rrb.Vertical(view("error"), view("lag"), name="control")]
+    else:
+        tabs = [overview,
+                rrb.Vertical(view("valve"), view("coils"), view("edges"), view("crank"), row_shares=[3, 3, 2, 2],
+                             name="coils"),
+                rrb.Vertical(view("lift"), view("error"), view("lag"), name="per event"),
+                rrb.Vertical(view("zeta_o"), view("zeta_c"), view("converged"), row_shares=[2, 2, 1],
+                             name="identification"),
+                rrb.Vertical(view("delta1"), view("delta2"), view("delta1_off"), name="delays"),
+                rrb.Grid(view("open"), view("close"), view("angles"), view("seat"), grid_columns=2, name="timing"),
+                rrb.Vertical(view("oil"), view("supply"), view("rpm"), name="oil & supply"),
+                rrb.TextLogView(name="operator log", origin=OPERATOR_ROOT)]
     if stats:
-        tabs.append(rrb.Grid(*(rrb.TimeSeriesView(name=f"{service}: {'data rate and backlog' if service == 'viewer' else 'latency'}",
-                                                  origin=f"{STATS_ROOT}/{service}/{'values' if service == 'viewer' else 'latency'}")
-                               for service in STAT_SERVICES), grid_columns=2, name="stats"))
+        tabs.append(rrb.Horizontal(rrb.TimeSeriesView(name="latency of the services", origin=STATS_ROOT,
+                                                      contents=[f"{STATS_ROOT}/{s}/latency/**" for s in STAT_SERVICES
+                                                                if s != "viewer"]),
+                                   rrb.TimeSeriesView(name="viewer bridge: data rate and backlog",
+                                                      origin=f"{STATS_ROOT}/viewer/values"), name="stats"))
     panel = rrb.TimePanel(timeline=SIM_TIME, state="collapsed", play_state="following" if live else None)
     return rrb.Blueprint(rrb.Tabs(*tabs, name="valvebench"), panel, collapse_panels=True)
 
@@ -635,8 +655,8 @@ class RerunTracer:
         # file layout: per-event rows waiting, entity → (cycles, times in ns, values)
         self._rows: dict[str, tuple[list[int], list[int], list[float]]] = {}
         self._pending_rows = 0
-        # live layout: per-event rows waiting, root → (cycles, times in ns, value tuples)
-        self._live_rows: dict[str, tuple[list[int], list[int], list[tuple[float, ...]]]] = {}
+        # live layout: event rows being filled, cycle → (time in ns, values, parts come)
+        self._live_events: dict[int, tuple[int, np.ndarray, set[str]]] = {}
         # live layout: solenoid edges not yet drawn, and each solenoid's level before them
         self._edges: dict[int, list[tuple[int, float]]] = {1: [], 2: []}
         self._level = {1: 0.0, 2: 0.0}
@@ -843,7 +863,7 @@ class RerunTracer:
             self._row(REF_LIFT, cycle, self._cycle_start_ns[cycle], cmd.ref_lift_m * 1e3)
         values = (cmd.lift_error_m * 1e3, cmd.lag_s * 1e3, cmd.lag_ff_s * 1e3, cmd.lag_p_s * 1e3, cmd.lag_i_s * 1e3,
                   float(cmd.closed_loop), cmd.sol1_on_deg, cmd.sol1_off_deg)
-        self._event_rows(COMMAND_SERIES, cycle, t_ns, values, (*values, cmd.ref_lift_m * 1e3))
+        self._event_rows(COMMAND_ROOT, cycle, t_ns, values, (*values, cmd.ref_lift_m * 1e3))
 
     def _on_estimates(self, est: EventEstimates) -> None:
         t_ns, cycle = self._event_time(est.header.sample_t_ns, est.cycle)
@@ -851,26 +871,29 @@ class RerunTracer:
                   est.zeta_close_hat, float(est.zeta_open_converged), float(est.zeta_close_converged),
                   est.delta1_hat_s * 1e3, est.delta2_hat_s * 1e3, est.delta1_off_hat_s * 1e3, est.supply_pa * 1e-3,
                   float(est.valid))
-        self._event_rows(ESTIMATE_SERIES, cycle, t_ns, values)
+        self._event_rows(ESTIMATES_ROOT, cycle, t_ns, values)
 
     def _on_truth(self, tru: GroundTruth) -> None:
         t_ns, cycle = self._event_time(tru.header.sample_t_ns, tru.cycle)
         values = (tru.lift_m * 1e3, tru.area_m_s * 1e6, tru.open_s * 1e3, tru.close_s * 1e3, tru.seat_speed_m_s,
                   tru.zeta_open, tru.zeta_close, tru.delta1_s * 1e3, tru.delta2_s * 1e3, tru.delta1_off_s * 1e3,
                   tru.oil_temp_c, tru.supply_pa * 1e-3, tru.rpm, float(tru.interlock_trips))
-        self._event_rows(TRUTH_SERIES, cycle, t_ns, values)
+        self._event_rows(TRUTH_ROOT, cycle, t_ns, values)
 
-    def _event_rows(self, table: tuple[Series, ...], cycle: int, t_ns: int, values: tuple[float, ...],
+    def _event_rows(self, root: str, cycle: int, t_ns: int, values: tuple[float, ...],
                     live_values: tuple[float, ...] | None = None) -> None:
-        """One event's values: a row per quantity for the file, one row of all of them for the live viewer."""
+        """One message's values (``root``: its topic): a row per quantity for the file, its part of the
+        cycle's row for the live viewer."""
         if self._file is not None:
-            for series, value in zip(table, values):
+            for series, value in zip(_EVENT_TABLES[root], values):
                 self._row(series.entity, cycle, t_ns, value)
         if self._live is not None:
-            cycles, times, rows = self._live_rows.setdefault(table[0].live, ([], [], []))
-            cycles.append(cycle)
-            times.append(t_ns)
-            rows.append(live_values or values)
+            first, last = _EVENT_PARTS[root]
+            when, row, parts = self._live_events.get(cycle) or (t_ns, np.full(len(LIVE_ENTITIES[EVENT_ROOT]), np.nan),
+                                                              set())
+            row[first:last] = live_values or values
+            parts.add(root)
+            self._live_events[cycle] = (t_ns if root == ESTIMATES_ROOT else when, row, parts)
             self._pending_rows += 1
 
     def _on_schedule(self, sched: SolenoidSchedule) -> None:
@@ -964,8 +987,8 @@ class RerunTracer:
         if self._live is None or seen % LIVE_STATS_EVERY:
             return
         for group, pairs in groups.items():
-            if not pairs:
-                continue
+            if not pairs or group != ("values" if service == "viewer" else "latency"):
+                continue  # live: what the stats tab shows (counters and the rest: valvebench status)
             entity = f"{STATS_ROOT}/{service}/{group}"
             names = self._live_stats.setdefault((service, group), [])
             values = dict(pairs)
@@ -1039,10 +1062,13 @@ class RerunTracer:
                 self._file.send_columns(entity, indexes=self._indexes(cycles, times),
                                         columns=rr.Scalars.columns(scalars=np.asarray(values)))
             self._rows.clear()
-        if self._live_rows:
-            for root, (cycles, times, rows) in self._live_rows.items():
-                self._live_put("events", root, cycles, times, np.asarray(rows, dtype=float))
-            self._live_rows.clear()
+        if self._live_events:
+            newest = max(self._live_events)
+            ready = sorted(c for c, (_, _, parts) in self._live_events.items()
+                           if final or len(parts) == len(_EVENT_PARTS) or c <= newest - _EVENT_WAIT_CYCLES)
+            if ready:
+                rows = [self._live_events.pop(c) for c in ready]
+                self._live_put("events", EVENT_ROOT, ready, [t for t, _, _ in rows], np.stack([r for _, r, _ in rows]))
         self._pending_rows = 0
 
     def _live_frame_extras(self, ticks: np.ndarray, cycles: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -1113,6 +1139,6 @@ def _number(value: object) -> float:
     return float(value) if isinstance(value, (bool, int, float)) else math.nan
 
 
-__all__ = ["APPLICATION_ID", "CYCLE", "ENVELOPE_BUCKET_TICKS", "LIVE_ENTITIES", "NULL_TRACER", "NullTracer",
+__all__ = ["APPLICATION_ID", "CYCLE", "ENVELOPE_BUCKET_TICKS", "EVENT_ROOT", "LIVE_ENTITIES", "NULL_TRACER", "NullTracer",
            "PLOTS", "RerunSinks", "RerunTracer", "SIM_TIME", "Series", "Tracer", "blueprint", "envelope",
            "has_display", "web_viewer_address"]
