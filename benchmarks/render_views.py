@@ -158,12 +158,16 @@ def _suptitle(fig, rec: Recording, views: tuple[str, ...], detail: str) -> None:
 
 
 def _save(fig, path: Path, dpi: int) -> Path:
-    """Write ``fig`` as a 256-colour PNG (line plots lose nothing visible; the file shrinks about 3×)."""
+    """Write ``fig`` as a 256-colour PNG."""
     buffer = io.BytesIO()
     fig.savefig(buffer, dpi=dpi)
     plt.close(fig)
-    image = Image.open(buffer).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-    image.save(path, optimize=True)
+    return write_png(Image.open(buffer), path)
+
+
+def write_png(image: Image.Image, path: Path) -> Path:
+    """Write ``image`` as a 256-colour PNG (line plots lose nothing visible; the file shrinks about 3×)."""
+    image.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
     return path
 
 
