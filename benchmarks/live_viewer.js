@@ -3,6 +3,7 @@
 //
 //   node live_viewer.js CONFIG_JSON
 //   CONFIG_JSON: {"url", "seconds", "chromium", "width", "height", "shots": [[seconds, path], ...]}
+//   and on stdin, one JSON object a line: {"shot": path} takes a screenshot after the next sample.
 //
 // Prints one JSON object per line: {"event": "open"|"sample"|"shot"|"error"|"done", "wall_ms", ...}.
 // A sample reads the viewer's own state through the page's viewer handle (window._handle, set by the
@@ -11,6 +12,7 @@
 // time_range = 3 {start = 1, end = 2}}, the cursor = 3 {timeline = 1 {name = 1}, time = 3 {time = 1}}).
 // "end" is the newest sim_time the viewer holds, "cursor" where its time cursor is (following: the same).
 const { chromium } = require('playwright-core');
+const readline = require('readline');
 
 function varint(b, i) {
   let x = 0n, s = 0n;
@@ -72,13 +74,15 @@ function simTime(state) {
   await page.evaluate(() => { window._frames = 0; const f = () => { window._frames++; requestAnimationFrame(f); }; requestAnimationFrame(f); });
   say({ event: 'started', after_ms: Date.now() - t0 });
   const shots = [...cfg.shots].sort((a, b) => a[0] - b[0]);
+  const asked = [];
+  readline.createInterface({ input: process.stdin }).on('line', line => { try { asked.push(JSON.parse(line).shot); } catch (e) {} });
   while ((Date.now() - t0) / 1000 < cfg.seconds) {
     const before = Date.now();
     const r = await page.evaluate(() => ({ now: Date.now(), frames: window._frames, state: Array.from(window._handle.viewer_state()) }));
     say({ event: 'sample', page_ms: r.now, eval_ms: Date.now() - before, frames: r.frames,
           recordings: simTime(Uint8Array.from(r.state)) });
-    while (shots.length && (Date.now() - t0) / 1000 >= shots[0][0]) {
-      const [, path] = shots.shift();
+    while (asked.length || (shots.length && (Date.now() - t0) / 1000 >= shots[0][0])) {
+      const path = asked.length ? asked.shift() : shots.shift()[1];
       const s0 = Date.now();
       await page.screenshot({ path, timeout: 120000 });
       say({ event: 'shot', path, took_ms: Date.now() - s0 });

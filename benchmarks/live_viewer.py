@@ -12,8 +12,9 @@ so the lag is the bench's time now minus the viewer's, in simulated seconds.
 
 On the way it does what an operator does: ``inject oil-temp 90 --ramp 30s`` after two
 minutes and ``set lift 7.0`` after four, and reports how long until the viewer holds data
-from after each took effect; screenshots of the page go to ``--shots`` (overview, the oil
-ramp, the lift step, the last minute). The bridge's own statistics (data rate to the
+from after each took effect; screenshots of the page go to ``--shots`` (the overview after a
+minute; the oil ramp and the lift step once the viewer holds them, at most two minutes
+later; the last minute). The bridge's own statistics (data rate to the
 viewer, backlog, frames dropped) are collected from the bus.
 
 Needs Debian's Chromium and playwright-core from npm, outside the repository::
@@ -50,9 +51,12 @@ from valvebench.zenoh_run import free_ports
 
 HERE = Path(__file__).resolve().parent
 DRIVER = HERE / "live_viewer.js"
-INJECTIONS = ((120.0, ["inject", "oil-temp", "90", "--ramp", "30s"], "oil"),
-              (240.0, ["set", "lift", "7.0"], "lift"))
-"""(seconds after the page opened, valvebench command, name)."""
+INJECTIONS = ((120.0, ["inject", "oil-temp", "90", "--ramp", "30s"], "oil", 33.0),
+              (240.0, ["set", "lift", "7.0"], "lift", 4.0))
+"""(seconds after the page opened, valvebench command, name, simulated seconds after it took effect that
+its screenshot shows: the whole ramp, a few events after the step)."""
+SHOT_WAIT_S = 120.0
+"""A screenshot waits at most this long for the viewer to reach its time."""
 RPM = 1200.0
 """Engine speed of the scenario (paper-steps-1200): one cycle is 120 / RPM seconds."""
 
@@ -168,19 +172,18 @@ def main(argv: list[str] | None = None) -> int:
     assert parse_qs(urlsplit(address).query)["url"][0] == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
     clock = BenchClock(bench_id, endpoints)
 
-    shots = [(60.0, shots_dir / "live-overview.png")]
-    shots += [(at + later, shots_dir / f"live-{name}-{'ramp' if name == 'oil' else 'step'}.png")
-              for at, _, name in INJECTIONS for later in ((45.0,) if name == "oil" else (8.0,))]
-    shots.append((seconds - 15.0, shots_dir / "live-last-minute.png"))
+    shots = [(60.0, shots_dir / "live-overview.png"), (seconds - 15.0, shots_dir / "live-last-minute.png")]
     config = {"url": address, "seconds": seconds, "chromium": args.chromium, "width": width, "height": height,
               "shots": [[t, str(p)] for t, p in shots if t < seconds]}
-    driver = subprocess.Popen([node, str(DRIVER), json.dumps(config)], stdout=subprocess.PIPE, text=True,
+    driver = subprocess.Popen([node, str(DRIVER), json.dumps(config)], stdout=subprocess.PIPE, stdin=subprocess.PIPE,
+                              text=True,
                               env=dict(os.environ, NODE_PATH=str(node_modules)),
                               preexec_fn=(lambda: os.nice(args.nice)) if args.nice else None)
     samples, events = [], []
     opened_wall_ms = None
     injections = list(INJECTIONS)
     done_injections: list[dict] = []
+    pending_shots: list[tuple[float, float, Path]] = []  # (viewer sim time to reach, wall deadline ms, path)
     with open(args.out / "samples.jsonl", "w") as log:
         for line in driver.stdout:
             try:
@@ -196,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
                 event["bench_s"] = bench_s
                 if recs and bench_s is not None:
                     event["lag_s"] = bench_s - recs[0]["end_ns"] * 1e-9
+                for shot in [p for p in pending_shots if (recs and recs[0]["end_ns"] * 1e-9 >= p[0])
+                             or event["page_ms"] > p[1]]:
+                    pending_shots.remove(shot)  # the viewer shows the change (or it waited long enough)
+                    driver.stdin.write(json.dumps({"shot": str(shot[2])}) + "\n")
+                    driver.stdin.flush()
                     if recs[0]["cursor_ns"] is not None:
                         event["cursor_lag_s"] = bench_s - recs[0]["cursor_ns"] * 1e-9
                 samples.append(event)
@@ -205,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             log.write(json.dumps(event) + "\n")
             since_open = (time.time() * 1e3 - opened_wall_ms) / 1e3 if opened_wall_ms else 0.0
             while injections and since_open >= injections[0][0]:
-                at, command, name = injections.pop(0)
+                at, command, name, show_s = injections.pop(0)
                 connect = [a for ep in endpoints for a in ("--connect", ep)]
                 result = subprocess.run([sys.executable, "-m", "valvebench.cli", *command, "--bench-id", bench_id,
                                          *connect], capture_output=True, text=True, timeout=60)
@@ -216,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
                     if " at t=" in out_line:
                         effect_s = max(effect_s, float(out_line.split(" at t=")[1].split(" ")[0]))
                 effect_s += 2 * 120.0 / RPM
+                pending_shots.append((effect_s + show_s, time.time() * 1e3 + SHOT_WAIT_S * 1e3,
+                                      shots_dir / f"live-{name}-{'ramp' if name == 'oil' else 'step'}.png"))
                 done_injections.append({"name": name, "command": " ".join(command), "at_page_s": round(since_open, 1),
                                         "wall_ms": time.time() * 1e3, "effect_sim_s": effect_s,
                                         "exit": result.returncode, "output": result.stdout.strip()})

@@ -25,7 +25,8 @@ from common.messages import Ack, EventCommand, Frame, Header, Injection
 from common.scenario import parse_scenario
 from common.timebase import TICK_NS
 from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT,
-                                      FRAME_ROOT, FRAME_SERIES, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S, LIVE_FAST_WINDOW_S,
+                                      FRAME_ROOT, FRAME_SERIES, LIVE_BATCH_S, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S,
+                                      LIVE_FAST_WINDOW_S,
                                       NULL_TRACER, PLOTS,
                                       SIM_TIME, SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope)
 from valvebench.viewer import _listening, find_rerun
@@ -454,7 +455,7 @@ def live_recorded(tmp_path_factory):
     saver, url, saved = _rerun_saving(tmp, "live")
     try:
         tracer = RerunTracer("live test", RerunSinks(rrd_path=tmp / "file.rrd", live_url=url, bench_stats=True),
-                             batch_s=0.5)
+                             batch_s=LIVE_BATCH_S)
         result = run_inproc(SCENARIO, frame_ticks=FRAME_TICKS, tracer=tracer)
         tracer.on_message("stats", {"service": "cpu2", "latency": {"frame_exec": {"p50_ms": 0.1, "p99_ms": 0.2,
                                                                                 "max_ms": 0.3}}})
@@ -474,9 +475,9 @@ def test_the_live_stream_is_two_entities_of_few_rows_in_few_messages(live_record
         assert widths == {len(table)}, root
     sim_s = CYCLES * 0.1
     messages = sum(len(b) for b in live.batches.values())
-    # two per half second of the bench (the frame grid, the events), plus the markers and statistics: what
+    # two per batch of the bench (the frame grid, the events), plus the markers and statistics: what
     # the web viewer keeps up with; one message per quantity was about 300 a second and it fell ever behind
-    assert messages <= 2 * sim_s / 0.5 + 6, messages
+    assert messages <= 2 * sim_s / LIVE_BATCH_S + 6, messages
     assert messages <= sent["live_messages"] <= messages + 1  # and the style of the statistics' entity
     assert sent["live_dropped_frames"] == sent["live_dropped_other"] == 0
     assert set(live.batches) == {FRAME_ROOT, EVENT_ROOT, "stats/cpu2/latency", "operator/run"}
@@ -564,11 +565,13 @@ def test_the_operator_log_shows_an_ack_after_the_injection_it_answers(tmp_path):
     for entity in ("operator/injection", "operator/ack"):
         for batch in rec.batches[entity]:
             times = batch.column("sim_time").cast(pa.int64()).to_pylist()
-            row_ids = batch.column("rerun.controls.RowId").to_pylist()
-            rows += [(t, r, text) for t, r, text in zip(times, row_ids, batch.column("TextLog:text").flatten()
-                                                       .to_pylist())]
-    in_view_order = [text.split(" ")[0:2] for _, _, text in sorted(rows)]  # what the text log view lists
-    assert in_view_order == [["set", "oil_temp_c"], ["plant", "accepted"], ["set", "lift_mm"], ["cpu1", "accepted"]]
+            rows += [(t, entity, text) for t, text in zip(times, batch.column("TextLog:text").flatten().to_pylist())]
+    # the text log view lists rows by time, and rows of one time by entity path: operator/ack before operator/injection
+    listed = [text for _, _, text in sorted(rows)]
+    for request, answer in (("set oil_temp_c", "plant accepted oil_temp_c"), ("set lift_mm", "cpu1 accepted lift_mm")):
+        asked = next(i for i, text in enumerate(listed) if text.startswith(request))
+        acked = next(i for i, text in enumerate(listed) if text.startswith(answer))
+        assert asked < acked, listed
 
 
 def test_a_stalled_viewer_loses_frames_and_never_holds_up_the_bridge(tmp_path):

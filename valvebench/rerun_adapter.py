@@ -90,17 +90,18 @@ REF_LIFT = f"{COMMAND_ROOT}/ref_lift"
 ENVELOPE_BUCKET_TICKS = 50
 """Frame samples per envelope bucket: 2 ms of 40 µs ticks, so 500 buckets across the live view's
 one-second window (about a point per pixel column), and half the data of 1 ms buckets."""
-LIVE_BATCH_S = 0.5
-"""Simulated seconds between two sends to a live viewer (four messages each, and fewer bytes per second
-than at shorter intervals for the same data, which a slow viewer takes in more easily)."""
+LIVE_BATCH_S = 1.0
+"""Simulated seconds between two sends to a live viewer (two messages each). A viewer that draws a frame
+every few seconds (software WebGL on a loaded machine) keeps up with larger, fewer messages: at 0.5 s it
+fell ever further behind where at 2 s it held within a few seconds."""
 LIVE_FAST_WINDOW_S = 1.0
 """Live layout: the 40 µs traces show the last second (10 events at 1200 r/min)."""
 LIVE_EVENT_WINDOW_S = 60.0
 """Live layout: the per-event plots show the last minute."""
 LIVE_QUEUE_ITEMS = 48
 """Sends the live queue holds (about 3 s of the bench) before it drops the oldest frames."""
-LIVE_STATS_EVERY = 5
-"""The live viewer gets every 5th statistics map of a service (each service sends one a second)."""
+LIVE_STATS_EVERY = 10
+"""The live viewer gets every 10th statistics map of a service (each service sends one a second)."""
 SERVER_MEMORY_LIMIT = "512KiB"
 """History the live viewer's gRPC server keeps for a browser that connects late (about five seconds
 of the live stream); a late viewer gets the newest first."""
@@ -925,14 +926,14 @@ class RerunTracer:
         waiting = [(ack, tick) for ack, tick in self._held_acks if (ack.request_sender, ack.request_seq) == key]
         self._held_acks = [item for item in self._held_acks if item not in waiting]
         for ack, tick in waiting:
-            self._log_ack(ack, max(tick, self._now_tick))
+            self._log_ack(ack, max(tick, self._now_tick + 1))
 
     def _on_ack(self, ack: Ack) -> None:
         """Log an ack after the injection it answers; one that comes first waits for it."""
         tick = max(int(ack.header.t_ns) // TICK_NS + self._tick_offset, self._now_tick)
         asked = self._injections.get((ack.request_sender or "?", int(ack.request_seq)))
         if asked is not None:
-            self._log_ack(ack, max(tick, asked))
+            self._log_ack(ack, max(tick, asked + 1))  # a tick after it: the log view orders equal times by path
             return
         self._held_acks.append((ack, tick))
         # one whose injection this bridge never saw (it started later) waits a second at most
