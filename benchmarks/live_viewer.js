@@ -91,4 +91,5 @@ function simTime(state) {
   }
   await browser.close();
   say({ event: 'done' });
+  process.exit(0);  // stdin (the screenshot requests) would keep node alive
 })().catch(e => { console.log(JSON.stringify({ wall_ms: Date.now(), event: 'error', text: String(e).slice(0, 500) })); process.exit(1); });

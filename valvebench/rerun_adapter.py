@@ -646,6 +646,7 @@ class RerunTracer:
         self._end_tick = 0
         self._end_cycle = 0
         self._now_tick = 0
+        self._sent_tick: int | None = None
         self._now_cycle = 0
         self._runs = 0
         # frame columns waiting to be sent; samples of an unfinished envelope bucket held over
@@ -745,6 +746,7 @@ class RerunTracer:
             self._level = {1: 0.0, 2: 0.0}
         self._runs += 1
         self._now_tick, self._now_cycle = self._tick_offset, self._cycle_offset
+        self._sent_tick = None
         self._text(f"{OPERATOR_ROOT}/run", f"run {self._runs}: {label}", "INFO", self._now_tick)
 
     def close(self) -> None:
@@ -752,8 +754,8 @@ class RerunTracer:
         if self._closed:
             return
         self._flush(final=True)
-        for ack, tick in self._held_acks:  # acks whose injection never came by
-            self._log_ack(ack, tick)
+        for ack, _ in self._held_acks:  # acks whose injection never came by
+            self._log_ack(ack, self._marker_tick())
         self._held_acks.clear()
         self._closed = True
         if self._file is not None:
@@ -919,28 +921,35 @@ class RerunTracer:
             ramp = f" over {inj.ramp_s:g} s" if inj.ramp_s > 0 else " (step)"
             text = f"set {inj.quantity} = {inj.value:g}{ramp} ({who})"
         key = (inj.header.sender or "?", int(inj.header.seq))
-        self._injections[key] = self._now_tick
+        tick = self._marker_tick()
+        self._injections[key] = tick
         while len(self._injections) > 256:
             del self._injections[next(iter(self._injections))]
-        self._text(f"{OPERATOR_ROOT}/injection", text, "INFO", self._now_tick)
-        waiting = [(ack, tick) for ack, tick in self._held_acks if (ack.request_sender, ack.request_seq) == key]
+        self._text(f"{OPERATOR_ROOT}/injection", text, "INFO", tick)
+        waiting = [(ack, seen) for ack, seen in self._held_acks if (ack.request_sender, ack.request_seq) == key]
         self._held_acks = [item for item in self._held_acks if item not in waiting]
-        for ack, tick in waiting:
-            self._log_ack(ack, max(tick, self._now_tick + 1))
+        for ack, _ in waiting:
+            self._log_ack(ack, tick + 1)
 
     def _on_ack(self, ack: Ack) -> None:
-        """Log an ack after the injection it answers; one that comes first waits for it."""
-        tick = max(int(ack.header.t_ns) // TICK_NS + self._tick_offset, self._now_tick)
+        """Log an ack a tick after the injection it answers (the text log view lists rows of one time by
+        entity path, acks first); one that comes first waits for it. Its own detail says from when it applies."""
         asked = self._injections.get((ack.request_sender or "?", int(ack.request_seq)))
         if asked is not None:
-            self._log_ack(ack, max(tick, asked + 1))  # a tick after it: the log view orders equal times by path
+            self._log_ack(ack, asked + 1)
             return
-        self._held_acks.append((ack, tick))
-        # one whose injection this bridge never saw (it started later) waits a second at most
+        self._held_acks.append((ack, self._now_tick))
+        # one whose injection this bridge never saw (it started later) waits a simulated second at most
         limit = self._now_tick - int(1.0 / TICK_S)
         for item in [item for item in self._held_acks if item[1] < limit]:
             self._held_acks.remove(item)
-            self._log_ack(*item)
+            self._log_ack(item[0], self._marker_tick())
+
+    def _marker_tick(self) -> int:
+        """Where a marker or a statistic goes on the timeline: the newest frame sample sent, so that a live
+        viewer's cursor, which follows the newest data, stays where the traces are (the frames buffered
+        for the next send lie up to a batch ahead)."""
+        return self._sent_tick if self._sent_tick is not None else self._now_tick
 
     def _log_ack(self, ack: Ack, tick: int) -> None:
         verdict = "accepted" if ack.accepted else "refused"
@@ -969,7 +978,7 @@ class RerunTracer:
                 number = _number(value)
                 if math.isfinite(number):
                     groups[group].append((_path_part(name), number))
-        tick_ns = self._now_tick * TICK_NS
+        tick_ns = self._marker_tick() * TICK_NS
         if self._file is not None:
             indexes = self._indexes([self._now_cycle], [tick_ns])
             for group, pairs in groups.items():
@@ -1045,6 +1054,7 @@ class RerunTracer:
         if self._frames:
             ticks, cycles, *values = self._frame_columns()
             self._frames.clear()
+            self._sent_tick = int(ticks[-1])
             self._pending_ticks = 0
             live_extra = self._live_frame_extras(ticks, cycles) if self._live is not None else None
             self._cycle_starts(ticks, cycles)
