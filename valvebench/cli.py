@@ -199,8 +199,8 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Start the Rerun viewer bridge: the native viewer with a display, else the web viewer.")
 @click.option("--web", is_flag=True, help="Serve the web viewer even with a display, and open it in the browser.")
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also record the bench to this .rrd file (1 ms min/max envelopes of the 40 µs traces, "
-                   "about 0.1 MB per second; --rrd-full-rate keeps every sample, 3 MB per second).")
+              help="Also record the bench to this .rrd file (2 ms min/max envelopes of the 40 µs traces, "
+                   "about 0.27 MB a second; --rrd-full-rate keeps every sample, 3 MB a second).")
 @click.option("--rrd-full-rate", is_flag=True, help="The --rrd file keeps every 40 µs sample.")
 @click.option("--bind", default="127.0.0.1", show_default=True,
               help="Address the viewer's ports listen on (0.0.0.0: every interface).")

@@ -326,8 +326,8 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
 @click.command()
 @service_options
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, writable=True), default=None,
-              envvar="VALVEBENCH_RRD", help="Write the recording to this .rrd file (frames as 1 ms min/max "
-                                            "envelopes, about 0.1 MB per second; see --rrd-full-rate).")
+              envvar="VALVEBENCH_RRD", help="Write the recording to this .rrd file (frames as 2 ms min/max "
+                                            "envelopes, about 0.27 MB a second; see --rrd-full-rate).")
 @click.option("--rrd-full-rate", is_flag=True,
               help="The .rrd file keeps every 40 µs sample (about 3 MB per second, 11 GB an hour).")
 @click.option("--spawn", is_flag=True, help="Start the native Rerun viewer (needs a display; else the web viewer).")
