@@ -26,9 +26,8 @@ from common.scenario import parse_scenario
 from common.timebase import TICK_NS
 from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT,
                                       FRAME_ROOT, FRAME_SERIES, LIVE_BATCH_S, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S,
-                                      LIVE_FAST_WINDOW_S,
-                                      NULL_TRACER, PLOTS,
-                                      SIM_TIME, SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope)
+                                      LIVE_FAST_WINDOW_S, LIVE_PLOTS, NULL_TRACER, PLOTS, REF_HELD, SIM_TIME, STATS_ROOT,
+                                      SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope)
 from valvebench.viewer import _listening, find_rerun
 from valvebench.zenoh_run import free_ports
 from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
@@ -141,7 +140,8 @@ class StoredBlueprint:
         for path, view in by_path.items():
             if "ViewBlueprint:display_name" not in view or view.get("ViewBlueprint:class_identifier") != ["TimeSeries"]:
                 continue
-            props = {"contents": {q.lstrip("/") for q in by_path[f"{path}/ViewContents"].get("ViewContents:query", [])},
+            props = {"origin": view.get("ViewBlueprint:space_origin", ["/"])[0].lstrip("/"),
+                     "contents": {q.lstrip("/") for q in by_path[f"{path}/ViewContents"].get("ViewContents:query", [])},
                      "x": by_path.get(f"{path}/TimeAxis", {}),
                      "legend": by_path.get(f"{path}/PlotLegend", {}),
                      "time_ranges": by_path.get(f"{path}/VisibleTimeRanges", {}).get("VisibleTimeRanges:ranges"),
@@ -468,71 +468,105 @@ def live_recorded(tmp_path_factory):
             "result": result}
 
 
-def test_the_live_stream_is_two_entities_of_few_rows_in_few_messages(live_recorded):
+def test_the_live_stream_is_an_entity_per_view_in_few_messages(live_recorded):
     live, sent = live_recorded["live"], live_recorded["sent_after"]
-    for root, table in LIVE_ENTITIES.items():
-        widths = {len(row) for row in live.column(root, "Scalars:scalars").to_pylist()}
-        assert widths == {len(table)}, root
+    for entity, table in LIVE_ENTITIES.items():
+        widths = {len(row) for row in live.column(entity, "Scalars:scalars").to_pylist()}
+        assert widths == {len(table)}, entity
     sim_s = CYCLES * 0.1
     messages = sum(len(b) for b in live.batches.values())
-    # two per batch of the bench (the frame grid, the events), plus the markers and statistics: what
-    # the web viewer keeps up with; one message per quantity was about 300 a second and it fell ever behind
-    assert messages <= 2 * sim_s / LIVE_BATCH_S + 6, messages
+    # one per live view and batch, plus the markers and statistics: what the web viewer keeps up with;
+    # one message per quantity was about 300 a second and it fell ever further behind
+    assert messages <= len(LIVE_ENTITIES) * sim_s / LIVE_BATCH_S + 6, messages
     assert messages <= sent["live_messages"] <= messages + 1  # and the style of the statistics' entity
     assert sent["live_dropped_frames"] == sent["live_dropped_other"] == 0
-    assert set(live.batches) == {FRAME_ROOT, EVENT_ROOT, "stats/cpu2/latency", "operator/run"}
+    assert set(live.batches) == {*LIVE_ENTITIES, "stats/cpu2/latency", "operator/run"}
 
 
-def test_the_live_envelope_keeps_every_peak_and_the_references_and_edges(live_recorded):
+def _frame_grid(file: _Recording) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """(ticks, cycles, samples by entity) of every 40 µs sample of a full-rate file: the five traces, and the
+    reference and both solenoid levels in force at each sample, rebuilt from the file's own per-cycle reference
+    and solenoid edges."""
+    t_ns, cycle, _ = file.scalars(FRAME_SERIES[0].entity)
+    ticks = t_ns // TICK_NS
+    samples = {s.entity: file.scalars(s.entity)[2] for s in FRAME_SERIES}
+    refs = file.by_cycle(REF_HELD.entity)
+    known = np.array(sorted(refs))
+    held = np.array([refs[k] for k in known.tolist()])
+    at = np.searchsorted(known, cycle, side="right") - 1
+    samples[REF_HELD.entity] = np.where(at >= 0, held[np.maximum(at, 0)], np.nan)
+    for series in SOLENOID_SERIES:
+        e_t, _, e_level = file.scalars(series.entity)
+        at = np.searchsorted(e_t // TICK_NS, ticks, side="right") - 1
+        samples[series.entity] = np.where(at >= 0, e_level[np.maximum(at, 0)], 0.0)  # off before the first edge
+    return ticks, cycle, samples
+
+
+def test_the_live_frame_views_carry_the_envelope_of_their_own_series(live_recorded):
+    """Each live frame entity's rows are the envelope of exactly its view's series on the 40 µs grid, in the
+    column order of its legend: the traces, the reference and the solenoid levels in force, every peak kept."""
     live, file = live_recorded["live"], live_recorded["file"]
-    t_ns, cycle, rows = _rows(live, FRAME_ROOT)
-    names = [s.entity for s in LIVE_ENTITIES[FRAME_ROOT]]
-    lift = rows[:, names.index("plant/frame/lift")]
-    _, f_cycle, f_lift = file.scalars("plant/frame/lift")  # the file at full rate: every sample
+    ticks, cycle, samples = _frame_grid(file)
+    for entity, table in LIVE_ENTITIES.items():
+        if not entity.startswith(f"{FRAME_ROOT}/"):
+            continue
+        rows, expected = envelope(ticks, np.column_stack([samples[s.entity] for s in table]), ENVELOPE_BUCKET_TICKS)
+        t_ns, l_cycle, got = _rows(live, entity)
+        assert np.array_equal(t_ns, ticks[rows] * TICK_NS) and np.array_equal(l_cycle, cycle[rows]), entity
+        for k, series in enumerate(table):
+            assert np.array_equal(got[:, k], expected[:, k], equal_nan=True), (entity, series.entity)
+    _, v_cycle, valve = _rows(live, f"{FRAME_ROOT}/valve")
+    lift = valve[:, [s.entity for s in LIVE_ENTITIES[f"{FRAME_ROOT}/valve"]].index(FRAME_SERIES[0].entity)]
+    f_lift = samples[FRAME_SERIES[0].entity]
     for c in range(1, CYCLES - 1):
-        assert lift[cycle == c].max() == f_lift[f_cycle == c].max(), c  # the peak of every event, exactly
+        assert lift[v_cycle == c].max() == f_lift[cycle == c].max(), c  # the peak of every event, exactly
     assert len(lift) <= 2 * len(f_lift) / ENVELOPE_BUCKET_TICKS + 4
-    ref = rows[:, names.index("cpu1/command/ref_lift")]
-    file_ref = file.by_cycle("cpu1/command/ref_lift")
-    for c in range(CYCLES):
-        mine = ref[cycle == c]
-        assert np.all(np.isnan(mine)) if np.isnan(file_ref[c]) else np.all(mine == file_ref[c]), c
-    for channel in (1, 2):
-        level = rows[:, names.index(f"cpu2/schedule/sol{channel}")]
-        _, e_cycle, e_level = file.scalars(f"cpu2/schedule/sol{channel}")
-        for c in range(2, CYCLES - 1):  # on and off in every cycle with its edges
-            assert set(level[cycle == c].tolist()) == {0.0, 1.0}, (channel, c)
-    _, event_cycle, events = _rows(live, EVENT_ROOT)
-    assert sorted(event_cycle.tolist()) == sorted(file.by_cycle("cpu2/estimates/lift"))  # a row per cycle
-    columns = [s.entity for s in LIVE_ENTITIES[EVENT_ROOT]]
-    for entity in ("cpu2/estimates/zeta_close_hat", "plant/truth/zeta_close", "cpu1/command/lag/integral",
-                   "cpu2/estimates/delta1_hat", "plant/truth/oil_temp"):
-        got = dict(zip(event_cycle.tolist(), events[:, columns.index(entity)].tolist()))
-        assert got == pytest.approx(file.by_cycle(entity), nan_ok=True), entity
-    reference = events[:, len(columns) - 1]  # the command's reference, last
-    assert dict(zip(event_cycle.tolist(), reference.tolist())) == pytest.approx(file_ref, nan_ok=True)
+    _, c_cycle, coils = _rows(live, f"{FRAME_ROOT}/coils")
+    names = [s.entity for s in LIVE_ENTITIES[f"{FRAME_ROOT}/coils"]]
+    for series in SOLENOID_SERIES:  # both solenoids on and off in every cycle
+        level = coils[:, names.index(series.entity)]
+        for c in range(2, CYCLES - 1):
+            assert set(level[c_cycle == c].tolist()) == {0.0, 1.0}, (series.entity, c)
+
+
+def test_the_live_event_views_carry_one_row_a_cycle_of_their_own_series(live_recorded):
+    live, file = live_recorded["live"], live_recorded["file"]
+    e_t, e_cycle, _ = file.scalars(ESTIMATE_SERIES[0].entity)
+    at_estimates = dict(zip(e_cycle.tolist(), e_t.tolist()))
+    for entity, table in LIVE_ENTITIES.items():
+        if not entity.startswith(f"{EVENT_ROOT}/"):
+            continue
+        t_ns, event_cycle, rows = _rows(live, entity)
+        assert sorted(event_cycle.tolist()) == sorted(at_estimates), entity  # a row per cycle
+        assert dict(zip(event_cycle.tolist(), t_ns.tolist())) == at_estimates, entity  # at its estimates' time
+        for k, series in enumerate(table):
+            got = dict(zip(event_cycle.tolist(), rows[:, k].tolist()))
+            assert got == pytest.approx(file.by_cycle(series.entity), nan_ok=True), (entity, series.entity)
     assert live.column("stats/cpu2/latency", "Scalars:scalars").to_pylist() == [[0.1, 0.2, 0.3]]
 
 
-def test_the_live_blueprint_follows_the_newest_data_and_names_its_series(live_recorded):
+def test_the_live_blueprint_follows_the_newest_data_one_entity_a_view(live_recorded):
+    """Every live view shows one whole entity, its own series named in its legend, over a window ending at the
+    cursor; the live blueprint has no view that points anywhere else."""
     import rerun as rr
 
     bp = StoredBlueprint(live_recorded["live"].reader)
     assert "stats" in bp.names and "overview" in bp.names
-    valve = next(v for name, v in bp.views.items() if name.startswith(PLOTS["valve"].name))
-    assert valve["contents"] == {FRAME_ROOT}
-    assert valve["legend"].get("PlotLegend:visible") == [False]  # the title names the two series shown
-    shown = valve["visible"][FRAME_ROOT]
-    assert [s for s, v in zip(LIVE_ENTITIES[FRAME_ROOT], shown) if v] == list(PLOTS["valve"].series)
-    assert valve["time_ranges"] == [{"timeline": SIM_TIME, "range": {"start": -int(LIVE_FAST_WINDOW_S * 1e9),
-                                                                      "end": 0}}]  # the last second, up to the cursor
-    lift = next(v for name, v in bp.views.items() if name.startswith(PLOTS["lift"].name))
-    assert lift["time_ranges"][0]["range"] == {"start": -int(LIVE_EVENT_WINDOW_S * 1e9), "end": 0}
-    assert lift["contents"] == {EVENT_ROOT}
-    assert [s for s, v in zip(LIVE_ENTITIES[EVENT_ROOT], lift["visible"][EVENT_ROOT]) if v] == list(PLOTS["lift"].series)
+    views = {name: view for name, view in bp.views.items() if not view["origin"].startswith(STATS_ROOT)}
+    assert views.keys() == {plot.name for plot in LIVE_PLOTS.values()}
+    for entity, plot in LIVE_PLOTS.items():
+        view = views[plot.name]
+        assert view["contents"] == {entity}, plot.name
+        assert view["visible"] == {}, plot.name  # no series hidden by an override
+        assert view["legend"].get("PlotLegend:visible") != [False], plot.name
+        window = LIVE_FAST_WINDOW_S if plot.fast else LIVE_EVENT_WINDOW_S
+        assert view["time_ranges"] == [{"timeline": SIM_TIME, "range": {"start": -int(window * 1e9), "end": 0}}]
+        assert view.get("range") == plot.y, plot.name
     styles = live_recorded["live"].styles()
-    assert styles[FRAME_ROOT]["SeriesLines:names"] == [s.label for s in LIVE_ENTITIES[FRAME_ROOT]]
-    assert styles[EVENT_ROOT]["SeriesLines:aggregation_policy"] == [rr.components.AggregationPolicy.MinMax.value]
+    min_max = rr.components.AggregationPolicy.MinMax.value
+    for entity, plot in LIVE_PLOTS.items():  # the entity's columns are its view's series, in the legend's order
+        assert styles[entity]["SeriesLines:names"] == [s.label for s in plot.series], entity
+        assert styles[entity]["SeriesLines:aggregation_policy"] == [min_max], entity
 
 
 def _rows(rec: _Recording, entity: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -14,14 +14,15 @@ the ``stats`` topic. `RerunTracer` sends them to up to two streams of one record
   topics (``plant/frame/lift``, ``cpu2/estimates/zeta_close_hat``, ``plant/truth/oil_temp``,
   ``cpu1/command/lag/integral``, ``stats/cpu2/latency/frame_exec``, …; docs/viewer.md
   lists them). Frames go in at every 40 µs sample, or reduced to the envelope below;
-- a **live viewer** (a gRPC address), in the *live layout*: one entity per topic whose
-  series are that topic's quantities (``cpu2/estimates`` holds all thirteen estimates of
-  an event in one row), and the frames reduced to their envelope. The web viewer spends
-  a fixed slice of each frame it draws taking in messages, and on this project's machine
-  it draws about one frame a second (software WebGL): a message per quantity (about 300 a
-  second) left it ever further behind, a handful a second keeps it current. Its sends go
-  through a bounded queue on a thread of their own (`_LiveSender`), so a viewer that is
-  slow or gone loses frames of the picture and never holds up the file or the bridge.
+- a **live viewer** (a gRPC address), in the *live layout* (`LIVE_PLOTS`): an entity per
+  live view holding the series it shows (``plant/frame/valve``: lift and reference from the
+  40 µs grid reduced to its envelope; ``event/lift``: measured and true lift and reference,
+  one row per engine cycle; …), sent once a batch. The web viewer takes in messages for a
+  fixed slice of each frame it draws, and on this project's machine it draws between 0.2
+  and 1 frame a second (software WebGL): a message per quantity (about 300 a second) left
+  it ever further behind; six a second it takes in. Its sends go through a bounded queue
+  on a thread of their own (`_LiveSender`), so a viewer that is slow or gone loses frames
+  of the picture and never holds up the file or the bridge.
 
 The envelope (`envelope`): per bucket of samples (2 ms), the least and the greatest
 sample of each series, in the order they came, as two rows at two of the bucket's own
@@ -33,9 +34,10 @@ Timelines: ``sim_time`` (a duration, simulated seconds of the 40 µs tick grid),
 within the cycle is the series ``plant/frame/crank``).
 
 Each stream carries a blueprint (`blueprint`): an overview tab (valve lift against the
-reference, lift per event, oil temperature, operator log) and tabs of details, every plot
-with its own axis range, min/max aggregation so that a zoomed-out series shows its true
-peaks, and in the live layout a window that follows the newest data.
+reference, lift per event, closing damping, oil temperature, operator log) and tabs of
+details, every plot with its own axis range; every series asks for min/max aggregation, so
+that zoomed out it keeps its peaks; a file's views open on the whole run, the live views
+on windows that follow the newest data.
 """
 
 from __future__ import annotations
@@ -47,7 +49,6 @@ import os
 import re
 import sys
 import threading
-import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,14 +129,11 @@ class Series:
     Parameters
     ----------
     entity : str
-        Its entity in the file layout (``plant/frame/lift``); its topic root in the
-        live layout is ``live``.
+        Its entity in the file layout (``plant/frame/lift``).
     label : str
         Legend label, with the unit.
     color : str
         A name of `PALETTE`.
-    live : str
-        The live-layout entity (a topic root) whose row holds it.
     step : bool
         Drawn as steps: the value holds until the next change.
     """
@@ -143,22 +141,21 @@ class Series:
     entity: str
     label: str
     color: str
-    live: str
     step: bool = False
 
 
-def _series(root: str, *specs: tuple[str, str, str], live: str = EVENT_ROOT) -> tuple[Series, ...]:
-    return tuple(Series(f"{root}/{name}", label, color, live) for name, label, color in specs)
+def _series(root: str, *specs: tuple[str, str, str]) -> tuple[Series, ...]:
+    return tuple(Series(f"{root}/{name}", label, color) for name, label, color in specs)
 
 
 FRAME_SERIES = _series(
     FRAME_ROOT, ("lift", "lift [mm]", "blue"), ("coil1", "coil 1 [A]", "orange"), ("coil2", "coil 2 [A]", "green"),
-    ("supply", "supply pressure [kPa]", "purple"), ("crank", "crank angle [deg]", "brown"), live=FRAME_ROOT)
+    ("supply", "supply pressure [kPa]", "purple"), ("crank", "crank angle [deg]", "brown"))
 """The 40 µs traces of `Frame`, in the order of `_frame_columns`."""
-REF_HELD = Series(REF_LIFT, "lift reference [mm]", "red", FRAME_ROOT, step=True)
-"""The reference in force at each sample (live: a series of the frame grid)."""
-SOLENOID_SERIES = (Series(f"{SCHEDULE_ROOT}/sol1", "solenoid 1 command (0/1)", "orange", FRAME_ROOT, step=True),
-                   Series(f"{SCHEDULE_ROOT}/sol2", "solenoid 2 command (0/1)", "green", FRAME_ROOT, step=True))
+REF_HELD = Series(REF_LIFT, "lift reference [mm]", "red", step=True)
+"""The reference in force at each sample (live: a column of the frame grid)."""
+SOLENOID_SERIES = (Series(f"{SCHEDULE_ROOT}/sol1", "solenoid 1 command (0/1)", "orange", step=True),
+                   Series(f"{SCHEDULE_ROOT}/sol2", "solenoid 2 command (0/1)", "green", step=True))
 """The solenoid commands of `SolenoidSchedule` (live: the level at each sample of the frame grid)."""
 ESTIMATE_SERIES = _series(
     ESTIMATES_ROOT, ("lift", "measured lift [mm]", "blue"), ("area", "measured lift integral [mm·ms]", "blue"),
@@ -182,20 +179,17 @@ COMMAND_SERIES = _series(
     ("lag/integral", "I part [ms]", "purple"), ("closed_loop", "closed loop (0/1)", "grey"),
     ("sol1_on", "solenoid 1 on [deg]", "orange"), ("sol1_off", "solenoid 1 off [deg]", "green"))
 """Per-event values of `EventCommand`, in the order of `_command_values`."""
-REF_EVENT = Series(REF_LIFT, "lift reference [mm]", "red", EVENT_ROOT, step=True)
+REF_EVENT = Series(REF_LIFT, "lift reference [mm]", "red", step=True)
 """The reference of each command (live: a series of the command row; file: `REF_LIFT`)."""
 
-LIVE_ENTITIES: dict[str, tuple[Series, ...]] = {
-    FRAME_ROOT: (*FRAME_SERIES, REF_HELD, *SOLENOID_SERIES),
-    EVENT_ROOT: (*ESTIMATE_SERIES, *TRUTH_SERIES, *COMMAND_SERIES, REF_EVENT),
-}
-"""Live layout: each entity and its series, in the column order of its rows. The frame grid
-holds the 40 µs traces with the reference and solenoid commands in force at each sample; an
-event row holds one cycle's estimates, truth and command (at the time of its estimates)."""
+FRAME_COLUMNS = (*FRAME_SERIES, REF_HELD, *SOLENOID_SERIES)
+"""The frame grid the tracer reduces: the 40 µs traces, the reference and both solenoid commands in force."""
+EVENT_COLUMNS = (*ESTIMATE_SERIES, *TRUTH_SERIES, *COMMAND_SERIES, REF_EVENT)
+"""One cycle's values, as the tracer gathers them: its estimates, truth, command and reference."""
 _EVENT_PARTS = {ESTIMATES_ROOT: (0, len(ESTIMATE_SERIES)),
                 TRUTH_ROOT: (len(ESTIMATE_SERIES), len(ESTIMATE_SERIES) + len(TRUTH_SERIES)),
-                COMMAND_ROOT: (len(ESTIMATE_SERIES) + len(TRUTH_SERIES), len(LIVE_ENTITIES[EVENT_ROOT]))}
-"""Where each message's values sit in an event row."""
+                COMMAND_ROOT: (len(ESTIMATE_SERIES) + len(TRUTH_SERIES), len(EVENT_COLUMNS))}
+"""Where each message's values sit in a cycle's row."""
 _EVENT_TABLES = {ESTIMATES_ROOT: ESTIMATE_SERIES, TRUTH_ROOT: TRUTH_SERIES, COMMAND_ROOT: COMMAND_SERIES}
 _EVENT_WAIT_CYCLES = 2
 """An event row is sent once its three parts have come, or two cycles later with what has."""
@@ -323,8 +317,6 @@ LIFT_RANGE_MM = (-0.5, 13.0)
 """Lift axis: the seat to above the highest reference (11.5 mm), room for the legend."""
 PLOTS = {
     "valve": _Plot("valve: lift and reference", (_frame("lift"), REF_HELD), LIFT_RANGE_MM, fast=True),
-    "coils": _Plot("coil currents", (_frame("coil1"), _frame("coil2")), (-0.2, 4.8), fast=True),
-    "edges": _Plot("solenoid commands", SOLENOID_SERIES, (-0.1, 1.6), fast=True),
     "crank": _Plot("crank angle", (_frame("crank"),), (-40.0, 820.0), fast=True, legend="LeftTop"),
     "lift": _Plot("lift per event", (_est("lift"), _tru("lift"), REF_EVENT), LIFT_RANGE_MM, legend="RightBottom"),
     "error": _Plot("lift error", (_cmd("lift_error"),), (-2.0, 2.0)),
@@ -343,8 +335,31 @@ PLOTS = {
     "oil": _Plot("oil temperature", (_tru("oil_temp"),), (0.0, 120.0), legend="LeftTop"),
     "supply": _Plot("supply pressure (per event)", (_est("supply"), _tru("supply")), None),
     "rpm": _Plot("engine speed", (_tru("rpm"),), None),
+    "coil_commands": _Plot("coil currents and solenoid commands", (_frame("coil1"), _frame("coil2"), *SOLENOID_SERIES),
+                           (-0.2, 4.8), fast=True),
 }
 """Every time-series view of the blueprint, with its own y range (None: fitted to the data)."""
+LIVE_PLOTS: dict[str, _Plot] = {
+    f"{FRAME_ROOT}/valve": PLOTS["valve"],
+    f"{FRAME_ROOT}/coils": PLOTS["coil_commands"],
+    f"{EVENT_ROOT}/lift": PLOTS["lift"],
+    f"{EVENT_ROOT}/damping": PLOTS["zeta_c"],
+    f"{EVENT_ROOT}/oil": PLOTS["oil"],
+    f"{EVENT_ROOT}/lag": PLOTS["lag"],
+}
+"""Live layout: an entity per live view, holding exactly the series the view shows: a view needs no
+``visible_series`` overrides, its legend names its own series, and the stream carries only what some view draws."""
+LIVE_ENTITIES: dict[str, tuple[Series, ...]] = {entity: plot.series for entity, plot in LIVE_PLOTS.items()}
+"""Live layout: each entity and its series, in the column order of its rows."""
+
+
+def _columns_of(table: tuple[Series, ...], series: tuple[Series, ...]) -> list[int]:
+    """Where each of ``series`` sits in ``table`` (by identity: the two references are alike)."""
+    return [next(i for i, t in enumerate(table) if t is s) for s in series]
+
+
+_LIVE_FRAME_COLUMNS = {e: _columns_of(FRAME_COLUMNS, t) for e, t in LIVE_ENTITIES.items() if e.startswith(FRAME_ROOT)}
+_LIVE_EVENT_COLUMNS = {e: _columns_of(EVENT_COLUMNS, t) for e, t in LIVE_ENTITIES.items() if e.startswith(EVENT_ROOT)}
 STAT_SERVICES = ("plant", "cpu2", "cpu1", "viewer")
 
 
@@ -354,7 +369,7 @@ def blueprint(live: bool = False, stats: bool = False):
     Parameters
     ----------
     live : bool
-        The live layout (entities per topic, windows that follow the newest data) rather
+        The live layout (an entity per view, windows that follow the newest data) rather
         than the file layout (entities per quantity, every view on the whole run).
     stats : bool
         Add the stats tab (only a live bench has statistics).
@@ -364,10 +379,11 @@ def blueprint(live: bool = False, stats: bool = False):
     rerun.blueprint.Blueprint
         Tabs: overview (valve lift and reference; lift per event; closing damping; oil
         temperature; operator log); in a file coils, per event, identification, delays,
-        timing, oil & supply, operator log; live coils and control only (a viewer takes in
-        the whole blueprint before it shows any data); with ``stats`` the services' statistics.
+        timing, oil & supply, operator log; live coils (valve, coil currents and solenoid
+        commands) and control (lift per event, lag command) only, each view one entity of
+        `LIVE_PLOTS` (a viewer takes in the whole blueprint before it shows any data); with
+        ``stats`` the services' statistics.
     """
-    import rerun as rr
     import rerun.blueprint as rrb
 
     def view(key: str):
@@ -384,15 +400,9 @@ def blueprint(live: bool = False, stats: bool = False):
         window = LIVE_FAST_WINDOW_S if plot.fast else LIVE_EVENT_WINDOW_S
         kwargs["time_ranges"] = [rrb.VisibleTimeRange(SIM_TIME, start=rrb.TimeRangeBoundary.cursor_relative(
             seconds=-window), end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0))]
-        roots = list(dict.fromkeys(s.live for s in plot.series))
-        overrides = {}
-        for root in roots:
-            shown = [s in plot.series for s in LIVE_ENTITIES[root]]
-            overrides[f"/{root}"] = rr.SeriesLines.from_fields(visible_series=shown).visualizer()
-        # a live entity holds more series than one plot shows: the title names them, not a legend
-        title = f"{plot.name}: " + ", ".join(f"{s.label} ({s.color})" for s in plot.series)
-        return rrb.TimeSeriesView(name=title, origin="/", contents=[f"/{r}" for r in roots], overrides=overrides,
-                                  plot_legend=rrb.PlotLegend(visible=False), **kwargs)
+        entity = next(e for e, p in LIVE_PLOTS.items() if p is plot)
+        return rrb.TimeSeriesView(name=plot.name, origin="/", contents=[entity],
+                                  plot_legend=rrb.PlotLegend(plot.legend), **kwargs)
 
     overview = rrb.Vertical(view("valve"),
                             rrb.Horizontal(view("lift"), view("zeta_c"), column_shares=[3, 2]),
@@ -403,12 +413,11 @@ def blueprint(live: bool = False, stats: bool = False):
         # every view is six or seven blueprint messages, all taken in before the first frame of data is
         # shown: the detail tabs of a file (147 messages) kept a slow viewer on its welcome screen for a minute
         tabs = [overview,
-                rrb.Vertical(view("coils"), view("edges"), row_shares=[3, 2], name="coils"),
-                rrb.Vertical(view("error"), view("lag"), name="control")]
+                rrb.Vertical(view("valve"), view("coil_commands"), name="coils"),
+                rrb.Vertical(view("lift"), view("lag"), name="control")]
     else:
         tabs = [overview,
-                rrb.Vertical(view("valve"), view("coils"), view("edges"), view("crank"), row_shares=[3, 3, 2, 2],
-                             name="coils"),
+                rrb.Vertical(view("valve"), view("coil_commands"), view("crank"), row_shares=[3, 3, 2], name="coils"),
                 rrb.Vertical(view("lift"), view("error"), view("lag"), name="per event"),
                 rrb.Vertical(view("zeta_o"), view("zeta_c"), view("converged"), row_shares=[2, 2, 1],
                              name="identification"),
@@ -685,8 +694,8 @@ class RerunTracer:
     def _live_styles(rec) -> None:
         import rerun as rr
 
-        for root, table in LIVE_ENTITIES.items():
-            rec.log(root, _series_lines(rr, table), static=True)
+        for entity, table in LIVE_ENTITIES.items():
+            rec.log(entity, _series_lines(rr, table), static=True)
 
     # -- Tracer -------------------------------------------------------------------
 
@@ -892,8 +901,7 @@ class RerunTracer:
                 self._row(series.entity, cycle, t_ns, value)
         if self._live is not None:
             first, last = _EVENT_PARTS[root]
-            when, row, parts = self._live_events.get(cycle) or (t_ns, np.full(len(LIVE_ENTITIES[EVENT_ROOT]), np.nan),
-                                                              set())
+            when, row, parts = self._live_events.get(cycle) or (t_ns, np.full(len(EVENT_COLUMNS), np.nan), set())
             row[first:last] = live_values or values
             parts.add(root)
             self._live_events[cycle] = (t_ns if root == ESTIMATES_ROOT else when, row, parts)
@@ -1079,7 +1087,9 @@ class RerunTracer:
                            if final or len(parts) == len(_EVENT_PARTS) or c <= newest - _EVENT_WAIT_CYCLES)
             if ready:
                 rows = [self._live_events.pop(c) for c in ready]
-                self._live_put("events", EVENT_ROOT, ready, [t for t, _, _ in rows], np.stack([r for _, r, _ in rows]))
+                times, table = [t for t, _, _ in rows], np.stack([r for _, r, _ in rows])
+                for entity, picks in _LIVE_EVENT_COLUMNS.items():
+                    self._live_put("events", entity, ready, times, table[:, picks])
         self._pending_rows = 0
 
     def _live_frame_extras(self, ticks: np.ndarray, cycles: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -1125,7 +1135,8 @@ class RerunTracer:
             for i, series in enumerate(FRAME_SERIES):
                 self._file.send_columns(series.entity, indexes=indexes, columns=rr.Scalars.columns(scalars=out[:, i]))
         if self._live is not None:  # the live viewer follows sim_time: no crank timeline, fewer bytes
-            self._live_put("frames", FRAME_ROOT, row_cycles, row_ticks * TICK_NS, out)
+            for entity, picks in _LIVE_FRAME_COLUMNS.items():
+                self._live_put("frames", entity, row_cycles, row_ticks * TICK_NS, out[:, picks])
 
 
 def _crank_timeline(cycles: np.ndarray, crank_deg: np.ndarray) -> np.ndarray:
@@ -1150,6 +1161,6 @@ def _number(value: object) -> float:
     return float(value) if isinstance(value, (bool, int, float)) else math.nan
 
 
-__all__ = ["APPLICATION_ID", "CYCLE", "ENVELOPE_BUCKET_TICKS", "EVENT_ROOT", "LIVE_ENTITIES", "NULL_TRACER", "NullTracer",
-           "PLOTS", "RerunSinks", "RerunTracer", "SIM_TIME", "Series", "Tracer", "blueprint", "envelope",
+__all__ = ["APPLICATION_ID", "CYCLE", "ENVELOPE_BUCKET_TICKS", "EVENT_ROOT", "LIVE_ENTITIES", "LIVE_PLOTS", "NULL_TRACER",
+           "NullTracer", "PLOTS", "RerunSinks", "RerunTracer", "SIM_TIME", "Series", "Tracer", "blueprint", "envelope",
            "has_display", "web_viewer_address"]
