@@ -20,8 +20,6 @@ import urllib.request
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
-import pytest
-
 from valvebench.zenoh_run import free_ports
 
 UP_START_S = 90.0

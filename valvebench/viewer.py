@@ -266,7 +266,7 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
         feed(topic, msg)
 
     def watch_live() -> None:
-        if live is None or not values["live_viewer"] in ("web", "native"):
+        if live is None or values["live_viewer"] not in ("web", "native"):
             return
         code = live.exit_code()
         if code is not None:
