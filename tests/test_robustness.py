@@ -524,3 +524,47 @@ def test_a_service_refuses_a_link_fault_with_a_ramp_in_its_acknowledgement() -> 
     ack = answer_link_injection(cpu2, ramped)
     assert ack is not None and not ack.accepted and "ramp" in ack.detail
     assert cpu2.faults.active() == {}
+
+
+def test_a_lockstep_run_that_never_moves_fails_though_other_messages_keep_coming(monkeypatch) -> None:
+    """A bench whose plant never started (its peers' links never came up) while acks kept arriving
+    used to hold the runner for ever: only a quiet inbox counted as a stall. Now only the run's own
+    messages (estimates, commands, truth, schedules) say it moves on."""
+    import threading
+
+    from common.bus import LocalNetwork
+    from common.messages import Ack, Header
+    from valvebench import zenoh_run
+    from valvebench.runner import CycleLog
+
+    monkeypatch.setattr(zenoh_run, "QUIET_S", 1.0)
+    net = LocalNetwork()
+    runner, chatter = net.bus("b", "runner"), net.bus("b", "plant")
+    runner.subscribe("ack")
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    bench = zenoh_run.Bench(processes={"plant": sleeper})
+    stop = threading.Event()
+
+    sent = [0]
+
+    def chatter_on() -> None:
+        while not stop.is_set():
+            sent[0] += 1
+            seq = sent[0]
+            chatter.publish("ack", Ack(header=Header(seq=seq, sender="plant"), request_seq=seq,
+                                       request_sender="operator", quantity="oil_temp_c", accepted=True, detail=""))
+            time.sleep(0.02)
+
+    worker = threading.Thread(target=chatter_on)
+    worker.start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(zenoh_run.BenchFailure, match="the bench stalled"):
+            zenoh_run.collect(runner, CycleLog(), 10, bench)
+    finally:
+        stop.set()
+        worker.join()
+        sleeper.kill()
+        sleeper.wait()
+    assert time.monotonic() - t0 < 30.0  # the bound is 1 s of no run message; generous under load
+    assert sent[0] > 20  # acks kept coming meanwhile

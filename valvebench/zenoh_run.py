@@ -53,7 +53,7 @@ poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~
 by the host (5 minutes at 5000 r/min, all on one core: letting cores halt, estimate latency
 p99 0.98 ms and 3.5 s slipped; polling, 0.45-0.71 ms and ~1 s; docs/architecture.md)."""
 QUIET_S = 30.0
-"""A run with no new message for this long has stalled."""
+"""A run with no new estimates, command, truth or schedule for this long has stalled."""
 FINISHED_QUIET_S = 3.0
 """After a service finished, what is still in flight arrives within this long."""
 
@@ -330,9 +330,11 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
     while True:
         try:
             _, msg = bus.inbox.get(timeout=0.2)
-            last_news = time.monotonic()
         except queue.Empty:
             msg = None
+        if isinstance(msg, (EventEstimates, EventCommand, GroundTruth, SolenoidSchedule)):
+            last_news = time.monotonic()  # the run moved on (other messages, such as liveliness, do not say so)
+        else:  # nothing came, or nothing of the run: has it stalled?
             failed = bench.failed()
             if failed:
                 raise BenchFailure(f"service(s) {', '.join(failed)} exited during the run", log)
@@ -340,7 +342,8 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
             if bench.dead() and quiet > FINISHED_QUIET_S:
                 raise BenchFailure(f"service(s) {', '.join(bench.dead())} finished but the run is incomplete", log)
             if quiet > QUIET_S:
-                raise BenchFailure(f"no message for {QUIET_S:.0f} s: the bench stalled", log)
+                raise BenchFailure(f"no estimates, command, truth or schedule for {QUIET_S:.0f} s: the bench stalled",
+                                   log)
         if isinstance(msg, EventEstimates):
             log.estimates[msg.cycle] = msg
             if on_cycle is not None:
