@@ -9,27 +9,32 @@ from pathlib import Path
 import numpy as np
 
 from common.messages import Header, SolenoidSchedule
-from common.timebase import TICK_S, cycle_period_s
 from common.scenario import Scenario, parse_scenario
+from common.timebase import TICK_S, cycle_period_s
 
-SHORT = """
-name = "short-steps"
+CLOSED_9MM = """
+name = "{name}"
 rpm = {rpm}
+oil_temp_c = {oil_temp_c}
 cycles = {cycles}
 [identification]
 cycles = 60
 [[reference]]
 cycle = 60
 lift_mm = 9.0
-[[reference]]
-cycle = {step}
-lift_mm = 7.0
+{extra}
 """
+
+
+def closed_loop_9mm(name: str, rpm: float = 1200, oil_temp_c: float = 40, cycles: int = 340, extra: str = "") -> str:
+    """A scenario's text: 60 identification cycles, then closed loop at 9 mm; ``extra`` TOML appended."""
+    return CLOSED_9MM.format(name=name, rpm=rpm, oil_temp_c=oil_temp_c, cycles=cycles, extra=extra)
 
 
 def short_scenario(tmp_path: Path, rpm: int = 1200, cycles: int = 90) -> tuple[Scenario, list[str]]:
     """A short closed-loop scenario in a file: 60 identification cycles, 9 mm, then a step to 7 mm."""
-    text = SHORT.format(rpm=rpm, cycles=cycles, step=max(cycles - 15, 61))
+    step = max(cycles - 15, 61)
+    text = closed_loop_9mm("short-steps", rpm, cycles=cycles, extra=f"[[reference]]\ncycle = {step}\nlift_mm = 7.0\n")
     path = tmp_path / f"short-{rpm}.toml"
     path.write_text(text)
     return parse_scenario(text, str(path)), ["--scenario", str(path)]
@@ -113,3 +118,17 @@ def solenoid_schedule(on_tick: int, lag_ticks: int, off_tick: int | None, hold_t
     return SolenoidSchedule(header=Header(sender="test"), cycle=cycle, active=True, sol1_on_deg=angle(on_tick),
                             lag_ticks=lag_ticks, sol1_off_deg=1e9 if off_tick is None else angle(off_tick),
                             hold_ticks=hold_ticks, horizon_deg=720.0 * (cycle + 1) - 120.0)
+
+
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid``."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out

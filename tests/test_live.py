@@ -20,6 +20,8 @@ import urllib.request
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
+from helpers import children_of
+
 from valvebench.zenoh_run import free_ports
 
 UP_START_S = 90.0
@@ -180,19 +182,6 @@ def test_the_viewer_listens_on_every_interface_only_when_asked(tmp_path):
         assert not _listeners(port), port
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(entry.name))
-    return out
-
-
 def _command(pid: int) -> list[str]:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
@@ -204,8 +193,8 @@ def test_a_viewer_that_dies_leaves_the_bench_running(tmp_path):
     up = Up(tmp_path)
     try:
         up.wait_for("Rerun web viewer: ")
-        bridge = next(p for p in _children(up.process.pid) if "valvebench.viewer" in _command(p))
-        rerun = next(p for p in _children(bridge) if Path(_command(p)[0]).name == "rerun")
+        bridge = next(p for p in children_of(up.process.pid) if "valvebench.viewer" in _command(p))
+        rerun = next(p for p in children_of(bridge) if Path(_command(p)[0]).name == "rerun")
         before = up.cycle()
         os.kill(rerun, signal.SIGKILL)  # the viewer crashes (or its window is closed)
         up.wait_for("Rerun viewer exited (code -9); the bench runs on")

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import closed_loop_9mm, solenoid_schedule
 
 from common.messages import Header, Injection
 from common.scenario import parse_scenario
 from common.timebase import TICK_S, cycle_period_s
 from services.plant_bench.core import LIFT_QUANTUM_M, PlantConfig, PlantCore
 from valvebench.runner import run_inproc
-
-from helpers import solenoid_schedule
 
 CYCLE_TICKS = int(round(cycle_period_s(1200.0) / TICK_S))  # 2500 at 1200 r/min
 N_CYCLES = 3
@@ -108,17 +107,7 @@ def test_a_sensor_offset_shifts_the_readings_and_not_the_valve(offset_mm):
 
 
 def _closed_loop(disturbances: str, cycles: int = 110):
-    text = f"""
-name = "sensor-fault"
-rpm = 1200
-cycles = {cycles}
-[identification]
-cycles = 60
-[[reference]]
-cycle = 60
-lift_mm = 9.0
-{disturbances}
-"""
+    text = closed_loop_9mm("sensor-fault", cycles=cycles, extra=disturbances)
     return run_inproc(parse_scenario(text, "<sensor-fault>")).cycles
 
 

@@ -20,6 +20,15 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from helpers import (
+    SESSION_MARK,
+    alive,
+    assert_same_columns,
+    children_of,
+    short_scenario,
+    started_by_this_session,
+    wait_until,
+)
 
 from common import topics
 from common.bus import ZenohBus
@@ -27,9 +36,15 @@ from common.codec import encode
 from common.messages import EventCommand, Frame, Header, Injection, SolenoidSchedule
 from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
-from valvebench.zenoh_run import BenchFailure, collect, free_ports, realtime_cores, run_zenoh, start_bench
+from valvebench.zenoh_run import (
+    BenchFailure,
+    collect,
+    free_ports,
+    realtime_cores,
+    run_zenoh,
+    start_bench,
+)
 
-from helpers import SESSION_MARK, alive, assert_same_columns, short_scenario, started_by_this_session, wait_until
 
 def test_lockstep_over_zenoh_equals_in_process(tmp_path: Path) -> None:
     scenario, arg = short_scenario(tmp_path, rpm=5000, cycles=90)
@@ -180,19 +195,6 @@ def _closed(events: list) -> list[bool]:
     return [est.valid and cmd is not None and cmd.closed_loop for est, cmd in events]
 
 
-def _children_of(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(entry.name))
-    return out
-
-
 def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int) -> None:
     """Signal `valvebench up`: it exits 0 and every child it had is gone within 10 s."""
     up.send_signal(how)
@@ -223,7 +225,7 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
 
         assert wait_until(up_and_running, 90, 0.5), seen
         st = seen[0]
-        children = _children_of(up.pid)
+        children = children_of(up.pid)
         assert len(children) == 4  # plant, cpu2, cpu1 and the viewer bridge
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
@@ -249,7 +251,7 @@ def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp
         assert b"up (realtime)" in up.stderr.readline()
         up.stderr.close()  # the reader goes away
         time.sleep(4.0)  # several status lines' worth
-        children = _children_of(up.pid)
+        children = children_of(up.pid)
         assert up.poll() is None and len(alive(children)) == 3
         _stop_leaving_no_orphan(up, children, signal.SIGTERM)
     finally:

@@ -9,21 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import closed_loop_9mm
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
-CLOSED_9MM = """
-name = "{name}"
-rpm = {rpm}
-oil_temp_c = {oil_temp_c}
-cycles = {cycles}
-[identification]
-cycles = 60
-[[reference]]
-cycle = 60
-lift_mm = 9.0
-{extra}
-"""
 
 SUPPLY_DROP = """
 [[disturbance]]
@@ -46,7 +35,7 @@ def run(tmp_path: Path, text: str, *options: str) -> tuple[subprocess.CompletedP
 
 def scenario(name: str = "verdict", rpm: int = 1200, oil_temp_c: float = 40, cycles: int = 340,
              extra: str = "") -> str:
-    return CLOSED_9MM.format(name=name, rpm=rpm, oil_temp_c=oil_temp_c, cycles=cycles, extra=extra)
+    return closed_loop_9mm(name, rpm, oil_temp_c, cycles, extra)
 
 
 def test_a_valve_that_stops_opening_fails_the_levels_it_belongs_to(tmp_path: Path) -> None:
