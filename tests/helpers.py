@@ -31,10 +31,14 @@ def closed_loop_9mm(name: str, rpm: float = 1200, oil_temp_c: float = 40, cycles
     return CLOSED_9MM.format(name=name, rpm=rpm, oil_temp_c=oil_temp_c, cycles=cycles, extra=extra)
 
 
+def short_steps(rpm: float = 1200, cycles: int = 90, step: int = 75, extra: str = "") -> str:
+    """A short closed-loop scenario's text: 60 identification cycles, 9 mm, then 7 mm from cycle ``step``."""
+    return closed_loop_9mm("short-steps", rpm, cycles=cycles, extra=f"[[reference]]\ncycle = {step}\nlift_mm = 7.0\n{extra}")
+
+
 def short_scenario(tmp_path: Path, rpm: int = 1200, cycles: int = 90) -> tuple[Scenario, list[str]]:
-    """A short closed-loop scenario in a file: 60 identification cycles, 9 mm, then a step to 7 mm."""
-    step = max(cycles - 15, 61)
-    text = closed_loop_9mm("short-steps", rpm, cycles=cycles, extra=f"[[reference]]\ncycle = {step}\nlift_mm = 7.0\n")
+    """`short_steps` in a file, the step 15 cycles before the end."""
+    text = short_steps(rpm, cycles, max(cycles - 15, 61))
     path = tmp_path / f"short-{rpm}.toml"
     path.write_text(text)
     return parse_scenario(text, str(path)), ["--scenario", str(path)]

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from common.scenario import load_scenario, parse_scenario
-from tests.helpers import SHORT, assert_same_columns
+from tests.helpers import assert_same_columns, short_steps
 from valvebench.campaign import (
     DaskExecutor,
     LocalPool,
@@ -28,7 +28,7 @@ from valvebench.comparison import CLOSER, HIGHER, LOWER
 from valvebench.runner import merge_groups, run_inproc
 from valvebench.zenoh_run import free_ports
 
-STRICT = SHORT + '[[expect]]\nmetric = "max_ss_abs_error_mm"\nref_mm = 9.0\nmax = {bound}\n'
+STRICT = '[[expect]]\nmetric = "max_ss_abs_error_mm"\nref_mm = 9.0\nmax = {bound}\n'
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -41,7 +41,7 @@ def entries_of_two_scenarios():
 
     Seed s's group g runs at seed s + g: seeds 5 apart share no group.
     """
-    steps = parse_scenario(SHORT.format(rpm=1200, cycles=90, step=75), "<short-steps>")
+    steps = parse_scenario(short_steps(1200, 90, 75), "<short-steps>")
     statistics = load_scenario("paper-cl-5000")
     return plan([steps, statistics], [1, 6, 11], {"cycles": 110})
 
@@ -221,7 +221,7 @@ def test_each_figure_stands_beside_the_papers(local_campaign) -> None:
 
 def test_pass_rates_count_the_seeds_that_failed(tmp_path: Path) -> None:
     strict = tmp_path / "strict.toml"
-    strict.write_text(STRICT.format(rpm=1200, cycles=90, step=75, bound=0.2))
+    strict.write_text(short_steps(1200, 90, 75, STRICT.format(bound=0.2)))
     out = tmp_path / "c"
     result = cli("campaign", str(strict), "--seeds", "1:4", "--out", str(out), "--no-progress", "--workers", "2")
     summary = json.loads((out / "campaign.json").read_text())
