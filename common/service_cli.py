@@ -14,7 +14,7 @@ import gc
 import logging
 import os
 import signal
-import threading
+import time
 from collections.abc import Callable
 
 import click
@@ -93,18 +93,54 @@ def exit_on_signals() -> None:
     """
 
     def handler(signum, frame) -> None:  # noqa: ARG001
+        # raised once: a burst of signals (see `StopFlag`) must not interrupt the way out
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise StopRequested(signal.Signals(signum).name)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, for the running service's loop to stop on
-    (Python skips atexit on SIGTERM otherwise)."""
-    stop = threading.Event()
+class StopFlag:
+    """A stop request that a signal handler may set: a plain attribute, no lock taken.
+
+    A handler calling ``threading.Event.set`` deadlocks when it interrupts the main
+    thread while that thread holds the event's lock, and it does: a child asked for
+    PR_SET_PDEATHSIG gets the signal once per thread of a dying multi-threaded parent
+    (the kernel re-parents it to each remaining thread in turn), so a killed runner
+    sends a burst of SIGTERMs and the second interrupted the first's ``Event.set``.
+    Same ``is_set``/``set``/``wait`` as an Event, so tests may pass either to a loop.
+    """
+
+    POLL_S = 0.05
+
+    def __init__(self) -> None:
+        self._requested = False
+
+    def set(self) -> None:
+        self._requested = True
+
+    def is_set(self) -> bool:
+        return self._requested
+
+    def wait(self, timeout: float | None = None) -> bool:
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._requested and (end is None or time.monotonic() < end):
+            time.sleep(self.POLL_S)
+        return self._requested
+
+
+def stop_on_signals() -> StopFlag:
+    """A flag set by SIGINT or SIGTERM, for the running service's loop to stop on
+    (Python skips atexit on SIGTERM otherwise). Any number of signals, in any burst: the
+    first is enough and the rest are ignored, so that none ends the orderly way out
+    (Python restores the default action, death, for its own handlers as it exits)."""
+    stop = StopFlag()
 
     def handler(signum, frame) -> None:  # noqa: ARG001
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         stop.set()
 
     signal.signal(signal.SIGINT, handler)

@@ -113,8 +113,8 @@ def test_a_zenoh_run_waiting_for_its_router_honours_a_signal_and_leaves_no_proce
             proc.kill()
 
 
-@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
-def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how: int) -> None:
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT, "burst"])
+def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how: int | str) -> None:
     router = unused_endpoint()
     procs = {}
     for module in SERVICE_MODULES:
@@ -127,7 +127,10 @@ def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how:
         assert wait_until(lambda: logs_say(tmp_path, tuple(procs), "connecting to"), 90), \
             {n: (tmp_path / f"{n}.log").read_text() for n in procs}
         for p in procs.values():
-            p.send_signal(how)
+            if how == "burst":
+                send_burst(p.pid)
+            else:
+                p.send_signal(how)
         codes = {name: p.wait(timeout=60) for name, p in procs.items()}
         assert codes == {name: 0 for name in procs}
         for name in procs:
@@ -136,6 +139,49 @@ def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
+
+
+def send_burst(pid: int, signum: int = signal.SIGTERM, count: int = 3000) -> None:
+    """What a killed multi-threaded parent sends a child that asked for PR_SET_PDEATHSIG:
+    the signal once per thread, back to back."""
+    for _ in range(count):
+        try:
+            os.kill(pid, signum)
+        except ProcessLookupError:
+            return
+
+
+# the shape of every service loop: poll a queue with a timeout until the stop flag is set
+STOP_LOOP = """
+import queue, sys
+from common.service_cli import stop_on_signals
+stop = stop_on_signals()
+inbox = queue.Queue()
+print("running", flush=True)
+while not stop.is_set():
+    try:
+        inbox.get(timeout=0.001)
+    except queue.Empty:
+        pass
+"""
+
+
+def test_a_burst_of_signals_stops_a_running_service_loop() -> None:
+    # a handler that takes a lock (threading.Event.set) deadlocked in about one burst of three
+    hung = []
+    for attempt in range(20):
+        proc = subprocess.Popen([PYTHON, "-c", STOP_LOOP], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline() == "running\n", proc.stderr.read()
+            send_burst(proc.pid)
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            hung.append(attempt)
+        finally:
+            proc.kill()
+            proc.wait()
+        assert proc.returncode == 0 or attempt in hung, proc.stderr.read()
+    assert hung == [], f"the loop never stopped after bursts {hung}"
 
 
 def test_a_service_that_cannot_reach_its_router_says_so_and_exits_3() -> None:

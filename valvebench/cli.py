@@ -787,15 +787,11 @@ def router(listen: tuple[str, ...], users_file: str | None, bench_id: str) -> No
     With --users only known services may connect, each may publish and subscribe
     only what the bench's wiring gives it (common/security.py).
     """
-    import signal as signal_mod
-    import threading
-
     from common.bus import ZenohOpenError, open_session
+    from common.service_cli import stop_on_signals
     from common.zenoh_conf import ZenohOptions
 
-    stop = threading.Event()
-    for sig in (signal_mod.SIGINT, signal_mod.SIGTERM):
-        signal_mod.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     opts = ZenohOptions(mode="router", listen=listen)
     if users_file is not None:
         from common.security import access_policy, read_users

@@ -151,7 +151,7 @@ class LiveViewer:
         try:
             self.process = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=out,
                                             stderr=subprocess.STDOUT if out else None,
-                                            env=dict(os.environ, RERUN_APP_ONLY="true"), preexec_fn=die_with_parent)
+                                            env=dict(os.environ, RERUN_APP_ONLY="true"), preexec_fn=die_with_parent())
         except OSError as exc:
             raise ViewerError(f"could not start {args[0]}: {exc}") from exc
         finally:
