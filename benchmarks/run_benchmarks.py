@@ -4,6 +4,7 @@
     python benchmarks/run_benchmarks.py zenoh       # RTF lockstep over Zenoh vs in process
     python benchmarks/run_benchmarks.py realtime --rpm 5000 --duration 300 [--runs 5]
     python benchmarks/run_benchmarks.py campaign    # campaign runs/min: 1 core, every core, a 2-worker LocalCluster
+    python benchmarks/run_benchmarks.py mainjob     # ./scripts/run.sh end to end, its recording, its parts
 
 Each prints a JSON object; ``--out FILE`` writes it too. Timings are wall-clock
 on a shared machine: compare the ratios measured in one run, not across runs.
@@ -79,6 +80,37 @@ def bench_zenoh(args) -> dict:
                    for k in z.cycles)
         out[f"rtf_zenoh_frames_{ft}"] = z.rtf
         out[f"identical_to_inproc_frames_{ft}"] = same
+    return out
+
+
+def bench_main_job(args) -> dict:
+    """``./scripts/run.sh`` (set up already) from command to report, ``--runs`` times, and
+    the same run without its recording; with the recording's size per simulated second."""
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parent.parent
+    subprocess.run([str(root / "scripts" / "setup.sh")], check=True)
+    out: dict = {"benchmark": "main job: ./scripts/run.sh (paper-steps-1200)", "machine": machine()}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, extra in (("", []), ("_without_recording", ["--no-rrd"]), ("_full_rate_recording",
+                                                                              ["--rrd-full-rate"])):
+            walls = []
+            for k in range(args.runs):
+                folder = Path(tmp) / f"run{label}{k}"
+                t0 = time.perf_counter()
+                subprocess.run([str(root / "scripts" / "run.sh"), "paper-steps-1200", "--out", str(folder),
+                                "--no-progress", *extra], check=True, stdout=subprocess.DEVNULL)
+                walls.append(time.perf_counter() - t0)
+            report = json.loads((folder / "report.json").read_text())
+            out[f"wall_s{label}"] = min(walls)
+            out[f"wall_s{label}_each"] = walls
+            out[f"run_wall_s{label}"] = report["wall_s"]
+            if (folder / "recording.rrd").exists():
+                size = (folder / "recording.rrd").stat().st_size
+                out[f"recording_mb{label}"] = size / 1e6
+                out[f"recording_mb_per_sim_s{label}"] = size / 1e6 / report["sim_s"]
+        out["sim_s"] = report["sim_s"]
     return out
 
 
@@ -253,11 +285,13 @@ def main() -> None:
     p.add_argument("--seeds", default="1:4")
     p.add_argument("--groups-scenario", default="paper-cl-1200", help="A statistics scenario: one run, split by group.")
     p.add_argument("--repeat", type=positive_int, default=1, help="Turns of each executor; each keeps its best.")
+    p = sub.add_parser("mainjob")
+    p.add_argument("--runs", type=positive_int, default=3, help="Runs of each variant; each keeps its fastest.")
     for p in sub.choices.values():
         p.add_argument("--out", default=None)
     args = parser.parse_args()
     result = {"inproc": bench_inproc, "zenoh": bench_zenoh, "realtime": bench_realtime,
-              "campaign": bench_campaign}[args.which](args)
+              "campaign": bench_campaign, "mainjob": bench_main_job}[args.which](args)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

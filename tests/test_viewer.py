@@ -27,7 +27,8 @@ from common.timebase import TICK_NS
 from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT,
                                       FRAME_ROOT, FRAME_SERIES, LIVE_BATCH_S, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S,
                                       LIVE_FAST_WINDOW_S, LIVE_PLOTS, NULL_TRACER, PLOTS, REF_HELD, SIM_TIME, STATS_ROOT,
-                                      SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope)
+                                      SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope,
+                                      polyline_knots)
 from valvebench.viewer import _listening, find_rerun
 from valvebench.zenoh_run import free_ports
 from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
@@ -158,13 +159,19 @@ class StoredBlueprint:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """The oil-step scenario run with a RerunTracer, and once without any tracer."""
-    path = tmp_path_factory.mktemp("rrd") / "recording.rrd"
-    counter = _TickCounter(RerunTracer("viewer test", path))
+    """The oil-step scenario run with a full-rate RerunTracer, with a compact one (the
+    default), and once without any tracer."""
+    folder = tmp_path_factory.mktemp("rrd")
+    full, compact = folder / "recording.rrd", folder / "compact.rrd"
+    counter = _TickCounter(RerunTracer("viewer test", RerunSinks(rrd_path=full, rrd_full_rate=True)))
     traced = run_inproc(SCENARIO, frame_ticks=FRAME_TICKS, tracer=counter)
     counter.close()
+    with RerunTracer("viewer test", compact) as tracer:
+        traced_compact = run_inproc(SCENARIO, frame_ticks=FRAME_TICKS, tracer=tracer)
     plain = run_inproc(SCENARIO, frame_ticks=FRAME_TICKS)
-    return {"recording": _Recording(path), "ticks": counter.ticks, "traced": traced, "plain": plain}
+    return {"recording": _Recording(full), "ticks": counter.ticks, "traced": traced, "plain": plain,
+            "compact": _Recording(compact), "traced_compact": traced_compact,
+            "bytes": {"full": full.stat().st_size, "compact": compact.stat().st_size}}
 
 
 def test_the_recording_holds_every_entity_and_a_blueprint(recorded):
@@ -240,6 +247,45 @@ def test_frames_are_recorded_at_full_rate_on_both_timelines(recorded):
     assert crank[wraps[0]] == 2160
 
 
+def test_a_compact_recording_draws_the_same_traces_in_a_tenth_of_the_bytes(recorded):
+    """The default file: the lift, solenoid and crank traces by their polyline's knots, which
+    give back every 40 µs sample; the noisy coil and supply traces as their envelope."""
+    full, compact = recorded["recording"], recorded["compact"]
+    kept = 0
+    for series in FRAME_SERIES:
+        t_ns, cycle, value = full.scalars(series.entity)
+        ct_ns, c_cycle, c_value = compact.scalars(series.entity)
+        at = np.searchsorted(t_ns, ct_ns)
+        assert np.array_equal(t_ns[at], ct_ns), "rows at real ticks"
+        assert np.array_equal(cycle[at], c_cycle), series.entity
+        full_crank = full.column(series.entity, "crank_third_deg").to_numpy()[np.argsort(
+            full.column(series.entity, "sim_time").cast(pa.int64()).to_numpy(), kind="stable")]
+        compact_crank = compact.column(series.entity, "crank_third_deg").to_numpy()[np.argsort(
+            compact.column(series.entity, "sim_time").cast(pa.int64()).to_numpy(), kind="stable")]
+        assert np.array_equal(full_crank[at], compact_crank), series.entity
+        if series.noisy:
+            rows, expected = envelope(t_ns // TICK_NS, value[:, None], ENVELOPE_BUCKET_TICKS)
+            assert np.array_equal(ct_ns, t_ns[rows]) and np.array_equal(c_value, expected[:, 0]), series.entity
+        else:
+            assert np.array_equal(c_value, value[at]), series.entity
+            redrawn = np.interp(t_ns, ct_ns, c_value)
+            assert np.max(np.abs(redrawn - value)) <= 1e-6 * max(1.0, np.max(np.abs(value))), series.entity
+            kept += len(c_value)
+            assert len(c_value) < len(value) / (2 if series.entity.endswith("lift") else 50), series.entity
+    assert recorded["bytes"]["compact"] < recorded["bytes"]["full"] / 8, recorded["bytes"]
+
+
+def test_polyline_knots_keep_the_ends_bends_and_gaps_of_a_trace():
+    ticks = np.arange(12, dtype=np.int64)
+    flat_ramp_flat = np.array([1.0, 1, 1, 1, 2, 3, 4, 4, 4, np.nan, 4, 4])
+    assert polyline_knots(ticks, flat_ramp_flat).tolist() == [0, 3, 6, 8, 9, 10, 11]
+    assert polyline_knots(ticks[:2], flat_ramp_flat[:2]).tolist() == [0, 1]
+    crank = (ticks * 0.288) % 3.0  # wraps at 3: the last sample before each wrap and the first after
+    assert polyline_knots(ticks, crank).tolist() == [0, 10, 11]
+    gappy = np.array([0, 1, 2, 10, 11, 12], dtype=np.int64)  # a straight line across a gap stays out
+    assert polyline_knots(gappy, gappy * 2.0).tolist() == [0, 5]
+
+
 def test_reference_steps_at_cycle_60_and_edges_alternate(recorded):
     rec = recorded["recording"]
     ref = rec.by_cycle("cpu1/command/ref_lift")
@@ -274,16 +320,17 @@ def test_oil_step_changes_the_truth_at_its_cycle_and_zeta_hat_follows(recorded):
 
 
 def test_a_tracer_does_not_change_the_run(recorded):
-    traced, plain = recorded["traced"].cycles, recorded["plain"].cycles
-    for name in CYCLE_COLUMNS:
-        assert traced[name].tobytes() == plain[name].tobytes(), name
+    plain = recorded["plain"].cycles
+    for traced in (recorded["traced"].cycles, recorded["traced_compact"].cycles):
+        for name in CYCLE_COLUMNS:
+            assert traced[name].tobytes() == plain[name].tobytes(), name
 
 
 def test_groups_follow_one_another_on_the_timelines(tmp_path):
     short = parse_scenario('name = "two-groups"\nrpm = 5000\ncycles = 4\n[identification]\ncycles = 2\n'
                            '[statistics]\ngroups = 2\ncycles = 2\n', "<two-groups>")
     path = tmp_path / "groups.rrd"
-    with RerunTracer("groups", path) as tracer:
+    with RerunTracer("groups", RerunSinks(rrd_path=path, rrd_full_rate=True)) as tracer:
         run_inproc(short, frame_ticks=250, tracer=tracer)
     rec = _Recording(path)
     t_ns, cycle, _ = rec.scalars("plant/frame/lift")
@@ -330,7 +377,7 @@ def test_the_viewer_logs_hand_made_messages_and_survives_garbage(tmp_path):
     path = tmp_path / "viewer.rrd"
     stop = threading.Event()
     stop.set()  # what is queued is still logged
-    with RerunTracer("viewer", path) as tracer:
+    with RerunTracer("viewer", RerunSinks(rrd_path=path, rrd_full_rate=True)) as tracer:
         counters = viewer.run(bus, tracer, stop)
     assert counters["rejected"] == 3
     assert counters["trace_errors"] == 0
@@ -460,7 +507,8 @@ def live_recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("live")
     saver, url, saved = _rerun_saving(tmp, "live")
     try:
-        tracer = RerunTracer("live test", RerunSinks(rrd_path=tmp / "file.rrd", live_url=url, bench_stats=True),
+        tracer = RerunTracer("live test", RerunSinks(rrd_path=tmp / "file.rrd", rrd_full_rate=True, live_url=url,
+                                                     bench_stats=True),
                              batch_s=LIVE_BATCH_S)
         result = run_inproc(SCENARIO, frame_ticks=FRAME_TICKS, tracer=tracer)
         tracer.on_message("stats", {"service": "cpu2", "latency": {"frame_exec": {"p50_ms": 0.1, "p99_ms": 0.2,

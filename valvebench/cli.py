@@ -104,11 +104,14 @@ def main() -> None:
 @click.option("--connect-timeout", "connect_timeout_s", type=click.FloatRange(min=0.1, max=86400.0), default=None,
               help="With --router: give up (exit 3) if it does not answer within this many seconds [default: 10].")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
-              help="Write recording.rrd (full-rate traces, about 3 MB per simulated second) in process.")
+              help="Write recording.rrd in process: lift, solenoid and crank traces at every 40 µs "
+                   "sample, coil currents and supply pressure as 2 ms min/max envelopes.")
+@click.option("--rrd-full-rate", is_flag=True, help="recording.rrd keeps every 40 µs sample of every trace "
+              "(about 4 MB per simulated second).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        progress: bool) -> None:
+        rrd_full_rate: bool, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -162,9 +165,9 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
     tracer = None
     if transport == "inproc" and record:
-        from valvebench.rerun_adapter import RerunTracer
+        from valvebench.rerun_adapter import RerunSinks, RerunTracer
 
-        tracer = RerunTracer(sc.name, out / "recording.rrd")
+        tracer = RerunTracer(sc.name, RerunSinks(rrd_path=out / "recording.rrd", rrd_full_rate=rrd_full_rate))
 
     def execute(on_cycle=None):
         if transport == "inproc":

@@ -13,7 +13,11 @@ the ``stats`` topic. `RerunTracer` sends them to up to two streams of one record
 - a **file** (``.rrd``), in the *file layout*: one entity per quantity, mirroring the
   topics (``plant/frame/lift``, ``cpu2/estimates/zeta_close_hat``, ``plant/truth/oil_temp``,
   ``cpu1/command/lag/integral``, ``stats/cpu2/latency/frame_exec``, …; docs/viewer.md
-  lists them). Frames go in at every 40 µs sample, or reduced to the envelope below;
+  lists them). Frames go in at every 40 µs sample (``rrd_full_rate``) or compact: the
+  lift, the solenoid read-backs and the crank angle by the knots of their polyline
+  (`polyline_knots`: the ends of every flat or straight stretch, which draw the very
+  same line, and every sample in between), the coil currents and the supply pressure,
+  sensor noise about a slow signal at 40 µs, by their envelope below;
 - a **live viewer** (a gRPC address), in the *live layout* (`LIVE_PLOTS`): an entity per
   live view holding the series it shows (``plant/frame/valve``: lift and reference from the
   40 µs grid reduced to its envelope; ``event/lift``: measured and true lift and reference,
@@ -91,6 +95,9 @@ REF_LIFT = f"{COMMAND_ROOT}/ref_lift"
 ENVELOPE_BUCKET_TICKS = 50
 """Frame samples per envelope bucket: 2 ms of 40 µs ticks, so 500 buckets across the live view's
 one-second window (about a point per pixel column), and half the data of 1 ms buckets."""
+FILE_BATCH_S = 5.0
+"""Simulated seconds of frames a file-only tracer buffers per send (about 6 MB of frame columns):
+at 0.25 s the SDK's per-call cost, some 50 sends a batch, took two thirds of a recorded run."""
 LIVE_BATCH_S = 1.0
 """Simulated seconds between two sends to a live viewer (two messages each). A viewer that draws a frame
 every few seconds (software WebGL on a loaded machine) keeps up with larger, fewer messages: at 0.5 s it
@@ -138,12 +145,16 @@ class Series:
         A name of `PALETTE`.
     step : bool
         Drawn as steps: the value holds until the next change.
+    noisy : bool
+        A 40 µs trace that is sensor noise about a slow signal: a compact file keeps its
+        `envelope` (the others keep their `polyline_knots`).
     """
 
     entity: str
     label: str
     color: str
     step: bool = False
+    noisy: bool = False
 
 
 def _series(root: str, *specs: tuple[str, str, str]) -> tuple[Series, ...]:
@@ -153,9 +164,11 @@ def _series(root: str, *specs: tuple[str, str, str]) -> tuple[Series, ...]:
 SOLENOID_SERIES = (Series(f"{FRAME_ROOT}/sol1", "solenoid 1 command, read back (0/1)", "orange", step=True),
                    Series(f"{FRAME_ROOT}/sol2", "solenoid 2 command, read back (0/1)", "green", step=True))
 """The solenoid commands in force at each sample, as the plant reads them back in its frames."""
-FRAME_SERIES = (*_series(
-    FRAME_ROOT, ("lift", "lift [mm]", "blue"), ("coil1", "coil 1 [A]", "orange"), ("coil2", "coil 2 [A]", "green"),
-    ("supply", "supply pressure [kPa]", "purple"), ("crank", "crank angle [deg]", "brown")), *SOLENOID_SERIES)
+FRAME_SERIES = (Series(f"{FRAME_ROOT}/lift", "lift [mm]", "blue"),
+                Series(f"{FRAME_ROOT}/coil1", "coil 1 [A]", "orange", noisy=True),
+                Series(f"{FRAME_ROOT}/coil2", "coil 2 [A]", "green", noisy=True),
+                Series(f"{FRAME_ROOT}/supply", "supply pressure [kPa]", "purple", noisy=True),
+                Series(f"{FRAME_ROOT}/crank", "crank angle [deg]", "brown"), *SOLENOID_SERIES)
 """The 40 µs traces of `Frame`, in the order of `_frame_columns`."""
 CRANK_COLUMN = 4
 """Where the crank angle (within its cycle) sits in `FRAME_SERIES`."""
@@ -250,8 +263,9 @@ class RerunSinks:
     rrd_path : str, path-like or None
         Write a ``.rrd`` file here (overwritten), in the file layout.
     rrd_full_rate : bool
-        The file keeps every 40 µs sample (about 3 MB per simulated second); otherwise
-        the frames are reduced to their envelope (about a fortieth of that).
+        The file keeps every 40 µs sample of every trace (about 3.9 MB per simulated
+        second); otherwise it is compact (see the module's notes: the lift, solenoid and
+        crank traces drawn exactly, the noisy ones as their envelope).
     live_url : str or None
         Stream the live layout to the Rerun gRPC server at this address
         (``rerun+http://127.0.0.1:9876/proxy``: a web viewer's server or a native viewer).
@@ -261,7 +275,7 @@ class RerunSinks:
     """
 
     rrd_path: str | os.PathLike[str] | None = None
-    rrd_full_rate: bool = True
+    rrd_full_rate: bool = False
     live_url: str | None = None
     bench_stats: bool = False
 
@@ -372,6 +386,8 @@ def _columns_of(table: tuple[Series, ...], series: tuple[Series, ...]) -> list[i
 
 
 _LIVE_FRAME_COLUMNS = {e: _columns_of(FRAME_COLUMNS, t) for e, t in LIVE_ENTITIES.items() if e.startswith(FRAME_ROOT)}
+_NOISY_COLUMNS = [i for i, s in enumerate(FRAME_SERIES) if s.noisy]
+"""Where the traces a compact file keeps as envelopes sit in `FRAME_COLUMNS`."""
 _LIVE_EVENT_COLUMNS = {e: _columns_of(EVENT_COLUMNS, t) for e, t in LIVE_ENTITIES.items() if e.startswith(EVENT_ROOT)}
 STAT_SERVICES = ("plant", "cpu2", "cpu1", "viewer")
 
@@ -507,6 +523,43 @@ def envelope(ticks: np.ndarray, values: np.ndarray, bucket_ticks: int) -> tuple[
     return rows, out
 
 
+KNOT_TOLERANCE = 1e-9
+"""Relative to a stretch's largest magnitude (at least 1): how close to the straight line through
+its two neighbours a sample must lie to be left out of `polyline_knots`."""
+
+
+def polyline_knots(ticks: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The samples that carry a series' polyline: the ends, and every sample not on the
+    straight line through its two neighbours (a bend, a NaN or a NaN's neighbour).
+
+    Linear interpolation between the knots gives back every sample (to `KNOT_TOLERANCE`),
+    and so does holding the last knot on a flat stretch, so the viewer draws the very same
+    line, steps and peaks: a quantised lift at rest, a 0/1 solenoid level and a crank angle
+    at steady speed need only a few knots a cycle.
+
+    Parameters
+    ----------
+    ticks : ndarray of int64, shape (n,)
+        Increasing sample ticks.
+    values : ndarray of float, shape (n,)
+
+    Returns
+    -------
+    ndarray of int64
+        Increasing indices into ``ticks``, the first and the last included.
+    """
+    n = len(ticks)
+    if n <= 2:
+        return np.arange(n)
+    t = ticks.astype(np.float64)
+    before, here, after = values[:-2], values[1:-1], values[2:]
+    line = before + (after - before) * ((t[1:-1] - t[:-2]) / (t[2:] - t[:-2]))
+    finite = np.isfinite(values)
+    scale = max(float(np.max(np.abs(values[finite]))) if finite.any() else 1.0, 1.0)
+    on_line = np.abs(here - line) <= KNOT_TOLERANCE * scale  # False with a NaN about
+    return np.flatnonzero(np.concatenate(([True], ~on_line, [True])))
+
+
 # -- the live stream ---------------------------------------------------------------------------
 
 
@@ -611,14 +664,15 @@ class RerunTracer:
     recording_name : str
         Name shown in the viewer's recording list.
     sinks : RerunSinks, str or path-like
-        Where to send the recording; a path alone means a full-rate ``.rrd`` file only.
+        Where to send the recording; a path alone means a compact ``.rrd`` file only.
     recording_id : str or None
         Rerun recording id; a fresh UUID when None.
     batch_s : float
         Simulated seconds of frames buffered before they are sent; per-event values
-        are sent with them.
+        are sent with them. Each send costs the SDK a fixed ~0.1 ms per entity, so a
+        file alone takes large batches (`FILE_BATCH_S`); a live viewer wants them short.
     bucket_ticks : int
-        Samples per envelope bucket (the live stream, and a file that is not full rate).
+        Samples per envelope bucket (the live stream, and the noisy traces of a compact file).
 
     Attributes
     ----------
@@ -627,7 +681,7 @@ class RerunTracer:
     """
 
     def __init__(self, recording_name: str, sinks: RerunSinks | str | os.PathLike[str], *,
-                 recording_id: str | None = None, batch_s: float = 0.25,
+                 recording_id: str | None = None, batch_s: float = FILE_BATCH_S,
                  bucket_ticks: int = ENVELOPE_BUCKET_TICKS) -> None:
         import rerun as rr
 
@@ -643,7 +697,10 @@ class RerunTracer:
         self._bucket = bucket_ticks
         recording_id = recording_id or uuid.uuid4().hex
         self._file = None
-        self._file_envelope = not sinks.rrd_full_rate
+        self._file_compact = not sinks.rrd_full_rate
+        # the `FRAME_COLUMNS` that `_send_envelope` gets, in order: all of them for a live viewer
+        self._envelope_layout = (tuple(range(len(FRAME_COLUMNS))) if sinks.live_url is not None
+                                 else (*_NOISY_COLUMNS, CRANK_COLUMN))
         if sinks.rrd_path is not None:
             self._file = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
             self._file.set_sinks(rr.FileSink(Path(sinks.rrd_path)),
@@ -1068,14 +1125,20 @@ class RerunTracer:
             self._pending_ticks = 0
             live_extra = self._live_frame_extras(cycles) if self._live is not None else None
             self._cycle_starts(ticks, cycles)
-            if self._file is not None and not self._file_envelope:
+            if self._file is not None:
                 crank_abs = _crank_timeline(cycles, values[CRANK_COLUMN])
-                indexes = self._indexes(cycles, ticks * TICK_NS, crank_abs)
                 for series, column in zip(FRAME_SERIES, values):
-                    self._file.send_columns(series.entity, indexes=indexes, columns=rr.Scalars.columns(scalars=column))
-            if self._live is not None or (self._file_envelope and self._file is not None):
-                self._send_envelope(ticks, cycles, np.column_stack(values if live_extra is None
-                                                                   else (*values, *live_extra)), final)
+                    if self._file_compact and series.noisy:
+                        continue  # sent as its envelope
+                    rows = polyline_knots(ticks, column) if self._file_compact else slice(None)
+                    indexes = self._indexes(cycles[rows], ticks[rows] * TICK_NS, crank_abs[rows])
+                    self._file.send_columns(series.entity, indexes=indexes,
+                                            columns=rr.Scalars.columns(scalars=column[rows]))
+            if self._live is not None:
+                self._send_envelope(ticks, cycles, np.column_stack((*values, *live_extra)), final)
+            elif self._file_compact and self._file is not None:  # only what the file's envelopes need
+                self._send_envelope(ticks, cycles, np.column_stack([values[i] for i in self._envelope_layout]),
+                                    final)
         elif final and self._carry is not None:
             self._send_envelope(*self._carry, final=True)
         if self._rows:
@@ -1119,11 +1182,13 @@ class RerunTracer:
                 ticks, cycles, columns = ticks[~keep], cycles[~keep], columns[~keep]
         rows, out = envelope(ticks, columns, bucket)
         row_ticks, row_cycles = ticks[rows], cycles[rows]
-        if self._file_envelope and self._file is not None:
-            crank_abs = _crank_timeline(row_cycles, columns[rows, CRANK_COLUMN])
+        at = {column: j for j, column in enumerate(self._envelope_layout)}
+        if self._file_compact and self._file is not None:
+            crank_abs = _crank_timeline(row_cycles, columns[rows, at[CRANK_COLUMN]])
             indexes = self._indexes(row_cycles, row_ticks * TICK_NS, crank_abs)
-            for i, series in enumerate(FRAME_SERIES):
-                self._file.send_columns(series.entity, indexes=indexes, columns=rr.Scalars.columns(scalars=out[:, i]))
+            for i in _NOISY_COLUMNS:
+                self._file.send_columns(FRAME_SERIES[i].entity, indexes=indexes,
+                                        columns=rr.Scalars.columns(scalars=out[:, at[i]]))
         if self._live is not None:  # the live viewer follows sim_time: no crank timeline, fewer bytes
             for entity, picks in _LIVE_FRAME_COLUMNS.items():
                 self._live_put("frames", entity, row_cycles, row_ticks * TICK_NS, out[:, picks])
@@ -1153,4 +1218,4 @@ def _number(value: object) -> float:
 
 __all__ = ["APPLICATION_ID", "CYCLE", "ENVELOPE_BUCKET_TICKS", "EVENT_ROOT", "LIVE_ENTITIES", "LIVE_PLOTS", "NULL_TRACER",
            "NullTracer", "PLOTS", "RerunSinks", "RerunTracer", "SIM_TIME", "Series", "Tracer", "blueprint", "envelope",
-           "has_display", "web_viewer_address"]
+           "has_display", "polyline_knots", "web_viewer_address"]
