@@ -205,7 +205,7 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
         The run folder; by default a new folder under the system's temporary directory
         (kept: ``result.path``).
     record : bool
-        Write ``recording.rrd`` (about 3.9 MB per simulated second); off by default.
+        Write ``recording.rrd`` (compact, about 0.2 MB per simulated second); off by default.
 
     Returns
     -------

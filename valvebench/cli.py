@@ -56,7 +56,8 @@ def _endpoints(listen: bool = False):
 
 RECORDING_MIN_FREE_BYTES = 1 << 20
 """A recording is not started on a disk with less free: it could not hold a second of it
-(about 3 MB each), and Rerun 0.41 can hang opening a file it cannot write from the start."""
+(a compact one takes about 0.2 MB each, a full-rate one 4 MB), and Rerun 0.41 can hang opening
+a file it cannot write from the start."""
 
 
 def _room_for_a_recording(folder: Path) -> None:
@@ -66,7 +67,7 @@ def _room_for_a_recording(folder: Path) -> None:
     free = shutil.disk_usage(folder).free
     if free < RECORDING_MIN_FREE_BYTES:
         _fail_input(f"--out {folder}: only {free // 1024} kB free on its disk, too little for a recording "
-                    "(about 3 MB per simulated second); free some space or add --no-rrd")
+                    "(about 0.2 MB per simulated second); free some space or add --no-rrd")
 
 
 def _writable_folder(folder: Path) -> None:
@@ -429,8 +430,9 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Start the Rerun viewer bridge: the native viewer with a display, else the web viewer.")
 @click.option("--web", is_flag=True, help="Serve the web viewer even with a display, and open it in the browser.")
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also record the bench to this .rrd file (2 ms min/max envelopes of the 40 µs traces, "
-                   "about 0.27 MB a second; --rrd-full-rate keeps every sample, 3 MB a second).")
+              help="Also record the bench to this .rrd file (compact: lift, solenoid and crank traces exactly, "
+                   "coil currents and supply as 2 ms min/max envelopes, about 0.3 MB a second; --rrd-full-rate "
+                   "keeps every sample, 4 MB a second).")
 @click.option("--rrd-full-rate", is_flag=True, help="The --rrd file keeps every 40 µs sample.")
 @click.option("--bind", default="127.0.0.1", show_default=True,
               help="Address the viewer's ports listen on (0.0.0.0: every interface).")
