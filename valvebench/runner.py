@@ -202,23 +202,40 @@ def merge_columns(columns: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]
     return {k: np.concatenate([c[k] for c in columns]) for k in CYCLE_COLUMNS}
 
 
+CHECKPOINT_EVERY_S = 1.0
+"""Wall seconds between two checkpoints of a run. (Every 100 cycles, the main job spent a tenth
+of its run building and writing 25 checkpoint reports; a run killed midway still leaves one
+at most a second old.)"""
+FIRST_CHECKPOINT_CYCLES = 100
+"""The first checkpoint comes at this many cycles of a group at the latest, however fast the run."""
+
+
 class Checkpoints:
-    """Hands ``write(columns, sim_s)`` everything a run has done so far, every ``every`` cycles,
-    so that a run killed midway leaves a report (both transports use it).
+    """Hands ``write(columns, sim_s)`` everything a run has done so far: at the latest after
+    `FIRST_CHECKPOINT_CYCLES`, then every ``every_s`` seconds of wall time, so that a run killed
+    midway leaves a report (both transports use it).
 
     Call `cycle_done` as cycles are reported and `group_done` at the end of each group.
     """
 
-    def __init__(self, write: Callable[[dict[str, np.ndarray], float], None] | None, every: int = 100) -> None:
+    def __init__(self, write: Callable[[dict[str, np.ndarray], float], None] | None,
+                 every_s: float = CHECKPOINT_EVERY_S) -> None:
         self.write = write
-        self.every = every
+        self.every_s = every_s
         self.columns: list[dict[str, np.ndarray]] = []
         self.sim_s = 0.0
+        self._due = time.monotonic() + every_s
+        self._written = False
 
     def cycle_done(self, log: CycleLog, done: int, n_cycles: int) -> None:
         """``done`` cycles of the group ``log`` collects (``n_cycles`` in all) are reported."""
-        if self.write is not None and done % self.every == 0 and done < n_cycles:
+        if self.write is None or done >= n_cycles:
+            return
+        first = not self._written and done >= FIRST_CHECKPOINT_CYCLES
+        if first or time.monotonic() >= self._due:
             self.write(merge_columns([*self.columns, log.columns(done)]), self.sim_s + log.sim_s())
+            self._written = True
+            self._due = time.monotonic() + self.every_s
 
     def group_done(self, columns: dict[str, np.ndarray], sim_s: float) -> None:
         self.columns.append(columns)
@@ -228,7 +245,7 @@ class Checkpoints:
 def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None = None,
                frame_ticks: int | None = None, tracer: Tracer = NULL_TRACER,
                checkpoint: Callable[[dict[str, np.ndarray], float], None] | None = None,
-               checkpoint_every: int = 100) -> RunResult:
+               checkpoint_every_s: float = CHECKPOINT_EVERY_S) -> RunResult:
     """Run ``scenario`` (every group, one after another) with the cores in this process.
 
     ``frame_ticks``: plant frame size, by default ``INPROC_FRAME_TICKS`` (100 ms);
@@ -238,11 +255,11 @@ def run_inproc(scenario: Scenario, on_cycle: Callable[[int, int], None] | None =
     each group announced by ``tracer.begin_run``; it never changes the results,
     and the default `NULL_TRACER` does nothing. The caller closes it.
     ``checkpoint(columns, sim_s)`` is called with everything so far every
-    ``checkpoint_every`` cycles, so that a run killed midway leaves a report.
+    ``checkpoint_every_s`` seconds of wall time, so that a run killed midway leaves a report.
     """
     groups = group_count(scenario)
     total = groups * scenario.cycles
-    done = Checkpoints(checkpoint, checkpoint_every)
+    done = Checkpoints(checkpoint, checkpoint_every_s)
     done_groups: list[GroupResult] = []
     t_wall = time.perf_counter()
     for g in range(groups):

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.scenario import Scenario
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
-from valvebench.runner import Checkpoints, CycleLog, RunResult, merge_columns
+from valvebench.runner import CHECKPOINT_EVERY_S, Checkpoints, CycleLog, RunResult, merge_columns
 
 SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
 _RUN_NUMBER = itertools.count()
@@ -397,17 +397,17 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
               router: str | None = None, log_dir: str | None = None, on_cycle=None,
-              credentials: dict[str, str] | None = None, checkpoint=None, checkpoint_every: int = 100,
+              credentials: dict[str, str] | None = None, checkpoint=None, checkpoint_every_s: float = CHECKPOINT_EVERY_S,
               connect_timeout_s: float = CONNECT_TIMEOUT_S) -> RunResult:
     """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group).
 
-    ``checkpoint(columns, sim_s)`` every ``checkpoint_every`` cycles, as in process
+    ``checkpoint(columns, sim_s)`` every ``checkpoint_every_s`` wall seconds, as in process
     (`valvebench.runner.run_inproc`): a runner killed midway leaves a report.
     """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
     bench_id = bench_id or f"run{os.getpid()}n{next(_RUN_NUMBER)}"
-    done = Checkpoints(checkpoint, checkpoint_every)
+    done = Checkpoints(checkpoint, checkpoint_every_s)
     counts = [0, 0, 0]  # deadline misses, interlock trips, refused commands
     t0 = time.perf_counter()
     for g in range(groups):
