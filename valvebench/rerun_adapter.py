@@ -254,6 +254,32 @@ NULL_TRACER = NullTracer()
 """The shared `NullTracer`."""
 
 
+class FanOut:
+    """A tracer that hands every message to several (a Rerun recording and a message log at once)."""
+
+    def __init__(self, *tracers: Tracer) -> None:
+        self.tracers = tracers
+
+    def on_message(self, topic_name: str, msg: object) -> None:
+        for tracer in self.tracers:
+            tracer.on_message(topic_name, msg)
+
+    def begin_run(self, label: str) -> None:
+        for tracer in self.tracers:
+            tracer.begin_run(label)
+
+    def close(self) -> None:
+        """Close every tracer, even when one fails; then raise the first failure."""
+        failure = None
+        for tracer in self.tracers:
+            try:
+                tracer.close()
+            except Exception as exc:  # noqa: BLE001 - the others still get closed
+                failure = failure or exc
+        if failure is not None:
+            raise failure
+
+
 @dataclass(frozen=True)
 class RerunSinks:
     """Where a `RerunTracer` sends its recording.
