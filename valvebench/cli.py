@@ -109,10 +109,13 @@ def main() -> None:
                    "sample, coil currents and supply pressure as 2 ms min/max envelopes.")
 @click.option("--rrd-full-rate", is_flag=True, help="recording.rrd keeps every 40 µs sample of every trace "
               "(about 4 MB per simulated second).")
+@click.option("--log", "log_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write every message that crossed the bus to this MCAP file, for `valvebench replay` "
+                   "(in process only; docs/replay.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        rrd_full_rate: bool, progress: bool) -> None:
+        rrd_full_rate: bool, log_path: Path | None, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -132,6 +135,9 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
     if router is None and connect_timeout_s is not None:
         _fail_input("--connect-timeout is how long to wait for --router: give a router")
+    if log_path is not None and transport != "inproc":
+        _fail_input("--log needs --transport inproc: the lockstep runner does not see the frames (results are the "
+                    "same bit for bit in process; `valvebench up --log` logs a live bench)")
     from common.zenoh_conf import CONNECT_TIMEOUT_S
     from valvebench import report as report_mod
     from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
@@ -140,6 +146,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     _writable_folder(out)  # before anything runs, not after
     if transport == "inproc" and record:
         _room_for_a_recording(out)
+    message_log = None if log_path is None else _open_message_log(
+        log_path, sc, {"transport": transport, "frame_ticks": frame_ticks or INPROC_FRAME_TICKS})
     t0 = time.perf_counter()
     if transport == "inproc":
         warm_up()
@@ -172,8 +180,11 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
     def execute(on_cycle=None):
         if transport == "inproc":
+            from valvebench.rerun_adapter import FanOut
+
+            tracers = [t for t in (tracer, message_log) if t is not None]
             return run_inproc(sc, on_cycle=on_cycle, frame_ticks=frame_ticks, checkpoint=checkpoint,
-                              tracer=NULL_TRACER if tracer is None else tracer)
+                              tracer=FanOut(*tracers) if tracers else NULL_TRACER)
         from valvebench.zenoh_run import BenchFailure, run_zenoh
 
         source = _scenario_argument(sc)
@@ -196,14 +207,16 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     except KeyboardInterrupt:
         signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)  # the recording is closed whatever comes
         signal_mod.signal(signal_mod.SIGTERM, signal_mod.SIG_IGN)
-        recording_failure = _close_recording(tracer)
+        recording_failure = {**_close_recording(tracer), **_close_message_log(message_log)}
         kept = [name for name in ("report.json", "recording.rrd") if (out / name).exists()]
+        kept += [str(log_path)] if message_log is not None else []
         click.echo("interrupted; " + (f"{' and '.join(kept)} (what was done so far) in {out}" if kept
                                       else "no report was written yet"), err=True)
         _echo_failures(recording_failure, out)
         sys.exit(130)
     except BaseException:
         _close_recording(tracer)
+        _close_message_log(message_log)
         raise
     run_info = {
         **result.run_info(),
@@ -216,7 +229,11 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     # the report before the recording is finished: a recording that cannot be written loses only itself
     rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info)
     failures.update(_close_recording(tracer))
+    failures.update(_close_message_log(message_log))
     _print_outcome(rep, out, "report.json" not in failures)
+    if message_log is not None and str(log_path) not in failures:
+        click.echo(f"  message log: {log_path} ({message_log.messages} messages, "
+                   f"{log_path.stat().st_size / 1e6:.1f} MB)")
     _echo_failures(failures, out)
     sys.exit(3 if failures else 0 if rep["passed"] else 1)
 
@@ -238,6 +255,30 @@ def _close_recording(tracer) -> dict[str, str]:
     except (RuntimeError, OSError) as exc:
         return {"recording.rrd": f"written only in part (the recorder: {exc}; its own message above says why); "
                                  "Rerun reads it up to where it stops"}
+    return {}
+
+
+def _open_message_log(path: Path, sc, options: dict):
+    """The `McapTracer` writing ``path`` for a run of ``sc``, or exit 2 if it cannot be created."""
+    from valvebench.message_log import McapTracer
+
+    if path.is_dir():
+        _fail_input(f"--log {path}: is a folder; give a file name (run.mcap)")
+    try:
+        return McapTracer(path, {"scenario": sc.to_dict(), "scenario_name": sc.name, "seed": str(sc.seed),
+                                 "cycles": str(sc.cycles), "options": options})
+    except OSError as exc:
+        _fail_input(f"--log {path}: cannot write there ({exc.strerror or exc})")
+
+
+def _close_message_log(message_log) -> dict[str, str]:
+    """Finish the message log (if any); {path: why} if it could not be written to the end."""
+    if message_log is None:
+        return {}
+    try:
+        message_log.close()
+    except OSError as exc:
+        return {message_log.path: f"written only in part ({exc.strerror or exc})"}
     return {}
 
 
@@ -898,6 +939,41 @@ def compare_cmd(run_dirs: tuple[Path, ...], as_json: bool, out_dir: Path | None,
             click.echo(f"regression: {failure['metric']}: {failure_line(failure, comparison.data['baseline'])}",
                        err=True)
         sys.exit(1)
+
+
+@main.command("replay")
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("--service", type=click.Choice(["cpu2", "cpu1"]), required=True,
+              help="The service fed the recorded inputs: cpu2 (frames, commands) or cpu1 (estimates, set-points).")
+@click.option("--set", "settings", multiple=True, metavar="SERVICE.FIELD=VALUE",
+              help="Change the replayed core's configuration, e.g. cpu2.nominal.mass_kg=0.25 or "
+                   "cpu1.ki_lift_s=5e-4 (repeatable; docs/replay.md).")
+@click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON instead of Markdown.")
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False, path_type=Path), default=None, metavar="DIR",
+              help="Write replay-<service>.png, the per-event differences, to this folder.")
+def replay_cmd(log: Path, service: str, settings: tuple[str, ...], as_json: bool, plot_dir: Path | None) -> None:
+    """Feed one service the recorded inputs of LOG (written by `run --log`) and compare its outputs with
+    the recorded ones. Exit 0 when identical bit for bit, 1 when they differ, 2 on bad input."""
+    from valvebench.message_log import LogError
+    from valvebench.replay import ReplayFailed, replay, write_plot
+
+    try:
+        result = replay(log, service, settings)
+    except (LogError, ValueError) as exc:
+        _fail_input(str(exc))
+    except ReplayFailed as exc:
+        click.echo(f"error: {exc}; its outputs differ from the recorded ones", err=True)
+        sys.exit(1)
+    if as_json:
+        click.echo(json.dumps(result.as_dict(), indent=2, ensure_ascii=False, allow_nan=False))
+    else:
+        click.echo(result.markdown(), nl=False)
+    if plot_dir is not None:
+        try:
+            click.echo(f"plot: {write_plot(result, plot_dir)}", err=True)
+        except OSError as exc:
+            _fail_input(f"--plot {plot_dir}: cannot write there ({exc.strerror or exc})")
+    sys.exit(0 if result.identical else 1)
 
 
 if __name__ == "__main__":

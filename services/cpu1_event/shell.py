@@ -34,6 +34,19 @@ def subscriptions() -> tuple[str, ...]:
     return ("estimates", "injection")
 
 
+def apply_setpoint(core: Cpu1Core, msg: Injection) -> tuple[bool, str]:
+    """Apply an operator set-point (an injection of one of ``SETPOINT_QUANTITIES``) to ``core``:
+    (accepted, what was applied or why it was refused). The service and ``valvebench replay`` use it."""
+    try:
+        if msg.clear:
+            core.clear_reference(msg.quantity)
+            return True, f"{msg.quantity} back to the scenario's schedule"
+        core.set_reference(msg.quantity, msg.value)
+        return True, f"{msg.quantity} = {msg.value:g} from the next event (after cycle {core.last_cycle})"
+    except ValueError as exc:
+        return False, str(exc)
+
+
 class _Handlers:
     """What CPU1 does with the estimates of an event; called on the bus's receiving thread."""
 
@@ -88,20 +101,9 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             if ack is not None:
                 bus.publish("ack", ack)
         elif isinstance(msg, Injection) and msg.quantity in SETPOINT_QUANTITIES:
-            try:
-                with handlers.lock:
-                    if msg.clear:
-                        core.clear_reference(msg.quantity)
-                        detail = f"{msg.quantity} back to the scenario's schedule"
-                    else:
-                        core.set_reference(msg.quantity, msg.value)
-                        detail = f"{msg.quantity} = {msg.value:g} from the next event (after cycle {core.last_cycle})"
-                    stats.count("setpoints")
-                accepted = True
-            except ValueError as exc:
-                detail, accepted = str(exc), False
-                with handlers.lock:
-                    stats.count("setpoints_refused")
+            with handlers.lock:
+                accepted, detail = apply_setpoint(core, msg)
+                stats.count("setpoints" if accepted else "setpoints_refused")
             log.info("set-point %s: %s", "applied" if accepted else "refused", detail)
             bus.publish("ack", Ack(header=Header(t_ns=core.now_ns, sender="cpu1"), request_seq=msg.header.seq,
                                    request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
