@@ -1,0 +1,235 @@
+"""The message log and its replay (docs/replay.md): ``run --log`` writes what crossed the bus
+to MCAP; ``replay --service cpu2|cpu1`` feeds one service the recorded inputs and compares."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from common.codec import decode, encode
+from common.scenario import parse_scenario
+from common.topics import TOPICS
+from services.cpu2_fast import mras
+from valvebench.message_log import GROUP_TOPIC, RUN_METADATA, LogError, read_info
+from valvebench.replay import replay
+from valvebench.runner import run_inproc
+
+from helpers import short_scenario
+
+CYCLES = 90
+GROUPS_TOML = """
+name = "short-groups"
+rpm = 1200
+[identification]
+cycles = 20
+[[reference]]
+cycle = 20
+lift_mm = 9.0
+[statistics]
+groups = 2
+cycles = 10
+settle_cycles = 5
+"""
+"""Two groups of 35 cycles: the log marks where the plant starts again."""
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory) -> tuple[Path, object]:
+    """A short closed-loop run in process, written with --log: (log, scenario)."""
+    folder = tmp_path_factory.mktemp("logged")
+    scenario, _ = short_scenario(folder, cycles=CYCLES)
+    log = folder / "run.mcap"
+    result = cli("run", scenario.source, "--out", str(folder / "run"), "--no-rrd", "--no-progress", "--log", str(log))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"message log: {log}" in result.stdout
+    return log, scenario
+
+
+class _Keep:
+    """A tracer that keeps the encoded messages, in the order they flow."""
+
+    def __init__(self) -> None:
+        self.messages: list[tuple[str, bytes]] = []
+
+    def on_message(self, topic_name: str, msg: object) -> None:
+        self.messages.append((topic_name, encode(msg)))
+
+    def begin_run(self, label: str) -> None:
+        self.messages.append((GROUP_TOPIC, label.encode()))
+
+    def close(self) -> None:
+        pass
+
+
+def _read(log: Path):
+    with open(log, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        messages = [(channel, message) for _, channel, message in reader.iter_messages(log_time_order=False)]
+    return summary, messages
+
+
+def test_the_log_holds_every_message_in_the_bench_encoding_at_its_simulated_time(logged) -> None:
+    log, scenario = logged
+    flowed = _Keep()
+    run_inproc(scenario, tracer=flowed)
+    summary, messages = _read(log)
+    written = [(channel.metadata["topic"], message.data if channel.topic != GROUP_TOPIC else None)
+               for channel, message in messages]
+    assert [t for t, _ in written] == [t for t, _ in flowed.messages]  # every message, in the order it flowed
+    assert all(data == sent for (_, data), (t, sent) in zip(written, flowed.messages) if t != GROUP_TOPIC)
+    for channel, message in messages:
+        if channel.topic == GROUP_TOPIC:
+            continue
+        topic = TOPICS[channel.metadata["topic"]]
+        assert channel.topic == topic.suffix and channel.message_encoding == "msgpack"
+        schema = summary.schemas[channel.schema_id]
+        assert schema.name == topic.message_type.SCHEMA and schema.encoding == "jsonschema"
+        assert "lift_m" in json.loads(schema.data)["properties"] or topic.name != "frame"
+        header = decode(message.data, topic.message_type).header
+        assert message.log_time == message.publish_time == header.t_ns and message.sequence == header.seq
+    counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    assert counts["cpu2/estimates"] == counts["cpu1/command"] == counts["plant/truth"] == CYCLES
+
+
+def test_the_log_says_which_run_it_is(logged) -> None:
+    log, scenario = logged
+    info = read_info(log)
+    assert info.scenario == scenario  # with its source: the replay rebuilds exactly this
+    assert info.metadata["scenario_name"] == "short-steps" and info.metadata["seed"] == str(scenario.seed)
+    assert json.loads(info.metadata["options"]) == {"transport": "inproc", "frame_ticks": 2500}
+    with open(log, "rb") as stream:
+        assert [m.name for m in make_reader(stream).iter_metadata()] == [RUN_METADATA]
+
+
+@pytest.mark.parametrize("service, outputs", [("cpu2", ("schedule", "estimates")), ("cpu1", ("command",))])
+def test_an_unchanged_service_reproduces_its_recorded_outputs_bit_for_bit(logged, service, outputs) -> None:
+    log, _ = logged
+    result = cli("replay", str(log), "--service", service, "--json")
+    assert result.returncode == 0, result.stdout + result.stderr
+    data = json.loads(result.stdout)
+    assert data["identical"] is True and tuple(data["outputs"]) == outputs
+    for name in outputs:
+        out = data["outputs"][name]
+        assert out["events_compared"] == out["identical"] == CYCLES, name
+        assert out["missing"] == out["extra"] == 0 and not out["fields"]
+    markdown = cli("replay", str(log), "--service", service)
+    assert markdown.returncode == 0 and "**Identical**" in markdown.stdout
+    assert f"| {outputs[-1]} | {CYCLES} | {CYCLES} | 0 | 0 |" in markdown.stdout
+
+
+def test_every_group_replays_on_a_fresh_service(tmp_path) -> None:
+    scenario = parse_scenario(GROUPS_TOML, "<groups>")
+    log = tmp_path / "groups.mcap"
+    (tmp_path / "groups.toml").write_text(GROUPS_TOML)
+    assert cli("run", str(tmp_path / "groups.toml"), "--out", str(tmp_path / "run"), "--no-rrd", "--no-progress",
+               "--log", str(log)).returncode == 0
+    for service, topic in (("cpu2", "estimates"), ("cpu1", "command")):
+        result = replay(log, service)
+        assert result.identical, result.markdown()
+        compared = result.topics[topic]
+        assert compared.compared == compared.identical == 2 * scenario.cycles
+
+
+def test_a_changed_estimator_reports_its_differences_per_event_and_field(logged, tmp_path) -> None:
+    log, _ = logged
+    plots = tmp_path / "plots"
+    result = cli("replay", str(log), "--service", "cpu2", "--set", "cpu2.nominal.mass_kg=0.11", "--json",
+                 "--plot", str(plots))
+    assert result.returncode == 1, result.stdout + result.stderr
+    data = json.loads(result.stdout)
+    assert data["identical"] is False and data["settings"] == ["cpu2.nominal.mass_kg=0.11"]
+    estimates = data["outputs"]["estimates"]
+    assert estimates["events_compared"] == CYCLES and estimates["identical"] < CYCLES
+    assert estimates["fields"]["zeta_open_hat"]["max_abs_diff"] > 1e-3
+    assert len(estimates["events"]) == CYCLES - estimates["identical"]
+    assert data["outputs"]["schedule"]["same"]  # CPU2 still turns the recorded commands into the same edges
+    assert (plots / "replay-cpu2.png").stat().st_size > 10_000
+    markdown = cli("replay", str(log), "--service", "cpu2", "--set", "cpu2.nominal.mass_kg=0.11")
+    assert markdown.returncode == 1 and "## estimates: fields that differ" in markdown.stdout
+    assert "| zeta_open_hat |" in markdown.stdout and "**Different**" in markdown.stdout
+
+
+def test_a_changed_law_reports_its_differences(logged) -> None:
+    log, _ = logged
+    result = cli("replay", str(log), "--service", "cpu1", "--set", "cpu1.ki_lift_s=8e-4", "--json")
+    assert result.returncode == 1, result.stdout + result.stderr
+    command = json.loads(result.stdout)["outputs"]["command"]
+    assert command["fields"]["lag_i_s"]["events"] > 0 and command["identical"] >= 60  # open loop is untouched
+
+
+def test_an_estimator_changed_in_python_is_replayed_through_the_same_function(logged, monkeypatch) -> None:
+    log, _ = logged
+    assert replay(log, "cpu2").identical
+    monkeypatch.setattr(mras, "HIGH_GAIN", 0.2)  # a faster-converging MRAS variant
+    changed = replay(log, "cpu2")
+    assert not changed.identical
+    assert changed.topics["estimates"].fields["zeta_open_hat"]["events"] > 0
+
+
+def _foreign_mcap(path: Path) -> None:
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.add_metadata("other", {"format": "something"})
+        writer.finish()
+
+
+@pytest.mark.parametrize("make, args, message", [
+    (None, ["missing.mcap", "--service", "cpu2"], "no such file"),
+    (lambda p: p.write_text("not a log"), ["file.mcap", "--service", "cpu2"], "not an MCAP file"),
+    (lambda p: p.write_bytes(b""), ["file.mcap", "--service", "cpu1"], "not an MCAP file"),
+    (_foreign_mcap, ["file.mcap", "--service", "cpu2"], "not a valvebench message log"),
+    ("cut", ["file.mcap", "--service", "cpu2"], "MCAP"),
+    ("log", ["file.mcap", "--service", "plant"], "'plant' is not one of"),
+    ("log", ["file.mcap", "--service", "cpu2", "--set", "cpu2.nominal.mass=1"], "has no field 'mass'"),
+    ("log", ["file.mcap", "--service", "cpu2", "--set", "cpu1.ki_lift_s=1"], "the replay is of cpu2"),
+    ("log", ["file.mcap", "--service", "cpu1", "--set", "cpu1.ki_lift_s=fast"], "not a finite one"),
+    ("log", ["file.mcap", "--service", "cpu1", "--set", "ki_lift_s"], "expected SERVICE.FIELD=VALUE"),
+    ("log", ["file.mcap", "--service", "cpu1", "--set", "cpu1.rpm=0"], "cannot start with it"),
+])
+def test_bad_input_exits_2_with_a_message_and_no_traceback(logged, tmp_path, make, args, message) -> None:
+    target = tmp_path / "file.mcap"
+    if make == "log":
+        target.write_bytes(logged[0].read_bytes())
+    elif make == "cut":
+        target.write_bytes(logged[0].read_bytes()[:100_000])
+    elif make is not None:
+        make(target)
+    result = subprocess.run([sys.executable, "-m", "valvebench.cli", "replay", *args], capture_output=True,
+                            text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_read_info_refuses_a_log_whose_scenario_is_damaged(tmp_path) -> None:
+    path = tmp_path / "bad.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.add_metadata(RUN_METADATA, {"format": "valvebench-log", "format_version": "1", "scenario": "{}"})
+        writer.finish()
+    with pytest.raises(LogError, match="scenario cannot be read"):
+        read_info(path)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--transport", "zenoh"], "--log needs --transport inproc"),
+    ([], "cannot write there"),
+])
+def test_run_refuses_a_log_it_cannot_write(tmp_path, args, message) -> None:
+    log = tmp_path / ("run.mcap" if args else "no/such/folder/run.mcap")
+    result = cli("run", "paper-steps-1200", "--cycles", "3", "--out", str(tmp_path / "run"), "--no-rrd",
+                 "--no-progress", "--log", str(log), *args)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert message in result.stderr and "Traceback" not in result.stderr and not log.exists()
