@@ -18,6 +18,7 @@ from common.topics import TOPICS
 from services.cpu2_fast import mras
 from valvebench.message_log import GROUP_TOPIC, RUN_METADATA, LogError, read_info
 from valvebench.replay import replay
+from valvebench.rerun_adapter import NULL_TRACER
 from valvebench.runner import run_inproc
 
 from helpers import short_scenario
@@ -233,3 +234,53 @@ def test_run_refuses_a_log_it_cannot_write(tmp_path, args, message) -> None:
                  "--no-progress", "--log", str(log), *args)
     assert result.returncode == 2, result.stdout + result.stderr
     assert message in result.stderr and "Traceback" not in result.stderr and not log.exists()
+
+
+class _Publish:
+    """A tracer that publishes every message on a bus, as the services would."""
+
+    def __init__(self, bus) -> None:
+        self.bus = bus
+
+    def on_message(self, topic_name: str, msg: object) -> None:
+        self.bus.publish(topic_name, msg)
+
+    def begin_run(self, label: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_viewer_bridge_writes_a_log_that_replays_bit_for_bit(logged, tmp_path) -> None:
+    import threading
+
+    from common.bus import LocalNetwork
+    from valvebench import viewer
+
+    _, scenario = logged
+    network = LocalNetwork()
+    bridge = network.bus("bench", "viewer")
+    for topic in viewer.subscriptions():
+        bridge.subscribe(topic)
+    run_inproc(scenario, tracer=_Publish(network.bus("bench", "runner")))
+    path = tmp_path / "live.mcap"
+    log = viewer._open_message_log(str(path), "bench", "lockstep", scenario.source, {})
+    stop = threading.Event()
+    stop.set()  # what is queued is still logged
+    try:
+        counters = viewer.run(bridge, NULL_TRACER, stop, message_log=log)
+    finally:
+        log.close()
+    assert counters["log_errors"] == 0 and counters["frame_messages"] > CYCLES
+    assert json.loads(read_info(path).metadata["options"]) == {"transport": "zenoh", "mode": "lockstep",
+                                                               "bench_id": "bench"}
+    for service in ("cpu2", "cpu1"):
+        result = replay(path, service)
+        assert result.identical and all(t.compared == CYCLES for t in result.topics.values()), result.markdown()
+
+
+def test_up_refuses_a_log_without_the_viewer_bridge(tmp_path) -> None:
+    result = cli("up", "--no-viewer", "--log", str(tmp_path / "live.mcap"), "--logs", str(tmp_path / "logs"))
+    assert result.returncode == 2 and "--log is written by the viewer bridge" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "logs").exists()

@@ -475,6 +475,9 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
                    "coil currents and supply as 2 ms min/max envelopes, about 0.3 MB a second; --rrd-full-rate "
                    "keeps every sample, 4 MB a second).")
 @click.option("--rrd-full-rate", is_flag=True, help="The --rrd file keeps every 40 µs sample.")
+@click.option("--log", "log_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="The viewer bridge also writes every message of the bench to this MCAP file, for "
+                   "`valvebench replay` (docs/replay.md).")
 @click.option("--bind", default="127.0.0.1", show_default=True,
               help="Address the viewer's ports listen on (0.0.0.0: every interface).")
 @click.option("--web-port", type=click.IntRange(1, 65534), default=9090, show_default=True)
@@ -488,8 +491,8 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
                    "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
-       web: bool, rrd_path: Path | None, rrd_full_rate: bool, bind: str, web_port: int, grpc_port: int,
-       poll_idle: bool, placement: str) -> None:
+       web: bool, rrd_path: Path | None, rrd_full_rate: bool, log_path: Path | None, bind: str, web_port: int,
+       grpc_port: int, poll_idle: bool, placement: str) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -502,6 +505,10 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
     source = _scenario_argument(sc)
+    if log_path is not None and not viewer:
+        _fail_input("--log is written by the viewer bridge: drop --no-viewer")
+    if log_path is not None and not log_path.resolve().parent.is_dir():
+        _fail_input(f"--log {log_path}: folder {log_path.parent} does not exist")
     ports = [port_base + i for i in range(3)]
     logs_lock = _claim_ports_and_logs(bench_id, ports, log_dir)  # noqa: F841 - held while the bench runs
     stopping = {"now": False}
@@ -517,8 +524,10 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
                f"logs in {log_dir}; Ctrl-C stops", err=True)
     address = None
     if viewer:
+        message_log = () if log_path is None else ("--log", str(log_path.resolve()), "--scenario", source,
+                                                   "--mode", mode)
         address = _start_viewer_bridge(bench, bench_id, log_dir, web, rrd_path, rrd_full_rate, bind, web_port,
-                                       grpc_port)
+                                       grpc_port, message_log)
     bus = open_operator(bench_id, bench.endpoints)
     code = 0
     shown = None
@@ -592,7 +601,7 @@ def _last_words(log: Path) -> str:
         return "no log"
     return lines[-1][-200:] if lines else "nothing logged"
 def _start_viewer_bridge(bench, bench_id: str, log_dir: Path, web: bool, rrd_path: Path | None, rrd_full_rate: bool,
-                         bind: str, web_port: int, grpc_port: int) -> str | None:
+                         bind: str, web_port: int, grpc_port: int, extra: tuple[str, ...] = ()) -> str | None:
     """Start the viewer bridge; return the address that will show the live bench in a browser (web viewer)."""
     from valvebench.rerun_adapter import has_display, web_viewer_address
     from valvebench.zenoh_run import start_viewer
@@ -602,7 +611,7 @@ def _start_viewer_bridge(bench, bench_id: str, log_dir: Path, web: bool, rrd_pat
     sink += ["--bind", bind, "--grpc-port", str(grpc_port)]
     if rrd_path is not None:
         sink += ["--rrd", str(rrd_path)] + (["--rrd-full-rate"] if rrd_full_rate else [])
-    start_viewer(bench, bench_id, sink, str(log_dir))
+    start_viewer(bench, bench_id, [*sink, *extra], str(log_dir))
     if not serve_web:
         click.echo("Rerun viewer: the native viewer opens in a window (--web serves the web viewer instead)", err=True)
         return None

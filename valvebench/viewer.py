@@ -199,7 +199,7 @@ def _listening(host: str, port: int) -> bool:
 
 def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None = None,
         stats_period_s: float = 1.0, live: LiveViewer | None = None,
-        viewer_state: str = "none") -> dict[str, int]:
+        viewer_state: str = "none", message_log: Tracer = NULL_TRACER) -> dict[str, int]:
     """Feed every message of ``bus.inbox`` to ``tracer`` until ``stop`` is set.
 
     What is already queued when ``stop`` is seen is still logged. Every
@@ -225,6 +225,9 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
         statistics say so; the bridge goes on.
     viewer_state : str
         The live viewer's state to report at first (``web``, ``native``, ``failed: …``, ``none``).
+    message_log : Tracer
+        The message log (``valvebench.message_log.McapTracer``): it gets every message the bus
+        delivered, frames the bridge drops to catch up included (``log_errors`` counts failures).
 
     Returns
     -------
@@ -232,7 +235,7 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
         The final counters: ``<topic>_messages``, ``rejected``, ``trace_errors``, ``frames_dropped``.
     """
     clock = clock or MonotonicClock()
-    counters: dict[str, int] = {"rejected": 0, "trace_errors": 0, "frames_dropped": 0}
+    counters: dict[str, int] = {"rejected": 0, "trace_errors": 0, "frames_dropped": 0, "log_errors": 0}
     values: dict[str, object] = {"live_viewer": viewer_state}
     if live is not None and live.address:
         values["web_address"] = live.address
@@ -255,6 +258,13 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
         if topic == "stats" and isinstance(msg, dict) and msg.get("service") == SERVICE:
             return  # the bridge's own, published below and already traced
         counters[f"{topic}_messages"] = counters.get(f"{topic}_messages", 0) + 1
+        try:
+            message_log.on_message(topic, msg)
+        except Exception:  # noqa: BLE001 - the log may fail, the viewer goes on
+            if not counters["log_errors"]:
+                log.exception("could not write a %s message to the message log (later failures are only counted)",
+                              topic)
+            counters["log_errors"] += 1
         if isinstance(msg, Frame):
             newest_tick[0] = max(newest_tick[0], msg.tick0 + msg.n_ticks)
             backlog = bus.inbox.qsize()
@@ -330,6 +340,8 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
                                             "envelopes, about 0.27 MB a second; see --rrd-full-rate).")
 @click.option("--rrd-full-rate", is_flag=True,
               help="The .rrd file keeps every 40 µs sample (about 3 MB per second, 11 GB an hour).")
+@click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, envvar="VALVEBENCH_LOG",
+              help="Also write every message of the bench to this MCAP file, for `valvebench replay` (docs/replay.md).")
 @click.option("--spawn", is_flag=True, help="Start the native Rerun viewer (needs a display; else the web viewer).")
 @click.option("--serve-web", is_flag=True, help="Serve Rerun's web viewer and print the address that shows the bench.")
 @click.option("--bind", default="127.0.0.1", show_default=True, envvar="VALVEBENCH_VIEWER_BIND",
@@ -344,19 +356,21 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
               help="History the web viewer's server keeps for a browser that connects later.")
 @click.option("--memory-limit", default=VIEWER_MEMORY_LIMIT, show_default=True,
               help="Memory limit of the native viewer (it drops its oldest data beyond it).")
-def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, rrd_full_rate, spawn, serve_web,
-         bind, web_port, grpc_port, batch_s, server_memory_limit, memory_limit, cpus=None, user=None, password=None,
-         **_core_options) -> None:
+def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, rrd_full_rate, log_path, spawn,
+         serve_web, bind, web_port, grpc_port, batch_s, server_memory_limit, memory_limit, cpus=None, user=None,
+         password=None, **core_options) -> None:
     """Viewer bridge: log every topic of the bench to Rerun.
 
     With no sink option it starts the native viewer when there is a display and
     serves the web viewer otherwise. A viewer that fails or is closed is reported;
-    the bridge goes on (recording to --rrd, if given). --mode and --scenario only
-    name the recording; the options that configure a core (--seed, --cycles) are
-    accepted, like every service's, and unused.
+    the bridge goes on (recording to --rrd, if given). --mode and --scenario
+    name the recording; with --log they (and --seed, --cycles) are written into the
+    message log as the run's description, for the replay.
     """
     setup_logging(log_level, SERVICE)
     pin_cpus(cpus)
+    message_log = NULL_TRACER if log_path is None else _open_message_log(log_path, bench_id, mode, scenario,
+                                                                         core_options)
     if spawn and not has_display():
         log.warning("no display: serving the web viewer instead of starting the native one")
         spawn, serve_web = False, True
@@ -384,13 +398,33 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_p
     try:
         bus = _open_bus(zenoh_options(zenoh_mode, connect, listen, user, password), bench_id)
         try:
-            run(bus, tracer, stop, live=live, viewer_state=state)
+            run(bus, tracer, stop, live=live, viewer_state=state, message_log=message_log)
         finally:
             bus.close()
     finally:
+        message_log.close()
         tracer.close()
         if live is not None:
             live.stop()
+
+
+def _open_message_log(path: str, bench_id: str, mode: str, scenario: str, core_options: dict) -> Tracer:
+    """The message log of the bench, described by the scenario its services run; exit 2 if it cannot be."""
+    from common.scenario import ScenarioError, load_scenario
+    from valvebench.message_log import McapTracer
+
+    try:
+        sc = load_scenario(scenario).with_overrides(seed=core_options.get("seed"), cycles=core_options.get("cycles"))
+    except (ScenarioError, FileNotFoundError) as exc:
+        log.error("--log: the scenario %s cannot be read (%s)", scenario, exc)
+        sys.exit(2)
+    try:
+        return McapTracer(path, {"scenario": sc.to_dict(), "scenario_name": sc.name, "seed": str(sc.seed),
+                                 "cycles": str(sc.cycles),
+                                 "options": {"transport": "zenoh", "mode": mode, "bench_id": bench_id}})
+    except OSError as exc:
+        log.error("--log %s: cannot write there (%s)", path, exc.strerror or exc)
+        sys.exit(2)
 
 
 def _open_bus(options, bench_id: str):
