@@ -16,7 +16,7 @@ from common.codec import decode, encode
 from common.scenario import parse_scenario
 from common.topics import TOPICS
 from services.cpu2_fast import mras
-from valvebench.message_log import GROUP_TOPIC, RUN_METADATA, LogError, read_info
+from valvebench.message_log import GROUP_TOPIC, RUN_METADATA, LogError, read_info, read_log
 from valvebench.replay import replay
 from valvebench.rerun_adapter import NULL_TRACER
 from valvebench.runner import run_inproc
@@ -284,3 +284,47 @@ def test_up_refuses_a_log_without_the_viewer_bridge(tmp_path) -> None:
     result = cli("up", "--no-viewer", "--log", str(tmp_path / "live.mcap"), "--logs", str(tmp_path / "logs"))
     assert result.returncode == 2 and "--log is written by the viewer bridge" in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "logs").exists()
+
+
+def test_cpu2_takes_in_each_command_where_the_recorded_cpu2_did(logged, tmp_path) -> None:
+    """A live bridge may hear a command after frames CPU2 had not yet seen: the replay goes by the
+    schedule's stamp, not by the order of the log."""
+    from valvebench.message_log import McapTracer
+
+    log, _ = logged
+    metadata = {k: v for k, v in read_info(log).metadata.items() if k not in ("format", "format_version")}
+    late = tmp_path / "late.mcap"
+    held = []
+    with McapTracer(late, metadata) as writer:
+        writer.begin_run("group 0")
+        for _, topic, msg in read_log(log):
+            if topic == "command":
+                held.append(msg)
+                continue
+            writer.on_message(topic, msg)
+            if topic == "frame":  # each command reaches the log a frame late
+                for msg in held:
+                    writer.on_message("command", msg)
+                held = []
+        for msg in held:
+            writer.on_message("command", msg)
+    order = [topic for _, topic, _ in read_log(late, ("frame", "command"))]
+    assert order[:3] == ["frame", "command", "frame"]  # the first command is now after the first frame
+    result = replay(late, "cpu2")
+    assert result.identical, result.markdown()
+
+
+def test_a_log_that_began_after_the_run_says_so(logged, tmp_path) -> None:
+    """A live bench's bridge may join after CPU1 opened the run: cycle 0's command and schedule are not in the log."""
+    from valvebench.message_log import McapTracer
+
+    log, _ = logged
+    metadata = {k: v for k, v in read_info(log).metadata.items() if k not in ("format", "format_version")}
+    joined = tmp_path / "joined.mcap"
+    with McapTracer(joined, metadata) as writer:
+        for _, topic, msg in read_log(log):
+            if not (topic in ("command", "schedule") and msg.cycle == 0):
+                writer.on_message(topic, msg)
+    result = replay(joined, "cpu1")
+    assert not result.identical and result.topics["command"].late_start == {0: 1}
+    assert "Note: the recorded command messages of group 0 begin at cycle 1" in result.markdown()

@@ -517,8 +517,10 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
         stopping["now"] = True
 
     signal_mod.signal(signal_mod.SIGTERM, on_term)
+    # with --log the plant waits for the viewer bridge: the log holds the run from its first frame
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
-                        poll_idle=poll_idle, placement=placement)
+                        poll_idle=poll_idle, placement=placement,
+                        extra={"plant": ["--wait-for", "viewer"]} if log_path is not None else None)
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)

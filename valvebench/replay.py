@@ -17,6 +17,7 @@ for bit (NaN equal to NaN).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import struct
@@ -30,6 +31,7 @@ from common.clock import MonotonicClock
 from common.codec import SCHEMAS
 from common.messages import SETPOINT_QUANTITIES, Injection
 from common.stats import LoopStats
+from common.timebase import TICK_NS
 from common.topics import topics_published_by
 from valvebench.message_log import LogError, read_info, read_log
 
@@ -127,7 +129,9 @@ def check_settings(service: str, texts: Sequence[str], scenario) -> list[tuple[t
             raise ValueError(f"--set {text}: sets {target}, but the replay is of {service}")
         settings.append((path, value, text))
     try:
-        _Service(service, build_core(service, scenario, scenario.seed, settings))
+        probe = _Service(service, build_core(service, scenario, scenario.seed, settings))
+        if service == "cpu1":
+            probe.feed("start", None)
     except ValueError:
         raise
     except Exception as exc:  # noqa: BLE001 - a configuration the core cannot start with
@@ -161,13 +165,14 @@ class _Service:
         self.handlers = shell._Handlers(self.bus, MonotonicClock(), core, LoopStats(service), *(
             (False,) if service == "cpu1" else ()))
         self.shell = shell
-        if service == "cpu1":  # CPU1 opens the run with its command for cycle 0 (runner.run_cores)
-            self.bus.publish("command", core.start())
 
     def feed(self, topic: str, msg: object) -> list[tuple[str, object]]:
-        """Hand ``msg`` to the service as its bus would; what it published in answer."""
+        """Hand ``msg`` to the service as its bus would (``"start"``: CPU1's start-up command is due);
+        what it published in answer."""
         self.bus.published = []
-        if topic == "frame":
+        if topic == "start":
+            self.bus.publish("command", self.core.start())
+        elif topic == "frame":
             self.handlers.on_frame(msg)
         elif topic == "command":
             self.handlers.on_command(msg)
@@ -226,6 +231,9 @@ class TopicComparison:
     """Per differing field: ``events`` differing, ``max_abs_diff`` (numbers), ``nan_mismatches``."""
     events: list[dict[str, Any]] = field(default_factory=list)
     """Per differing event: group, cycle and {field: |difference| or None (NaN against a number, text)}."""
+    late_start: dict[int, int] = field(default_factory=dict)
+    """Groups whose recorded outputs begin after cycle 0, with their first cycle: the log began after
+    the run did (a live bench's bridge may join after CPU1 opened the run)."""
 
     @property
     def same(self) -> bool:
@@ -253,7 +261,7 @@ class TopicComparison:
                 "extra": len(self.extra), "beyond_recording": self.beyond, "same": self.same,
                 "fields": dict(sorted(self.fields.items(), key=lambda kv: -kv[1]["events"])),
                 "events": self.events, "missing_events": [list(k) for k in self.missing],
-                "extra_events": [list(k) for k in self.extra]}
+                "extra_events": [list(k) for k in self.extra], "late_start": self.late_start}
 
 
 @dataclass
@@ -293,23 +301,59 @@ class ReplayResult:
             lines.append(f"| {name} | {t.compared} | {t.identical} | {len(t.missing)} | {len(t.extra)} |")
         lines.append("")
         for name, t in self.topics.items():
+            for g, first in t.late_start.items():
+                lines += [f"Note: the recorded {name} messages of group {g} begin at cycle {first}: the log began "
+                          "after the run did, so the replayed service starts from another state.", ""]
+        for name, t in self.topics.items():
             if not t.fields:
                 continue
             first = t.events[0]
             lines += [f"## {name}: fields that differ (first at group {first['group']}, cycle {first['cycle']})", "",
                       "| field | events differing | max abs difference | NaN against a number |", "|---|--:|--:|--:|"]
             for fname, entry in sorted(t.fields.items(), key=lambda kv: -kv[1]["events"]):
-                lines.append(f"| {fname} | {entry['events']} | {entry['max_abs_diff']:.6g} | {entry['nan_mismatches']} |")
+                lines.append(f"| {fname} | {entry['events']} | {entry['max_abs_diff']:.6g} "
+                             f"| {entry['nan_mismatches']} |")
             lines.append("")
         lines.append("**Identical**: every output bit for bit." if self.identical
                      else "**Different**: the replayed outputs differ from the recorded ones.")
         return "\n".join(lines) + "\n"
 
 
+def command_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int, int, object]]]:
+    """The commands the recorded CPU2 took in, and when: per group, (tick, cycle, command) sorted.
+
+    CPU2 stamps each schedule with the tick after the newest sample it had when the command
+    came (``header.t_ns``), so the command goes in just before the first frame from that
+    tick on. In process that is where the log has it; on a live bench the viewer bridge may
+    hear a command after frames CPU2 had not yet seen, so the order of the log is not CPU2's.
+    A command CPU2 did not answer (a repeat) is left out, as the shell drops it.
+    """
+    commands: dict[tuple[int, int], object] = {}
+    ticks: dict[tuple[int, int], int] = {}
+    for g, topic, msg in read_log(path, ("command", "schedule")):
+        if topic == "command":
+            commands.setdefault((g, msg.cycle), msg)
+        else:
+            ticks.setdefault((g, msg.cycle), msg.header.t_ns // TICK_NS)
+    releases: dict[int, list[tuple[int, int, object]]] = {}
+    for (g, cycle), tick in ticks.items():
+        if (g, cycle) in commands:
+            releases.setdefault(g, []).append((tick, cycle, commands[(g, cycle)]))
+    for group in releases.values():
+        group.sort(key=lambda item: item[:2])
+    return releases
+
+
 def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] = ()) -> ReplayResult:
     """Replay the log at ``path`` against ``service`` (``"cpu2"`` or ``"cpu1"``) with ``settings``
     (``"cpu2.nominal.mass_kg=0.25"``, …). `LogError` on a file that is not a valvebench log,
-    ValueError on a bad setting or service."""
+    ValueError on a bad setting or service; `ReplayFailed` if the replayed service raises.
+
+    Inputs go in in the order of the log, but for two that the recorded run shows better:
+    CPU2's commands go in where the recorded CPU2 took them (`command_releases`), and
+    CPU1's start-up command is issued where the log has one (its own timer, repeated
+    in lockstep until CPU2 answers).
+    """
     inputs, outputs = service_topics(service)
     info = read_info(path)
     scenario = info.scenario
@@ -318,30 +362,52 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
     recorded: dict[str, dict[tuple[int, int], object]] = {name: {} for name in outputs}
     produced: dict[str, dict[tuple[int, int], object]] = {name: {} for name in outputs}
     fed = {name: 0 for name in inputs}
+    releases = command_releases(path) if service == "cpu2" else {}
+    pending: list[tuple[int, int, object]] = []
     running: _Service | None = None
     group = -1
 
     def keep(book: dict[tuple[int, int], object], g: int, msg: object) -> None:
         book.setdefault((g, msg.cycle), msg)  # the first of repeats (CPU1 repeats its start command)
 
-    for g, topic, msg in read_log(path, inputs + outputs):
-        if g != group:
-            group = g
-            running = _Service(service, build_core(service, scenario, scenario.seed + g, parsed))
-            for out_topic, out in running.bus.published:
-                keep(produced[out_topic], g, out)
-        if topic in recorded:
-            keep(recorded[topic], g, msg)
-            continue
-        fed[topic] += 1
+    def feed(topic: str, msg: object) -> None:
+        if topic in fed:
+            fed[topic] += 1
         try:
             answers = running.feed(topic, msg)
         except Exception as exc:  # noqa: BLE001 - a changed core that fails is a finding, not a crash
             raise ReplayFailed(f"the replayed {service} raised {type(exc).__name__} ({exc}) on the {topic} "
-                               f"message no. {fed[topic]} of group {g}") from exc
+                               f"message no. {fed.get(topic, 0)} of group {group}") from exc
         for out_topic, out in answers:
             if out_topic in produced:
-                keep(produced[out_topic], g, out)
+                keep(produced[out_topic], group, out)
+
+    def release(until_tick: float) -> None:
+        while pending and pending[0][0] <= until_tick:
+            feed("command", pending.pop(0)[2])
+
+    quiet = logging.getLogger(service)
+    was_disabled, quiet.disabled = quiet.disabled, True  # its deadline-miss warnings are counted in the outputs
+    try:
+        for g, topic, msg in read_log(path, inputs + outputs):
+            if g != group:
+                release(math.inf)
+                group = g
+                running = _Service(service, build_core(service, scenario, scenario.seed + g, parsed))
+                pending = list(releases.get(g, []))
+            if topic in recorded:
+                keep(recorded[topic], g, msg)
+                if service == "cpu1" and msg.cycle == 0:
+                    feed("start", None)
+                continue
+            if topic == "command" and releases:
+                continue  # taken in where the recorded CPU2 took it
+            if topic == "frame":
+                release(msg.tick0)
+            feed(topic, msg)
+        release(math.inf)
+    finally:
+        quiet.disabled = was_disabled
     if not any(recorded.values()):
         raise LogError(f"{info.path}: the log holds no {' or '.join(outputs)} of {service} to compare with")
     topics = {name: _compare(name, recorded[name], produced[name]) for name in outputs}
@@ -356,6 +422,7 @@ def _compare(topic: str, recorded: Mapping[tuple[int, int], object],
     for g, cycle in recorded:
         lo, hi = span.get(g, (cycle, cycle))
         span[g] = (min(lo, cycle), max(hi, cycle))
+    result.late_start = {g: lo for g, (lo, _) in sorted(span.items()) if lo > 0}
     for key in sorted(set(recorded) | set(produced)):
         g, cycle = key
         if key in recorded and key in produced:
@@ -402,7 +469,8 @@ def write_plot(result: ReplayResult, out_dir: str | os.PathLike[str]) -> Path:
             for g, cycle in t.missing + t.extra:
                 axes.axvline(g * result.cycles + cycle, color="red", alpha=0.3, lw=0.8)
             axes.set_title(f"{result.service} {t.topic}: {t.compared - t.identical} of {t.compared} events differ"
-                           + (f", {len(t.missing)} missing, {len(t.extra)} extra (red)" if t.missing or t.extra else ""))
+                           + (f", {len(t.missing)} missing, {len(t.extra)} extra (red)" if t.missing or t.extra
+                              else ""))
             axes.set_ylabel("|replayed − recorded|")
             axes.grid(True, alpha=0.3)
         all_axes[-1, 0].set_xlabel("event (cycle; groups one after another)")
