@@ -466,6 +466,8 @@ def write_plot(result: ReplayResult, out_dir: str | os.PathLike[str]) -> Path:
             else:
                 axes.text(0.5, 0.5, f"{t.identical} of {t.compared} events identical", ha="center", va="center",
                           transform=axes.transAxes)
+                axes.set_xticks([])
+                axes.set_yticks([])
             for g, cycle in t.missing + t.extra:
                 axes.axvline(g * result.cycles + cycle, color="red", alpha=0.3, lw=0.8)
             axes.set_title(f"{result.service} {t.topic}: {t.compared - t.identical} of {t.compared} events differ"
