@@ -328,3 +328,32 @@ def test_a_log_that_began_after_the_run_says_so(logged, tmp_path) -> None:
     result = replay(joined, "cpu1")
     assert not result.identical and result.topics["command"].late_start == {0: 1}
     assert "Note: the recorded command messages of group 0 begin at cycle 1" in result.markdown()
+
+
+def test_cpu1_takes_operator_set_points_where_the_log_has_them(logged, tmp_path) -> None:
+    """A live bench's log has injections: CPU1's replay applies a set-point between the estimates it came between."""
+    from common.messages import Header, Injection
+    from services.cpu1_event.shell import apply_setpoint
+    from valvebench.message_log import McapTracer
+    from valvebench.replay import build_core
+
+    log, scenario = logged
+    metadata = {k: v for k, v in read_info(log).metadata.items() if k not in ("format", "format_version")}
+    cpu1 = build_core("cpu1", scenario, scenario.seed)
+    setpoint = Injection(header=Header(seq=1, sender="operator"), quantity="lift_mm", value=8.0)
+    with_setpoint = tmp_path / "setpoint.mcap"
+    with McapTracer(with_setpoint, metadata) as writer:
+        writer.on_message("command", cpu1.start())
+        for _, topic, msg in read_log(log):
+            if topic == "command":
+                continue  # CPU1's answers are those of a CPU1 that got the set-point
+            writer.on_message(topic, msg)
+            if topic == "estimates" and msg.cycle < CYCLES - 1:
+                writer.on_message("command", cpu1.on_estimates(msg))
+                if msg.cycle == 70:
+                    assert apply_setpoint(cpu1, setpoint)[0]
+                    writer.on_message("injection", setpoint)
+    result = replay(with_setpoint, "cpu1")
+    assert result.identical and result.inputs["injection"] == 1, result.markdown()
+    commands = {msg.cycle: msg for _, topic, msg in read_log(with_setpoint, ("command",))}
+    assert commands[71].ref_lift_m == pytest.approx(9e-3) and commands[72].ref_lift_m == pytest.approx(8e-3)
