@@ -161,6 +161,8 @@ class Identification:
 
     cycles: int = _key(60, low=1, high=MAX_CYCLES)
     lag_ms: float = _key(5.0, bounds=LAG_CONTROL_MS)
+    mras_gain: float | None = _key(None, low=0.01, high=1.0)
+    """CPU2's MIT-rule gain until ζ̂ settles; None: the estimator's own (0.12, the paper's)."""
 
 
 @dataclass(frozen=True)

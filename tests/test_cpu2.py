@@ -673,3 +673,31 @@ def test_a_late_frame_is_dropped_and_only_a_new_plant_run_restarts_the_timeline(
     assert core.restarts == 1 and core.late_frames == late_before + 24
     core.on_frame(_silent_frame(700 + 25 * 24))
     assert core.restarts == 2 and core.late_frames == late_before + 24 and core.last_tick == 700 + 25 * 25 - 1
+
+
+# -- the MIT rule's gain, set by a scenario ----------------------------------------------------
+
+
+@pytest.mark.parametrize("rpm", [1200, 5000])
+def test_a_scenario_s_higher_mit_gain_identifies_zeta_within_twelve_events(rpm: int) -> None:
+    """``[identification] mras_gain = 0.3``: 90 % of the way to the final ζ̂ in at most 12 events
+    (the paper's 0.12 takes 16-17), to the same ζ̂, on the same plant."""
+    from common.scenario import parse_scenario
+    from valvebench.report import compute_report
+    from valvebench.runner import run_inproc
+
+    from helpers import closed_loop_9mm
+
+    reports = {}
+    for gain in (None, 0.3):
+        text = closed_loop_9mm(f"gain-{gain}", rpm, cycles=120)
+        if gain is not None:
+            text = text.replace("[identification]\n", f"[identification]\nmras_gain = {gain}\n")
+        sc = parse_scenario(text, "<gain>")
+        assert sc.identification.mras_gain == gain
+        result = run_inproc(sc)
+        reports[gain] = compute_report(result.cycles, sc, {"sim_s": result.sim_s, "wall_s": result.wall_s})
+    for name in ("zeta_o", "zeta_c"):
+        assert reports[None][f"{name}_cycles_to_90pct"] > 12, reports[None][f"{name}_cycles_to_90pct"]
+        assert reports[0.3][f"{name}_cycles_to_90pct"] <= 12, reports[0.3][f"{name}_cycles_to_90pct"]
+        assert reports[0.3][f"{name}_final"] == pytest.approx(reports[None][f"{name}_final"], abs=0.03)

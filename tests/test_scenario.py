@@ -797,7 +797,8 @@ def drop_none(table: dict) -> dict:
 @st.composite
 def scenario_documents(draw: st.DrawFn) -> dict:
     """Valid scenario dicts in the file layout, covering every key."""
-    identification = {"cycles": draw(st.integers(1, 100)), "lag_ms": draw(finite(2.5, 8.0))}
+    identification = drop_none({"cycles": draw(st.integers(1, 100)), "lag_ms": draw(finite(2.5, 8.0)),
+                                "mras_gain": draw(optional(finite(0.01, 1.0)))})
     angle = optional(finite(0.0, 719.9))
     cycles_of_steps = sorted(
         draw(st.lists(st.integers(identification["cycles"], 3000), unique=True, max_size=4))

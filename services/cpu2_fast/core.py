@@ -59,6 +59,8 @@ class Cpu2Config:
     nominal: NominalModel
     rpm: float = 1200.0
     interlocks: Interlocks = field(default_factory=Interlocks)
+    mras_gain: float = mras.HIGH_GAIN
+    """The MIT rule's gain until ζ̂ has settled (`mras.update`)."""
 
     @property
     def report_by_deg(self) -> float:
@@ -471,7 +473,7 @@ class Cpu2Core:
         if k_peak > k2 + 2 and peak >= MIN_LIFT_M:
             step = mras.window_step(self.zeta_open.zeta, wn, lift[k2:k_peak + 1] - x_e0, -x_e0, 0.0, x_ss - x_e0,
                                     pulse_s, k2 * dt - t2_rel, dt)
-            self.zeta_open = mras.update(self.zeta_open, step)
+            self.zeta_open = mras.update(self.zeta_open, step, self.config.mras_gain)
         open_s = windows.crossing_time(lift, nominal.open_threshold_m, True, 0, dt)
         return _Opening(plan.cycle, k_peak, peak, supply, open_s)
 
@@ -494,14 +496,15 @@ class Cpu2Core:
                 x6 = windows.interpolate(lift, t6_rel / dt)
                 step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, x6 - x_e0, 0.0,
                                         0.0, 0.0, k6 * dt - t6_rel, dt)
-                self.zeta_close = mras.update(self.zeta_close, step)
+                self.zeta_close = mras.update(self.zeta_close, step, self.config.mras_gain)
         close_s = windows.crossing_time(lift, nominal.damper_height_m, False, k_peak, dt)
         return close_s, windows.positive_area(lift, dt)
 
 
 def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
-    """CPU2 configured for ``scenario``'s start-up engine speed."""
-    return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm))
+    """CPU2 configured for ``scenario``'s start-up engine speed (and its MIT-rule gain, if it sets one)."""
+    gain = scenario.identification.mras_gain
+    return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm, **({} if gain is None else {"mras_gain": gain})))
 
 
 def warm_up() -> None:

@@ -3,7 +3,10 @@
 With J = ½e², e = x − x_m, the MIT rule is dζ̂/dt = γ e s with s = ∂x_m/∂ζ̂.
 Run at the sample rate over a window with ζ̂ frozen, it becomes one update per
 valve event, normalised: Δζ̂ = γ_n ∫e·s dt / ∫s² dt. The gain is high (0.12)
-until five events in a row move ζ̂ by less than 0.01, then low (0.03) [P].
+until five events in a row move ζ̂ by less than 0.01, then low (0.03) [P]. The high
+gain may be set (``[identification] mras_gain``): the normalised step is a Gauss–Newton
+step, so a gain of 1 would jump to the window's least-squares ζ̂ at once; 0.12 takes
+16–17 events to 90 % of the way, 0.3 seven or eight.
 """
 
 from __future__ import annotations
@@ -53,11 +56,12 @@ def window_step(zeta: float, omega_n: float, measured_y: np.ndarray, y0: float, 
     return float(np.dot(e, s)) / ss
 
 
-def update(state: MrasState, step: float) -> MrasState:
-    """Apply one event's normalised step with the gain schedule; returns the new state."""
+def update(state: MrasState, step: float, high_gain: float = HIGH_GAIN) -> MrasState:
+    """Apply one event's normalised step with the gain schedule (``high_gain`` until
+    converged, then `LOW_GAIN`); returns the new state."""
     if not math.isfinite(step):
         return state
-    gain = LOW_GAIN if state.converged else HIGH_GAIN
+    gain = LOW_GAIN if state.converged else high_gain
     delta = gain * step
     zeta = min(max(state.zeta + delta, ZETA_BOUNDS[0]), ZETA_BOUNDS[1])
     small = state.small_steps + 1 if abs(delta) < CONVERGED_STEP else 0
