@@ -862,6 +862,7 @@ class RerunTracer:
         if self._file is not None:
             self._file.flush()
             self._file.disconnect()
+            _check_complete(self.sinks.rrd_path)
         if self._live is not None and not self._live.close():
             log.warning("live viewer: it stopped reading; what was still queued for it is lost")
 
@@ -1218,6 +1219,25 @@ class RerunTracer:
         if self._live is not None:  # the live viewer follows sim_time: no crank timeline, fewer bytes
             for entity, picks in _LIVE_FRAME_COLUMNS.items():
                 self._live_put("frames", entity, row_cycles, row_ticks * TICK_NS, out[:, picks])
+
+
+def _check_complete(path: str | os.PathLike[str]) -> None:
+    """Raise OSError if the closed ``.rrd`` file at ``path`` lacks its footer: a write failed
+    (a full disk, a file-size limit) and the SDK only logged it. A file cut short in its last
+    batch has no other sign: the writer thread dies, and the flush fails, only on a failure
+    before the end."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            RrdReader(path)  # reads the footer only
+        except (RuntimeError, OSError, ValueError) as exc:
+            raise OSError(f"it cannot be read back: {exc}") from None
+    if any("footer" in str(w.message) for w in caught):
+        raise OSError("its end (the footer) was not written")
 
 
 def _crank_timeline(cycles: np.ndarray, crank_deg: np.ndarray) -> np.ndarray:

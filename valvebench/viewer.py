@@ -403,7 +403,10 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_p
             bus.close()
     finally:
         message_log.close()
-        tracer.close()
+        try:
+            tracer.close()
+        except OSError as exc:  # a full disk: the file keeps what was written before
+            log.error("--rrd %s was written only in part: %s", rrd_path, exc)
         if live is not None:
             live.stop()
 
