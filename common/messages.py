@@ -195,6 +195,9 @@ class EventCommand:
     ref_close_deg: float = wire("deg", missing=True, default=math.nan)
     timing_saturated: bool = wire(default=False)
     """A timing loop hit a limit: its reference cannot be reached now."""
+    law_error: bool = wire(default=False)
+    """The control law failed this event (raised, or gave a command that could not be sent):
+    this is CPU1's safe stand-in (services/cpu1_event/law.py)."""
 
 
 @dataclass

@@ -177,6 +177,10 @@ class Control:
     timing_control: bool = _key(True)
     open_deg: float | None = _key(None, bounds=ANGLE_DEG)
     close_deg: float | None = _key(None, bounds=ANGLE_DEG)
+    law: str = _key("paper")
+    """The control law of closed loop: a built-in ("paper", "paper-raw"), a name a package
+    registers in the entry-point group ``valvebench.laws``, or ``package.module:Class``
+    (docs/laws.md). Resolved by CPU1, not here: this module imports no service."""
 
 
 @dataclass(frozen=True)
@@ -316,8 +320,8 @@ class Scenario:
             )
         return _build(document, _Reader(source, text=None))
 
-    def with_overrides(self, seed: int | None = None, cycles: int | None = None) -> Scenario:
-        """Return the scenario with the CLI's ``--seed`` / ``--cycles`` applied.
+    def with_overrides(self, seed: int | None = None, cycles: int | None = None, law: str | None = None) -> Scenario:
+        """Return the scenario with the CLI's ``--seed`` / ``--cycles`` / ``--law`` applied.
 
         A ``cycles`` override sets the length of one run (of each group). When it
         shortens the run, reference steps and ``at_cycle`` disturbances from that
@@ -331,6 +335,8 @@ class Scenario:
             New seed, >= 0.
         cycles : int, optional
             New number of engine cycles per run, >= 1.
+        law : str, optional
+            The control law, ``[control] law`` (checked where it is loaded, by CPU1).
 
         Returns
         -------
@@ -344,6 +350,8 @@ class Scenario:
         document = self.to_dict()
         if seed is not None:
             document["seed"] = seed
+        if law is not None:
+            document["control"]["law"] = law
         if cycles is not None:
             _Reader(self.source, text=None).value(cycles, _TOP_KEYS["cycles"], (), "cycles")
             _fit_to_cycles(document, cycles)

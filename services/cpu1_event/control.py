@@ -97,3 +97,8 @@ class EventFilter:
         if math.isfinite(sample):
             self.value = sample if not math.isfinite(self.value) else self.value + self.alpha * (sample - self.value)
         return self.value
+
+
+def finite_or(value: float, fallback: float) -> float:
+    """``value``, or ``fallback`` where it is NaN or infinite (a filter with no sample yet)."""
+    return value if math.isfinite(value) else fallback

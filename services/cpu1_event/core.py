@@ -1,25 +1,31 @@
 """The CPU1 service's core: one control decision per valve event (docs/control.md §3).
 
-After CPU2 reports event k (the valve has closed), CPU1 computes the command
-for event k + 1: lift lag from feedforward + PI, solenoid-1 on angle from the
-opening-timing feedforward + PI, solenoid-1 off angle from the closing-time
-feedforward + PI. Mode logic: open loop at a fixed lag while ζ̂ is identified,
-then closed loop, switched bumplessly (the integrators start where the open
-loop left the command). Outputs are quantised: lag to 40 µs, angles to 1/3°.
+After CPU2 reports event k (the valve has closed), CPU1 commands event k + 1. The core
+does what every control law shares: the references and set-points, the mode logic (open
+loop at a fixed lag while ζ̂ is identified, then closed loop), degraded mode, the limits
+the interlocks set, the output grid (lag to 40 µs, angles to 1/3°) and the messages. In
+closed loop the decision itself, solenoid-1 on angle, lag and solenoid-1 off angle, is
+the control law's, a plug-in (``law.py``; the paper's, ``paper.py``, by default). A law
+that fails an event is counted and replaced, for that event, by a safe command.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
 from common.messages import SETPOINT_QUANTITIES, EventCommand, EventEstimates, Header
 from common.params import NominalModel
+from common.plugins import describe_exception
 from common.scenario import Scenario
 from common.params import Interlocks
 from common.quantities import BY_FILE_KEY
 from common.timebase import CRANK_RESOLUTION_DEG, DEG_PER_CYCLE, deg_per_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
+from services.cpu1_event.law import DEFAULT_LAW, LawCommand, LawEvent, LawSetup, LoadedLaw, command_problem, load_law
+
+log = logging.getLogger("cpu1")
 
 ON_TIME_SHARE = 11.0 / 12.0
 """CPU1 keeps solenoid 1 on for at most this share of the interlock's longest on time
@@ -28,10 +34,12 @@ NOMINAL_DELTA1_S = 3.5e-3
 """δ1 by design (1.0 ms electrical + 2.5 ms magnetic), until an event has shown the real one."""
 NOMINAL_DELTA1_OFF_S = 1.8e-3
 """δ1,off by design, until an event has shown the real one."""
-NOMINAL_DELAY_DIFF_S = 2.5e-3
-"""δ1 − δ2 by design (3.5 − 1.0 ms), until an event has shown the real one."""
+REACH_DELAY_ALPHA = 0.2
+"""The core's own filter of δ̂1 and δ̂1,off, for the reach of a set-point (not for control)."""
 LEARN_EVENTS = 10
 """Identification events averaged to hold the timing where open loop had it."""
+LAW_ERRORS_LOGGED = 5
+"""A law's failures are logged one by one up to this many per run; all are counted."""
 
 
 @dataclass(frozen=True)
@@ -65,22 +73,8 @@ class Cpu1Config:
     on-time limit is shorter, below about 550 r/min)."""
     interlocks: Interlocks = field(default_factory=Interlocks)
     """The actuator's limits on solenoid 1, which CPU1's commands stay within."""
-    kp_lift_s: float = 0.06e-3
-    ki_lift_s: float = 0.4e-3
-    """PI gains on the relative lift error (e in units of x_ref, output in s) [P]."""
-    lag_min_s: float = 2.5e-3
-    lag_max_s: float = 8.0e-3
-    delay_filter_alpha: float = 0.2
-    """Weight of the newest event in the filtered delays (1 = raw, as the paper)."""
-    kp_timing: float = 0.05
-    ki_timing: float = 0.2
-    """Timing PI gains, crank degree per crank degree of error."""
-
-
-@dataclass
-class _Loop:
-    integral: float = 0.0
-    active: bool = False
+    law: LoadedLaw | None = None
+    """The control law of closed loop (None: the default, the paper's)."""
 
 
 @dataclass
@@ -90,25 +84,32 @@ class _Learned:
 
 
 class Cpu1Core:
-    """Feedforward + PI for lift, opening and closing timing; open/closed-loop mode logic."""
+    """References, mode logic and limits around a control law; open/closed-loop mode logic."""
 
     sender = "cpu1"
 
     def __init__(self, config: Cpu1Config) -> None:
         self.config = config
+        self.law = config.law if config.law is not None else load_law(DEFAULT_LAW)
+        """The control law in use (its name, class and where it lives)."""
         self.reset()
 
     def reset(self) -> None:
-        """Open loop, integrators empty, references from the configuration; idempotent."""
-        self._lift = _Loop()
-        self._open = _Loop()
-        self._close = _Loop()
+        """Open loop, a new instance of the law, references from the configuration; idempotent.
+
+        Raises `common.plugins.PluginError` if the law cannot be built."""
+        cfg = self.config
+        self._law = self.law.build(LawSetup(nominal=cfg.nominal, feedforward=cfg.feedforward,
+                                            sol1_on_deg=cfg.sol1_on_deg, sol1_duty_deg=cfg.sol1_duty_deg))
+        self._observe = getattr(self._law, "observe", None)
         self._learned = _Learned()
-        alpha = self.config.delay_filter_alpha
-        self._delay_diff = control.EventFilter(alpha)
-        self._delta1 = control.EventFilter(alpha)
-        self._delta1_off = control.EventFilter(alpha)
+        self._delta1 = control.EventFilter(REACH_DELAY_ALPHA)
+        self._delta1_off = control.EventFilter(REACH_DELAY_ALPHA)
+        self.law_errors = 0
+        """Events the law failed (raised, or returned a command that could not be sent)."""
         self._last: EventCommand | None = None
+        self._last_good: EventCommand | None = None
+        """The last command the law decided (not a stand-in for a failed one)."""
         self._refs = sorted(self.config.references, key=lambda r: r.cycle)
         self._overrides: dict[str, float] = {}
         self._seq = 0
@@ -121,7 +122,6 @@ class Cpu1Core:
         self._open_offset_deg = math.nan
         """Measured opening angle minus the solenoid-1 angle of the last valid event."""
         self._held: tuple[float, float] | None = None
-        self._timing_saturated = False
         self.closed_loop = False
         self.degraded = False
         """True while CPU1 runs on held estimates because CPU2's are not (or no longer) converged."""
@@ -190,7 +190,6 @@ class Cpu1Core:
         """Command for the event after ``est.cycle``."""
         cfg = self.config
         self._stamp = est.header
-        self._timing_saturated = False
         cycle = est.cycle + 1
         measured = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else cfg.rpm
         # the next event runs a cycle later: if the engine is changing speed, it will have gone on
@@ -208,11 +207,9 @@ class Cpu1Core:
             _remember(self._learned.open_deg, open_meas)
             _remember(self._learned.close_deg, close_meas)
         if est.valid:
-            self._delay_diff.update(est.delta1_hat_s - est.delta2_hat_s)
             self._delta1.update(est.delta1_hat_s)
             self._delta1_off.update(est.delta1_off_hat_s)
-        delay_diff = _or(self._delay_diff.value, est.delta1_hat_s - est.delta2_hat_s if est.valid else
-                         NOMINAL_DELAY_DIFF_S)
+        law_failed = self._observe is not None and not self._call_law(self._observe, est, est.cycle)[0]
         converged = est.zeta_open_converged and est.zeta_close_converged
         zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
         self._zeta_close = zeta_close
@@ -232,50 +229,64 @@ class Cpu1Core:
         want_closed = cfg.closed_loop and identified and converged and math.isfinite(lift_ref)
         if not want_closed:
             lag = cfg.identification_lag_s if cycle < cfg.identification_cycles else cfg.open_loop_lag_s
-            return self._open_loop_command(cycle, lag)
-        nominal = cfg.nominal
-        supply = est.supply_pa if math.isfinite(est.supply_pa) else nominal.supply_pressure_pa
-        x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
-                - nominal.spring_preload_n) / nominal.spring_rate_n_m
-        ff = control.lift_feedforward_s(cfg.feedforward, lift_ref, zeta_open, nominal, x_ss, delay_diff)
-        last = self._last
-        prev_ref = last.ref_lift_m if last is not None and last.closed_loop else math.nan
-        if not self._lift.active:
-            # bumpless: the integrator takes up what open loop showed of the model's error
-            self._lift.active = True
-            if est.valid and math.isfinite(est.lag_s):
-                ff_seen = control.lift_feedforward_s(cfg.feedforward, est.lift_m, zeta_open, nominal, x_ss,
-                                                     delay_diff)
-                self._lift.integral = est.lag_s - ff_seen
-        error_rel = 0.0
-        error_m = math.nan
-        if est.valid and math.isfinite(prev_ref):
-            error_m = prev_ref - est.lift_m
-            error_rel = error_m / prev_ref
-        gain = control.error_gain(abs(error_m) * 1e3 if math.isfinite(error_m) else 0.0)
-        pi = control.pi_step(ff, error_rel, self._lift.integral, cfg.kp_lift_s, cfg.ki_lift_s, gain,
-                             cfg.lag_min_s, cfg.lag_max_s)
-        self._lift.integral = pi.integral
-        lag = quantise_s_to_tick(pi.command)
-        sol1_on = self._opening_angle(est, open_ref, open_meas, dps)
-        sol1_off = self._closing_angle(est, zeta_close, close_ref, close_meas, lift_ref, sol1_on, lag, dps)
+            return self._open_loop_command(cycle, lag, law_error=law_failed)
+        if not cfg.timing_control:
+            open_ref = close_ref = None
         self.closed_loop = True
-        return self._command(cycle, sol1_on, lag, sol1_off, True, lift_ref, error_m, ff, pi.proportional, pi.integral,
-                             open_ref if cfg.timing_control else None, close_ref if cfg.timing_control else None,
-                             self._timing_saturated)
+        event = LawEvent(cycle=cycle, estimates=est, zeta_open=zeta_open, zeta_close=zeta_close,
+                         degraded=self.degraded, lift_ref_m=lift_ref, open_ref_deg=open_ref, close_ref_deg=close_ref,
+                         last=self._last, deg_per_s=dps, sol1_on_range_deg=self._sol1_on_range(),
+                         max_on_deg=self._max_on_deg(self._slowest_dps))
+        ok, decided = (False, None) if law_failed else self._call_law(self._law.command, event, cycle)
+        cmd = self._law_command(event, decided) if ok else None
+        if cmd is None:
+            return self._stand_in(event)
+        self._last_good = cmd
+        return cmd
 
-    def _opening_angle(self, est: EventEstimates, ref: float | None, meas: float, dps: float) -> float:
-        """t1 = t_open,desired − δ̂1 (feedforward) + PI on the measured opening angle."""
-        cfg = self.config
-        if not cfg.timing_control or ref is None:
-            return cfg.sol1_on_deg
-        ff = ref - _or(self._delta1.value, est.delta1_hat_s) * dps
-        loop = self._open
-        if not loop.active:
-            loop.active = True
-            loop.integral = cfg.sol1_on_deg - ff
-        lo, hi = self._sol1_on_range()
-        return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, lo, hi)
+    def _call_law(self, method, argument, cycle: int) -> tuple[bool, object]:
+        """(True, ``method(argument)``), or (False, None), the failure counted and logged, if it raises."""
+        try:
+            return True, method(argument)
+        except Exception as exc:  # noqa: BLE001 - a plug-in's failure costs its event, not the bench
+            self._law_failed(cycle, f"{method.__name__}() raised {describe_exception(exc)}")
+            return False, None
+
+    def _law_failed(self, cycle: int, why: str) -> None:
+        self.law_errors += 1
+        if self.law_errors <= LAW_ERRORS_LOGGED:
+            more = "; further failures are counted, not logged" if self.law_errors == LAW_ERRORS_LOGGED else ""
+            log.warning("law %r failed for cycle %d: %s; a safe command was sent instead%s", self.law.name, cycle,
+                        why, more)
+
+    def _law_command(self, event: LawEvent, out: object) -> EventCommand | None:
+        """The law's decision as the command to send, on the output grid; None if it cannot be sent."""
+        if isinstance(out, LawCommand):
+            try:
+                out = LawCommand(quantise_deg(out.sol1_on_deg), quantise_s_to_tick(out.lag_s),
+                                 quantise_deg(out.sol1_off_deg), bool(out.timing_saturated),
+                                 *(_recorded(v) for v in (out.lift_error_m, out.lag_ff_s, out.lag_p_s, out.lag_i_s)))
+            except (TypeError, ValueError, OverflowError):
+                pass  # not numbers: command_problem says so
+        problem = command_problem(out, event)
+        if problem is not None:
+            self._law_failed(event.cycle, problem)
+            return None
+        return self._command(event.cycle, out.sol1_on_deg, out.lag_s, out.sol1_off_deg, True, event.lift_ref_m,
+                             out.lift_error_m, out.lag_ff_s, out.lag_p_s, out.lag_i_s, event.open_ref_deg,
+                             event.close_ref_deg, out.timing_saturated)
+
+    def _stand_in(self, event: LawEvent) -> EventCommand:
+        """The safe command for an event the law failed: its last good command again, if that
+        still fits this event's limits, else the open-loop one."""
+        good = self._last_good
+        if good is not None:
+            held = LawCommand(good.sol1_on_deg, good.lag_s, good.sol1_off_deg)
+            if command_problem(held, event) is None:
+                return self._command(event.cycle, held.sol1_on_deg, held.lag_s, held.sol1_off_deg, True,
+                                     event.lift_ref_m, math.nan, math.nan, math.nan, math.nan, event.open_ref_deg,
+                                     event.close_ref_deg, law_error=True)
+        return self._open_loop_command(event.cycle, self.config.open_loop_lag_s, law_error=True)
 
     def _sol1_on_range(self) -> tuple[float, float]:
         """Solenoid-1 on angles the interlock allows: its window, less one output step at the top."""
@@ -302,54 +313,28 @@ class Cpu1Core:
         if quantity == "open_deg":
             offset = self._open_offset_deg
             if not math.isfinite(offset):
-                offset = _or(self._delta1.value, NOMINAL_DELTA1_S) * dps
+                offset = control.finite_or(self._delta1.value, NOMINAL_DELTA1_S) * dps
             lo, hi = self._sol1_on_range()
             return lo + offset, hi + offset
         if quantity == "close_deg" and self._last is not None and math.isfinite(self._zeta_close):
             last = self._last
             lift_m = last.ref_lift_m if math.isfinite(last.ref_lift_m) else self.config.nominal.damper_height_m
             offset = (control.return_time_s(lift_m, self._zeta_close, self.config.nominal)
-                      + _or(self._delta1_off.value, NOMINAL_DELTA1_OFF_S)) * dps
+                      + control.finite_or(self._delta1_off.value, NOMINAL_DELTA1_OFF_S)) * dps
             lo = last.sol1_on_deg + (last.lag_s + 1.0e-3) * dps
             return lo + offset, last.sol1_on_deg + self._max_on_deg(dps) + offset
         return None
 
-    def _closing_angle(self, est: EventEstimates, zeta_close: float, ref: float | None, meas: float,
-                       lift_ref: float, sol1_on: float, lag_s: float, dps: float) -> float:
-        """t5 = t_close,desired − t_r − δ̂1,off (feedforward) + PI on the measured closing angle."""
-        cfg = self.config
-        lo = sol1_on + (lag_s + 1.0e-3) * dps
-        hi = sol1_on + self._max_on_deg(self._slowest_dps)
-        if not cfg.timing_control or ref is None:
-            return quantise_deg(min(max(sol1_on + cfg.sol1_duty_deg, lo), hi))
-        t_r = control.return_time_s(lift_ref, zeta_close, cfg.nominal)
-        ff = ref - (t_r + _or(self._delta1_off.value, est.delta1_off_hat_s)) * dps
-        loop = self._close
-        if not loop.active:
-            loop.active = True
-            last = self._last
-            loop.integral = (last.sol1_off_deg if last is not None else sol1_on + cfg.sol1_duty_deg) - ff
-        return self._timing_pi(loop, ff, ref - meas if math.isfinite(meas) else 0.0, lo, hi)
-
-    def _timing_pi(self, loop: _Loop, ff: float, error_deg: float, lo: float, hi: float) -> float:
-        """Timing PI on a crank-angle error, with the lift loop's anti-windup; a command held at
-        a limit marks the event's timing saturated (its reference is out of reach)."""
-        cfg = self.config
-        out = control.pi_step(ff, error_deg, loop.integral, cfg.kp_timing, cfg.ki_timing, 1.0, lo, hi)
-        loop.integral = out.integral
-        self._timing_saturated |= out.saturated
-        return quantise_deg(out.command)
-
-    def _open_loop_command(self, cycle: int, lag_s: float) -> EventCommand:
+    def _open_loop_command(self, cycle: int, lag_s: float, law_error: bool = False) -> EventCommand:
         cfg = self.config
         lag = quantise_s_to_tick(lag_s)
         duty_deg = min(cfg.sol1_duty_deg, self._max_on_deg(self._slowest_dps))
         return self._command(cycle, cfg.sol1_on_deg, lag, cfg.sol1_on_deg + duty_deg, False, math.nan,
-                             math.nan, math.nan, math.nan, math.nan)
+                             math.nan, math.nan, math.nan, math.nan, law_error=law_error)
 
     def _command(self, cycle: int, sol1_on: float, lag: float, sol1_off: float, closed: bool, ref: float,
                  error: float, ff: float, p: float, i: float, ref_open: float | None = None,
-                 ref_close: float | None = None, saturated: bool = False) -> EventCommand:
+                 ref_close: float | None = None, saturated: bool = False, law_error: bool = False) -> EventCommand:
         self._seq += 1
         cmd = EventCommand(
             header=Header(seq=self._seq, t_ns=self._stamp.t_ns, sample_t_ns=self._stamp.sample_t_ns, sender=self.sender),
@@ -366,13 +351,16 @@ class Cpu1Core:
             ref_open_deg=math.nan if ref_open is None else ref_open,
             ref_close_deg=math.nan if ref_close is None else ref_close,
             timing_saturated=saturated,
+            law_error=law_error,
         )
         self._last = cmd
         return cmd
 
 
-def _or(value: float, fallback: float) -> float:
-    return value if math.isfinite(value) else fallback
+def _recorded(value: object) -> float:
+    """A law's diagnostic value as the command records it: a finite float, or NaN."""
+    value = float(value)
+    return value if math.isfinite(value) else math.nan
 
 
 def _remember(values: list[float], value: float) -> None:
@@ -386,7 +374,9 @@ def _mean(values: list[float]) -> float:
 
 
 def cpu1_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu1Core:
-    """CPU1 configured by ``scenario``: mode, feedforward reading, references (SI)."""
+    """CPU1 configured by ``scenario``: mode, feedforward reading, references (SI), its law.
+
+    Raises `common.plugins.PluginError` for a law that cannot be loaded or built."""
     ctl = scenario.control
     return Cpu1Core(Cpu1Config(
         nominal=nominal,
@@ -400,6 +390,7 @@ def cpu1_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu1Core:
         open_deg=ctl.open_deg,
         close_deg=ctl.close_deg,
         references=tuple(Reference(r.cycle, r.lift_mm * 1e-3, r.open_deg, r.close_deg) for r in scenario.references),
+        law=load_law(ctl.law),
     ))
 
 

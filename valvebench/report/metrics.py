@@ -120,6 +120,8 @@ def compute_report(
         "levels": _levels(group0, scenario),
         "speeds": _speeds(group0),
         "timing_saturated_cycles": int(np.count_nonzero(np.asarray(cycles["timing_saturated"], dtype=bool))),
+        "law": scenario.control.law,
+        "law_errors": _count(cycles, "law_error"),
         "groups": _groups(cycles, scenario) if scenario.statistics is not None else [],
         "zeta_o_cycles_to_90pct": zeta_o.cycles,
         "zeta_c_cycles_to_90pct": zeta_c.cycles,
@@ -145,6 +147,11 @@ def compute_report(
     ]
     report["passed"] = all(result["passed"] for result in report["expectations"])
     return report
+
+
+def _count(cycles: Mapping[str, np.ndarray], flag: str) -> int | None:
+    """Cycles whose ``flag`` column is set; None for columns written before the flag was."""
+    return int(np.count_nonzero(np.asarray(cycles[flag], dtype=bool))) if flag in cycles else None
 
 
 def _check_columns(cycles: Mapping[str, np.ndarray]) -> None:

@@ -1,0 +1,111 @@
+"""Finding a plug-in class by name: a built-in, an entry point, or ``package.module:Class``.
+
+A plug-in is named in a scenario (``[control] law = "paper"``) or on the command line
+(``--law my_pkg.laws:MyLaw``). ``load_class`` resolves the name in this order:
+
+1. ``module:Class`` (a colon): the module is imported (the working directory is on
+   the search path, as for ``python -m``) and the class taken from it;
+2. a built-in name (the bench's own implementations);
+3. an entry point of the plug-in kind's group (``valvebench.laws``), so that an
+   installed package registers its own under a short name.
+
+Every failure is a :class:`PluginError` whose message names the plug-in and says what
+went wrong (no traceback): the programs exit 2 on it before anything runs. What the
+class must look like is the plug-in kind's business (``services.cpu1_event.law``).
+Imports nothing of the bench.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import re
+import sys
+from collections.abc import Mapping
+from importlib import metadata
+from typing import Any
+
+SPEC_PATTERN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
+"""``package.module:Class`` (the class part may be dotted: ``module:Outer.Inner``)."""
+
+
+class PluginError(ValueError):
+    """A plug-in that cannot be used: not found, not importable, or not of the right shape."""
+
+
+def entry_points(group: str) -> dict[str, metadata.EntryPoint]:
+    """The entry points of ``group`` by name (the first one found, for a name given twice)."""
+    found: dict[str, metadata.EntryPoint] = {}
+    for point in metadata.entry_points(group=group):
+        found.setdefault(point.name, point)
+    return found
+
+
+def available(group: str, builtins: Mapping[str, str]) -> list[str]:
+    """The names a plug-in of this kind may be given: the built-ins, then the entry points."""
+    return [*builtins, *sorted(set(entry_points(group)) - set(builtins))]
+
+
+def load_class(spec: str, group: str, builtins: Mapping[str, str], kind: str) -> tuple[type, str]:
+    """The class ``spec`` names and where it came from (``module:Class``).
+
+    ``builtins`` maps the built-in names to their ``module:Class``; ``kind`` ("law")
+    words the messages. Raises :class:`PluginError`.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise PluginError(f"{kind} {spec!r}: give a name ({', '.join(available(group, builtins))})"
+                          " or package.module:Class")
+    if ":" in spec:
+        return _import_target(f"{kind} {spec!r}", spec), spec
+    if spec in builtins:
+        return _import_target(f"{kind} {spec!r} ({builtins[spec]})", builtins[spec]), builtins[spec]
+    points = entry_points(group)
+    if spec not in points:
+        raise PluginError(f"unknown {kind} {spec!r}: not a built-in ({', '.join(builtins)}), no installed package"
+                          f" registers it in the entry-point group {group!r}"
+                          + (f" (registered: {', '.join(sorted(points))})" if points else "")
+                          + ", and it is not package.module:Class")
+    point = points[spec]
+    target = point.value.replace(" ", "")
+    return _import_target(f"{kind} {spec!r} (entry point {point.value!r} of {_distribution(point)})", target), target
+
+
+def _import_target(label: str, target: str) -> type:
+    """Import ``module:Class``; ``label`` names the plug-in in messages."""
+    if not SPEC_PATTERN.fullmatch(target):
+        raise PluginError(f"{label}: not of the form package.module:Class")
+    module_name, _, qualname = target.partition(":")
+    if os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())  # a module next to the user, as `python -m` finds it
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - whatever the plug-in's import raises is its error
+        raise PluginError(f"{label}: cannot import module {module_name!r}: {describe_exception(exc)}") from None
+    obj: Any = module
+    for part in qualname.split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise PluginError(f"{label}: module {module_name!r} has no {qualname!r}") from None
+    if not isinstance(obj, type):
+        raise PluginError(f"{label}: {qualname!r} is a {type(obj).__name__}, not a class")
+    return obj
+
+
+def describe_exception(exc: BaseException) -> str:
+    """An exception in one line, for a message: its type and text, and the file and line it came from."""
+    where = ""
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    if tb is not None:
+        where = f" ({os.path.basename(tb.tb_frame.f_code.co_filename)}, line {tb.tb_lineno})"
+    if isinstance(exc, SyntaxError) and exc.filename:
+        where = f" ({os.path.basename(exc.filename)}, line {exc.lineno})"
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+def _distribution(point: metadata.EntryPoint) -> str:
+    dist = getattr(point, "dist", None)
+    return f"package {dist.name!r}" if dist is not None and getattr(dist, "name", None) else "an installed package"
+

@@ -1,0 +1,194 @@
+"""The plug-in interface of CPU1's control law (docs/laws.md).
+
+CPU1 makes one decision per valve event: when event k's estimates arrive it commands
+event k + 1. The decision is split in two:
+
+- the **core** (`services.cpu1_event.core.Cpu1Core`) owns what every law shares: the
+  references and operator set-points, the mode logic (identification, open loop, when
+  the loop closes), degraded mode (it hands the law the last converged ζ̂ while CPU2
+  re-identifies), the limits the interlocks impose, the output grid (it rounds every
+  command: angles to 1/3°, the lag to 40 µs), the messages, and the checks below;
+- the **law** turns the references, the estimates and the measurements into the
+  three timing commands: solenoid-1 on angle, lag, solenoid-1 off angle. It keeps its
+  own state (integrators, filters) between events.
+
+A law is a class built once per run with a `LawSetup`; the core calls
+``observe(estimates)`` (optional) with every event's estimates, in open loop too, and
+``command(event)`` with a `LawEvent` for every closed-loop event, which returns a
+`LawCommand`. A law that raises, or returns anything but a `LawCommand` of finite
+values within the event's limits, costs only that event: the core counts it
+(``law_error`` on the command, ``law_errors`` in the report) and sends a safe command
+instead (the last good one again if it still fits the limits, else the open-loop one).
+
+Laws are named by ``[control] law`` in a scenario or ``--law`` on the command line:
+a built-in (`BUILTIN_LAWS`), an entry point of the group ``valvebench.laws``, or
+``package.module:Class`` (``common.plugins``).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from dataclasses import dataclass
+
+from common.messages import EventCommand, EventEstimates
+from common.params import NominalModel
+from common.plugins import PluginError, describe_exception, load_class
+from common.quantities import LAG_COMMAND_MS
+from common.timebase import quantise_deg
+
+ENTRY_POINT_GROUP = "valvebench.laws"
+"""The entry-point group a package registers its laws in (``name = "package.module:Class"``)."""
+
+BUILTIN_LAWS = {
+    "paper": "services.cpu1_event.paper:PaperLaw",
+    "paper-raw": "services.cpu1_event.paper:PaperRawLaw",
+}
+"""The laws the bench ships, by name; ``paper`` is the default."""
+
+DEFAULT_LAW = "paper"
+
+
+@dataclass(frozen=True)
+class LawSetup:
+    """What a law is built with, once per run (SI units, angles in crank degrees)."""
+
+    nominal: NominalModel
+    """The actuator's nominal model (design values: areas, spring, pressures, ω_n, x_e0)."""
+    feedforward: str
+    """The scenario's ``[control] feedforward`` reading of the paper's lift feedforward
+    ("first" or "exact"); a law that has no use for it ignores it."""
+    sol1_on_deg: float
+    """Open loop's solenoid-1 on angle (10°): where the valve's timing was while ζ̂ was identified."""
+    sol1_duty_deg: float
+    """Open loop's solenoid-1 on duration in degrees (180°)."""
+
+
+@dataclass(frozen=True)
+class LawEvent:
+    """One closed-loop decision's input: event k's estimates, the references for k + 1, the limits."""
+
+    cycle: int
+    """The engine cycle being commanded (k + 1)."""
+    estimates: EventEstimates
+    """Event k as CPU2 reported it, raw (``valid`` False: nothing of it was measured)."""
+    zeta_open: float
+    zeta_close: float
+    """ζ̂_o, ζ̂_c to use: CPU2's, or in degraded mode the last converged pair."""
+    degraded: bool
+    """CPU2 is re-identifying: the ζ̂ above are held, not CPU2's current ones."""
+    lift_ref_m: float
+    """The lift reference for cycle k + 1."""
+    open_ref_deg: float | None
+    close_ref_deg: float | None
+    """The valve opening and closing angle references (None: no timing control, keep the
+    angle where open loop had it: `LawSetup.sol1_on_deg`, `LawSetup.sol1_duty_deg`)."""
+    last: EventCommand | None
+    """The last command CPU1 sent (for event k; its ``ref_lift_m`` is event k's reference
+    when its ``closed_loop`` is set), None before any."""
+    deg_per_s: float
+    """Crank speed expected at the next event, degrees per second."""
+    sol1_on_range_deg: tuple[float, float]
+    """Solenoid-1 on angles the interlock allows (its switch-on window less one output step)."""
+    max_on_deg: float
+    """Longest solenoid-1 on time CPU1 may command, in degrees (11/12 of the interlock's, at
+    the slower of the last and the next speed)."""
+
+
+@dataclass(frozen=True)
+class LawCommand:
+    """A law's decision for one event. The three timing fields are required; the rest is
+    for the record (cycles.csv, the viewer): NaN where the law has no such part."""
+
+    sol1_on_deg: float
+    lag_s: float
+    sol1_off_deg: float
+    timing_saturated: bool = False
+    """A timing loop was held at a limit: its reference is out of reach."""
+    lift_error_m: float = math.nan
+    lag_ff_s: float = math.nan
+    lag_p_s: float = math.nan
+    lag_i_s: float = math.nan
+
+
+class Law:
+    """A base class for laws (optional: any class with the same methods will do)."""
+
+    def __init__(self, setup: LawSetup) -> None:
+        self.setup = setup
+
+    def observe(self, estimates: EventEstimates) -> None:
+        """Every event's estimates, in open loop too, before `command` (nothing by default)."""
+
+    def command(self, event: LawEvent) -> LawCommand:
+        """The command for ``event.cycle``."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class LoadedLaw:
+    """A law class found and checked, with the name it was asked by and where it lives."""
+
+    name: str
+    target: str
+    """``package.module:Class``."""
+    cls: type
+
+    def build(self, setup: LawSetup):
+        """A new instance for a run; a constructor that raises is a `PluginError`."""
+        try:
+            return self.cls(setup)
+        except Exception as exc:  # noqa: BLE001 - the plug-in's own failure, reported as such
+            raise PluginError(f"law {self.name!r}: {self.cls.__name__}(setup) failed: "
+                              f"{describe_exception(exc)}") from None
+
+
+def load_law(name: str) -> LoadedLaw:
+    """The law ``name`` names, its interface checked; raises `PluginError` with what is wrong."""
+    cls, target = load_class(name, ENTRY_POINT_GROUP, BUILTIN_LAWS, "law")
+    problems = [problem for method, required in (("command", True), ("observe", False))
+                if (problem := _method_problem(cls, method, required))]
+    if problems:
+        raise PluginError(f"law {name!r} ({target}) is not a control law: {'; '.join(problems)}"
+                          " (see docs/laws.md)")
+    return LoadedLaw(name, target, cls)
+
+
+def _method_problem(cls: type, method: str, required: bool) -> str | None:
+    """Why ``cls.method(self, one_argument)`` cannot be called, or None."""
+    function = getattr(cls, method, None)
+    if function is None:
+        return f"it has no {method}(self, ...) method" if required else None
+    if not callable(function):
+        return f"its {method!r} is not a method"
+    try:
+        inspect.signature(function).bind(None, None)
+    except TypeError:
+        return f"{method}{inspect.signature(function)} does not take one argument besides self"
+    except ValueError:  # no signature to read (a builtin): let the call tell
+        return None
+    return None
+
+
+def command_problem(cmd: object, event: LawEvent) -> str | None:
+    """Why a law's output cannot be sent for ``event``, or None: not a `LawCommand`, a timing
+    value not finite, outside the interlock's limits or CPU2's lag range.
+
+    ``cmd`` is on the output grid already (angles to 1/3°: the core rounds it first), so
+    the on-time limit is that grid's: a law that clamps to ``max_on_deg`` and rounds passes.
+    """
+    if not isinstance(cmd, LawCommand):
+        return f"returned {type(cmd).__name__}, not a LawCommand"
+    values = (cmd.sol1_on_deg, cmd.lag_s, cmd.sol1_off_deg)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+        return f"returned a timing that is not a finite number (on {values[0]!r}°, lag {values[1]!r} s," \
+               f" off {values[2]!r}°)"
+    lo, hi = (quantise_deg(bound) for bound in event.sol1_on_range_deg)
+    if not lo <= cmd.sol1_on_deg <= hi:
+        return f"solenoid-1 on angle {cmd.sol1_on_deg:g}° outside the interlock's window [{lo:g}, {hi:g}]°"
+    if not LAG_COMMAND_MS.contains(cmd.lag_s * 1e3):
+        return f"lag {cmd.lag_s * 1e3:g} ms outside {LAG_COMMAND_MS.text()} ms"
+    if not cmd.sol1_on_deg < cmd.sol1_off_deg <= quantise_deg(cmd.sol1_on_deg + event.max_on_deg):
+        return (f"solenoid-1 off angle {cmd.sol1_off_deg:g}° not within its on angle {cmd.sol1_on_deg:g}° and"
+                f" the on-time limit ({event.max_on_deg:.1f}° later)")
+    return None
