@@ -29,6 +29,9 @@ SPEC_PATTERN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
 """``package.module:Class`` (the class part may be dotted: ``module:Outer.Inner``)."""
 
 
+_IMPORTLIB_DIR = os.path.dirname(importlib.__file__)
+
+
 class PluginError(ValueError):
     """A plug-in that cannot be used: not found, not importable, or not of the right shape."""
 
@@ -93,13 +96,15 @@ def _import_target(label: str, target: str) -> type:
 
 
 def describe_exception(exc: BaseException) -> str:
-    """An exception in one line, for a message: its type and text, and the file and line it came from."""
+    """An exception in one line, for a message: its type and text, and the file and line of the
+    plug-in's code it came from (import machinery and this module left out)."""
     where = ""
     tb = exc.__traceback__
-    while tb is not None and tb.tb_next is not None:
+    while tb is not None:
+        filename = tb.tb_frame.f_code.co_filename
+        if not filename.startswith(("<frozen", _IMPORTLIB_DIR)) and filename != __file__:
+            where = f" ({os.path.basename(filename)}, line {tb.tb_lineno})"
         tb = tb.tb_next
-    if tb is not None:
-        where = f" ({os.path.basename(tb.tb_frame.f_code.co_filename)}, line {tb.tb_lineno})"
     if isinstance(exc, SyntaxError) and exc.filename:
         where = f" ({os.path.basename(exc.filename)}, line {exc.lineno})"
     return f"{type(exc).__name__}: {exc}{where}"

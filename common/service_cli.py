@@ -223,14 +223,19 @@ def load_scenario_or_exit(name: str, seed: int | None, cycles: int | None):
 class ServiceContext:
     """What a service program has once its options are parsed: scenario, bus, stop event."""
 
-    def __init__(self, service: str, options: dict, watch_alive: bool, warm_up: Callable[[], None]) -> None:
+    def __init__(self, service: str, options: dict, watch_alive: bool, warm_up: Callable[[], None],
+                 build: Callable[[object], object] | None = None) -> None:
+        """``build(scenario)``, if given, makes the service's core (``self.core``) before anything
+        connects; a plug-in it cannot load (`common.plugins.PluginError`) exits 2 with its message."""
         from common.bus import ZenohBus, ZenohOpenError
+        from common.plugins import PluginError
 
         self.log = setup_logging(options["log_level"], service)
         exit_on_signals()
         self.mode = options["mode"]
         try:
             self.scenario = load_scenario_or_exit(options["scenario"], options["seed"], options["cycles"])
+            self.core = build(self.scenario) if build is not None else None
             zenoh_opts = zenoh_options(options["zenoh_mode"], options["connect"], options["listen"], options["user"],
                                        options["password"], options["connect_timeout_s"])
             pin_cpus(options["cpus"])
@@ -249,6 +254,9 @@ class ServiceContext:
         except ZenohOpenError as exc:
             self.log.error("%s", exc)
             raise SystemExit(3 if exc.unreachable else 2) from None
+        except PluginError as exc:
+            self.log.error("%s", exc)
+            raise SystemExit(2) from None
         self.bus.scheduling = {
             "cpus": sorted(os.sched_getaffinity(0)),
             "rt_priority": options["rt_priority"] if self.realtime_priority else None,

@@ -105,10 +105,13 @@ def main() -> None:
               help="With --router: give up (exit 3) if it does not answer within this many seconds [default: 10].")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
               help="Write recording.rrd (full-rate traces, about 3 MB per simulated second) in process.")
+@click.option("--law", default=None,
+              help="CPU1's control law instead of the scenario's [control] law: paper, paper-raw, a name registered "
+                   "in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        progress: bool) -> None:
+        law: str | None, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -119,11 +122,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     signal_mod.signal(signal_mod.SIGTERM, interrupt)
     try:
         original = load_scenario(scenario)
-        sc = original.with_overrides(seed=seed, cycles=cycles)
+        sc = original.with_overrides(seed=seed, cycles=cycles, law=law)
     except ScenarioError as exc:
         _fail_input(str(exc))
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
+    law_target = _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
     if transport == "inproc" and router is not None:
         _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
     if router is None and connect_timeout_s is not None:
@@ -144,7 +148,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
         return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
                 "transport": transport, "partial": True, "cycles_done": cycles_done, "error": error,
-                "versions": software_versions()}
+                "versions": software_versions(), "law_target": law_target}
 
     checkpoint_failed: list[OSError] = []
 
@@ -207,6 +211,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         "seed": sc.seed,
         "transport": transport,
         "versions": software_versions(),
+        "law_target": law_target,
         **_shortening(original, sc),
     }
     # the report before the recording is finished: a recording that cannot be written loses only itself
@@ -215,6 +220,19 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     _print_outcome(rep, out, "report.json" not in failures)
     _echo_failures(failures, out)
     sys.exit(3 if failures else 0 if rep["passed"] else 1)
+
+
+def _check_law(sc, where: str) -> str:
+    """The scenario's control law, loaded and built once before anything runs: its
+    ``package.module:Class``. A law that cannot be used is bad input (exit 2), named with ``where``."""
+    from common.params import ActuatorParams
+    from common.plugins import PluginError
+    from services.cpu1_event.core import cpu1_from_scenario
+
+    try:
+        return cpu1_from_scenario(sc, ActuatorParams().nominal()).law.target
+    except PluginError as exc:
+        _fail_input(f"{where}: {exc}")
 
 
 def _write_outputs(report_mod, out: Path, cycles, sc, run_info) -> tuple[dict, dict[str, str]]:
@@ -317,9 +335,12 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
     except ValueError as exc:
         _fail_input(f"--seeds {exc}")
     try:
-        entries = campaign_mod.plan([load_scenario(name) for name in scenarios], seed_list, {"cycles": cycles})
+        loaded = [load_scenario(name) for name in scenarios]
+        entries = campaign_mod.plan(loaded, seed_list, {"cycles": cycles})
     except ValueError as exc:  # a ScenarioError too
         _fail_input(str(exc))
+    for sc in loaded:
+        _check_law(sc, f"{sc.source}: [control] law")
     created = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -441,9 +462,10 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--placement", type=click.Choice(["shared", "split"]), default="shared", show_default=True,
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
                    "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
+@click.option("--law", default=None, help="CPU1's control law instead of the scenario's (as `valvebench run --law`).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
        web: bool, rrd_path: Path | None, rrd_full_rate: bool, bind: str, web_port: int, grpc_port: int,
-       poll_idle: bool, placement: str) -> None:
+       poll_idle: bool, placement: str, law: str | None) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -452,9 +474,10 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     from valvebench.zenoh_run import start_bench
 
     try:
-        sc = load_scenario(scenario)
+        sc = load_scenario(scenario).with_overrides(law=law)
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
+    _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
     source = _scenario_argument(sc)
     ports = [port_base + i for i in range(3)]
     logs_lock = _claim_ports_and_logs(bench_id, ports, log_dir)  # noqa: F841 - held while the bench runs
@@ -465,7 +488,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
 
     signal_mod.signal(signal_mod.SIGTERM, on_term)
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
-                        poll_idle=poll_idle, placement=placement)
+                        poll_idle=poll_idle, placement=placement, extra={"cpu1": ["--law", sc.control.law]})
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)

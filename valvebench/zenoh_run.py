@@ -371,9 +371,11 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
     from common.bus import ZenohBus, ZenohOpenError
 
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
-    # the plant also waits for this runner, so that nothing is sent before it listens
+    # the plant also waits for this runner, so that nothing is sent before it listens; CPU1 loads
+    # the scenario's law, which an override (`valvebench run --law`) may have changed
     bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
-                        credentials=credentials, extra={"plant": ["--wait-for", "runner"]},
+                        credentials=credentials, extra={"plant": ["--wait-for", "runner"],
+                                                        "cpu1": ["--law", scenario.control.law]},
                         connect_timeout_s=connect_timeout_s)
     log = log if log is not None else CycleLog(group=group)
     try:

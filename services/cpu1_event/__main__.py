@@ -13,11 +13,18 @@ from services.cpu1_event.core import cpu1_from_scenario, warm_up
 
 @click.command()
 @service_options
-def main(**options) -> None:
+@click.option("--law", default=None, envvar="VALVEBENCH_LAW",
+              help="The control law, instead of the scenario's [control] law: a built-in (paper, paper-raw), a name "
+                   "registered in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
+def main(law: str | None, **options) -> None:
     """CPU1: once-per-event feedforward + PI, crank-synchronised commands."""
-    with ServiceContext("cpu1", options, True, warm_up) as ctx:
-        shell.run(ctx.bus, MonotonicClock(), cpu1_from_scenario(ctx.scenario, ActuatorParams().nominal()), ctx.stop,
-                  open_the_run=ctx.mode == "lockstep")
+
+    def build(scenario):
+        return cpu1_from_scenario(scenario.with_overrides(law=law), ActuatorParams().nominal())
+
+    with ServiceContext("cpu1", options, True, warm_up, build) as ctx:
+        ctx.log.info("control law %r (%s)", ctx.core.law.name, ctx.core.law.target)
+        shell.run(ctx.bus, MonotonicClock(), ctx.core, ctx.stop, open_the_run=ctx.mode == "lockstep")
 
 
 if __name__ == "__main__":

@@ -149,7 +149,8 @@ def load_law(name: str) -> LoadedLaw:
     problems = [problem for method, required in (("command", True), ("observe", False))
                 if (problem := _method_problem(cls, method, required))]
     if problems:
-        raise PluginError(f"law {name!r} ({target}) is not a control law: {'; '.join(problems)}"
+        raise PluginError(f"law {name!r}{f' ({target})' if target != name else ''} is not a control law:"
+                          f" {'; '.join(problems)}"
                           " (see docs/laws.md)")
     return LoadedLaw(name, target, cls)
 

@@ -57,6 +57,7 @@ class _Handlers:
             stats.count("events")
             stats.count("invalid_events", 0 if msg.valid else 1)
             stats.count("timing_saturated", 1 if cmd.timing_saturated else 0)
+            stats.count("law_errors", 1 if cmd.law_error else 0)
             stats.values.update({"degraded": core.degraded, "cycle": msg.cycle, "lift_mm": msg.lift_m * 1e3,
                                  "ref_mm": cmd.ref_lift_m * 1e3, "closed_loop": cmd.closed_loop,
                                  "zeta_open_hat": msg.zeta_open_hat, "zeta_close_hat": msg.zeta_close_hat,

@@ -72,6 +72,7 @@ def _run_table(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]
         ("scenario source", f"`{report['scenario']['source']}`"),
         ("seed", _fmt(report["seed"], "d")),
         ("transport", _fmt(report["transport"])),
+        ("control law", _law_text(report)),
         ("engine speed", f"{report['scenario']['rpm']:g} r/min (paper figures at {paper['rpm']} r/min)"),
         ("engine cycles", _fmt(report["n_cycles"], "d")),
         ("simulated time", f"{_fmt(report['sim_s'], '.2f')} s"),
@@ -82,6 +83,14 @@ def _run_table(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]
         ("rejected messages", _fmt(report["rejected_messages"], "d")),
     ]
     return ["| run | |", "|---|---|", *(f"| {key} | {value} |" for key, value in rows), ""]
+
+
+def _law_text(report: Mapping[str, Any]) -> str:
+    """The law by the name it was given, and the class that name found when it is another spelling."""
+    law, target = report.get("law"), report.get("law_target")
+    if not law:
+        return "—"
+    return f"`{law}`" + (f" (`{target}`)" if target and target != law else "")
 
 
 def _levels_section(levels: list[Mapping[str, Any]], paper: Mapping[str, Any]) -> list[str]:
@@ -238,7 +247,9 @@ def run_warnings(report: Mapping[str, Any]) -> list[str]:
     warnings = []
     counted = (("deadline_misses", "deadline misses (a schedule or command came after its first edge)"),
                ("interlock_trips", "interlock trips (the plant forced solenoid 1 off: it was on too long)"),
-               ("rejected_messages", "commands rejected by CPU2 or the plant"))
+               ("rejected_messages", "commands rejected by CPU2 or the plant"),
+               ("law_errors", "events the control law failed (it raised, or its command could not be sent):"
+                              " CPU1 sent its last good command again, or the open-loop one"))
     for key, text in counted:
         if report.get(key):
             warnings.append(f"{report[key]} {text}")

@@ -55,7 +55,7 @@ _REQUIRED_COLUMNS = (
 )
 _RUN_INFO_KEYS = (
     "sim_s", "wall_s", "rtf", "transport", "deadline_misses", "interlock_trips", "rejected_messages",
-    "partial", "cycles_done", "error", "scenario_cycles",
+    "partial", "cycles_done", "error", "scenario_cycles", "law_target",
 )
 GROUP_METRICS = ("mean_mm", "sigma3_mm", "area_sigma3_pct")
 TIMING_METRICS = ("max_ss_open_error_deg", "mean_ss_open_error_deg", "max_ss_close_error_deg",
