@@ -278,23 +278,34 @@ def test_the_cpu1_service_refuses_a_bad_law_before_it_connects(tmp_path, user_si
 
 # -- the default law: the paper's, unchanged --------------------------------------------------------
 
-# The commands of cycles 58-89 of `short_steps()` at 1200 r/min, seed 1, as the bench made them before the
-# law became a plug-in (commit 572606e): lags in 40 µs ticks, solenoid-1 angles in thirds of a degree. The
-# paper's law must keep them; a deliberate change of it updates these with its reason.
-PAPER_LAG_TICKS = [125, 125, 124, 124, 125, 125, 125, 125, 125, 125, 124, 125, 125, 125, 124, 124, 124, 111, 112,
-                   112, 112, 112, 111, 111, 111, 111, 111, 111, 112, 112, 111, 112]
-PAPER_ON_THIRDS = [30, 30, 30, 30, 30, 31, 30, 30, 30, 30, 31, 30, 30, 29, 30, 29, 30, 30, 29, 29, 29, 29, 29, 29, 30,
-                   29, 30, 30, 29, 29, 30, 30]
-PAPER_OFF_THIRDS = [570, 570, 571, 571, 571, 570, 571, 573, 571, 572, 572, 570, 573, 572, 570, 568, 570, 583, 584,
-                    583, 583, 584, 584, 583, 584, 584, 585, 582, 583, 583, 583, 582]
+# The commands of cycles 60-89 (closed loop) of `short_steps` at 5000 r/min with timing references, seed 1,
+# as the bench made them before the law became a plug-in (commit 572606e): lags in 40 µs ticks, solenoid-1
+# angles in thirds of a degree (the timing loops at work: solenoid 1 moves into the previous cycle), and the
+# lift PI's integrator and proportional part in µs. The paper's law must keep them; a deliberate change of
+# it updates these with its reason.
+GOLDEN_SCENARIO = short_steps(5000, extra="[control]\nopen_deg = 40.0\nclose_deg = 250.0\n")
+PAPER_LAG_TICKS = [124, 124, 124, 124, 125, 125, 125, 124, 124, 124, 124, 124, 124, 124, 125, 111, 111, 112, 112, 112,
+                   111, 111, 111, 111, 111, 111, 111, 112, 111, 111]
+PAPER_ON_THIRDS = [-35, -69, -101, -119, -142, -156, -169, -181, -188, -196, -204, -210, -213, -216, -217, -219, -222,
+                   -224, -228, -228, -226, -228, -226, -229, -227, -227, -229, -230, -227, -225]
+PAPER_OFF_THIRDS = [556, 499, 460, 425, 400, 405, 374, 360, 362, 341, 339, 327, 323, 320, 323, 365, 364, 356, 351,
+                    350, 348, 342, 345, 340, 343, 333, 332, 335, 334, 328]
+PAPER_LAG_I_US = [565.67, 566.85, 568.03, 570.2, 573.51, 571.86, 573.04, 570.87, 571.22, 572.4, 575.72, 579.03,
+                  579.38, 581.04, 584.35, 582.18, 582.04, 585.29, 580.77, 577.75, 563.89, 562.17, 559.83, 556.09,
+                  555.94, 553.6, 558.4, 559.73, 549.44, 549.74]
+PAPER_LAG_P_US = [0.0, 0.177, 0.177, 0.325, 0.497, -0.248, 0.177, -0.325, 0.053, 0.177, 0.497, 0.497, 0.053, 0.248,
+                  0.497, -0.325, -0.022, 0.488, -0.679, -0.453, -2.079, -0.257, -0.351, -0.562, -0.022, -0.351, 0.72,
+                  0.199, -1.543, 0.045]
 
 
 def test_the_paper_law_commands_what_the_bench_did_before_laws_were_plug_ins():
-    cycles = run_inproc(parse_scenario(short_steps(), "<short>")).cycles
-    assert [round(x / 0.04) for x in cycles["lag_ms"][58:90]] == PAPER_LAG_TICKS
-    assert [round(x * 3) for x in cycles["sol1_on_deg"][58:90]] == PAPER_ON_THIRDS
-    assert [round(x * 3) for x in cycles["sol1_off_deg"][58:90]] == PAPER_OFF_THIRDS
-    assert not cycles["law_error"].any()
+    cycles = run_inproc(parse_scenario(GOLDEN_SCENARIO, "<short>")).cycles
+    assert [round(x / 0.04) for x in cycles["lag_ms"][60:90]] == PAPER_LAG_TICKS
+    assert [round(x * 3) for x in cycles["sol1_on_deg"][60:90]] == PAPER_ON_THIRDS
+    assert [round(x * 3) for x in cycles["sol1_off_deg"][60:90]] == PAPER_OFF_THIRDS
+    assert list(cycles["lag_i_ms"][60:90] * 1e3) == pytest.approx(PAPER_LAG_I_US, abs=0.006)
+    assert list(cycles["lag_p_ms"][60:90] * 1e3) == pytest.approx(PAPER_LAG_P_US, abs=0.0006)
+    assert cycles["closed_loop"][60:].all() and not cycles["law_error"].any()
 
 
 def test_the_default_law_is_paper_and_naming_it_changes_nothing(tmp_path, user_site):
