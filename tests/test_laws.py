@@ -35,7 +35,8 @@ import math
 from services.cpu1_event.law import LawCommand
 from services.cpu1_event.paper import PaperLaw
 
-FAIL_CYCLES = {63: "raise", 67: "nan", 71: "window", 73: "on_time", 77: "lag", 81: "type", 83: "text"}
+FAIL_CYCLES = {63: "raise", 67: "nan", 71: "window", 73: "on_time", 77: "lag", 81: "type", 83: "text", 85: "inf",
+               87: "diagnostics"}
 
 
 class Flaky(PaperLaw):
@@ -58,6 +59,10 @@ class Flaky(PaperLaw):
             return {"sol1_on_deg": out.sol1_on_deg}
         if how == "text":
             return LawCommand("10", out.lag_s, out.sol1_off_deg)
+        if how == "inf":  # an infinite diagnostic is recorded as none: the command itself is fine
+            return LawCommand(out.sol1_on_deg, out.lag_s, out.sol1_off_deg, lag_ff_s=math.inf, lag_i_s=out.lag_i_s)
+        if how == "diagnostics":
+            return LawCommand(out.sol1_on_deg, out.lag_s, out.sol1_off_deg, lag_ff_s="5 ms")
         return out
 
 
@@ -201,7 +206,7 @@ def test_a_law_that_fails_events_is_counted_and_stood_in_for_the_same_way_in_pro
         reports.append(_report(folder))
         tables.append(pd.read_parquet(folder / "cycles.parquet"))
     assert reports[0] == reports[1]
-    failed = [63, 67, 71, 73, 77, 81, 83]
+    failed = [63, 67, 71, 73, 77, 81, 83, 87]
     assert reports[0]["law_errors"] == len(failed)
     table = tables[0]
     assert list(table.index[table["law_error"]]) == failed
@@ -209,14 +214,15 @@ def test_a_law_that_fails_events_is_counted_and_stood_in_for_the_same_way_in_pro
         for column in ("lag_ms", "sol1_on_deg", "sol1_off_deg"):
             assert table.at[cycle, column] == table.at[cycle - 1, column], (cycle, column)
         assert table.at[cycle, "closed_loop"] and math.isnan(table.at[cycle, "lag_ff_ms"])
+    assert not table.at[85, "law_error"] and math.isnan(table.at[85, "lag_ff_ms"]) and table.at[85, "closed_loop"]
     assert table["valid"].all() and reports[0]["n_cycles"] == 90
 
 
 def test_the_law_errors_of_an_in_process_run_are_logged_by_name_and_cycle(tmp_path, user_site):
     done, _ = _run(tmp_path, user_site, "logged", "--law", "flaky")
-    assert "law 'flaky' failed for cycle 63: command() raised ZeroDivisionError: bad luck (faulty.py" in done.stderr
-    assert "law 'flaky' failed for cycle 67: returned a timing that is not a finite number" in done.stderr
-    assert "7 events the control law failed" in done.stdout
+    assert "law 'flaky' failed for the command of cycle 63: command() raised ZeroDivisionError: bad luck (faulty.py" in done.stderr
+    assert "law 'flaky' failed for the command of cycle 67: returned a timing that is not a finite number" in done.stderr
+    assert "8 events the control law failed" in done.stdout
 
 
 @pytest.mark.parametrize(("law", "expected"), [

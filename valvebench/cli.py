@@ -645,7 +645,9 @@ def _status_line(st: dict) -> str:
             f"ref {f(cmd.get('ref_mm'), '.2f')} mm  lift {f(ev.get('lift_mm'), '.2f')} mm  "
             f"ζ̂o {f(ev.get('zeta_open_hat'), '.3f')} ζ̂c {f(ev.get('zeta_close_hat'), '.3f')}  "
             f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  {f(plant.get('rpm'), '.0f')} r/min  misses {misses}  "
-            f"timing saturated {cpu1_counters.get('timing_saturated', 0)}  alive {','.join(st['alive'])}")
+            f"timing saturated {cpu1_counters.get('timing_saturated', 0)}  "
+            + (f"law errors {cpu1_counters['law_errors']}  " if cpu1_counters.get("law_errors") else "")
+            + f"alive {','.join(st['alive'])}")
 
 
 def _open_operator(bench_id: str, connect: tuple[str, ...]):

@@ -84,7 +84,7 @@ class _Learned:
 
 
 class Cpu1Core:
-    """References, mode logic and limits around a control law; open/closed-loop mode logic."""
+    """References, mode logic, limits and messages around the control law that decides closed loop."""
 
     sender = "cpu1"
 
@@ -209,7 +209,7 @@ class Cpu1Core:
         if est.valid:
             self._delta1.update(est.delta1_hat_s)
             self._delta1_off.update(est.delta1_off_hat_s)
-        law_failed = self._observe is not None and not self._call_law(self._observe, est, est.cycle)[0]
+        law_failed = self._observe is not None and not self._call_law(self._observe, est, cycle)[0]
         converged = est.zeta_open_converged and est.zeta_close_converged
         zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
         self._zeta_close = zeta_close
@@ -256,25 +256,18 @@ class Cpu1Core:
         self.law_errors += 1
         if self.law_errors <= LAW_ERRORS_LOGGED:
             more = "; further failures are counted, not logged" if self.law_errors == LAW_ERRORS_LOGGED else ""
-            log.warning("law %r failed for cycle %d: %s; a safe command was sent instead%s", self.law.name, cycle,
-                        why, more)
+            log.warning("law %r failed for the command of cycle %d: %s; a safe command was sent instead%s",
+                        self.law.name, cycle, why, more)
 
     def _law_command(self, event: LawEvent, out: object) -> EventCommand | None:
-        """The law's decision as the command to send, on the output grid; None if it cannot be sent."""
-        if isinstance(out, LawCommand):
-            try:
-                out = LawCommand(quantise_deg(out.sol1_on_deg), quantise_s_to_tick(out.lag_s),
-                                 quantise_deg(out.sol1_off_deg), bool(out.timing_saturated),
-                                 *(_recorded(v) for v in (out.lift_error_m, out.lag_ff_s, out.lag_p_s, out.lag_i_s)))
-            except (TypeError, ValueError, OverflowError):
-                pass  # not numbers: command_problem says so
+        """The law's decision as the command to send; None, the failure counted, if it cannot be sent."""
         problem = command_problem(out, event)
         if problem is not None:
             self._law_failed(event.cycle, problem)
             return None
         return self._command(event.cycle, out.sol1_on_deg, out.lag_s, out.sol1_off_deg, True, event.lift_ref_m,
-                             out.lift_error_m, out.lag_ff_s, out.lag_p_s, out.lag_i_s, event.open_ref_deg,
-                             event.close_ref_deg, out.timing_saturated)
+                             *(_recorded(v) for v in (out.lift_error_m, out.lag_ff_s, out.lag_p_s, out.lag_i_s)),
+                             event.open_ref_deg, event.close_ref_deg, bool(out.timing_saturated))
 
     def _stand_in(self, event: LawEvent) -> EventCommand:
         """The safe command for an event the law failed: its last good command again, if that
@@ -327,20 +320,20 @@ class Cpu1Core:
 
     def _open_loop_command(self, cycle: int, lag_s: float, law_error: bool = False) -> EventCommand:
         cfg = self.config
-        lag = quantise_s_to_tick(lag_s)
         duty_deg = min(cfg.sol1_duty_deg, self._max_on_deg(self._slowest_dps))
-        return self._command(cycle, cfg.sol1_on_deg, lag, cfg.sol1_on_deg + duty_deg, False, math.nan,
+        return self._command(cycle, cfg.sol1_on_deg, lag_s, cfg.sol1_on_deg + duty_deg, False, math.nan,
                              math.nan, math.nan, math.nan, math.nan, law_error=law_error)
 
     def _command(self, cycle: int, sol1_on: float, lag: float, sol1_off: float, closed: bool, ref: float,
                  error: float, ff: float, p: float, i: float, ref_open: float | None = None,
                  ref_close: float | None = None, saturated: bool = False, law_error: bool = False) -> EventCommand:
+        """The command, its timing on the output grid [P]: the lag to 40 µs, the angles to 1/3°."""
         self._seq += 1
         cmd = EventCommand(
             header=Header(seq=self._seq, t_ns=self._stamp.t_ns, sample_t_ns=self._stamp.sample_t_ns, sender=self.sender),
             cycle=cycle,
             sol1_on_deg=quantise_deg(sol1_on),
-            lag_s=lag,
+            lag_s=quantise_s_to_tick(lag),
             sol1_off_deg=quantise_deg(sol1_off),
             closed_loop=closed,
             ref_lift_m=ref,
@@ -357,7 +350,7 @@ class Cpu1Core:
         return cmd
 
 
-def _recorded(value: object) -> float:
+def _recorded(value: float) -> float:
     """A law's diagnostic value as the command records it: a finite float, or NaN."""
     value = float(value)
     return value if math.isfinite(value) else math.nan

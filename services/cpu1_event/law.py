@@ -29,13 +29,14 @@ from __future__ import annotations
 
 import inspect
 import math
+import numbers
 from dataclasses import dataclass
 
 from common.messages import EventCommand, EventEstimates
 from common.params import NominalModel
 from common.plugins import PluginError, describe_exception, load_class
 from common.quantities import LAG_COMMAND_MS
-from common.timebase import quantise_deg
+from common.timebase import quantise_deg, quantise_s_to_tick
 
 ENTRY_POINT_GROUP = "valvebench.laws"
 """The entry-point group a package registers its laws in (``name = "package.module:Class"``)."""
@@ -172,24 +173,33 @@ def _method_problem(cls: type, method: str, required: bool) -> str | None:
 
 
 def command_problem(cmd: object, event: LawEvent) -> str | None:
-    """Why a law's output cannot be sent for ``event``, or None: not a `LawCommand`, a timing
-    value not finite, outside the interlock's limits or CPU2's lag range.
+    """Why a law's output cannot be sent for ``event``, or None.
 
-    ``cmd`` is on the output grid already (angles to 1/3°: the core rounds it first), so
-    the on-time limit is that grid's: a law that clamps to ``max_on_deg`` and rounds passes.
+    It must be a `LawCommand` of real numbers (NaN allowed in the diagnostics only), and its
+    timing, rounded to the output grid as the core will send it, within the interlock's
+    switch-on window, CPU2's lag range, and the on-time limit: a law that clamps to
+    ``max_on_deg`` and rounds passes.
     """
     if not isinstance(cmd, LawCommand):
         return f"returned {type(cmd).__name__}, not a LawCommand"
-    values = (cmd.sol1_on_deg, cmd.lag_s, cmd.sol1_off_deg)
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
-        return f"returned a timing that is not a finite number (on {values[0]!r}°, lag {values[1]!r} s," \
-               f" off {values[2]!r}°)"
+    timing = (cmd.sol1_on_deg, cmd.lag_s, cmd.sol1_off_deg)
+    if not all(_real(v) and math.isfinite(v) for v in timing):
+        return f"returned a timing that is not a finite number (on {timing[0]!r}°, lag {timing[1]!r} s," \
+               f" off {timing[2]!r}°)"
+    diagnostics = {name: getattr(cmd, name) for name in ("lift_error_m", "lag_ff_s", "lag_p_s", "lag_i_s")}
+    if not all(_real(v) for v in diagnostics.values()):
+        return f"returned diagnostics that are not numbers (NaN where there is none): {diagnostics!r}"
+    on, lag, off = quantise_deg(timing[0]), quantise_s_to_tick(timing[1]), quantise_deg(timing[2])
     lo, hi = (quantise_deg(bound) for bound in event.sol1_on_range_deg)
-    if not lo <= cmd.sol1_on_deg <= hi:
-        return f"solenoid-1 on angle {cmd.sol1_on_deg:g}° outside the interlock's window [{lo:g}, {hi:g}]°"
-    if not LAG_COMMAND_MS.contains(cmd.lag_s * 1e3):
-        return f"lag {cmd.lag_s * 1e3:g} ms outside {LAG_COMMAND_MS.text()} ms"
-    if not cmd.sol1_on_deg < cmd.sol1_off_deg <= quantise_deg(cmd.sol1_on_deg + event.max_on_deg):
-        return (f"solenoid-1 off angle {cmd.sol1_off_deg:g}° not within its on angle {cmd.sol1_on_deg:g}° and"
-                f" the on-time limit ({event.max_on_deg:.1f}° later)")
+    if not lo <= on <= hi:
+        return f"solenoid-1 on angle {on:g}° outside the interlock's window [{lo:g}, {hi:g}]°"
+    if not LAG_COMMAND_MS.contains(lag * 1e3):
+        return f"lag {lag * 1e3:g} ms outside {LAG_COMMAND_MS.text()} ms"
+    if not on < off <= quantise_deg(on + event.max_on_deg):
+        return (f"solenoid-1 off angle {off:g}° not after its on angle {on:g}° and within the on-time limit"
+                f" ({event.max_on_deg:.1f}° later)")
     return None
+
+
+def _real(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
