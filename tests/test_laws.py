@@ -282,6 +282,27 @@ def test_the_cpu1_service_refuses_a_bad_law_before_it_connects(tmp_path, user_si
     assert "session" not in done.stderr  # it never opened its Zenoh session
 
 
+def test_laws_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with_a_broken_one(user_site):
+    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "laws"], capture_output=True, text=True,
+                          timeout=120, env=_env(user_site))
+    assert done.returncode == 0, done.stderr
+    lines = {line.split()[0]: line for line in done.stdout.splitlines()}
+    assert list(lines) == ["paper", "paper-raw", "broken-import", "flaky", "integral"]
+    assert "services.cpu1_event.paper:PaperRawLaw: The paper's law as published" in lines["paper-raw"]
+    assert f"{PACKAGE}:IntegralLaw: The lag integrates the relative lift error" in lines["integral"]
+    assert "cannot be used: " in lines["broken-import"] and "ZeroDivisionError" in lines["broken-import"]
+
+
+def test_the_python_api_takes_a_law_and_refuses_a_bad_one(tmp_path, user_site, monkeypatch):
+    import valvebench
+
+    monkeypatch.setenv("PYTHONPATH", _env(user_site)["PYTHONPATH"])
+    result = valvebench.run(_scenario_file(tmp_path), law="integral", out=tmp_path / "api")
+    assert result.report["law"] == "integral" and result.report["law_target"] == f"{PACKAGE}:IntegralLaw"
+    with pytest.raises(ValueError, match="unknown law 'pid'"):
+        valvebench.run(_scenario_file(tmp_path), law="pid", out=tmp_path / "api-refused")
+
+
 # -- the default law: the paper's, unchanged --------------------------------------------------------
 
 # The commands of cycles 60-89 (closed loop) of `short_steps` at 5000 r/min with timing references, seed 1,

@@ -870,6 +870,23 @@ def scenarios_cmd() -> None:
             click.echo(" " * 22 + line)
 
 
+@main.command("laws")
+def laws_cmd() -> None:
+    """List the control laws --law may name: the built-ins and those installed packages register
+    (entry-point group valvebench.laws), each with its class and the first line of its docstring."""
+    from common.plugins import PluginError, available
+    from services.cpu1_event.law import BUILTIN_LAWS, ENTRY_POINT_GROUP, load_law
+
+    for name in available(ENTRY_POINT_GROUP, BUILTIN_LAWS):
+        try:
+            law = load_law(name)
+        except PluginError as exc:  # listed with what is wrong, the others still
+            click.echo(f"{name:20s}  cannot be used: {exc}")
+            continue
+        doc = (law.cls.__doc__ or "").strip().splitlines()
+        click.echo(f"{name:20s}  {law.target}" + (f": {doc[0]}" if doc else ""))
+
+
 @main.command("compare")
 @click.argument("run_dirs", nargs=-1, metavar="RUN_DIR RUN_DIR...", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON instead of Markdown.")

@@ -187,7 +187,7 @@ COMMAND_SERIES = _series(
     ("lag/integral", "I part [ms]", "purple"), ("closed_loop", "closed loop (0/1)", "grey"),
     ("sol1_on", "solenoid 1 on [deg]", "orange"), ("sol1_off", "solenoid 1 off [deg]", "green"),
     ("timing_saturated", "timing loop at a limit (0/1)", "red"), ("ref_open", "opening reference [deg]", "red"),
-    ("ref_close", "closing reference [deg]", "red"))
+    ("ref_close", "closing reference [deg]", "red"), ("law_error", "control law failed, stand-in sent (0/1)", "purple"))
 """Per-event values of `EventCommand`, in the order of `_command_values`."""
 REF_EVENT = Series(REF_LIFT, "lift reference [mm]", "red", step=True)
 """The reference of each command (live: a series of the command row; file: `REF_LIFT`)."""
@@ -343,7 +343,8 @@ PLOTS = {
     "angles": _Plot("solenoid 1 angles", (_cmd("sol1_on"), _cmd("sol1_off")), (-130.0, 460.0)),
     "open_angle": _Plot("opening angle against its reference", (_est("open_deg"), _cmd("ref_open")), None),
     "close_angle": _Plot("closing angle against its reference", (_est("close_deg"), _cmd("ref_close")), None),
-    "saturated": _Plot("timing loop at a limit", (_cmd("timing_saturated"),), (-0.1, 1.5)),
+    "saturated": _Plot("timing loop at a limit; control law failed", (_cmd("timing_saturated"), _cmd("law_error")),
+                       (-0.1, 1.5)),
     "seat": _Plot("seating speed", (_tru("seat_speed"),), (0.0, 1.2)),
     "oil": _Plot("oil temperature", (_tru("oil_temp"),), (0.0, 120.0), legend="LeftTop"),
     "supply": _Plot("supply pressure (per event)", (_est("supply"), _tru("supply")), None),
@@ -881,7 +882,7 @@ class RerunTracer:
             self._row(REF_LIFT, cycle, self._cycle_start_ns[cycle], cmd.ref_lift_m * 1e3)
         values = (cmd.lift_error_m * 1e3, cmd.lag_s * 1e3, cmd.lag_ff_s * 1e3, cmd.lag_p_s * 1e3, cmd.lag_i_s * 1e3,
                   float(cmd.closed_loop), cmd.sol1_on_deg, cmd.sol1_off_deg, float(cmd.timing_saturated),
-                  cmd.ref_open_deg, cmd.ref_close_deg)
+                  cmd.ref_open_deg, cmd.ref_close_deg, float(cmd.law_error))
         self._event_rows(COMMAND_ROOT, cycle, t_ns, values, (*values, cmd.ref_lift_m * 1e3))
 
     def _on_estimates(self, est: EventEstimates) -> None:
