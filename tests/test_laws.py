@@ -21,7 +21,7 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import short_steps
+from helpers import assert_same_columns, short_steps
 from services.cpu1_event.law import BUILTIN_LAWS, LawCommand, LawEvent, LawSetup, load_law
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
@@ -79,6 +79,20 @@ class ObserveRaises(PaperLaw):
         if estimates.cycle == 70:
             raise KeyError("no such delay")
         super().observe(estimates)
+
+
+class Vandal(PaperLaw):
+    """The paper's law, which then scribbles over what it was given."""
+
+    def observe(self, estimates):
+        super().observe(estimates)
+        estimates.valid, estimates.lift_m, estimates.zeta_open_converged = False, 0.0, False
+
+    def command(self, event):
+        out = super().command(event)
+        event.estimates.lift_m = math.nan
+        event.last.lag_s, event.last.ref_lift_m, event.last.closed_loop = 0.0, 1.0, False
+        return out
 
 
 class NoCommand:
@@ -240,6 +254,13 @@ def test_every_failure_costs_only_its_event(on_path, law, expected):
         assert not result.cycles["closed_loop"][60:].any() and (result.cycles["lag_ms"][60:] == 5.0).all()
     else:  # the command after cycle 70's estimates is held
         assert errors[71] and result.cycles["lag_ms"][71] == result.cycles["lag_ms"][70]
+
+
+def test_a_law_that_changes_its_inputs_changes_nothing_else(on_path):
+    """It is handed copies: CPU1 and the run's record keep the estimates and commands as they were."""
+    runs = [run_inproc(parse_scenario(short_steps(extra=f'[control]\nlaw = "{law}"\n'), "<short>")).cycles
+            for law in ("paper", f"{PACKAGE}.faulty:Vandal")]
+    assert_same_columns(*runs)
 
 
 # -- bad plug-ins: exit 2 before anything runs, a message naming the plug-in, no traceback ------------------

@@ -11,6 +11,7 @@ that fails an event is counted and replaced, for that event, by a safe command.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from dataclasses import dataclass, field
@@ -209,7 +210,8 @@ class Cpu1Core:
         if est.valid:
             self._delta1.update(est.delta1_hat_s)
             self._delta1_off.update(est.delta1_off_hat_s)
-        law_failed = self._observe is not None and not self._call_law(self._observe, est, cycle)[0]
+        # the law sees copies: what it does to them changes neither CPU1 nor what the run records
+        law_failed = self._observe is not None and not self._call_law(self._observe, copy.copy(est), cycle)[0]
         converged = est.zeta_open_converged and est.zeta_close_converged
         zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
         self._zeta_close = zeta_close
@@ -233,9 +235,9 @@ class Cpu1Core:
         if not cfg.timing_control:
             open_ref = close_ref = None
         self.closed_loop = True
-        event = LawEvent(cycle=cycle, estimates=est, zeta_open=zeta_open, zeta_close=zeta_close,
+        event = LawEvent(cycle=cycle, estimates=copy.copy(est), zeta_open=zeta_open, zeta_close=zeta_close,
                          degraded=self.degraded, lift_ref_m=lift_ref, open_ref_deg=open_ref, close_ref_deg=close_ref,
-                         last=self._last, deg_per_s=dps, sol1_on_range_deg=self._sol1_on_range(),
+                         last=copy.copy(self._last), deg_per_s=dps, sol1_on_range_deg=self._sol1_on_range(),
                          max_on_deg=self._max_on_deg(self._slowest_dps))
         ok, decided = (False, None) if law_failed else self._call_law(self._law.command, event, cycle)
         cmd = self._law_command(event, decided) if ok else None
