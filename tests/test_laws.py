@@ -32,7 +32,7 @@ PACKAGE = "valvebench_userlaw"
 FAULTY = '''
 import math
 
-from services.cpu1_event.law import LawCommand
+from services.cpu1_event.law import Law, LawCommand
 from services.cpu1_event.paper import PaperLaw
 
 FAIL_CYCLES = {63: "raise", 67: "nan", 71: "window", 73: "on_time", 77: "lag", 81: "type", 83: "text", 85: "inf",
@@ -98,6 +98,10 @@ class Vandal(PaperLaw):
 class NoCommand:
     def __init__(self, setup):
         pass
+
+
+class OnlyTheBase(Law):
+    """Derives from the base class and forgets to write command()."""
 
 
 class TwoArguments:
@@ -274,6 +278,7 @@ def test_a_law_that_changes_its_inputs_changes_nothing_else(on_path):
     (f"{PACKAGE}:NoSuchLaw", "module 'valvebench_userlaw' has no 'NoSuchLaw'"),
     (f"{PACKAGE}.faulty:a_function", "'a_function' is a function, not a class"),
     (f"{PACKAGE}.faulty:NoCommand", "is not a control law: it has no command(self, ...) method"),
+    (f"{PACKAGE}.faulty:OnlyTheBase", "is not a control law: it has no command(self, ...) method"),
     (f"{PACKAGE}.faulty:TwoArguments", "command(self, event, extra) does not take one argument besides self"),
     (f"{PACKAGE}.faulty:SetupFails", "SetupFails(setup) failed: RuntimeError: no gains file (faulty.py, line"),
     ("pid", "unknown law 'pid': not a built-in (paper, paper-raw), no installed package registers it in the"

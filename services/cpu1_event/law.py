@@ -159,7 +159,7 @@ def load_law(name: str) -> LoadedLaw:
 def _method_problem(cls: type, method: str, required: bool) -> str | None:
     """Why ``cls.method(self, one_argument)`` cannot be called, or None."""
     function = getattr(cls, method, None)
-    if function is None:
+    if function is None or (required and function is getattr(Law, method)):
         return f"it has no {method}(self, ...) method" if required else None
     if not callable(function):
         return f"its {method!r} is not a method"
