@@ -81,6 +81,7 @@ RUN_METRICS: tuple[str, ...] = (
     "deadline_misses",
     "interlock_trips",
     "timing_saturated_cycles",
+    "law_errors",
     "zeta_o_final",
     "zeta_c_final",
 )

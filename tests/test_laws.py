@@ -248,10 +248,13 @@ def test_the_law_errors_of_an_in_process_run_are_logged_by_name_and_cycle(tmp_pa
     ("ObserveRaises", 1),  # cycle 70's estimates, taken in closed loop
 ])
 def test_every_failure_costs_only_its_event(on_path, law, expected):
-    scenario = parse_scenario(short_steps(extra=f'[control]\nlaw = "{PACKAGE}.faulty:{law}"\n'), "<short>")
+    guard = '[[expect]]\nmetric = "law_errors"\nmax = 0\n'
+    scenario = parse_scenario(short_steps(extra=f'{guard}[control]\nlaw = "{PACKAGE}.faulty:{law}"\n'), "<short>")
     result = run_inproc(scenario)
     report = compute_report(result.cycles, scenario, result.run_info())
     assert report["law_errors"] == expected and report["n_cycles"] == 90
+    verdict = next(result for result in report["expectations"] if result["metric"] == "law_errors")
+    assert not verdict["passed"] and not report["passed"]
     errors = result.cycles["law_error"]
     assert errors.sum() == expected
     if law == "AlwaysRaises":  # no good command ever: the open-loop one stands in
