@@ -182,15 +182,15 @@ def command_problem(cmd: object, event: LawEvent) -> str | None:
     """
     if not isinstance(cmd, LawCommand):
         return f"returned {type(cmd).__name__}, not a LawCommand"
-    timing = (cmd.sol1_on_deg, cmd.lag_s, cmd.sol1_off_deg)
-    if not all(_real(v) and math.isfinite(v) for v in timing):
-        return f"returned a timing that is not a finite number (on {timing[0]!r}°, lag {timing[1]!r} s," \
-               f" off {timing[2]!r}°)"
-    diagnostics = {name: getattr(cmd, name) for name in ("lift_error_m", "lag_ff_s", "lag_p_s", "lag_i_s")}
-    if not all(_real(v) for v in diagnostics.values()):
+    on, lag, off = cmd.sol1_on_deg, cmd.lag_s, cmd.sol1_off_deg
+    if not (_finite(on) and _finite(lag) and _finite(off)):
+        return f"returned a timing that is not a finite number (on {on!r}°, lag {lag!r} s, off {off!r}°)"
+    if not (_real(cmd.lift_error_m) and _real(cmd.lag_ff_s) and _real(cmd.lag_p_s) and _real(cmd.lag_i_s)):
+        diagnostics = {name: getattr(cmd, name) for name in ("lift_error_m", "lag_ff_s", "lag_p_s", "lag_i_s")}
         return f"returned diagnostics that are not numbers (NaN where there is none): {diagnostics!r}"
-    on, lag, off = quantise_deg(timing[0]), quantise_s_to_tick(timing[1]), quantise_deg(timing[2])
-    lo, hi = (quantise_deg(bound) for bound in event.sol1_on_range_deg)
+    on, lag, off = quantise_deg(on), quantise_s_to_tick(lag), quantise_deg(off)
+    lo, hi = event.sol1_on_range_deg
+    lo, hi = quantise_deg(lo), quantise_deg(hi)
     if not lo <= on <= hi:
         return f"solenoid-1 on angle {on:g}° outside the interlock's window [{lo:g}, {hi:g}]°"
     if not LAG_COMMAND_MS.contains(lag * 1e3):
@@ -202,4 +202,8 @@ def command_problem(cmd: object, event: LawEvent) -> str | None:
 
 
 def _real(value: object) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    return type(value) is float or (isinstance(value, numbers.Real) and not isinstance(value, bool))
+
+
+def _finite(value: object) -> bool:
+    return _real(value) and math.isfinite(value)
