@@ -134,7 +134,7 @@ broken-import = {PACKAGE}.broken:Law
 def minimal_law_text() -> str:
     """The complete law of docs/laws.md's "A minimal law"."""
     section = DOCS.read_text(encoding="utf-8").split("## A minimal law", 1)[1]
-    return re.search(r"```python\n(.*?)```", section, re.S)[1]
+    return re.search(r"```python\n(.*?)```", section, re.DOTALL)[1]
 
 
 @pytest.fixture(scope="module")
@@ -275,8 +275,8 @@ def test_a_law_that_changes_its_inputs_changes_nothing_else(on_path):
 
 @pytest.mark.parametrize(("law", "message"), [
     ("no_such_package_xyz:Law", "cannot import module 'no_such_package_xyz': ModuleNotFoundError"),
-    (f"{PACKAGE}.broken:Law", "cannot import module 'valvebench_userlaw.broken': ZeroDivisionError: division by zero"
-                              " (broken.py, line 3)"),
+    (f"{PACKAGE}.broken:Law", ("cannot import module 'valvebench_userlaw.broken': ZeroDivisionError: division by"
+                               " zero (broken.py, line 3)")),
     ("broken-import", "(entry point 'valvebench_userlaw.broken:Law' of package 'valvebench-userlaw'): cannot import"),
     (f"{PACKAGE}:NoSuchLaw", "module 'valvebench_userlaw' has no 'NoSuchLaw'"),
     (f"{PACKAGE}.faulty:a_function", "'a_function' is a function, not a class"),
@@ -284,8 +284,8 @@ def test_a_law_that_changes_its_inputs_changes_nothing_else(on_path):
     (f"{PACKAGE}.faulty:OnlyTheBase", "is not a control law: it has no command(self, ...) method"),
     (f"{PACKAGE}.faulty:TwoArguments", "command(self, event, extra) does not take one argument besides self"),
     (f"{PACKAGE}.faulty:SetupFails", "SetupFails(setup) failed: RuntimeError: no gains file (faulty.py, line"),
-    ("pid", "unknown law 'pid': not a built-in (paper, paper-raw), no installed package registers it in the"
-            " entry-point group 'valvebench.laws' (registered: broken-import, flaky, integral)"),
+    ("pid", ("unknown law 'pid': not a built-in (paper, paper-raw), no installed package registers it in the"
+             " entry-point group 'valvebench.laws' (registered: broken-import, flaky, integral)")),
 ])
 def test_a_bad_plug_in_is_refused_before_anything_runs(tmp_path, user_site, law, message):
     done, folder = _run(tmp_path, user_site, "refused", "--law", law)
