@@ -56,7 +56,8 @@ def _endpoints(listen: bool = False):
 
 RECORDING_MIN_FREE_BYTES = 1 << 20
 """A recording is not started on a disk with less free: it could not hold a second of it
-(about 3 MB each), and Rerun 0.41 can hang opening a file it cannot write from the start."""
+(a compact one takes about 0.2 MB each, a full-rate one 4 MB), and Rerun 0.41 can hang opening
+a file it cannot write from the start."""
 
 
 def _room_for_a_recording(folder: Path) -> None:
@@ -66,7 +67,7 @@ def _room_for_a_recording(folder: Path) -> None:
     free = shutil.disk_usage(folder).free
     if free < RECORDING_MIN_FREE_BYTES:
         _fail_input(f"--out {folder}: only {free // 1024} kB free on its disk, too little for a recording "
-                    "(about 3 MB per simulated second); free some space or add --no-rrd")
+                    "(about 0.2 MB per simulated second); free some space or add --no-rrd")
 
 
 def _writable_folder(folder: Path) -> None:
@@ -104,14 +105,17 @@ def main() -> None:
 @click.option("--connect-timeout", "connect_timeout_s", type=click.FloatRange(min=0.1, max=86400.0), default=None,
               help="With --router: give up (exit 3) if it does not answer within this many seconds [default: 10].")
 @click.option("--rrd/--no-rrd", "record", default=True, show_default=True,
-              help="Write recording.rrd (full-rate traces, about 3 MB per simulated second) in process.")
+              help="Write recording.rrd in process: lift, solenoid and crank traces at every 40 µs "
+                   "sample, coil currents and supply pressure as 2 ms min/max envelopes.")
+@click.option("--rrd-full-rate", is_flag=True, help="recording.rrd keeps every 40 µs sample of every trace "
+              "(about 4 MB per simulated second).")
 @click.option("--law", default=None,
               help="CPU1's control law instead of the scenario's [control] law: paper, paper-raw, a name registered "
                    "in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        law: str | None, progress: bool) -> None:
+        rrd_full_rate: bool, law: str | None, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -166,9 +170,9 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
     tracer = None
     if transport == "inproc" and record:
-        from valvebench.rerun_adapter import RerunTracer
+        from valvebench.rerun_adapter import RerunSinks, RerunTracer
 
-        tracer = RerunTracer(sc.name, out / "recording.rrd")
+        tracer = RerunTracer(sc.name, RerunSinks(rrd_path=out / "recording.rrd", rrd_full_rate=rrd_full_rate))
 
     def execute(on_cycle=None):
         if transport == "inproc":
@@ -447,8 +451,9 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Start the Rerun viewer bridge: the native viewer with a display, else the web viewer.")
 @click.option("--web", is_flag=True, help="Serve the web viewer even with a display, and open it in the browser.")
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also record the bench to this .rrd file (2 ms min/max envelopes of the 40 µs traces, "
-                   "about 0.27 MB a second; --rrd-full-rate keeps every sample, 3 MB a second).")
+              help="Also record the bench to this .rrd file (compact: lift, solenoid and crank traces exactly, "
+                   "coil currents and supply as 2 ms min/max envelopes, about 0.3 MB a second; --rrd-full-rate "
+                   "keeps every sample, 4 MB a second).")
 @click.option("--rrd-full-rate", is_flag=True, help="The --rrd file keeps every 40 µs sample.")
 @click.option("--bind", default="127.0.0.1", show_default=True,
               help="Address the viewer's ports listen on (0.0.0.0: every interface).")
