@@ -49,19 +49,18 @@ def available(group: str, builtins: Mapping[str, str]) -> list[str]:
     return [*builtins, *sorted(set(entry_points(group)) - set(builtins))]
 
 
-def load_class(spec: str, group: str, builtins: Mapping[str, str], kind: str) -> tuple[type, str]:
-    """The class ``spec`` names and where it came from (``module:Class``).
-
-    ``builtins`` maps the built-in names to their ``module:Class``; ``kind`` ("law")
-    words the messages. Raises :class:`PluginError`.
+def find_target(spec: str, group: str, builtins: Mapping[str, str], kind: str) -> tuple[str, str]:
+    """The ``module:Class`` that ``spec`` names, without importing it, and a label of the
+    plug-in for messages. ``builtins`` maps the built-in names to their ``module:Class``;
+    ``kind`` ("law") words the messages. Raises :class:`PluginError` for a name that names nothing.
     """
     if not isinstance(spec, str) or not spec.strip():
         raise PluginError(f"{kind} {spec!r}: give a name ({', '.join(available(group, builtins))})"
                           " or package.module:Class")
     if ":" in spec:
-        return _import_target(f"{kind} {spec!r}", spec), spec
+        return spec, f"{kind} {spec!r}"
     if spec in builtins:
-        return _import_target(f"{kind} {spec!r} ({builtins[spec]})", builtins[spec]), builtins[spec]
+        return builtins[spec], f"{kind} {spec!r} ({builtins[spec]})"
     points = entry_points(group)
     if spec not in points:
         raise PluginError(f"unknown {kind} {spec!r}: not a built-in ({', '.join(builtins)}), no installed package"
@@ -69,8 +68,16 @@ def load_class(spec: str, group: str, builtins: Mapping[str, str], kind: str) ->
                           + (f" (registered: {', '.join(sorted(points))})" if points else "")
                           + ", and it is not package.module:Class")
     point = points[spec]
-    target = point.value.replace(" ", "")
-    return _import_target(f"{kind} {spec!r} (entry point {point.value!r} of {_distribution(point)})", target), target
+    return point.value.replace(" ", ""), f"{kind} {spec!r} (entry point {point.value!r} of {_distribution(point)})"
+
+
+def load_class(spec: str, group: str, builtins: Mapping[str, str], kind: str) -> tuple[type, str]:
+    """The class ``spec`` names (`find_target`, then imported) and its ``module:Class``.
+
+    Raises :class:`PluginError`.
+    """
+    target, label = find_target(spec, group, builtins, kind)
+    return _import_target(label, target), target
 
 
 def _import_target(label: str, target: str) -> type:

@@ -131,7 +131,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _fail_input(str(exc))
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
-    law_target = _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
+    _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
     if transport == "inproc" and router is not None:
         _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
     if router is None and connect_timeout_s is not None:
@@ -152,7 +152,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     def partial_info(sim_s: float, cycles_done: int, error: str | None = None) -> dict:
         return {"sim_s": sim_s, "wall_s": time.perf_counter() - t0, "rtf": None, "seed": sc.seed,
                 "transport": transport, "partial": True, "cycles_done": cycles_done, "error": error,
-                "versions": software_versions(), "law_target": law_target}
+                "versions": software_versions()}
 
     checkpoint_failed: list[OSError] = []
 
@@ -215,7 +215,6 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         "seed": sc.seed,
         "transport": transport,
         "versions": software_versions(),
-        "law_target": law_target,
         **_shortening(original, sc),
     }
     # the report before the recording is finished: a recording that cannot be written loses only itself
@@ -226,15 +225,15 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     sys.exit(3 if failures else 0 if rep["passed"] else 1)
 
 
-def _check_law(sc, where: str) -> str:
-    """The scenario's control law, loaded and built once before anything runs: its
-    ``package.module:Class``. A law that cannot be used is bad input (exit 2), named with ``where``."""
+def _check_law(sc, where: str) -> None:
+    """Load and build the scenario's control law once, before anything runs: a law that cannot
+    be used is bad input (exit 2), named with ``where``."""
     from common.params import ActuatorParams
     from common.plugins import PluginError
     from services.cpu1_event.core import cpu1_from_scenario
 
     try:
-        return cpu1_from_scenario(sc, ActuatorParams().nominal()).law.target
+        cpu1_from_scenario(sc, ActuatorParams().nominal())
     except PluginError as exc:
         _fail_input(f"{where}: {exc}")
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from common.messages import EventCommand, EventEstimates
 from common.params import NominalModel
-from common.plugins import PluginError, describe_exception, load_class
+from common.plugins import PluginError, describe_exception, find_target, load_class
 from common.quantities import LAG_COMMAND_MS
 from common.timebase import quantise_deg, quantise_s_to_tick
 
@@ -154,6 +154,15 @@ def load_law(name: str) -> LoadedLaw:
                           f" {'; '.join(problems)}"
                           " (see docs/laws.md)")
     return LoadedLaw(name, target, cls)
+
+
+def law_target(name: str) -> str | None:
+    """The ``package.module:Class`` the law ``name`` names, found without importing it; None
+    where it names nothing (here, now: an entry point of a package not installed)."""
+    try:
+        return find_target(name, ENTRY_POINT_GROUP, BUILTIN_LAWS, "law")[0]
+    except PluginError:
+        return None
 
 
 def _method_problem(cls: type, method: str, required: bool) -> str | None:

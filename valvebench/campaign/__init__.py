@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.cpu1_event.law import load_law
 from valvebench.campaign.aggregate import CAMPAIGN_VERSION, aggregate
 from valvebench.campaign.execute import (
     DEFAULT_RETRIES,
@@ -81,8 +80,7 @@ def run_report(entry: Entry, outcomes: Sequence[TaskOutcome], out_dir: str | Pat
     run_info = {
         "sim_s": result.sim_s, "wall_s": result.wall_s, "rtf": result.rtf, "seed": entry.seed,
         "transport": "inproc", "deadline_misses": result.deadline_misses, "interlock_trips": result.interlock_trips,
-        "rejected_messages": result.rejected, "versions": outcomes[0].versions,
-        "law_target": load_law(entry.scenario.control.law).target, **entry.run_info(),
+        "rejected_messages": result.rejected, "versions": outcomes[0].versions, **entry.run_info(),
     }
     if out_dir is None:
         return compute_report(result.cycles, entry.scenario, run_info)

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from common.scenario import RUN_METRICS, Expectation, Scenario
+from services.cpu1_event.law import law_target
 
 REPORT_VERSION = 1
 """Version of the ``report.json`` layout; raised when a field changes meaning or is removed."""
@@ -55,7 +56,7 @@ _REQUIRED_COLUMNS = (
 )
 _RUN_INFO_KEYS = (
     "sim_s", "wall_s", "rtf", "transport", "deadline_misses", "interlock_trips", "rejected_messages",
-    "partial", "cycles_done", "error", "scenario_cycles", "law_target",
+    "partial", "cycles_done", "error", "scenario_cycles",
 )
 GROUP_METRICS = ("mean_mm", "sigma3_mm", "area_sigma3_pct")
 TIMING_METRICS = ("max_ss_open_error_deg", "mean_ss_open_error_deg", "max_ss_close_error_deg",
@@ -121,6 +122,7 @@ def compute_report(
         "speeds": _speeds(group0),
         "timing_saturated_cycles": int(np.count_nonzero(np.asarray(cycles["timing_saturated"], dtype=bool))),
         "law": scenario.control.law,
+        "law_target": law_target(scenario.control.law),
         "law_errors": _count(cycles, "law_error"),
         "groups": _groups(cycles, scenario) if scenario.statistics is not None else [],
         "zeta_o_cycles_to_90pct": zeta_o.cycles,
