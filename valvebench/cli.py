@@ -112,10 +112,13 @@ def main() -> None:
 @click.option("--log", "log_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write every message that crossed the bus to this MCAP file, for `valvebench replay` "
                    "(in process only; docs/replay.md).")
+@click.option("--law", default=None,
+              help="CPU1's control law instead of the scenario's [control] law: paper, paper-raw, a name registered "
+                   "in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        rrd_full_rate: bool, log_path: Path | None, progress: bool) -> None:
+        rrd_full_rate: bool, log_path: Path | None, law: str | None, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -126,11 +129,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     signal_mod.signal(signal_mod.SIGTERM, interrupt)
     try:
         original = load_scenario(scenario)
-        sc = original.with_overrides(seed=seed, cycles=cycles)
+        sc = original.with_overrides(seed=seed, cycles=cycles, law=law)
     except ScenarioError as exc:
         _fail_input(str(exc))
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
+    _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
     if transport == "inproc" and router is not None:
         _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
     if router is None and connect_timeout_s is not None:
@@ -236,6 +240,19 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
                    f"{log_path.stat().st_size / 1e6:.1f} MB)")
     _echo_failures(failures, out)
     sys.exit(3 if failures else 0 if rep["passed"] else 1)
+
+
+def _check_law(sc, where: str) -> None:
+    """Load and build the scenario's control law once, before anything runs: a law that cannot
+    be used is bad input (exit 2), named with ``where``."""
+    from common.params import ActuatorParams
+    from common.plugins import PluginError
+    from services.cpu1_event.core import cpu1_from_scenario
+
+    try:
+        cpu1_from_scenario(sc, ActuatorParams().nominal())
+    except PluginError as exc:
+        _fail_input(f"{where}: {exc}")
 
 
 def _write_outputs(report_mod, out: Path, cycles, sc, run_info) -> tuple[dict, dict[str, str]]:
@@ -362,9 +379,12 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
     except ValueError as exc:
         _fail_input(f"--seeds {exc}")
     try:
-        entries = campaign_mod.plan([load_scenario(name) for name in scenarios], seed_list, {"cycles": cycles})
+        loaded = [load_scenario(name) for name in scenarios]
+        entries = campaign_mod.plan(loaded, seed_list, {"cycles": cycles})
     except ValueError as exc:  # a ScenarioError too
         _fail_input(str(exc))
+    for sc in loaded:
+        _check_law(sc, f"{sc.source}: [control] law")
     created = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -490,9 +510,10 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--placement", type=click.Choice(["shared", "split"]), default="shared", show_default=True,
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
                    "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
+@click.option("--law", default=None, help="CPU1's control law instead of the scenario's (as `valvebench run --law`).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
        web: bool, rrd_path: Path | None, rrd_full_rate: bool, log_path: Path | None, bind: str, web_port: int,
-       grpc_port: int, poll_idle: bool, placement: str) -> None:
+       grpc_port: int, poll_idle: bool, placement: str, law: str | None) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -501,9 +522,10 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     from valvebench.zenoh_run import start_bench
 
     try:
-        sc = load_scenario(scenario)
+        sc = load_scenario(scenario).with_overrides(law=law)
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
+    _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
     source = _scenario_argument(sc)
     if log_path is not None and not viewer:
         _fail_input("--log is written by the viewer bridge: drop --no-viewer")
@@ -520,7 +542,8 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     # with --log the plant waits for the viewer bridge: the log holds the run from its first frame
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement,
-                        extra={"plant": ["--wait-for", "viewer"]} if log_path is not None else None)
+                        extra={"cpu1": ["--law", sc.control.law],
+                               **({"plant": ["--wait-for", "viewer"]} if log_path is not None else {})})
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
@@ -679,7 +702,9 @@ def _status_line(st: dict) -> str:
             f"ref {f(cmd.get('ref_mm'), '.2f')} mm  lift {f(ev.get('lift_mm'), '.2f')} mm  "
             f"ζ̂o {f(ev.get('zeta_open_hat'), '.3f')} ζ̂c {f(ev.get('zeta_close_hat'), '.3f')}  "
             f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  {f(plant.get('rpm'), '.0f')} r/min  misses {misses}  "
-            f"timing saturated {cpu1_counters.get('timing_saturated', 0)}  alive {','.join(st['alive'])}")
+            f"timing saturated {cpu1_counters.get('timing_saturated', 0)}  "
+            + (f"law errors {cpu1_counters['law_errors']}  " if cpu1_counters.get("law_errors") else "")
+            + f"alive {','.join(st['alive'])}")
 
 
 def _open_operator(bench_id: str, connect: tuple[str, ...]):
@@ -900,6 +925,23 @@ def scenarios_cmd() -> None:
         click.echo(f"{name:20s}  {lines[0]}")
         for line in lines[1:]:
             click.echo(" " * 22 + line)
+
+
+@main.command("laws")
+def laws_cmd() -> None:
+    """List the control laws --law may name: the built-ins and those installed packages register
+    (entry-point group valvebench.laws), each with its class and the first line of its docstring."""
+    from common.plugins import PluginError, available
+    from services.cpu1_event.law import BUILTIN_LAWS, ENTRY_POINT_GROUP, load_law
+
+    for name in available(ENTRY_POINT_GROUP, BUILTIN_LAWS):
+        try:
+            law = load_law(name)
+        except PluginError as exc:  # listed with what is wrong, the others still
+            click.echo(f"{name:20s}  cannot be used: {exc}")
+            continue
+        doc = (law.cls.__doc__ or "").strip().splitlines()
+        click.echo(f"{name:20s}  {law.target}" + (f": {doc[0]}" if doc else ""))
 
 
 @main.command("compare")

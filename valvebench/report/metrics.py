@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from common.scenario import RUN_METRICS, Expectation, Scenario
+from services.cpu1_event.law import law_target
 
 REPORT_VERSION = 1
 """Version of the ``report.json`` layout; raised when a field changes meaning or is removed."""
@@ -120,6 +121,9 @@ def compute_report(
         "levels": _levels(group0, scenario),
         "speeds": _speeds(group0),
         "timing_saturated_cycles": int(np.count_nonzero(np.asarray(cycles["timing_saturated"], dtype=bool))),
+        "law": scenario.control.law,
+        "law_target": law_target(scenario.control.law),
+        "law_errors": _count(cycles, "law_error"),
         "groups": _groups(cycles, scenario) if scenario.statistics is not None else [],
         "zeta_o_cycles_to_90pct": zeta_o.cycles,
         "zeta_c_cycles_to_90pct": zeta_c.cycles,
@@ -145,6 +149,11 @@ def compute_report(
     ]
     report["passed"] = all(result["passed"] for result in report["expectations"])
     return report
+
+
+def _count(cycles: Mapping[str, np.ndarray], flag: str) -> int | None:
+    """Cycles whose ``flag`` column is set; None for columns written before the flag was."""
+    return int(np.count_nonzero(np.asarray(cycles[flag], dtype=bool))) if flag in cycles else None
 
 
 def _check_columns(cycles: Mapping[str, np.ndarray]) -> None:
