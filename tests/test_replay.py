@@ -163,16 +163,21 @@ def test_a_changed_estimator_reports_its_differences_per_event_and_field(logged,
 
 def test_a_changed_law_reports_its_differences(logged) -> None:
     log, _ = logged
-    result = cli("replay", str(log), "--service", "cpu1", "--set", "cpu1.ki_lift_s=8e-4", "--json")
+    result = cli("replay", str(log), "--service", "cpu1", "--law", "paper-raw", "--json")
     assert result.returncode == 1, result.stdout + result.stderr
     command = json.loads(result.stdout)["outputs"]["command"]
-    assert command["fields"]["lag_i_s"]["events"] > 0 and command["identical"] >= 60  # open loop is untouched
+    assert command["fields"]["lag_s"]["events"] > 0 and command["identical"] >= 60  # open loop is untouched
+    assert cli("replay", str(log), "--service", "cpu1", "--law", "paper").returncode == 0  # the logged law
+    refused = cli("replay", str(log), "--service", "cpu2", "--law", "paper-raw")
+    assert refused.returncode == 2 and "cpu1" in refused.stderr and "Traceback" not in refused.stderr
+    unknown = cli("replay", str(log), "--service", "cpu1", "--law", "no-such-law")
+    assert unknown.returncode == 2 and "no-such-law" in unknown.stderr and "Traceback" not in unknown.stderr
 
 
 def test_an_estimator_changed_in_python_is_replayed_through_the_same_function(logged, monkeypatch) -> None:
     log, _ = logged
     assert replay(log, "cpu2").identical
-    monkeypatch.setattr(mras, "HIGH_GAIN", 0.2)  # a faster-converging MRAS variant
+    monkeypatch.setattr(mras, "LOW_GAIN", 0.1)  # an MRAS variant that keeps adapting faster once settled
     changed = replay(log, "cpu2")
     assert not changed.identical
     assert changed.topics["estimates"].fields["zeta_open_hat"]["events"] > 0
@@ -195,7 +200,7 @@ def _foreign_mcap(path: Path) -> None:
     ("log", ["file.mcap", "--service", "plant"], "'plant' is not one of"),
     ("log", ["file.mcap", "--service", "cpu2", "--set", "cpu2.nominal.mass=1"], "has no field 'mass'"),
     ("log", ["file.mcap", "--service", "cpu2", "--set", "cpu1.ki_lift_s=1"], "the replay is of cpu2"),
-    ("log", ["file.mcap", "--service", "cpu1", "--set", "cpu1.ki_lift_s=fast"], "not a finite one"),
+    ("log", ["file.mcap", "--service", "cpu1", "--set", "cpu1.open_loop_lag_s=fast"], "not a finite one"),
     ("log", ["file.mcap", "--service", "cpu1", "--set", "ki_lift_s"], "expected SERVICE.FIELD=VALUE"),
     ("log", ["file.mcap", "--service", "cpu1", "--set", "cpu1.rpm=0"], "cannot start with it"),
 ])

@@ -1000,18 +1000,21 @@ def compare_cmd(run_dirs: tuple[Path, ...], as_json: bool, out_dir: Path | None,
               help="The service fed the recorded inputs: cpu2 (frames, commands) or cpu1 (estimates, set-points).")
 @click.option("--set", "settings", multiple=True, metavar="SERVICE.FIELD=VALUE",
               help="Change the replayed core's configuration, e.g. cpu2.nominal.mass_kg=0.25 or "
-                   "cpu1.ki_lift_s=5e-4 (repeatable; docs/replay.md).")
+                   "cpu2.mras_gain=0.3 (repeatable; docs/replay.md).")
+@click.option("--law", default=None, help="With --service cpu1: replay another control law than the logged "
+              "run's (a name or package.module:Class, as `valvebench run --law`).")
 @click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON instead of Markdown.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False, path_type=Path), default=None, metavar="DIR",
               help="Write replay-<service>.png, the per-event differences, to this folder.")
-def replay_cmd(log: Path, service: str, settings: tuple[str, ...], as_json: bool, plot_dir: Path | None) -> None:
+def replay_cmd(log: Path, service: str, settings: tuple[str, ...], law: str | None, as_json: bool,
+               plot_dir: Path | None) -> None:
     """Feed one service the recorded inputs of LOG (written by `run --log`) and compare its outputs with
     the recorded ones. Exit 0 when identical bit for bit, 1 when they differ, 2 on bad input."""
     from valvebench.message_log import LogError
     from valvebench.replay import ReplayFailed, replay, write_plot
 
     try:
-        result = replay(log, service, settings)
+        result = replay(log, service, settings, law)
     except (LogError, ValueError) as exc:
         _fail_input(str(exc))
     except ReplayFailed as exc:
