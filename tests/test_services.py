@@ -364,10 +364,10 @@ def test_zenoh_receiving_threads_keep_their_python_state_between_callbacks() -> 
     listener = ZenohBus.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "tstate", "cpu2")
     talker = ZenohBus.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), "tstate", "cpu1")
     local = threading.local()
-    seen: list[bool] = []
+    seen: list[tuple[int, bool]] = []  # (receiving thread, whether its thread-local was set)
 
     def handler(msg) -> None:
-        seen.append(getattr(local, "visited", False))
+        seen.append((threading.get_ident(), getattr(local, "visited", False)))
         local.visited = True
 
     try:
@@ -381,7 +381,12 @@ def test_zenoh_receiving_threads_keep_their_python_state_between_callbacks() -> 
             time.sleep(0.005)
         assert len(seen) >= 50
         # the first callback on each receiving thread finds nothing; every later one finds its mark
-        assert seen.count(False) <= 4 and all(seen[-20:])
+        # (Zenoh may hand callbacks to another of its threads at any time, under load too)
+        by_thread: dict[int, list[bool]] = {}
+        for thread, visited in seen:
+            by_thread.setdefault(thread, []).append(visited)
+        assert all(marks[0] is False and all(marks[1:]) for marks in by_thread.values()), by_thread
+        assert max(len(marks) for marks in by_thread.values()) >= 10, by_thread
     finally:
         talker.close()
         listener.close()
