@@ -165,6 +165,9 @@ class EventEstimates:
     """Crank angle, relative to the cycle, at which the valve opened (read from the crank samples)."""
     close_deg: float = wire("deg", missing=True, default=math.nan)
     """Crank angle, relative to the cycle, at t_h."""
+    estimator_error: bool = wire(default=False)
+    """The estimator failed a window of this event (raised, or gave a ζ̂ that could not be taken):
+    the ζ̂ it failed are the ones before, kept (services/cpu2_fast/estimator.py)."""
 
 
 @dataclass

@@ -1,17 +1,19 @@
 """Finding a plug-in class by name: a built-in, an entry point, or ``package.module:Class``.
 
-A plug-in is named in a scenario (``[control] law = "paper"``) or on the command line
-(``--law my_pkg.laws:MyLaw``). ``load_class`` resolves the name in this order:
+A plug-in is named in a scenario (``[control] law = "paper"``, ``[identification] estimator =
+"fast"``) or on the command line (``--law my_pkg.laws:MyLaw``). ``load_class`` resolves the
+name in this order:
 
 1. ``module:Class`` (a colon): the module is imported (the working directory is on
    the search path, as for ``python -m``) and the class taken from it;
 2. a built-in name (the bench's own implementations);
-3. an entry point of the plug-in kind's group (``valvebench.laws``), so that an
-   installed package registers its own under a short name.
+3. an entry point of the plug-in kind's group (``valvebench.laws``, ``valvebench.estimators``),
+   so that an installed package registers its own under a short name.
 
 Every failure is a :class:`PluginError` whose message names the plug-in and says what
 went wrong (no traceback): the programs exit 2 on it before anything runs. What the
-class must look like is the plug-in kind's business (``services.cpu1_event.law``).
+class must look like is the plug-in kind's business (``services.cpu1_event.law``,
+``services.cpu2_fast.estimator``).
 Imports nothing of the bench.
 """
 

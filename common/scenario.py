@@ -82,6 +82,7 @@ RUN_METRICS: tuple[str, ...] = (
     "interlock_trips",
     "timing_saturated_cycles",
     "law_errors",
+    "estimator_errors",
     "zeta_o_final",
     "zeta_c_final",
 )
@@ -163,7 +164,11 @@ class Identification:
     cycles: int = _key(60, low=1, high=MAX_CYCLES)
     lag_ms: float = _key(5.0, bounds=LAG_CONTROL_MS)
     mras_gain: float | None = _key(None, low=0.01, high=1.0)
-    """CPU2's MIT-rule gain until ζ̂ settles; None: the estimator's own (0.12, the paper's)."""
+    """CPU2's MIT-rule gain until ζ̂ settles; None: the estimator's own (0.12 for "paper", 0.3 for "fast")."""
+    estimator: str = _key("paper")
+    """CPU2's estimator of ζ_o and ζ_c: a built-in ("paper", "fast"), a name a package registers
+    in the entry-point group ``valvebench.estimators``, or ``package.module:Class``
+    (docs/estimators.md). Resolved by CPU2, not here: this module imports no service."""
 
 
 @dataclass(frozen=True)
@@ -323,8 +328,9 @@ class Scenario:
             )
         return _build(document, _Reader(source, text=None))
 
-    def with_overrides(self, seed: int | None = None, cycles: int | None = None, law: str | None = None) -> Scenario:
-        """Return the scenario with the CLI's ``--seed`` / ``--cycles`` / ``--law`` applied.
+    def with_overrides(self, seed: int | None = None, cycles: int | None = None, law: str | None = None,
+                       estimator: str | None = None) -> Scenario:
+        """Return the scenario with the CLI's ``--seed`` / ``--cycles`` / ``--law`` / ``--estimator`` applied.
 
         A ``cycles`` override sets the length of one run (of each group). When it
         shortens the run, reference steps and ``at_cycle`` disturbances from that
@@ -340,6 +346,8 @@ class Scenario:
             New number of engine cycles per run, >= 1.
         law : str, optional
             The control law, ``[control] law`` (checked where it is loaded, by CPU1).
+        estimator : str, optional
+            The estimator, ``[identification] estimator`` (checked where it is loaded, by CPU2).
 
         Returns
         -------
@@ -355,6 +363,8 @@ class Scenario:
             document["seed"] = seed
         if law is not None:
             document["control"]["law"] = law
+        if estimator is not None:
+            document["identification"]["estimator"] = estimator
         if cycles is not None:
             _Reader(self.source, text=None).value(cycles, _TOP_KEYS["cycles"], (), "cycles")
             _fit_to_cycles(document, cycles)

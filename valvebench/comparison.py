@@ -61,6 +61,7 @@ METRICS: Mapping[str, Metric] = {
     "interlock_trips": Metric("count", LOWER),
     "timing_saturated_cycles": Metric("count", LOWER),
     "law_errors": Metric("count", LOWER),
+    "estimator_errors": Metric("count", LOWER),
     "zeta_o_final": Metric("", None),
     "zeta_c_final": Metric("", None),
 }
@@ -284,7 +285,7 @@ def compare_reports(runs: Sequence[tuple[str, Mapping[str, Any]]],
     run_entries = [
         {"label": label, "path": where, "name": report["name"], "seed": report["seed"],
          "rpm": report["scenario"]["rpm"], "paper_rpm": figure["rpm"], "transport": report["transport"],
-         "law": report.get("law"),
+         "law": report.get("law"), "estimator": report.get("estimator"),
          "n_cycles": report["n_cycles"], "passed": report["passed"], "partial": bool(report.get("partial")),
          "error": report.get("error")}
         for label, (where, report), figure in zip(labels, runs, figures)
@@ -435,15 +436,16 @@ def to_markdown(comparison: Mapping[str, Any]) -> str:
     baseline = comparison["baseline"]
     later = labels[1:]
     lines = ["# valvebench compare", "",
-             "| run | folder | scenario | seed | r/min | transport | law | cycles | expectations |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| run | folder | scenario | seed | r/min | transport | law | estimator | cycles | expectations |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for run in runs:
         verdict = "passed" if run["passed"] else "FAILED"
         if run["partial"]:
             verdict += " (partial run)"
         label = f"{run['label']} (baseline)" if run["label"] == baseline else run["label"]
         lines.append(f"| {label} | `{run['path']}` | {run['name']} | {run['seed']} | {run['rpm']:g} |"
-                     f" {run['transport']} | {run['law'] or '—'} | {run['n_cycles']} | {verdict} |")
+                     f" {run['transport']} | {run['law'] or '—'} | {run['estimator'] or '—'} | {run['n_cycles']}"
+                     f" | {verdict} |")
     lines += ["", (f"Differences are each run's value minus {baseline}'s. Lower is better for errors, 3σ, cycle"
                    " counts, deadline misses and interlock trips; higher for `valid_fraction` and `rtf`; closer to"
                    " the reference for `mean_mm`; ζ̂'s final values are neither. The paper's column (Ma, Zhu,"

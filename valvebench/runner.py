@@ -34,7 +34,7 @@ CYCLE_COLUMNS = (
     "zeta_c_converged", "zeta_o_true", "zeta_c_true", "delta1_hat_ms", "delta2_hat_ms", "delta1_true_ms",
     "delta2_true_ms", "delta1_off_hat_ms", "delta1_off_true_ms", "oil_temp_c", "supply_kpa", "open_deg",
     "close_deg", "ref_open_deg", "ref_close_deg", "timing_saturated", "sol1_on_deg", "sol1_off_deg", "valid",
-    "seat_speed_m_s", "rpm", "law_error",
+    "seat_speed_m_s", "rpm", "law_error", "estimator_error",
 )
 """Per-cycle columns a run produces (units in the names)."""
 
@@ -127,6 +127,7 @@ class CycleLog:
             "seat_speed_m_s": tru.seat_speed_m_s if tru else nan,
             "rpm": tru.rpm if tru else nan,
             "law_error": bool(cmd.law_error) if cmd else False,
+            "estimator_error": bool(est.estimator_error) if est else False,
         }
 
 

@@ -5,7 +5,9 @@ way CPU2 watches the lift for the end of the closing window (the lift falling
 through the damper height x_h after the peak, or through half the peak for
 small lifts). At that sample it reads the event's delays from the coil
 currents, runs the MRAS windows for ζ_o ([t2, t_p]) and ζ_c ([t6, t_h]), and
-publishes the estimates to CPU1 at once (within the frame, ≤ 1 ms).
+publishes the estimates to CPU1 at once (within the frame, ≤ 1 ms). What the windows'
+samples say of ζ_o and ζ_c is the estimator's, a plug-in (``estimator.py``; the paper's
+MRAS, ``paper.py``, by default); an estimator that fails a window is counted and ζ̂ kept.
 
 It also turns CPU1's per-event command (crank angles relative to the cycle, and
 the lag) into one event's schedule in the crank-angle domain (solenoid 1 on and
@@ -23,6 +25,7 @@ times, so results do not depend on the frame size or the transport.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -30,11 +33,16 @@ import numpy as np
 
 from common.messages import EventCommand, EventEstimates, Frame, Header, SolenoidSchedule
 from common.params import Interlocks, NominalModel
+from common.plugins import describe_exception
 from common.quantities import LAG_COMMAND_MS
 from common.scenario import Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, ticks_to_reach
 from services.cpu2_fast import mras, windows
 from services.cpu2_fast.delays import detect_delays
+from services.cpu2_fast.estimator import (DEFAULT_ESTIMATOR, EstimatorSetup, EstimatorWindow, LoadedEstimator,
+                                          ZetaEstimate, estimate_problem, load_estimator)
+
+log = logging.getLogger("cpu2")
 
 RING_TICKS = 1 << 14
 COIL1_WINDOW_S = 8e-3
@@ -50,6 +58,8 @@ REPORT_MARGIN_DEG = 10.0
 """CPU2 reports an event at the latest this far before the horizon it granted."""
 SPEED_SPAN_TICKS = 25
 """The engine speed is read from the crank over this many samples (1 ms), to 0.01 r/min."""
+ESTIMATOR_ERRORS_LOGGED = 5
+"""An estimator's failures are logged one by one up to this many per run; all are counted."""
 
 
 @dataclass(frozen=True)
@@ -59,8 +69,10 @@ class Cpu2Config:
     nominal: NominalModel
     rpm: float = 1200.0
     interlocks: Interlocks = field(default_factory=Interlocks)
-    mras_gain: float = mras.HIGH_GAIN
-    """The MIT rule's gain until ζ̂ has settled (`mras.update`)."""
+    mras_gain: float | None = None
+    """The MIT rule's gain until ζ̂ has settled (None: the estimator's own; `EstimatorSetup.mras_gain`)."""
+    estimator: LoadedEstimator | None = None
+    """The estimator of ζ_o and ζ_c (None: the default, the paper's)."""
 
     @property
     def report_by_deg(self) -> float:
@@ -104,16 +116,22 @@ class _Plan:
 
 
 class Cpu2Core:
-    """MRAS estimation, delay detection and solenoid-edge construction."""
+    """Windows for the estimator of ζ̂, delay detection and solenoid-edge construction."""
 
     sender = "cpu2"
 
     def __init__(self, config: Cpu2Config) -> None:
         self.config = config
+        self.estimator = config.estimator if config.estimator is not None else load_estimator(DEFAULT_ESTIMATOR)
+        """The estimator in use (its name, class and where it lives)."""
         self.reset()
 
     def reset(self) -> None:
-        """Forget every sample, plan and estimate; idempotent."""
+        """Forget every sample, plan and estimate, a new instance of the estimator; idempotent.
+
+        Raises `common.plugins.PluginError` if the estimator cannot be built."""
+        setup = EstimatorSetup(nominal=self.config.nominal, mras_gain=self.config.mras_gain)
+        self._estimator = self.estimator.build(setup)
         self._ring_reset()
         self._last_tick = -1
         self._last_cycle0 = -1
@@ -136,8 +154,13 @@ class Cpu2Core:
         self._opening: _Opening | None = None
         self._end_scan: tuple[_Plan, int, float] | None = None
         """(plan, next tick to scan, running maximum) of the search for the window end."""
-        self.zeta_open = mras.MrasState()
-        self.zeta_close = mras.MrasState()
+        self.zeta_open = ZetaEstimate(setup.zeta_start)
+        self.zeta_close = ZetaEstimate(setup.zeta_start)
+        """ζ̂_o and ζ̂_c in force, with their converged flags: the estimator's last good answers."""
+        self.estimator_errors = 0
+        """Windows the estimator failed (raised, or answered what cannot be taken)."""
+        self._estimator_failed = False
+        """The estimator failed a window of the event under way."""
         nominal = self.config.nominal
         self.delta1_hat_s = 3.5e-3
         self.delta2_hat_s = 1.0e-3
@@ -232,6 +255,7 @@ class Cpu2Core:
         self._expected_on_deg = 0.0
         self._opening = None
         self._end_scan = None
+        self._estimator_failed = False
         self._report_cycle = None
 
     def on_frame(self, frame: Frame) -> list[EventEstimates]:
@@ -387,6 +411,7 @@ class Cpu2Core:
             close_s, area = self._analyse_closing(plan, opening, end_tick)
             lift_m, open_s, supply = opening.peak, opening.open_s, opening.supply_pa
             open_deg, close_deg = (self._crank_at(plan, t_s) for t_s in (open_s, close_s))
+        estimator_failed, self._estimator_failed = self._estimator_failed, False  # either window, closing's too
         self._seq += 1
         sample_tick = end_tick if end_tick is not None else self._last_tick
         return EventEstimates(
@@ -411,6 +436,7 @@ class Cpu2Core:
             sol1_on_deg=plan.sol1_on_deg if plan is not None else math.nan,
             supply_pa=supply,
             rpm=self._speed_rpm(sample_tick) if sample_tick >= 0 else self._rpm,
+            estimator_error=estimator_failed,
         )
 
     def _crank_at(self, plan: _Plan, t_s: float) -> float:
@@ -451,7 +477,6 @@ class Cpu2Core:
         ends, so that little work is left for the moment the estimates are due.
         """
         nominal = self.config.nominal
-        wn = nominal.omega_n_rad_s
         x_e0 = self._x_e0
         dt = TICK_S
         t1 = plan.t1_tick
@@ -471,9 +496,9 @@ class Cpu2Core:
                 - nominal.spring_preload_n) / nominal.spring_rate_n_m
         pulse_s = plan.lag_s + self.delta2_hat_s - self.delta1_hat_s
         if k_peak > k2 + 2 and peak >= MIN_LIFT_M:
-            step = mras.window_step(self.zeta_open.zeta, wn, lift[k2:k_peak + 1] - x_e0, -x_e0, 0.0, x_ss - x_e0,
-                                    pulse_s, k2 * dt - t2_rel, dt)
-            self.zeta_open = mras.update(self.zeta_open, step, self.config.mras_gain)
+            window = EstimatorWindow(plan.cycle, self.zeta_open.zeta, lift[k2:k_peak + 1] - x_e0, -x_e0, 0.0,
+                                     x_ss - x_e0, pulse_s, k2 * dt - t2_rel, dt)
+            self.zeta_open = self._identify("opening", window, self.zeta_open)
         open_s = windows.crossing_time(lift, nominal.open_threshold_m, True, 0, dt)
         return _Opening(plan.cycle, k_peak, peak, supply, open_s)
 
@@ -494,17 +519,44 @@ class Cpu2Core:
             k6 = int(math.ceil(t6_rel / dt))
             if k_end > k6 + 2:
                 x6 = windows.interpolate(lift, t6_rel / dt)
-                step = mras.window_step(self.zeta_close.zeta, wn, lift[k6:k_end + 1] - x_e0, x6 - x_e0, 0.0,
-                                        0.0, 0.0, k6 * dt - t6_rel, dt)
-                self.zeta_close = mras.update(self.zeta_close, step, self.config.mras_gain)
+                window = EstimatorWindow(plan.cycle, self.zeta_close.zeta, lift[k6:k_end + 1] - x_e0, x6 - x_e0,
+                                         0.0, 0.0, 0.0, k6 * dt - t6_rel, dt)
+                self.zeta_close = self._identify("closing", window, self.zeta_close)
         close_s = windows.crossing_time(lift, nominal.damper_height_m, False, k_peak, dt)
         return close_s, windows.positive_area(lift, dt)
 
+    def _identify(self, method: str, window: EstimatorWindow, before: ZetaEstimate) -> ZetaEstimate:
+        """The estimator's answer for ``window``; ``before`` again, the failure counted, if it raises
+        or answers what cannot be taken (`estimate_problem`)."""
+        try:
+            out = getattr(self._estimator, method)(window)
+        except Exception as exc:  # noqa: BLE001 - a plug-in's failure costs its window, not the bench
+            return self._estimator_error(window.cycle, before, f"{method}() raised {describe_exception(exc)}")
+        problem = estimate_problem(out)
+        if problem is not None:
+            return self._estimator_error(window.cycle, before, f"{method}() {problem}")
+        if type(out.zeta) is float and type(out.converged) is bool:
+            return out
+        return ZetaEstimate(float(out.zeta), bool(out.converged))  # a numpy number, as the wire takes it
+
+    def _estimator_error(self, cycle: int, before: ZetaEstimate, why: str) -> ZetaEstimate:
+        self.estimator_errors += 1
+        self._estimator_failed = True
+        if self.estimator_errors <= ESTIMATOR_ERRORS_LOGGED:
+            more = ("; further failures are counted, not logged" if self.estimator_errors == ESTIMATOR_ERRORS_LOGGED
+                    else "")
+            log.warning("estimator %r failed for the event of cycle %d: %s; ζ̂ kept as it was%s",
+                        self.estimator.name, cycle, why, more)
+        return before
+
 
 def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
-    """CPU2 configured for ``scenario``'s start-up engine speed (and its MIT-rule gain, if it sets one)."""
-    gain = scenario.identification.mras_gain
-    return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm, **({} if gain is None else {"mras_gain": gain})))
+    """CPU2 configured for ``scenario``: its start-up engine speed, its estimator and MIT-rule gain.
+
+    Raises `common.plugins.PluginError` for an estimator that cannot be loaded or built."""
+    ident = scenario.identification
+    return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm, mras_gain=ident.mras_gain,
+                               estimator=load_estimator(ident.estimator)))
 
 
 def warm_up() -> None:

@@ -72,7 +72,8 @@ def _run_table(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]
         ("scenario source", f"`{report['scenario']['source']}`"),
         ("seed", _fmt(report["seed"], "d")),
         ("transport", _fmt(report["transport"])),
-        ("control law", _law_text(report)),
+        ("control law", _plugin_text(report, "law")),
+        ("estimator", _plugin_text(report, "estimator")),
         ("engine speed", f"{report['scenario']['rpm']:g} r/min (paper figures at {paper['rpm']} r/min)"),
         ("engine cycles", _fmt(report["n_cycles"], "d")),
         ("simulated time", f"{_fmt(report['sim_s'], '.2f')} s"),
@@ -85,12 +86,13 @@ def _run_table(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]
     return ["| run | |", "|---|---|", *(f"| {key} | {value} |" for key, value in rows), ""]
 
 
-def _law_text(report: Mapping[str, Any]) -> str:
-    """The law by the name it was given, and the class that name found when it is another spelling."""
-    law, target = report.get("law"), report.get("law_target")
-    if not law:
+def _plugin_text(report: Mapping[str, Any], kind: str) -> str:
+    """The law or estimator (``kind``) by the name it was given, and the class that name found when it
+    is another spelling."""
+    name, target = report.get(kind), report.get(f"{kind}_target")
+    if not name:
         return "—"
-    return f"`{law}`" + (f" (`{target}`)" if target and target != law else "")
+    return f"`{name}`" + (f" (`{target}`)" if target and target != name else "")
 
 
 def _levels_section(levels: list[Mapping[str, Any]], paper: Mapping[str, Any]) -> list[str]:
@@ -249,7 +251,9 @@ def run_warnings(report: Mapping[str, Any]) -> list[str]:
                ("interlock_trips", "interlock trips (the plant forced solenoid 1 off: it was on too long)"),
                ("rejected_messages", "commands rejected by CPU2 or the plant"),
                ("law_errors", "events the control law failed (it raised, or its command could not be sent):"
-                              " CPU1 sent its last good command again, or the open-loop one"))
+                              " CPU1 sent its last good command again, or the open-loop one"),
+               ("estimator_errors", "events the estimator failed (it raised, or gave a ζ̂ that could not be"
+                                    " taken): CPU2 kept ζ̂ as it was"))
     for key, text in counted:
         if report.get(key):
             warnings.append(f"{report[key]} {text}")

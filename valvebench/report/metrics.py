@@ -31,6 +31,7 @@ import numpy as np
 
 from common.scenario import RUN_METRICS, Expectation, Scenario
 from services.cpu1_event.law import law_target
+from services.cpu2_fast.estimator import estimator_target
 
 REPORT_VERSION = 1
 """Version of the ``report.json`` layout; raised when a field changes meaning or is removed."""
@@ -124,6 +125,9 @@ def compute_report(
         "law": scenario.control.law,
         "law_target": law_target(scenario.control.law),
         "law_errors": _count(cycles, "law_error"),
+        "estimator": scenario.identification.estimator,
+        "estimator_target": estimator_target(scenario.identification.estimator),
+        "estimator_errors": _count(cycles, "estimator_error"),
         "groups": _groups(cycles, scenario) if scenario.statistics is not None else [],
         "zeta_o_cycles_to_90pct": zeta_o.cycles,
         "zeta_c_cycles_to_90pct": zeta_c.cycles,
