@@ -191,16 +191,18 @@ def _read_cycles(path: Path, report: Mapping[str, Any]) -> pd.DataFrame:
 
 def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int | None = None,
         out: str | os.PathLike[str] | None = None, record: bool = False, transport: str = "inproc",
-        frame_ticks: int | None = None, router: str | None = None, law: str | None = None) -> Result:
+        frame_ticks: int | None = None, router: str | None = None, law: str | None = None,
+        estimator: str | None = None) -> Result:
     """Run a scenario as ``valvebench run`` does and return its result.
 
     Parameters
     ----------
     scenario : str or PathLike
         A built-in scenario's name or a scenario file (docs/scenarios.md).
-    seed, cycles, transport, frame_ticks, router, law
+    seed, cycles, transport, frame_ticks, router, law, estimator
         As ``--seed``, ``--cycles``, ``--transport`` (``inproc`` or ``zenoh``),
-        ``--frame-ticks``, ``--router`` and ``--law`` (docs/laws.md) of ``valvebench run``.
+        ``--frame-ticks``, ``--router``, ``--law`` (docs/laws.md) and ``--estimator``
+        (docs/estimators.md) of ``valvebench run``.
     out : str or PathLike, optional
         The run folder; by default a new folder under the system's temporary directory
         (kept: ``result.path``).
@@ -227,7 +229,7 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
     out = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="valvebench-"))
     # each option is the flag of the same name of `valvebench run`, passed on when set
     options = {"--seed": seed, "--cycles": cycles, "--transport": transport, "--frame-ticks": frame_ticks,
-               "--router": router, "--law": law}
+               "--router": router, "--law": law, "--estimator": estimator}
     args = [os.fspath(scenario), "--out", str(out), "--no-progress", "--rrd" if record else "--no-rrd",
             *(token for flag, value in options.items() if value is not None for token in (flag, str(value)))]
     code, stderr = _run_command(["run", *args])

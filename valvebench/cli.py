@@ -115,10 +115,14 @@ def main() -> None:
 @click.option("--law", default=None,
               help="CPU1's control law instead of the scenario's [control] law: paper, paper-raw, a name registered "
                    "in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
+@click.option("--estimator", default=None,
+              help="CPU2's estimator of zeta instead of the scenario's [identification] estimator: paper, fast, a "
+                   "name registered in the entry-point group valvebench.estimators, or package.module:Class "
+                   "(docs/estimators.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        rrd_full_rate: bool, log_path: Path | None, law: str | None, progress: bool) -> None:
+        rrd_full_rate: bool, log_path: Path | None, law: str | None, estimator: str | None, progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -129,12 +133,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     signal_mod.signal(signal_mod.SIGTERM, interrupt)
     try:
         original = load_scenario(scenario)
-        sc = original.with_overrides(seed=seed, cycles=cycles, law=law)
+        sc = original.with_overrides(seed=seed, cycles=cycles, law=law, estimator=estimator)
     except ScenarioError as exc:
         _fail_input(str(exc))
     except FileNotFoundError as exc:
         _fail_input(f"{exc}; built-in scenarios: {', '.join(builtin_names())}")
-    _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
+    _check_plugins(sc, law, estimator)
     if transport == "inproc" and router is not None:
         _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
     if router is None and connect_timeout_s is not None:
@@ -242,17 +246,22 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     sys.exit(3 if failures else 0 if rep["passed"] else 1)
 
 
-def _check_law(sc, where: str) -> None:
-    """Load and build the scenario's control law once, before anything runs: a law that cannot
-    be used is bad input (exit 2), named with ``where``."""
+def _check_plugins(sc, law: str | None = None, estimator: str | None = None) -> None:
+    """Load and build the scenario's control law and estimator once, before anything runs: one that
+    cannot be used is bad input (exit 2), named by where it was given (``law``, ``estimator``: the
+    command line's options, None where the scenario named it)."""
     from common.params import ActuatorParams
     from common.plugins import PluginError
     from services.cpu1_event.core import cpu1_from_scenario
+    from services.cpu2_fast.core import cpu2_from_scenario
 
-    try:
-        cpu1_from_scenario(sc, ActuatorParams().nominal())
-    except PluginError as exc:
-        _fail_input(f"{where}: {exc}")
+    for build, option, key in ((cpu1_from_scenario, "--law" if law is not None else None, "[control] law"),
+                               (cpu2_from_scenario, "--estimator" if estimator is not None else None,
+                                "[identification] estimator")):
+        try:
+            build(sc, ActuatorParams().nominal())
+        except PluginError as exc:
+            _fail_input(f"{option or f'{sc.source}: {key}'}: {exc}")
 
 
 def _write_outputs(report_mod, out: Path, cycles, sc, run_info) -> tuple[dict, dict[str, str]]:
@@ -384,7 +393,7 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
     except ValueError as exc:  # a ScenarioError too
         _fail_input(str(exc))
     for sc in loaded:
-        _check_law(sc, f"{sc.source}: [control] law")
+        _check_plugins(sc)
     created = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -511,9 +520,11 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
                    "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
 @click.option("--law", default=None, help="CPU1's control law instead of the scenario's (as `valvebench run --law`).")
+@click.option("--estimator", default=None,
+              help="CPU2's estimator instead of the scenario's (as `valvebench run --estimator`).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
        web: bool, rrd_path: Path | None, rrd_full_rate: bool, log_path: Path | None, bind: str, web_port: int,
-       grpc_port: int, poll_idle: bool, placement: str, law: str | None) -> None:
+       grpc_port: int, poll_idle: bool, placement: str, law: str | None, estimator: str | None) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -522,10 +533,10 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     from valvebench.zenoh_run import start_bench
 
     try:
-        sc = load_scenario(scenario).with_overrides(law=law)
+        sc = load_scenario(scenario).with_overrides(law=law, estimator=estimator)
     except (ScenarioError, FileNotFoundError) as exc:
         _fail_input(str(exc))
-    _check_law(sc, "--law" if law is not None else f"{sc.source}: [control] law")
+    _check_plugins(sc, law, estimator)
     source = _scenario_argument(sc)
     if log_path is not None and not viewer:
         _fail_input("--log is written by the viewer bridge: drop --no-viewer")
@@ -543,6 +554,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement,
                         extra={"cpu1": ["--law", sc.control.law],
+                               "cpu2": ["--estimator", sc.identification.estimator],
                                **({"plant": ["--wait-for", "viewer"]} if log_path is not None else {})})
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
@@ -691,6 +703,7 @@ def _status_line(st: dict) -> str:
     ev, cmd = st.get("last_event", {}), st.get("last_command", {})
     plant = st.get("stats", {}).get("plant", {}).get("values", {})
     cpu1_counters = st.get("stats", {}).get("cpu1", {}).get("counters", {})
+    cpu2_counters = st.get("stats", {}).get("cpu2", {}).get("counters", {})
     from valvebench.operator import deadline_misses
 
     misses = sum(deadline_misses(st))
@@ -704,6 +717,8 @@ def _status_line(st: dict) -> str:
             f"oil {f(plant.get('oil_temp_c'), '.1f')} °C  {f(plant.get('rpm'), '.0f')} r/min  misses {misses}  "
             f"timing saturated {cpu1_counters.get('timing_saturated', 0)}  "
             + (f"law errors {cpu1_counters['law_errors']}  " if cpu1_counters.get("law_errors") else "")
+            + (f"estimator errors {cpu2_counters['estimator_errors']}  " if cpu2_counters.get("estimator_errors")
+               else "")
             + f"alive {','.join(st['alive'])}")
 
 
@@ -931,17 +946,31 @@ def scenarios_cmd() -> None:
 def laws_cmd() -> None:
     """List the control laws --law may name: the built-ins and those installed packages register
     (entry-point group valvebench.laws), each with its class and the first line of its docstring."""
-    from common.plugins import PluginError, available
     from services.cpu1_event.law import BUILTIN_LAWS, ENTRY_POINT_GROUP, load_law
 
-    for name in available(ENTRY_POINT_GROUP, BUILTIN_LAWS):
+    _list_plugins(ENTRY_POINT_GROUP, BUILTIN_LAWS, load_law)
+
+
+@main.command("estimators")
+def estimators_cmd() -> None:
+    """List the estimators --estimator may name: the built-ins and those installed packages register
+    (entry-point group valvebench.estimators), each with its class and the first line of its docstring."""
+    from services.cpu2_fast.estimator import BUILTIN_ESTIMATORS, ENTRY_POINT_GROUP, load_estimator
+
+    _list_plugins(ENTRY_POINT_GROUP, BUILTIN_ESTIMATORS, load_estimator)
+
+
+def _list_plugins(group: str, builtins, load) -> None:
+    from common.plugins import PluginError, available
+
+    for name in available(group, builtins):
         try:
-            law = load_law(name)
+            loaded = load(name)
         except PluginError as exc:  # listed with what is wrong, the others still
             click.echo(f"{name:20s}  cannot be used: {exc}")
             continue
-        doc = (law.cls.__doc__ or "").strip().splitlines()
-        click.echo(f"{name:20s}  {law.target}" + (f": {doc[0]}" if doc else ""))
+        doc = (loaded.cls.__doc__ or "").strip().splitlines()
+        click.echo(f"{name:20s}  {loaded.target}" + (f": {doc[0]}" if doc else ""))
 
 
 @main.command("compare")
@@ -1003,18 +1032,20 @@ def compare_cmd(run_dirs: tuple[Path, ...], as_json: bool, out_dir: Path | None,
                    "cpu2.mras_gain=0.3 (repeatable; docs/replay.md).")
 @click.option("--law", default=None, help="With --service cpu1: replay another control law than the logged "
               "run's (a name or package.module:Class, as `valvebench run --law`).")
+@click.option("--estimator", default=None, help="With --service cpu2: replay another estimator than the logged "
+              "run's (a name or package.module:Class, as `valvebench run --estimator`).")
 @click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON instead of Markdown.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False, path_type=Path), default=None, metavar="DIR",
               help="Write replay-<service>.png, the per-event differences, to this folder.")
-def replay_cmd(log: Path, service: str, settings: tuple[str, ...], law: str | None, as_json: bool,
-               plot_dir: Path | None) -> None:
+def replay_cmd(log: Path, service: str, settings: tuple[str, ...], law: str | None, estimator: str | None,
+               as_json: bool, plot_dir: Path | None) -> None:
     """Feed one service the recorded inputs of LOG (written by `run --log`) and compare its outputs with
     the recorded ones. Exit 0 when identical bit for bit, 1 when they differ, 2 on bad input."""
     from valvebench.message_log import LogError
     from valvebench.replay import ReplayFailed, replay, write_plot
 
     try:
-        result = replay(log, service, settings, law)
+        result = replay(log, service, settings, law, estimator)
     except (LogError, ValueError) as exc:
         _fail_input(str(exc))
     except ReplayFailed as exc:

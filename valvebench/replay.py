@@ -11,8 +11,8 @@ with the recorded one of the same group and cycle and compared field by field (h
 for bit (NaN equal to NaN).
 
 ``settings`` change the rebuilt core's configuration (``cpu2.nominal.mass_kg=0.25``,
-``cpu2.mras_gain=0.3``) and ``law`` CPU1's control law: a changed estimator or law, whose
-differences the replay reports.
+``cpu2.mras_gain=0.3``), ``law`` CPU1's control law and ``estimator`` CPU2's: a changed
+estimator or law, whose differences the replay reports.
 """
 
 from __future__ import annotations
@@ -346,12 +346,12 @@ def command_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int, 
 
 
 def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] = (),
-           law: str | None = None) -> ReplayResult:
+           law: str | None = None, estimator: str | None = None) -> ReplayResult:
     """Replay the log at ``path`` against ``service`` (``"cpu2"`` or ``"cpu1"``) with ``settings``
     (``"cpu2.nominal.mass_kg=0.25"``, …) and, for CPU1, another control ``law`` than the logged
-    run's (a name or ``package.module:Class``, as ``run --law``). `LogError` on a file that is not
-    a valvebench log, ValueError on a bad setting, law or service; `ReplayFailed` if the replayed
-    service raises.
+    run's, for CPU2 another ``estimator`` (a name or ``package.module:Class``, as ``run --law``,
+    ``run --estimator``). `LogError` on a file that is not a valvebench log, ValueError on a bad
+    setting, law, estimator or service; `ReplayFailed` if the replayed service raises.
 
     Inputs go in in the order of the log, but for two that the recorded run shows better:
     CPU2's commands go in where the recorded CPU2 took them (`command_releases`), and
@@ -365,6 +365,10 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
         if service != "cpu1":
             raise ValueError(f"--law {law}: a control law runs on CPU1; replay it with --service cpu1")
         scenario = scenario.with_overrides(law=law)
+    if estimator is not None:
+        if service != "cpu2":
+            raise ValueError(f"--estimator {estimator}: an estimator runs on CPU2; replay it with --service cpu2")
+        scenario = scenario.with_overrides(estimator=estimator)
     parsed = check_settings(service, settings, scenario)
     t0 = time.perf_counter()
     recorded: dict[str, dict[tuple[int, int], object]] = {name: {} for name in outputs}

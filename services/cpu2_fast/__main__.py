@@ -13,10 +13,19 @@ from services.cpu2_fast.core import cpu2_from_scenario, warm_up
 
 @click.command()
 @service_options
-def main(**options) -> None:
+@click.option("--estimator", default=None, envvar="VALVEBENCH_ESTIMATOR",
+              help="The estimator of zeta, instead of the scenario's [identification] estimator: a built-in (paper, "
+                   "fast), a name registered in the entry-point group valvebench.estimators, or "
+                   "package.module:Class (docs/estimators.md).")
+def main(estimator: str | None, **options) -> None:
     """CPU2: the 40 µs loop (MRAS, delay detection, solenoid edges)."""
-    with ServiceContext("cpu2", options, False, warm_up) as ctx:
-        shell.run(ctx.bus, MonotonicClock(), cpu2_from_scenario(ctx.scenario, ActuatorParams().nominal()), ctx.stop)
+
+    def build(scenario):
+        return cpu2_from_scenario(scenario.with_overrides(estimator=estimator), ActuatorParams().nominal())
+
+    with ServiceContext("cpu2", options, False, warm_up, build) as ctx:
+        ctx.log.info("estimator %r (%s)", ctx.core.estimator.name, ctx.core.estimator.target)
+        shell.run(ctx.bus, MonotonicClock(), ctx.core, ctx.stop)
 
 
 if __name__ == "__main__":

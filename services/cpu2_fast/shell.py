@@ -67,6 +67,7 @@ class _Handlers:
                 bus.publish("estimates", est)
                 stats.latency("estimate_compute", (clock.wall_ns() - arrived) * 1e-9)
                 stats.count("estimates")
+                stats.count("estimator_errors", 1 if est.estimator_error else 0)
                 if not est.valid:  # logged once published: nothing here delays the estimates
                     log.info("cycle %d reported without measurements: %s", est.cycle, core.invalid_reasons[est.cycle])
             stats.latency("frame_exec", (clock.now_ns() - t0) * 1e-9)
