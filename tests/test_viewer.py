@@ -187,6 +187,7 @@ def test_the_recording_holds_every_entity_and_a_blueprint(recorded):
         "plant/truth/delta1_off", "plant/truth/oil_temp", "plant/truth/seat_speed",
         "plant/frame/sol1", "plant/frame/sol2", "cpu2/schedule/sol1_on", "cpu2/schedule/sol1_off",
         "cpu2/estimates/open_deg", "cpu2/estimates/close_deg", "cpu1/command/timing_saturated", "operator/run",
+        "cpu1/command/law_error", "cpu2/estimates/estimator_error",
     }
     assert expected <= set(rec.batches), sorted(expected - set(rec.batches))
     bp = StoredBlueprint(rec.reader)

@@ -184,7 +184,8 @@ ESTIMATE_SERIES = _series(
     ("zeta_open_converged", "ζ̂_o converged (0/1)", "orange"), ("zeta_close_converged", "ζ̂_c converged (0/1)", "green"),
     ("delta1_hat", "δ̂1 [ms]", "blue"), ("delta2_hat", "δ̂2 [ms]", "blue"), ("delta1_off_hat", "δ̂1,off [ms]", "blue"),
     ("supply", "measured supply, opening window [kPa]", "orange"), ("valid", "event valid (0/1)", "grey"),
-    ("open_deg", "measured opening angle [deg]", "blue"), ("close_deg", "measured closing angle [deg]", "blue"))
+    ("open_deg", "measured opening angle [deg]", "blue"), ("close_deg", "measured closing angle [deg]", "blue"),
+    ("estimator_error", "estimator failed, ζ̂ kept (0/1)", "purple"))
 """Per-event values of `EventEstimates`, in the order of `_estimate_values`."""
 TRUTH_SERIES = _series(
     TRUTH_ROOT, ("lift", "true lift [mm]", "grey"), ("area", "true lift integral [mm·ms]", "grey"),
@@ -374,7 +375,8 @@ PLOTS = {
                                                        "lag/integral", "closed_loop")), (-1.0, 8.0)),
     "zeta_o": _Plot("opening damping ζ_o", (_est("zeta_open_hat"), _tru("zeta_open")), (0.3, 2.1)),
     "zeta_c": _Plot("closing damping ζ_c", (_est("zeta_close_hat"), _tru("zeta_close")), (0.3, 2.1)),
-    "converged": _Plot("converged", (_est("zeta_open_converged"), _est("zeta_close_converged")), (-0.1, 1.5)),
+    "converged": _Plot("converged; estimator failed", (_est("zeta_open_converged"), _est("zeta_close_converged"),
+                                                        _est("estimator_error")), (-0.1, 1.5)),
     "delta1": _Plot("δ1: solenoid 1 on delay", (_est("delta1_hat"), _tru("delta1")), (2.0, 5.0)),
     "delta2": _Plot("δ2: solenoid 2 delay", (_est("delta2_hat"), _tru("delta2")), (0.0, 2.5)),
     "delta1_off": _Plot("δ1,off: solenoid 1 off delay", (_est("delta1_off_hat"), _tru("delta1_off")), (0.0, 3.5)),
@@ -974,7 +976,7 @@ class RerunTracer:
         values = (est.lift_m * 1e3, est.area_m_s * 1e6, est.open_s * 1e3, est.close_s * 1e3, est.zeta_open_hat,
                   est.zeta_close_hat, float(est.zeta_open_converged), float(est.zeta_close_converged),
                   est.delta1_hat_s * 1e3, est.delta2_hat_s * 1e3, est.delta1_off_hat_s * 1e3, est.supply_pa * 1e-3,
-                  float(est.valid), est.open_deg, est.close_deg)
+                  float(est.valid), est.open_deg, est.close_deg, float(est.estimator_error))
         self._event_rows(ESTIMATES_ROOT, cycle, t_ns, values)
 
     def _on_truth(self, tru: GroundTruth) -> None:
