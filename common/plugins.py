@@ -23,9 +23,10 @@ import importlib
 import os
 import re
 import sys
+from dataclasses import dataclass
 from collections.abc import Mapping
 from importlib import metadata
-from typing import Any
+from typing import Any, ClassVar
 
 SPEC_PATTERN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
 """``package.module:Class`` (the class part may be dotted: ``module:Outer.Inner``)."""
@@ -102,6 +103,26 @@ def _import_target(label: str, target: str) -> type:
     if not isinstance(obj, type):
         raise PluginError(f"{label}: {qualname!r} is a {type(obj).__name__}, not a class")
     return obj
+
+
+@dataclass(frozen=True)
+class LoadedPlugin:
+    """A plug-in class found and checked, with the name it was asked by and where it lives
+    (each kind subclasses it and sets `kind`, the word its messages use)."""
+
+    kind: ClassVar[str] = "plug-in"
+    name: str
+    target: str
+    """``package.module:Class``."""
+    cls: type
+
+    def build(self, setup: Any):
+        """A new instance for a run; a constructor that raises is a `PluginError`."""
+        try:
+            return self.cls(setup)
+        except Exception as exc:  # noqa: BLE001 - the plug-in's own failure, reported as such
+            raise PluginError(f"{self.kind} {self.name!r}: {self.cls.__name__}(setup) failed: "
+                              f"{describe_exception(exc)}") from None
 
 
 def describe_exception(exc: BaseException) -> str:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from common.messages import EventCommand, EventEstimates
 from common.params import NominalModel
-from common.plugins import PluginError, describe_exception, find_target, load_class
+from common.plugins import LoadedPlugin, PluginError, find_target, load_class
 from common.quantities import LAG_COMMAND_MS
 from common.timebase import quantise_deg, quantise_s_to_tick
 
@@ -126,22 +126,10 @@ class Law:
         raise NotImplementedError
 
 
-@dataclass(frozen=True)
-class LoadedLaw:
-    """A law class found and checked, with the name it was asked by and where it lives."""
+class LoadedLaw(LoadedPlugin):
+    """A law class found and checked (`common.plugins.LoadedPlugin`)."""
 
-    name: str
-    target: str
-    """``package.module:Class``."""
-    cls: type
-
-    def build(self, setup: LawSetup):
-        """A new instance for a run; a constructor that raises is a `PluginError`."""
-        try:
-            return self.cls(setup)
-        except Exception as exc:  # noqa: BLE001 - the plug-in's own failure, reported as such
-            raise PluginError(f"law {self.name!r}: {self.cls.__name__}(setup) failed: "
-                              f"{describe_exception(exc)}") from None
+    kind = "law"
 
 
 def load_law(name: str) -> LoadedLaw:

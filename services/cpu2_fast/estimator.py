@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.params import NominalModel
-from common.plugins import PluginError, describe_exception, find_target, load_class
+from common.plugins import LoadedPlugin, PluginError, find_target, load_class
 from services.cpu2_fast.mras import ZETA_BOUNDS, ZETA_START
 
 ENTRY_POINT_GROUP = "valvebench.estimators"
@@ -117,22 +117,10 @@ class Estimator:
         raise NotImplementedError
 
 
-@dataclass(frozen=True)
-class LoadedEstimator:
-    """An estimator class found and checked, with the name it was asked by and where it lives."""
+class LoadedEstimator(LoadedPlugin):
+    """An estimator class found and checked (`common.plugins.LoadedPlugin`)."""
 
-    name: str
-    target: str
-    """``package.module:Class``."""
-    cls: type
-
-    def build(self, setup: EstimatorSetup):
-        """A new instance for a run; a constructor that raises is a `PluginError`."""
-        try:
-            return self.cls(setup)
-        except Exception as exc:  # noqa: BLE001 - the plug-in's own failure, reported as such
-            raise PluginError(f"estimator {self.name!r}: {self.cls.__name__}(setup) failed: "
-                              f"{describe_exception(exc)}") from None
+    kind = "estimator"
 
 
 def load_estimator(name: str) -> LoadedEstimator:
