@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     shots_dir.mkdir(parents=True, exist_ok=True)
     seconds = args.minutes * 60.0
 
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     web_port, grpc_port = free_ports(2)
     bench_id = f"lv{os.getpid() % 100000}"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}

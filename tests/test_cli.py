@@ -103,7 +103,7 @@ def reject_non_json(constant: str) -> None:
 @pytest.fixture
 def live_bench(tmp_path: Path, request):
     """``valvebench up`` at 5000 r/min in realtime; yields the CLI arguments that reach it."""
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     bench_id = request.node.name.replace("[", "").replace("]", "")[:24].replace("test_", "")
     args = ["--bench-id", "".join(c for c in bench_id if c.isalnum())[:24]]
     args += [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]

@@ -32,7 +32,7 @@ class Up:
     """`valvebench up` as a child process, its stderr collected line by line (status lines split at \\r)."""
 
     def __init__(self, tmp_path: Path, *extra: str, env: dict[str, str] | None = None) -> None:
-        self.base = free_ports(1)[0]
+        self.base = free_ports(3, contiguous=True)[0]
         self.web_port, self.grpc_port = free_ports(2)
         self.bench_id = f"live{os.getpid() % 10000}{self.base % 1000}"
         self.lines: list[str] = []

@@ -363,7 +363,7 @@ def test_on_a_full_disk_nothing_is_recorded_and_the_report_comes_first(tmp_path:
 
 
 def test_a_second_up_on_the_ports_or_logs_of_a_running_bench_is_refused_and_touches_nothing(tmp_path: Path) -> None:
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     logs = tmp_path / "logs"
     first = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "up", "--bench-id", "first", "--port-base", str(base),
                               "--logs", str(logs), "--scenario", "paper-cl-5000", "--no-viewer"],
@@ -382,7 +382,7 @@ def test_a_second_up_on_the_ports_or_logs_of_a_running_bench_is_refused_and_touc
             assert_clear_error(second, f"port {base}", "in use", "bench 'first'")
             assert not (tmp_path / "other").exists()
         # other ports, the same logs: the first bench's logs would be truncated
-        other_base = free_ports(1)[0]
+        other_base = free_ports(3, contiguous=True)[0]
         second = cli("up", "--bench-id", "second", "--port-base", str(other_base), "--logs", str(logs),
                      "--no-viewer", timeout=60)
         assert second.returncode == 2, second.stderr
@@ -397,7 +397,7 @@ def test_a_second_up_on_the_ports_or_logs_of_a_running_bench_is_refused_and_touc
 
 
 def test_up_writes_whole_status_lines_when_stderr_is_not_a_terminal(tmp_path: Path) -> None:
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     err = tmp_path / "up.err"
     with err.open("w") as stream:
         up = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "up", "--bench-id", "lines", "--port-base", str(base),
@@ -479,7 +479,7 @@ def test_jitter_on_the_frame_link_delays_frames_but_keeps_them_in_order_and_even
     and every event invalid: a jittered link reordered the frames."""
     from valvebench.operator import collect_events, gather_status, open_operator
 
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
     up = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "up", "--bench-id", "jitter", "--port-base", str(base),
                            "--logs", str(tmp_path), "--scenario", "paper-cl-5000", "--no-viewer"],

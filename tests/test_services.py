@@ -207,15 +207,18 @@ def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int)
 
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
 def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int) -> None:
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
+    web_port, grpc_port = free_ports(2)
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "uptest", "--port-base",
-                           str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000"],
+                           str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000",
+                           "--web-port", str(web_port), "--grpc-port", str(grpc_port)],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
         seen: list[dict] = []
 
         def up_and_running() -> bool:
+            assert up.poll() is None, f"up exited {up.returncode}: {up.stderr.read().decode(errors='replace')}"
             status = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", "uptest",
                                      "--json", *connect], capture_output=True, text=True, timeout=60)
             st = json.loads(status.stdout) if status.stdout.strip() else {}
@@ -243,7 +246,7 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
 def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp_path: Path) -> None:
     """`valvebench up 2>&1 | head -1`: the status line can no longer be written; the bench runs on
     and a signal still stops every child (it used to leave `up` hung, its Zenoh session open)."""
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "pipegone", "--port-base",
                            str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000", "--no-viewer"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -156,7 +156,7 @@ def test_a_live_speed_ramp_on_a_realtime_bench_misses_nothing(tmp_path: Path) ->
 
     scenario = tmp_path / "live.toml"
     scenario.write_text(LIVE_SCENARIO)
-    base = free_ports(1)[0]
+    base = free_ports(3, contiguous=True)[0]
     bench = ["--bench-id", "liveramp"]
     connect = [a for port in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{port}")]
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *bench, "--port-base", str(base),

@@ -76,17 +76,35 @@ class BenchFailure(RuntimeError):
         return len(self.columns["cycle"])
 
 
-def free_ports(n: int) -> list[int]:
-    """``n`` TCP ports free on loopback now."""
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
+def free_ports(n: int, contiguous: bool = False) -> list[int]:
+    """``n`` TCP ports free on loopback now (``contiguous``: ``n`` consecutive ones, for ``--port-base``).
+
+    Drawn below the kernel's ephemeral range: a port the kernel hands out as an outgoing
+    connection's local port (the many Zenoh links of a test run) cannot take one of them between
+    this check and the bind of the process it is for. Not a simulation draw: no seed."""
+    import random
+
+    low, high = _listen_port_range()
+    draw = random.SystemRandom()
+    for _ in range(1000):
+        if contiguous:
+            start = draw.randrange(low, high - n)
+            ports = list(range(start, start + n))
+        else:
+            ports = draw.sample(range(low, high), n)
+        if not ports_in_use(ports):
+            return ports
+    raise OSError(f"no {n} free TCP ports on loopback in {low}-{high}")
+
+
+def _listen_port_range() -> tuple[int, int]:
+    """Ports to listen on: below the ephemeral range (Linux: /proc/sys/net/ipv4/ip_local_port_range)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as kernel:
+            ephemeral_low = int(kernel.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        ephemeral_low = 32768
+    return (10000, ephemeral_low) if ephemeral_low > 12000 else (ephemeral_low // 2, ephemeral_low)
 
 
 def ports_in_use(ports: list[int]) -> list[int]:
