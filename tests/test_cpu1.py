@@ -268,6 +268,17 @@ def test_event_filter_converges_to_a_constant_and_ignores_nan():
     assert f.update(3.0) == pytest.approx(before + 0.2 * (3.0 - before))
 
 
+def test_the_next_events_speed_carries_a_ramp_on_and_a_step_not():
+    nan = math.nan
+    assert control.next_event_rpm(3000.0, 2800.0, 2600.0) == 3200.0  # a ramp goes on
+    assert control.next_event_rpm(3000.0, 2800.0, 2700.0) == 3100.0  # by the smaller of the two changes
+    assert control.next_event_rpm(2500.0, 5000.0, 5000.0) == 2500.0  # a step is not carried on
+    assert control.next_event_rpm(2500.0, 5000.0, 4000.0) == 2500.0  # nor a turn
+    assert control.next_event_rpm(5000.0, 5000.0, 5000.0) == 5000.0
+    assert control.next_event_rpm(1200.0, nan, nan) == control.next_event_rpm(1200.0, 1000.0, nan) == 1200.0
+    assert control.next_event_rpm(1000.0, 3000.0, 5000.0) == 500.0  # at least half the speed now
+    assert control.next_event_rpm(3000.0, 1000.0, 500.0) == 3500.0  # by the smaller change (500), not 2000
+
 # -- the core --------------------------------------------------------------------------------
 
 

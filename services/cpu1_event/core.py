@@ -116,7 +116,8 @@ class Cpu1Core:
         self._stamp = Header()
         self._rpm = self.config.rpm
         """Engine speed of the last estimates."""
-        self._started = False
+        self._speeds = (math.nan, math.nan)
+        """Engine speeds of the last two estimates, the newer first (NaN: none yet)."""
         self._slowest_dps = deg_per_s(self.config.rpm)
         self._zeta_close = math.nan
         self._open_offset_deg = math.nan
@@ -192,9 +193,9 @@ class Cpu1Core:
         self._stamp = est.header
         cycle = est.cycle + 1
         measured = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else cfg.rpm
-        # the next event runs a cycle later: if the engine is changing speed, it will have gone on
-        rpm = min(max(2.0 * measured - self._rpm, 0.5 * measured), 2.0 * measured) if self._started else measured
-        self._started = True
+        # the next event runs a cycle later: if the engine is on a speed ramp, it will have gone on
+        rpm = control.next_event_rpm(measured, *self._speeds)
+        self._speeds = (measured, self._speeds[0])
         dps = deg_per_s(rpm)
         # the on-time limit is a time: at the slower of the two speeds an angle lasts longer
         self._slowest_dps = deg_per_s(min(rpm, measured))
