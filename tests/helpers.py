@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import time
 from pathlib import Path
 
@@ -136,3 +137,52 @@ def children_of(pid: int) -> list[int]:
             if int(fields[1]) == pid:
                 out.append(int(entry.name))
     return out
+
+
+def doc_example(doc: Path, section: str) -> str:
+    """The first Python block under the heading ``## {section}`` of ``doc`` (a worked example)."""
+    text = doc.read_text(encoding="utf-8").split(f"## {section}", 1)[1]
+    return re.search(r"```python\n(.*?)```", text, re.DOTALL)[1]
+
+
+def user_package_site(site: Path, package: str, modules: dict[str, str], entry_points: str) -> Path:
+    """A folder holding a user's plug-in package and its dist-info, as ``pip install`` would leave
+    them: ``modules`` maps module names (``__init__`` too) to their source; ``entry_points`` is the
+    text of its ``entry_points.txt``. With the folder on ``sys.path`` (or ``PYTHONPATH``)
+    ``importlib.metadata`` finds the entry points."""
+    folder = site / package
+    folder.mkdir()
+    for name, source in modules.items():
+        (folder / f"{name}.py").write_text(source)
+    dist = site / f"{package}-1.0.dist-info"
+    dist.mkdir()
+    name = package.replace("_", "-")
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(entry_points)
+    return site
+
+
+def env_with_path(folder: Path) -> dict[str, str]:
+    """This process's environment with ``folder`` first on ``PYTHONPATH`` (for a child process)."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(folder), os.environ.get("PYTHONPATH")) if p))
+
+
+def wait_or_dump(proc, timeout_s: float) -> int:
+    """``proc.wait(timeout_s)``; if it does not exit by then, fail with the Python stacks of its
+    threads (``kill -USR1`` makes a valvebench process write them to its stderr, which must be a
+    pipe here) so that a hang says where it hangs. The process is killed."""
+    import signal
+    import subprocess
+
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        proc.kill()
+        try:
+            _, err = proc.communicate(timeout=10)
+        except (subprocess.TimeoutExpired, ValueError):  # stderr read already, or closed
+            err = ""
+        err = err.decode(errors="replace") if isinstance(err, bytes) else (err or "")
+        raise AssertionError(f"{proc.args[:5]} did not exit within {timeout_s:g} s; its threads:\n{err[-6000:]}")

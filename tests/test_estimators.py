@@ -10,8 +10,6 @@ tests/test_laws.py does for laws.
 from __future__ import annotations
 
 import json
-import os
-import re
 import subprocess
 import sys
 from dataclasses import fields
@@ -22,7 +20,8 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import assert_same_columns, closed_loop_9mm, short_steps
+from helpers import (assert_same_columns, closed_loop_9mm, doc_example, env_with_path, short_steps,
+                     user_package_site)
 from services.cpu2_fast.estimator import (BUILTIN_ESTIMATORS, EstimatorSetup, EstimatorWindow, ZetaEstimate,
                                           load_estimator)
 from services.cpu2_fast.mras import ZETA_START
@@ -124,24 +123,14 @@ broken-import = {PACKAGE}.broken:Estimator
 
 def minimal_estimator_text() -> str:
     """The complete estimator of docs/estimators.md's "A minimal estimator"."""
-    section = DOCS.read_text(encoding="utf-8").split("## A minimal estimator", 1)[1]
-    return re.search(r"```python\n(.*?)```", section, re.DOTALL)[1]
+    return doc_example(DOCS, "A minimal estimator")
 
 
 @pytest.fixture(scope="module")
 def user_site(tmp_path_factory) -> Path:
     """A folder with the user's package and its dist-info, as an install would leave them."""
-    site = tmp_path_factory.mktemp("site")
-    package = site / PACKAGE
-    package.mkdir()
-    (package / "__init__.py").write_text(minimal_estimator_text())
-    (package / "faulty.py").write_text(FAULTY)
-    (package / "broken.py").write_text("import math\n\nRATIO = 1 / 0\n")
-    dist = site / "valvebench_userest-1.0.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: valvebench-userest\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text(ENTRY_POINTS)
-    return site
+    modules = {"__init__": minimal_estimator_text(), "faulty": FAULTY, "broken": "import math\n\nRATIO = 1 / 0\n"}
+    return user_package_site(tmp_path_factory.mktemp("site"), PACKAGE, modules, ENTRY_POINTS)
 
 
 @pytest.fixture
@@ -149,11 +138,6 @@ def on_path(user_site: Path, monkeypatch) -> Path:
     """The user's package importable, and its entry points found, in this process."""
     monkeypatch.syspath_prepend(str(user_site))
     return user_site
-
-
-def _env(user_site: Path) -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(user_site), os.environ.get("PYTHONPATH"))
-                                                       if p))
 
 
 def _naming(text: str, estimator: str) -> str:
@@ -170,7 +154,7 @@ def _scenario_file(tmp_path: Path, estimator: str | None = None) -> Path:
 
 def _cli(tmp_path: Path, user_site: Path, *args: str) -> subprocess.CompletedProcess:
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True,
-                          timeout=600, env=_env(user_site), cwd=tmp_path)
+                          timeout=600, env=env_with_path(user_site), cwd=tmp_path)
     assert "Traceback" not in done.stderr + done.stdout, done.stderr
     return done
 
@@ -300,7 +284,7 @@ def test_a_bad_estimator_in_a_scenario_is_refused_with_the_file_named_over_zenoh
 def test_the_cpu2_service_refuses_a_bad_estimator_before_it_connects(tmp_path, user_site):
     done = subprocess.run([sys.executable, "-m", "services.cpu2_fast", "--mode", "lockstep", "--scenario",
                            str(_scenario_file(tmp_path)), "--estimator", f"{PACKAGE}.faulty:NoClosing"],
-                          capture_output=True, text=True, timeout=120, env=_env(user_site))
+                          capture_output=True, text=True, timeout=120, env=env_with_path(user_site))
     assert done.returncode == 2
     assert "Traceback" not in done.stderr and "is not an estimator" in done.stderr
     assert "session" not in done.stderr  # it never opened its Zenoh session
@@ -320,7 +304,7 @@ def test_estimators_lists_the_built_ins_and_the_installed_ones_with_what_is_wron
 def test_the_python_api_takes_an_estimator_and_refuses_a_bad_one(tmp_path, user_site, monkeypatch):
     import valvebench
 
-    monkeypatch.setenv("PYTHONPATH", _env(user_site)["PYTHONPATH"])
+    monkeypatch.setenv("PYTHONPATH", env_with_path(user_site)["PYTHONPATH"])
     with pytest.raises(ValueError, match="unknown estimator 'rls'"):
         valvebench.run(_scenario_file(tmp_path), estimator="rls", out=tmp_path / "api-refused")
     assert not (tmp_path / "api-refused" / "report.json").exists()

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import re
 import subprocess
 import sys
 from dataclasses import fields
@@ -21,7 +19,7 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import assert_same_columns, short_steps
+from helpers import assert_same_columns, doc_example, env_with_path, short_steps, user_package_site
 from services.cpu1_event.law import BUILTIN_LAWS, LawCommand, LawEvent, LawSetup, load_law
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
@@ -133,24 +131,14 @@ broken-import = {PACKAGE}.broken:Law
 
 def minimal_law_text() -> str:
     """The complete law of docs/laws.md's "A minimal law"."""
-    section = DOCS.read_text(encoding="utf-8").split("## A minimal law", 1)[1]
-    return re.search(r"```python\n(.*?)```", section, re.DOTALL)[1]
+    return doc_example(DOCS, "A minimal law")
 
 
 @pytest.fixture(scope="module")
 def user_site(tmp_path_factory) -> Path:
     """A folder with the user's package and its dist-info, as an install would leave them."""
-    site = tmp_path_factory.mktemp("site")
-    package = site / PACKAGE
-    package.mkdir()
-    (package / "__init__.py").write_text(minimal_law_text())
-    (package / "faulty.py").write_text(FAULTY)
-    (package / "broken.py").write_text("import math\n\nRATIO = 1 / 0\n")
-    dist = site / "valvebench_userlaw-1.0.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: valvebench-userlaw\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text(ENTRY_POINTS)
-    return site
+    modules = {"__init__": minimal_law_text(), "faulty": FAULTY, "broken": "import math\n\nRATIO = 1 / 0\n"}
+    return user_package_site(tmp_path_factory.mktemp("site"), PACKAGE, modules, ENTRY_POINTS)
 
 
 @pytest.fixture
@@ -158,11 +146,6 @@ def on_path(user_site: Path, monkeypatch) -> Path:
     """The user's package importable, and its entry points found, in this process."""
     monkeypatch.syspath_prepend(str(user_site))
     return user_site
-
-
-def _env(user_site: Path) -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(user_site), os.environ.get("PYTHONPATH"))
-                                                       if p))
 
 
 def _scenario_file(tmp_path: Path, extra: str = "") -> Path:
@@ -177,7 +160,7 @@ def _run(tmp_path: Path, user_site: Path, out: str, *args: str, scenario: Path |
     folder = tmp_path / out
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(scenario or _scenario_file(tmp_path)),
                            "--transport", transport, "--no-rrd", "--no-progress", "--out", str(folder), *args],
-                          capture_output=True, text=True, timeout=600, env=_env(user_site), cwd=tmp_path)
+                          capture_output=True, text=True, timeout=600, env=env_with_path(user_site), cwd=tmp_path)
     assert "Traceback" not in done.stderr + done.stdout, done.stderr
     return done, folder
 
@@ -305,7 +288,7 @@ def test_a_bad_law_in_a_scenario_is_refused_with_the_file_named_over_zenoh_too(t
 def test_the_cpu1_service_refuses_a_bad_law_before_it_connects(tmp_path, user_site):
     done = subprocess.run([sys.executable, "-m", "services.cpu1_event", "--mode", "lockstep", "--scenario",
                            str(_scenario_file(tmp_path)), "--law", f"{PACKAGE}.faulty:NoCommand"],
-                          capture_output=True, text=True, timeout=120, env=_env(user_site))
+                          capture_output=True, text=True, timeout=120, env=env_with_path(user_site))
     assert done.returncode == 2
     assert "Traceback" not in done.stderr and "is not a control law" in done.stderr
     assert "session" not in done.stderr  # it never opened its Zenoh session
@@ -313,7 +296,7 @@ def test_the_cpu1_service_refuses_a_bad_law_before_it_connects(tmp_path, user_si
 
 def test_laws_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with_a_broken_one(user_site):
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", "laws"], capture_output=True, text=True,
-                          timeout=120, env=_env(user_site))
+                          timeout=120, env=env_with_path(user_site))
     assert done.returncode == 0, done.stderr
     lines = {line.split()[0]: line for line in done.stdout.splitlines()}
     assert list(lines) == ["paper", "paper-raw", "broken-import", "flaky", "integral"]
@@ -325,7 +308,7 @@ def test_laws_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with
 def test_the_python_api_takes_a_law_and_refuses_a_bad_one(tmp_path, user_site, monkeypatch):
     import valvebench
 
-    monkeypatch.setenv("PYTHONPATH", _env(user_site)["PYTHONPATH"])
+    monkeypatch.setenv("PYTHONPATH", env_with_path(user_site)["PYTHONPATH"])
     result = valvebench.run(_scenario_file(tmp_path), law="integral", out=tmp_path / "api")
     assert result.report["law"] == "integral" and result.report["law_target"] == f"{PACKAGE}:IntegralLaw"
     with pytest.raises(ValueError, match="unknown law 'pid'"):
