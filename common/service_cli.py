@@ -205,7 +205,19 @@ def request_cpu_latency(latency_us: int | None, log: logging.Logger, device: str
     return fd
 
 
+def dump_stacks_on_sigusr1() -> None:
+    """``kill -USR1 PID`` writes the Python stack of every thread of this process to its stderr
+    (a service's log): how to see where a process that does not answer is waiting."""
+    import faulthandler
+
+    try:
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (AttributeError, ValueError, RuntimeError, OSError):  # no SIGUSR1 here, or stderr has no file
+        pass
+
+
 def setup_logging(level: str, service: str) -> logging.Logger:
+    dump_stacks_on_sigusr1()
     logging.basicConfig(level=getattr(logging, level), format=f"%(asctime)s {service} %(levelname)s %(message)s")
     return logging.getLogger(service)
 

@@ -17,7 +17,7 @@ import pytest
 
 from valvebench.zenoh_run import free_ports
 
-from helpers import alive, processes_with, wait_until
+from helpers import alive, processes_with, wait_or_dump, wait_until
 
 PYTHON = sys.executable
 SERVICE_MODULES = ("services.plant_bench", "services.cpu2_fast", "services.cpu1_event")
@@ -103,7 +103,8 @@ def test_a_zenoh_run_waiting_for_its_router_honours_a_signal_and_leaves_no_proce
         services = processes_with(f"run{proc.pid}n0")
         assert len(services) == 3
         proc.send_signal(how)
-        _, stderr = proc.communicate(timeout=60)
+        wait_or_dump(proc, 60)
+        stderr = proc.stderr.read()
         if how != signal.SIGKILL:
             assert proc.returncode == 130, stderr
             assert "interrupted" in stderr and "Traceback" not in stderr, stderr

@@ -27,6 +27,7 @@ from helpers import (
     children_of,
     short_scenario,
     started_by_this_session,
+    wait_or_dump,
     wait_until,
 )
 
@@ -198,7 +199,7 @@ def _closed(events: list) -> list[bool]:
 def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int) -> None:
     """Signal `valvebench up`: it exits 0 and every child it had is gone within 10 s."""
     up.send_signal(how)
-    assert up.wait(timeout=30) == 0
+    assert wait_or_dump(up, 30) == 0
     deadline = time.monotonic() + 10
     while alive(children) and time.monotonic() < deadline:
         time.sleep(0.1)

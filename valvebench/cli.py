@@ -88,6 +88,9 @@ def _writable_folder(folder: Path) -> None:
 @click.version_option(package_name="valvebench")
 def main() -> None:
     """valvebench: a software-in-the-loop bench for adaptive camless valve control."""
+    from common.service_cli import dump_stacks_on_sigusr1
+
+    dump_stacks_on_sigusr1()
 
 
 @main.command()
