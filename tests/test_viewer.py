@@ -462,12 +462,14 @@ def test_the_envelope_keeps_each_buckets_least_and_greatest_sample_in_order():
     ticks = np.concatenate([np.arange(37, 400), np.arange(460, 1003)])  # a gap, buckets cut at both ends
     values = rng.normal(size=(len(ticks), 3))
     values[100:160, 1] = np.nan  # part of a bucket, and a whole one, missing
+    values[:, 2] = np.round(values[:, 2])  # ties: the first of equal samples carries the row
     rows, out = envelope(ticks, values, 50)
     buckets = ticks // 50
     assert np.all(np.diff(rows) >= 0) and len(rows) == 2 * len(np.unique(buckets))
     for b, (first, second) in zip(np.unique(buckets), zip(range(0, len(rows), 2), range(1, len(rows), 2))):
         mine = np.flatnonzero(buckets == b)
-        assert set(rows[[first, second]]) <= set(mine)  # the rows sit at samples of their own bucket
+        # the rows sit at samples of their own bucket, a quarter and three quarters through it
+        assert list(rows[[first, second]]) == [mine[0] + len(mine) // 4, mine[0] + 3 * len(mine) // 4]
         for k in range(3):
             v = values[mine, k]
             if np.all(np.isnan(v)):

@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Protocol
 from urllib.parse import quote
 
+import numba
 import numpy as np
 
 from common.messages import Ack, EventCommand, EventEstimates, Frame, GroundTruth, Injection, SolenoidSchedule
@@ -528,28 +529,46 @@ def envelope(ticks: np.ndarray, values: np.ndarray, bucket_ticks: int) -> tuple[
     """
     if bucket_ticks <= 1 or len(ticks) == 0:
         return np.arange(len(ticks)), values
-    bucket = ticks // bucket_ticks
-    starts = np.flatnonzero(np.diff(bucket, prepend=bucket[0] - 1))
-    lengths = np.diff(np.append(starts, len(ticks)))
+    rows = np.empty(2 * len(ticks), dtype=np.int64)
+    out = np.empty((2 * len(ticks), values.shape[1]))
+    m = _envelope_kernel(np.ascontiguousarray(ticks, dtype=np.int64), np.ascontiguousarray(values, dtype=np.float64),
+                         int(bucket_ticks), rows, out)
+    return rows[:2 * m], out[:2 * m]
+
+
+@numba.njit(cache=True, nogil=True)
+def _envelope_kernel(ticks, values, bucket_ticks, rows, out):  # pragma: no cover - compiled
+    """`envelope` in one pass; fills ``rows`` and ``out`` and returns the number of buckets."""
     n, k = values.shape
-    index = np.arange(n)[:, None]
-    low = np.where(np.isnan(values), np.inf, values)
-    high = np.where(np.isnan(values), -np.inf, values)
-    low_min = np.minimum.reduceat(low, starts, axis=0)
-    high_max = np.maximum.reduceat(high, starts, axis=0)
-    owner = np.repeat(np.arange(len(starts)), lengths)
-    at_low = np.minimum.reduceat(np.where(low == low_min[owner], index, n), starts, axis=0)
-    at_high = np.minimum.reduceat(np.where(high == high_max[owner], index, n), starts, axis=0)
-    low_min = np.where(np.isinf(low_min), np.nan, low_min)
-    high_max = np.where(np.isinf(high_max), np.nan, high_max)
-    low_first = at_low <= at_high
-    out = np.empty((2 * len(starts), k))
-    out[0::2] = np.where(low_first, low_min, high_max)
-    out[1::2] = np.where(low_first, high_max, low_min)
-    rows = np.empty(2 * len(starts), dtype=np.int64)
-    rows[0::2] = starts + lengths // 4
-    rows[1::2] = starts + (3 * lengths) // 4
-    return rows, out
+    m = 0
+    i = 0
+    while i < n:
+        bucket = ticks[i] // bucket_ticks
+        j = i + 1
+        while j < n and ticks[j] // bucket_ticks == bucket:
+            j += 1
+        length = j - i
+        for c in range(k):
+            low, high = math.inf, -math.inf
+            at_low, at_high = i, i  # the first of the least and of the greatest (NaN is never either)
+            for r in range(i, j):
+                v = values[r, c]
+                if v < low:
+                    low, at_low = v, r
+                if v > high:
+                    high, at_high = v, r
+            if low == math.inf:
+                low = math.nan
+            if high == -math.inf:
+                high = math.nan
+            first, second = (low, high) if at_low <= at_high else (high, low)
+            out[2 * m, c] = first
+            out[2 * m + 1, c] = second
+        rows[2 * m] = i + length // 4
+        rows[2 * m + 1] = i + (3 * length) // 4
+        m += 1
+        i = j
+    return m
 
 
 KNOT_TOLERANCE = 1e-9
