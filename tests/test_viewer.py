@@ -30,6 +30,7 @@ from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, EST
                                       SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope,
                                       polyline_knots)
 from valvebench.viewer import _listening, find_rerun
+from valvebench.tracer_process import TracerProcess
 from valvebench.zenoh_run import free_ports
 from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
 from valvebench import viewer
@@ -338,6 +339,49 @@ def test_groups_follow_one_another_on_the_timelines(tmp_path):
     assert np.all(np.diff(t_ns) == TICK_NS), "the second group must follow the first, not overwrite it"
     assert rec.texts("operator/run") == ["run 1: group 0, seed 1", "run 2: group 1, seed 2"]
     assert sorted(rec.by_cycle("cpu2/estimates/lift")) == list(range(8))
+
+
+def _contents(path) -> dict[str, dict[str, list[str]]]:
+    """Everything a recording holds, by entity and column, in a comparable form: row ids and the
+    recording's start time (which differ between any two recordings) left out."""
+    out: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if "RowId" not in name and name != "RecordingInfo:start_time":
+                out[chunk.entity_path][name] += map(repr, batch.column(name).to_pylist())
+    return {entity: {name: sorted(values) for name, values in columns.items()} for entity, columns in out.items()}
+
+
+TWO_GROUPS = parse_scenario('name = "two-groups"\nrpm = 5000\ncycles = 40\n[identification]\ncycles = 20\n'
+                            '[statistics]\ngroups = 2\ncycles = 20\n', "<two-groups>")
+
+
+def test_a_recording_written_by_the_recorder_process_is_the_one_the_run_would_write(tmp_path):
+    here, there = tmp_path / "here.rrd", tmp_path / "there.rrd"
+    with RerunTracer("same", here) as tracer:
+        alone = run_inproc(TWO_GROUPS, frame_ticks=250, tracer=tracer)
+    with TracerProcess("same", RerunSinks(rrd_path=there)) as tracer:
+        beside = run_inproc(TWO_GROUPS, frame_ticks=250, tracer=tracer)
+    assert all(alone.cycles[name].tobytes() == beside.cycles[name].tobytes() for name in CYCLE_COLUMNS)
+    mine, its = _contents(here), _contents(there)
+    assert len(mine) > 50 and sum(len(v) for c in mine.values() for v in c.values()) > 10_000
+    assert mine == its
+
+
+def test_a_recorder_that_dies_or_cannot_write_fails_only_the_recording(tmp_path):
+    tracer = TracerProcess("dies", RerunSinks(rrd_path=tmp_path / "dies.rrd"))
+    tracer._process.kill()
+    result = run_inproc(TWO_GROUPS, frame_ticks=250, tracer=tracer)  # the run goes on
+    assert len(result.cycles["cycle"]) == 80
+    with pytest.raises(RuntimeError, match="recorder process"):
+        tracer.close()
+    nowhere = TracerProcess("nowhere", RerunSinks(rrd_path=tmp_path / "no-such-folder" / "x.rrd"))
+    run_inproc(TWO_GROUPS, frame_ticks=250, tracer=nowhere)
+    with pytest.raises((RuntimeError, OSError)) as failed:
+        nowhere.close()
+    assert "x.rrd" in str(failed.value) or "No such file" in str(failed.value), failed.value
+    assert nowhere._process.poll() is not None and tracer._process.poll() is not None  # no process is left
 
 
 def _frame(tick0: int, n: int) -> Frame:

@@ -159,6 +159,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _room_for_a_recording(out)
     message_log = None if log_path is None else _open_message_log(
         log_path, sc, {"transport": transport, "frame_ticks": frame_ticks or INPROC_FRAME_TICKS})
+    tracer = None
+    if transport == "inproc" and record:  # its process starts while the kernels load
+        from valvebench.rerun_adapter import RerunSinks
+        from valvebench.tracer_process import TracerProcess
+
+        tracer = TracerProcess(sc.name, RerunSinks(rrd_path=out / "recording.rrd", rrd_full_rate=rrd_full_rate))
     t0 = time.perf_counter()
     if transport == "inproc":
         warm_up()
@@ -182,12 +188,6 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
             checkpoint_failed.append(exc)
 
     from valvebench.rerun_adapter import NULL_TRACER
-
-    tracer = None
-    if transport == "inproc" and record:
-        from valvebench.rerun_adapter import RerunSinks, RerunTracer
-
-        tracer = RerunTracer(sc.name, RerunSinks(rrd_path=out / "recording.rrd", rrd_full_rate=rrd_full_rate))
 
     def execute(on_cycle=None):
         if transport == "inproc":

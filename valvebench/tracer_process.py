@@ -1,0 +1,184 @@
+"""A batch run's recording, written by a child process on the machine's other core.
+
+`RerunTracer` does real work per message (a compact file's polyline knots and envelopes,
+Arrow columns, the SDK's encoding): in the main job it cost as much as the simulation itself,
+on the same core. `TracerProcess` is a `Tracer` that hands every message, pickled, down a
+pipe to ``python -m valvebench.tracer_process``, which feeds them in the same order to a
+`RerunTracer`: the recording is the one the run would have written itself, and the run goes
+on while it is written.
+
+- **Bounded**: the pipe holds about a megabyte; a recorder that falls behind makes the run
+  wait at its next message, so memory stays bounded.
+- **Failures are the recorder's own**: a file that cannot be written, or a recorder that dies,
+  is reported by `close` (``RuntimeError``/``OSError``, as `RerunTracer.close` reports them);
+  the run itself never fails for it.
+- **Signals**: the recorder ignores SIGINT (a Ctrl-C reaches the whole process group, and the
+  run then closes the recording itself) and gets SIGTERM when the run's process dies, as the
+  services do.
+"""
+
+from __future__ import annotations
+
+import pickle
+import signal
+import subprocess
+import sys
+from typing import BinaryIO
+
+from valvebench.rerun_adapter import RerunSinks
+
+PIPE_BYTES = 1 << 20
+"""The pipe to the recorder is grown to this (Linux allows 1 MiB by default): ten frames of 100 ms."""
+BATCH_MESSAGES = 32
+"""Messages pickled together: one message's own pickle and write cost more than its share of a batch."""
+CLOSE_TIMEOUT_S = 600.0
+"""How long `close` waits for the recorder to write what it was sent and finish the file."""
+
+
+class TracerProcess:
+    """A `valvebench.rerun_adapter.Tracer` whose `RerunTracer` runs in a child process.
+
+    Parameters
+    ----------
+    recording_name : str
+        As for `RerunTracer`.
+    sinks : RerunSinks
+        As for `RerunTracer` (a file; a live viewer works too).
+    """
+
+    def __init__(self, recording_name: str, sinks: RerunSinks) -> None:
+        from valvebench.zenoh_run import die_with_parent
+
+        self._batch: list[tuple] = []
+        self._failure: str | None = None
+        self._closed = False
+        self._process = subprocess.Popen([sys.executable, "-m", "valvebench.tracer_process"],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         preexec_fn=die_with_parent())
+        _grow(self._process.stdin)
+        self._send(("open", recording_name, sinks))
+
+    def on_message(self, topic_name: str, msg: object) -> None:
+        self._batch.append(("message", topic_name, msg))
+        if len(self._batch) >= BATCH_MESSAGES:
+            self._flush()
+
+    def begin_run(self, label: str) -> None:
+        self._batch.append(("begin_run", label))
+        self._flush()
+
+    def close(self) -> None:
+        """Wait until the recorder has written everything and closed the file; raise as
+        `RerunTracer.close` would if it could not (or if the recorder died)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._batch.append(("close",))
+        self._flush()
+        try:
+            self._process.stdin.close()
+        except OSError:
+            pass
+        try:
+            reply = pickle.load(self._process.stdout)
+        except (EOFError, pickle.UnpicklingError, OSError):
+            reply = None
+        try:
+            code = self._process.wait(timeout=CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            code = self._process.wait()
+        if reply is None or reply[0] != "closed":
+            failure = reply[1:] if reply is not None and reply[0] == "failed" else None
+            if failure is None:
+                raise RuntimeError(self._failure or f"the recorder process exited (code {code}) before it "
+                                                    "closed the recording")
+            kind, text = failure
+            raise (OSError if kind == "OSError" else RuntimeError)(text)
+
+    def __enter__(self) -> TracerProcess:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _flush(self) -> None:
+        if self._batch:
+            batch, self._batch = self._batch, []
+            self._send(("batch", batch))
+
+    def _send(self, item: tuple) -> None:
+        if self._failure is not None:
+            return
+        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        # a Ctrl-C (or SIGTERM) in the middle of a write would leave half an item in the pipe, and
+        # the recorder could not read the close that follows: the signals wait until it is written
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+        try:
+            self._process.stdin.write(data)
+            self._process.stdin.flush()
+        except OSError as exc:  # the recorder died: the run goes on, close() says so
+            self._failure = f"the recorder process stopped reading ({exc.strerror or exc})"
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
+
+
+_HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _grow(pipe: BinaryIO) -> None:
+    """Make the pipe hold `PIPE_BYTES` (where the system allows it)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(pipe.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (ImportError, OSError):
+        pass
+
+
+def serve(source: BinaryIO, reply: BinaryIO) -> int:
+    """The recorder's loop: build the `RerunTracer`, feed it every message in order, close it
+    when told (or when the run's end of the pipe closes) and reply how that went."""
+    from valvebench.rerun_adapter import RerunTracer
+
+    tracer = None
+    outcome: tuple = ("closed",)
+    try:
+        while True:
+            try:
+                item = pickle.load(source)
+            except EOFError:  # the run ended without a close (it was killed): finish what came
+                break
+            if item[0] == "open":
+                tracer = RerunTracer(item[1], item[2])
+                continue
+            for entry in item[1]:
+                if entry[0] == "message":
+                    tracer.on_message(entry[1], entry[2])
+                elif entry[0] == "begin_run":
+                    tracer.begin_run(entry[1])
+            if item[1] and item[1][-1][0] == "close":
+                break
+        if tracer is not None:
+            tracer.close()
+    except (OSError, RuntimeError, ValueError) as exc:  # the recording's own failures
+        outcome = ("failed", "OSError" if isinstance(exc, OSError) else "RuntimeError", str(exc))
+    except Exception as exc:  # noqa: BLE001 - a defect: its traceback goes to the run's stderr
+        import traceback
+
+        traceback.print_exc()
+        outcome = ("failed", "RuntimeError", f"the recorder failed: {type(exc).__name__}: {exc}")
+    pickle.dump(outcome, reply)
+    reply.flush()
+    return 0 if outcome[0] == "closed" else 1
+
+
+def main() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run closes the recording on Ctrl-C
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # whatever the SDK prints goes to the run's stderr, not into the reply
+    sys.exit(serve(stdin, stdout))
+
+
+if __name__ == "__main__":
+    main()
