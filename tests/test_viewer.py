@@ -384,6 +384,36 @@ def test_a_recorder_that_dies_or_cannot_write_fails_only_the_recording(tmp_path)
     assert nowhere._process.poll() is not None and tracer._process.poll() is not None  # no process is left
 
 
+def test_the_run_queues_a_bounded_backlog_ahead_of_a_stalled_recorder(tmp_path, monkeypatch):
+    import valvebench.tracer_process as tracer_process
+
+    monkeypatch.setattr(tracer_process, "BACKLOG_BYTES", 4 << 20)
+    tracer = TracerProcess("stalled", RerunSinks(rrd_path=tmp_path / "stalled.rrd"))
+    tracer._process.send_signal(signal.SIGSTOP)  # the recorder takes nothing more
+    sent = {"frames": 0}
+
+    def feed() -> None:
+        for k in range(400):  # 40 MB of frames
+            tracer.on_message("frame", _frame(k * 2500, 2500))
+            sent["frames"] += 1
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and tracer.backlog_bytes < 4 << 20:
+        time.sleep(0.05)
+    before = sent["frames"]
+    feeder.join(1.0)
+    assert feeder.is_alive() and sent["frames"] == before  # the run waits ...
+    assert 4 << 20 < tracer.backlog_bytes < (4 << 20) + (1 << 20)  # ... with at most the bound (and a frame) queued
+    tracer._process.send_signal(signal.SIGCONT)
+    feeder.join(120)
+    assert not feeder.is_alive() and sent["frames"] == 400
+    tracer.close()
+    assert sum(1 for chunk in RrdReader(str(tmp_path / "stalled.rrd")).stream().to_chunks()
+               if chunk.entity_path == "/plant/frame/lift") > 0
+
+
 def _frame(tick0: int, n: int) -> Frame:
     crank = np.arange(tick0, tick0 + n) * 0.288
     return Frame(header=Header(seq=1 + tick0 // n, t_ns=(tick0 + n) * TICK_NS, sample_t_ns=tick0 * TICK_NS,

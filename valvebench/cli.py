@@ -552,7 +552,11 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     def on_term(signum, frame) -> None:  # noqa: ARG001
         stopping["now"] = True
 
+    # Ctrl-C too only asks the loop to stop: a KeyboardInterrupt raised wherever the main thread
+    # happens to be (inside the bus's receiving code) could leave a lock held that the Zenoh
+    # callbacks need, and closing the session then waits for them for ever
     signal_mod.signal(signal_mod.SIGTERM, on_term)
+    signal_mod.signal(signal_mod.SIGINT, on_term)
     # with --log the plant waits for the viewer bridge: the log holds the run from its first frame
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement,

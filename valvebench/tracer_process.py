@@ -7,8 +7,9 @@ pipe to ``python -m valvebench.tracer_process``, which feeds them in the same or
 `RerunTracer`: the recording is the one the run would have written itself, and the run goes
 on while it is written.
 
-- **Bounded**: the pipe holds about a megabyte; a recorder that falls behind makes the run
-  wait at its next message, so memory stays bounded.
+- **Bounded**: the run writes to the pipe as it takes the bytes, without waiting, and queues up
+  to `BACKLOG_BYTES` ahead of the recorder (which starts about a second later than the run); it
+  waits beyond.
 - **Failures are the recorder's own**: a file that cannot be written, or a recorder that dies,
   is reported by `close` (``RuntimeError``/``OSError``, as `RerunTracer.close` reports them);
   the run itself never fails for it.
@@ -19,6 +20,8 @@ on while it is written.
 
 from __future__ import annotations
 
+import collections
+import os
 import pickle
 import signal
 import subprocess
@@ -30,7 +33,12 @@ from valvebench.rerun_adapter import RerunSinks
 PIPE_BYTES = 1 << 20
 """The pipe to the recorder is grown to this (Linux allows 1 MiB by default): ten frames of 100 ms."""
 BATCH_MESSAGES = 32
-"""Messages pickled together: one message's own pickle and write cost more than its share of a batch."""
+"""Per-event messages pickled together (their own pickle and write cost more than their share of a
+batch); a frame is sent at once, with those before it."""
+BACKLOG_BYTES = 256 << 20
+"""Pickled messages the run may queue ahead of the recorder before it waits: the recorder takes
+about a second to start (Rerun's import, the kernels' load), the main job makes some 85 MB of
+frames a second, and the recorder catches up while the report and plots are written."""
 CLOSE_TIMEOUT_S = 600.0
 """How long `close` waits for the recorder to write what it was sent and finish the file."""
 
@@ -47,7 +55,7 @@ class TracerProcess:
     """
 
     def __init__(self, recording_name: str, sinks: RerunSinks) -> None:
-        from valvebench.zenoh_run import die_with_parent
+        from common.processes import die_with_parent
 
         self._batch: list[tuple] = []
         self._failure: str | None = None
@@ -56,16 +64,29 @@ class TracerProcess:
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          preexec_fn=die_with_parent())
         _grow(self._process.stdin)
+        self._fd = self._process.stdin.fileno()
+        os.set_blocking(self._fd, False)
+        # written from this thread as the pipe takes it (a writer thread fought the run for the
+        # GIL at every write and cost it a third of its speed)
+        self._backlog: collections.deque[memoryview] = collections.deque()
+        self._backlog_bytes = 0
         self._send(("open", recording_name, sinks))
 
     def on_message(self, topic_name: str, msg: object) -> None:
         self._batch.append(("message", topic_name, msg))
-        if len(self._batch) >= BATCH_MESSAGES:
+        # a frame goes at once: held back in a batch, ten frames and their 0.7 MB pickle kept the
+        # plant from reusing hot memory, and it ran at half speed
+        if len(self._batch) >= BATCH_MESSAGES or topic_name == "frame":
             self._flush()
 
     def begin_run(self, label: str) -> None:
         self._batch.append(("begin_run", label))
         self._flush()
+
+    @property
+    def backlog_bytes(self) -> int:
+        """Bytes sent and not yet taken by the recorder's pipe."""
+        return self._backlog_bytes
 
     def close(self) -> None:
         """Wait until the recorder has written everything and closed the file; raise as
@@ -75,6 +96,7 @@ class TracerProcess:
         self._closed = True
         self._batch.append(("close",))
         self._flush()
+        self._pump(until_bytes=0, timeout_s=CLOSE_TIMEOUT_S)
         try:
             self._process.stdin.close()
         except OSError:
@@ -108,22 +130,47 @@ class TracerProcess:
             self._send(("batch", batch))
 
     def _send(self, item: tuple) -> None:
+        """Queue ``item`` for the recorder and write what the pipe takes now; wait only while more
+        than `BACKLOG_BYTES` are queued."""
         if self._failure is not None:
-            return
-        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
-        # a Ctrl-C (or SIGTERM) in the middle of a write would leave half an item in the pipe, and
-        # the recorder could not read the close that follows: the signals wait until it is written
-        held = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
-        try:
-            self._process.stdin.write(data)
-            self._process.stdin.flush()
-        except OSError as exc:  # the recorder died: the run goes on, close() says so
-            self._failure = f"the recorder process stopped reading ({exc.strerror or exc})"
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, held)
+            return  # the recorder is gone: the run goes on, close() says so
+        data = memoryview(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL))
+        self._backlog.append(data)
+        self._backlog_bytes += len(data)
+        self._pump(until_bytes=BACKLOG_BYTES)
 
+    def _pump(self, until_bytes: int, timeout_s: float | None = None) -> None:
+        """Write queued bytes while the pipe takes them; then, while more than ``until_bytes`` are
+        left, wait for the pipe (at most ``timeout_s``, then the recorder counts as stuck)."""
+        import select
+        import time
 
-_HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while self._backlog and self._failure is None:
+            head = self._backlog[0]
+            try:
+                written = os.write(self._fd, head)
+            except BlockingIOError:
+                if self._backlog_bytes <= until_bytes:
+                    return
+                wait = None if deadline is None else deadline - time.monotonic()
+                if wait is not None and wait <= 0:
+                    self._failure = "the recorder process stopped reading"
+                    self._process.kill()
+                    break
+                select.select([], [self._fd], [], wait)
+                continue
+            except OSError as exc:
+                self._failure = f"the recorder process stopped reading ({exc.strerror or exc})"
+                break
+            self._backlog_bytes -= written
+            if written == len(head):
+                self._backlog.popleft()
+            else:
+                self._backlog[0] = head[written:]
+        if self._failure is not None:
+            self._backlog.clear()
+            self._backlog_bytes = 0
 
 
 def _grow(pipe: BinaryIO) -> None:

@@ -144,7 +144,7 @@ class LiveViewer:
 
     def start(self, timeout_s: float = VIEWER_START_S) -> None:
         """Start the viewer and wait until it listens; ViewerError if it cannot."""
-        from valvebench.zenoh_run import die_with_parent
+        from common.processes import die_with_parent
 
         args = self.command(find_rerun())
         out = open(self.log_path, "ab") if self.log_path else None

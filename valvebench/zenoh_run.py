@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.scenario import Scenario
+from common.processes import die_with_parent
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
 from valvebench.runner import CHECKPOINT_EVERY_S, Checkpoints, CycleLog, RunResult, merge_columns
 
@@ -215,30 +216,6 @@ def sweep_socket_dirs(root: str | None = None) -> list[str]:
             shutil.rmtree(os.path.join(root, name), ignore_errors=True)
             removed.append(name)
     return removed
-
-
-def die_with_parent():
-    """A ``preexec_fn``: the child gets SIGTERM when this process dies, so no service is orphaned.
-
-    The services stop on SIGTERM at every stage, start-up included
-    (``common.service_cli``: a client still waiting for its router used to miss it,
-    blocked in ``zenoh.open``, and outlived a killed runner). A parent that died
-    before the request was made is noticed too.
-    """
-    import ctypes
-
-    parent = os.getpid()
-    try:  # looked up here: between fork and exec the child only calls it (no dlopen, whose lock
-        prctl = ctypes.CDLL(None, use_errno=True).prctl  # another thread may have held at the fork)
-    except (OSError, AttributeError):
-        return None
-
-    def in_child() -> None:
-        prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # gone already: the request came too late to fire
-            os._exit(1)
-
-    return in_child
 
 
 def realtime_cores(placement: str, allowed: set[int]) -> dict[str, int]:
