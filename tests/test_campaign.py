@@ -103,6 +103,41 @@ def test_a_split_statistics_run_reports_what_valvebench_run_reports(tmp_path: Pa
     assert wall_clock_free(from_campaign) == wall_clock_free(from_run)
 
 
+def test_each_law_and_estimator_is_an_axis_and_each_run_is_what_valvebench_run_makes(tmp_path: Path) -> None:
+    """Two laws × two estimators × two seeds: eight runs, four variants, each run the report of
+    `valvebench run --law L --estimator E --seed S`."""
+    out = tmp_path / "campaign"
+    result = cli("campaign", "paper-cl-5000", "--seeds", "1:2", "--cycles", "110", "--law", "paper", "--law",
+                 "paper-raw", "--estimator", "paper", "--estimator", "fast", "--out", str(out), "--no-progress",
+                 "--no-plots")
+    assert result.returncode in (0, 1), result.stdout + result.stderr
+    summary = json.loads((out / "campaign.json").read_text())
+    variants = sorted(variant["name"] for variant in summary["variants"])
+    assert variants == [f"paper-cl-5000 cycles=110 estimator={e} law={law}" for e in ("fast", "paper")
+                        for law in ("paper", "paper-raw")]
+    runs = sorted(folder.name for folder in (out / "runs").iterdir())
+    assert len(runs) == 8
+    alone = tmp_path / "alone"
+    assert cli("run", "paper-cl-5000", "--seed", "2", "--cycles", "110", "--law", "paper-raw", "--estimator", "fast",
+               "--out", str(alone), "--no-progress", "--no-rrd").returncode in (0, 1)
+    folder = out / "runs" / "paper-cl-5000_cycles=110_estimator=fast_law=paper-raw-s2"
+    assert wall_clock_free(json.loads((folder / "report.json").read_text())) == \
+        wall_clock_free(json.loads((alone / "report.json").read_text()))
+    # the axes differ: the raw delays and the fast estimator are not the paper's runs
+    reports = {name: json.loads((out / "runs" / name / "report.json").read_text()) for name in runs}
+    assert len({json.dumps(r["groups"], sort_keys=True) for r in reports.values()}) == 8
+
+
+def test_an_axis_value_given_twice_or_a_law_that_does_not_load_is_bad_input(tmp_path: Path) -> None:
+    for args, message in ((["--law", "paper", "--law", "paper"], "law 'paper' is given twice"),
+                          (["--law", "no_such_module_xyz:Law"], "--law: law 'no_such_module_xyz:Law': cannot import module")):
+        out = tmp_path / "never"
+        result = cli("campaign", "paper-cl-5000", *args, "--out", str(out), "--no-progress")
+        assert result.returncode == 2, result.stdout + result.stderr
+        assert message in result.stderr and "Traceback" not in result.stderr
+        assert not out.exists()
+
+
 def test_groups_run_apart_and_merged_in_order_are_the_run_in_process_bit_for_bit() -> None:
     scenario = load_scenario("paper-ol-5000").with_overrides(seed=3, cycles=80)
     entries = plan([scenario], [3])

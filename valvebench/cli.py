@@ -355,6 +355,10 @@ def _print_outcome(rep: dict, out: Path, report_written: bool = True) -> None:
               help="Seeds of every scenario: 7, 1:20 (20 included), 1:96:5 (step 5) or a comma list of those "
                    "(default: each scenario's own seed).")
 @click.option("--cycles", type=click.IntRange(min=1), default=None, help="Shorten every run to this many cycles per group.")
+@click.option("--law", "laws", multiple=True, metavar="NAME",
+              help="CPU1's control law (as `run --law`); given several times, every run is made with each.")
+@click.option("--estimator", "estimators", multiple=True, metavar="NAME",
+              help="CPU2's estimator (as `run --estimator`); given several times, every run is made with each.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/campaign"),
               show_default=True, help="Output folder: campaign.json, summary.md, spread plots, runs/*/report.json.")
 @click.option("--workers", type=click.IntRange(1, 1024), default=None,
@@ -367,9 +371,9 @@ def _print_outcome(rep: dict, out: Path, report_written: bool = True) -> None:
 @click.option("--plots/--no-plots", default=True, show_default=True, help="Draw spread-*.png.")
 @click.option("--json", "as_json", is_flag=True, help="Print campaign.json instead of the summary's headline.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, out_dir: Path, workers: int | None,
-             scheduler: str | None, dask_local: int | None, retries: int | None, plots: bool, as_json: bool,
-             progress: bool) -> None:
+def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, laws: tuple[str, ...],
+             estimators: tuple[str, ...], out_dir: Path, workers: int | None, scheduler: str | None,
+             dask_local: int | None, retries: int | None, plots: bool, as_json: bool, progress: bool) -> None:
     """Run SCENARIOS (built-in names or TOML files) at many seeds, in process on every core or on a
     Dask cluster, and aggregate: per figure its spread over the seeds, the expectations' pass rates.
 
@@ -392,11 +396,16 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
         _fail_input(f"--seeds {exc}")
     try:
         loaded = [load_scenario(name) for name in scenarios]
-        entries = campaign_mod.plan(loaded, seed_list, {"cycles": cycles})
+        entries = campaign_mod.plan(loaded, seed_list, {"cycles": cycles, "law": laws, "estimator": estimators})
     except ValueError as exc:  # a ScenarioError too
         _fail_input(str(exc))
-    for sc in loaded:
-        _check_plugins(sc)
+    checked = set()
+    for entry in entries:  # each scenario with each law and estimator, once
+        key = (entry.original.source, entry.options)
+        if key not in checked:
+            checked.add(key)
+            chosen = dict(entry.options)
+            _check_plugins(entry.scenario, chosen.get("law"), chosen.get("estimator"))
     created = [folder for folder in (out_dir, *out_dir.parents) if not folder.exists()]
     try:
         out_dir.mkdir(parents=True, exist_ok=True)

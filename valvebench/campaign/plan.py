@@ -1,15 +1,17 @@
 """What a campaign runs: entries (scenario, seed, options) and the tasks they split into.
 
 An entry is one run as ``valvebench run`` makes it in process. Its options are the
-named choices beside the scenario and the seed that make a run differ: today
-``cycles`` (``--cycles``: each group shortened); the control-law axis will be one more
-(`ENTRY_OPTIONS`), handed by `valvebench.campaign.execute.run_task` to the runner.
+named choices beside the scenario and the seed that make a run differ (`ENTRY_OPTIONS`):
+``cycles`` (``--cycles``: each group shortened), ``law`` and ``estimator`` (``--law``,
+``--estimator``: CPU1's control law and CPU2's estimator by name, each an axis of the
+campaign when several are given), applied to the scenario the runner gets.
 A task is one group of an entry (`valvebench.runner.run_group`): a statistics
 scenario's groups run on as many workers as there are.
 """
 
 from __future__ import annotations
 
+import itertools
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,8 +20,10 @@ from typing import Any
 from common.scenario import Scenario, expectations_not_checked
 from valvebench.runner import group_count
 
-ENTRY_OPTIONS = ("cycles",)
+ENTRY_OPTIONS = ("cycles", "estimator", "law")
 """Options an entry may carry; a campaign's aggregate keeps runs of different options apart."""
+AXES = ("estimator", "law")
+"""Options that may be given several values: the campaign runs every combination."""
 
 MAX_RUNS = 10_000
 """Runs (entries) a campaign may have."""
@@ -125,14 +129,17 @@ def plan(scenarios: Sequence[Scenario], seeds: Sequence[int] | None = None,
          options: Mapping[str, Any] | None = None) -> list[Entry]:
     """Every scenario at every seed (each at its own seed if ``seeds`` is None), with ``options``.
 
+    An option of `AXES` may be a sequence of values: every scenario and seed then runs with
+    each of them (every combination, where both axes have several).
+
     Raises
     ------
     ValueError
-        On an unknown option, a scenario given twice, or more than `MAX_RUNS` runs.
+        On an unknown option, a scenario or an axis value given twice, or more than `MAX_RUNS` runs.
     ScenarioError
         If an option does not fit a scenario (``cycles`` too short for its statistics).
     """
-    options = {name: value for name, value in (options or {}).items() if value is not None}
+    options = {name: value for name, value in (options or {}).items() if value not in (None, (), [])}
     unknown = sorted(set(options) - set(ENTRY_OPTIONS))
     if unknown:
         raise ValueError(f"unknown campaign option {unknown[0]!r} (known: {', '.join(ENTRY_OPTIONS)})")
@@ -141,14 +148,23 @@ def plan(scenarios: Sequence[Scenario], seeds: Sequence[int] | None = None,
     if twice is not None:
         named = twice.name if twice.source.startswith("<builtin:") else twice.source
         raise ValueError(f"scenario {named} is given twice")
-    n_runs = len(scenarios) * (len(seeds) if seeds is not None else 1)
+    axes: dict[str, tuple[Any, ...]] = {}
+    for name, value in options.items():
+        values = tuple(value) if name in AXES and not isinstance(value, str) else (value,)
+        again = next((v for v in values if values.count(v) > 1), None)
+        if again is not None:
+            raise ValueError(f"{name} {again!r} is given twice")
+        axes[name] = values
+    combinations = [dict(zip(axes, chosen)) for chosen in itertools.product(*axes.values())]
+    n_runs = len(scenarios) * (len(seeds) if seeds is not None else 1) * len(combinations)
     if n_runs > MAX_RUNS:
         raise ValueError(f"the campaign has {n_runs} runs; at most {MAX_RUNS}")
-    pairs = tuple(sorted(options.items()))
     entries = []
     for scenario in scenarios:
-        for seed in (seeds if seeds is not None else [scenario.seed]):
-            entries.append(Entry(scenario, scenario.with_overrides(seed=seed, cycles=options.get("cycles")), pairs))
+        for chosen in combinations:
+            pairs = tuple(sorted(chosen.items()))
+            for seed in (seeds if seeds is not None else [scenario.seed]):
+                entries.append(Entry(scenario, scenario.with_overrides(seed=seed, **chosen), pairs))
     return entries
 
 
