@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -16,6 +17,8 @@ from common.params import ActuatorParams, Interlocks
 from common.timebase import CRANK_RESOLUTION_DEG, TICK_S
 from services.cpu1_event import control
 from services.cpu1_event.core import Cpu1Config, Cpu1Core, Reference
+from services.cpu1_event.law import LoadedLaw
+from services.cpu1_event.paper import PaperLaw
 from services.cpu2_fast.mras import ZETA_START
 
 NOMINAL = ActuatorParams().nominal()
@@ -579,3 +582,38 @@ def test_closing_the_loop_on_an_invalid_event_keeps_the_integrator_empty():
     first = core.on_estimates(_estimates(59, valid=False, lift_m=math.nan, lag_s=cmd.lag_s))
     assert first.closed_loop and first.lag_i_s == 0.0
     assert first.lag_s == pytest.approx(first.lag_ff_s, abs=0.5 * TICK_S)
+
+
+class _SlowLaw(PaperLaw):
+    """The paper's law, 5 ms late with every command (a law too slow for a realtime bench)."""
+
+    def command(self, event):
+        time.sleep(5e-3)
+        return super().command(event)
+
+
+def test_a_decision_over_cpu1s_budget_is_counted_and_the_first_logged_with_the_laws_name(caplog, monkeypatch):
+    """5 ms of sleep is over the 2 ms budget however loaded the machine; under a budget of 10 s
+    (no wall-clock bound on the paper's law here) nothing is counted."""
+    import logging
+
+    from common.bus import LocalNetwork
+    from common.clock import MonotonicClock
+    from common.stats import LoopStats
+    from services.cpu1_event import shell
+
+    bus = LocalNetwork().bus("t", "cpu1")
+    for budget_s, slow in ((shell.DECISION_BUDGET_S, 4), (10.0, 0)):
+        monkeypatch.setattr(shell, "DECISION_BUDGET_S", budget_s)
+        core = _core(law=LoadedLaw("slow", "tests.test_cpu1:_SlowLaw", _SlowLaw))
+        stats = LoopStats("cpu1")
+        handlers = shell._Handlers(bus, MonotonicClock(), core, stats, started=True)
+        with caplog.at_level(logging.WARNING, logger="cpu1"):
+            caplog.clear()
+            for cycle in range(60, 64):
+                handlers.on_estimates(_estimates(cycle))
+        assert stats.counters.get("slow_decisions", 0) == slow
+        warned = [r.getMessage() for r in caplog.records if "over CPU1's budget" in r.getMessage()]
+        assert len(warned) == (1 if slow else 0)
+        if slow:
+            assert "'slow' (tests.test_cpu1:_SlowLaw)" in warned[0] and "cycle 61" in warned[0]

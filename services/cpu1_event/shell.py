@@ -27,6 +27,11 @@ from services.cpu1_event.core import Cpu1Core
 
 log = logging.getLogger("cpu1")
 START_REPEAT_S = 0.25
+DECISION_BUDGET_S = 2e-3
+"""Wall time CPU1 may take from an event's estimates to its command (the control law's call
+included): a third of the least time to spare a realtime bench left at 5000 r/min (6.4 ms). A
+decision that takes longer is counted (``slow_decisions``) and the first one logged with the law's
+name: on a realtime bench a law that is too slow for it makes deadline misses."""
 
 
 def subscriptions() -> tuple[str, ...]:
@@ -66,7 +71,15 @@ class _Handlers:
             cmd = core.on_estimates(msg)
             cmd.header.wall_ns = clock.wall_ns()  # CPU2 measures the link from here
             self.bus.publish("command", cmd)
-            stats.latency("event_exec", (clock.now_ns() - t0) * 1e-9)
+            took_s = (clock.now_ns() - t0) * 1e-9
+            stats.latency("event_exec", took_s)
+            if took_s > DECISION_BUDGET_S:
+                if not stats.counters.get("slow_decisions"):
+                    log.warning("the command for cycle %d took %.1f ms, over CPU1's budget of %.1f ms: the control "
+                                "law %r (%s) may be too slow for a realtime bench; later ones are counted in "
+                                "slow_decisions", cmd.cycle, took_s * 1e3, DECISION_BUDGET_S * 1e3, core.law.name,
+                                core.law.target)
+                stats.count("slow_decisions")
             stats.count("events")
             stats.count("invalid_events", 0 if msg.valid else 1)
             stats.count("timing_saturated", 1 if cmd.timing_saturated else 0)
