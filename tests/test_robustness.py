@@ -114,6 +114,30 @@ def test_a_zenoh_run_waiting_for_its_router_honours_a_signal_and_leaves_no_proce
             proc.kill()
 
 
+def _sigint_ignored() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def test_a_run_started_with_sigint_ignored_still_stops_on_it(tmp_path: Path) -> None:
+    """A background job of a script starts with SIGINT ignored, and Python then leaves it so:
+    `kill -INT` (or a CI's Ctrl-C) did nothing to a run, and the router-wait test above hung."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([PYTHON, "-m", "valvebench.cli", "run", "paper-steps-1200", "--transport", "zenoh",
+                             "--router", unused_endpoint(), "--connect-timeout", "600", "--no-rrd", "--no-progress",
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_ignored)
+    try:
+        assert wait_until(lambda: logs_say(out, ("plant", "cpu2", "cpu1"), "connecting to"), 90)
+        services = processes_with(f"run{proc.pid}n0")
+        proc.send_signal(signal.SIGINT)
+        assert wait_or_dump(proc, 60) == 130
+        assert "interrupted" in proc.stderr.read()
+        assert gone(services), "services outlived their runner"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT, "burst"])
 def test_services_waiting_for_their_router_stop_on_a_signal(tmp_path: Path, how: int | str) -> None:
     router = unused_endpoint()

@@ -133,7 +133,10 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         raise KeyboardInterrupt
 
     # SIGTERM ends the run like Ctrl-C, at any stage: the recording is closed, the last checkpoint stays
+    # SIGINT explicitly too: started with it ignored (a background job of a script), Python would
+    # not turn it into KeyboardInterrupt, and Ctrl-C or `kill -INT` would not stop the run
     signal_mod.signal(signal_mod.SIGTERM, interrupt)
+    signal_mod.signal(signal_mod.SIGINT, interrupt)
     try:
         original = load_scenario(scenario)
         sc = original.with_overrides(seed=seed, cycles=cycles, law=law, estimator=estimator)
@@ -424,6 +427,7 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
         raise KeyboardInterrupt
 
     signal_mod.signal(signal_mod.SIGTERM, interrupt)  # like Ctrl-C: the runs done so far are aggregated
+    signal_mod.signal(signal_mod.SIGINT, interrupt)  # Ctrl-C itself, even when started with it ignored
     n_tasks = len(campaign_mod.tasks_of(entries))
     label = f"campaign, {len(entries)} runs" + (f" ({n_tasks} groups)" if n_tasks != len(entries) else "")
     try:
