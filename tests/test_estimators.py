@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -25,6 +26,7 @@ from helpers import (assert_same_columns, closed_loop_9mm, doc_example, env_with
 from services.cpu2_fast.estimator import (BUILTIN_ESTIMATORS, EstimatorSetup, EstimatorWindow, ZetaEstimate,
                                           load_estimator)
 from services.cpu2_fast.mras import ZETA_START
+from services.cpu2_fast.paper import PaperEstimator
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
 
@@ -382,3 +384,55 @@ def test_the_interface_is_documented():
         assert not missing, (record.__name__, missing)
     for name in BUILTIN_ESTIMATORS:
         assert f"### `{name}`" in text
+
+
+class _SlowEstimator(PaperEstimator):
+    """The paper's estimator, 5 ms late with every opening window (too slow for a realtime bench)."""
+
+    def opening(self, window):
+        time.sleep(5e-3)
+        return super().opening(window)
+
+
+def test_frames_over_cpu2s_budget_are_counted_and_the_first_logged_with_the_estimators_name(caplog):
+    """CPU2's shell, fed a real plant's frames in lockstep with CPU1: with a 5 ms estimator the
+    frame that ends each event's opening window is over the 2 ms budget, however loaded the machine."""
+    import logging
+
+    from common.bus import LocalNetwork
+    from common.clock import MonotonicClock
+    from common.params import ActuatorParams
+    from common.stats import LoopStats
+    from services.cpu1_event.core import cpu1_from_scenario
+    from services.cpu2_fast import shell
+    from services.cpu2_fast.core import Cpu2Config, Cpu2Core
+    from services.cpu2_fast.estimator import LoadedEstimator
+    from services.plant_bench.core import plant_from_scenario
+
+    scenario = parse_scenario(short_steps(5000), "<short>")
+    nominal = ActuatorParams().nominal()
+    slow = LoadedEstimator("slow", "tests.test_estimators:_SlowEstimator", _SlowEstimator)
+    plant, cpu1 = plant_from_scenario(scenario, 1), cpu1_from_scenario(scenario, nominal)
+    cpu2 = Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm, estimator=slow))
+    network = LocalNetwork()
+    bus, listener = network.bus("t", "cpu2"), network.bus("t", "cpu1")
+    estimates = []
+    listener.subscribe("estimates", estimates.append)
+    stats = LoopStats("cpu2")
+    handlers = shell._Handlers(bus, MonotonicClock(), cpu2, stats)
+    schedule = cpu2.on_command(cpu1.start())
+    plant.apply_schedule(schedule)
+    horizon, answered = schedule.horizon_deg, 0
+    with caplog.at_level(logging.WARNING, logger="cpu2"):
+        while len(estimates) < 8:
+            frame, _ = plant.step(max(plant.ticks_before(horizon, 250), 1))
+            handlers.on_frame(frame)  # the shell: the core, its timing, the estimates published
+            for est in estimates[answered:]:
+                schedule = cpu2.on_command(cpu1.on_estimates(est))
+                plant.apply_schedule(schedule)
+                horizon = max(horizon, schedule.horizon_deg)
+            answered = len(estimates)
+    measured = sum(1 for est in estimates if est.valid)
+    assert measured >= 6 and stats.counters.get("slow_frames", 0) >= measured
+    warned = [r.getMessage() for r in caplog.records if "over CPU2's budget" in r.getMessage()]
+    assert len(warned) == 1 and "'slow' (tests.test_estimators:_SlowEstimator)" in warned[0]

@@ -27,6 +27,11 @@ from common.timebase import TICK_NS
 from services.cpu2_fast.core import Cpu2Core
 
 log = logging.getLogger("cpu2")
+FRAME_BUDGET_S = 2e-3
+"""Wall time CPU2 may take over one frame, the estimator's calls included (the frames that end an
+event's windows call it): with CPU1's 2 ms (`services.cpu1_event.shell`), within the least time to
+spare a realtime bench left at 5000 r/min (6.4 ms). A frame over it is counted (``slow_frames``)
+and the first one logged with the estimator's name."""
 
 
 def subscriptions() -> tuple[str, ...]:
@@ -60,8 +65,16 @@ class _Handlers:
                 if self.last_seq is not None and msg.header.seq > self.last_seq + 1:
                     stats.count("frames_lost", msg.header.seq - self.last_seq - 1)
                 self.last_seq = msg.header.seq
+            took_s = (clock.now_ns() - t0) * 1e-9
             if estimates:
-                stats.latency("estimate_core", (clock.now_ns() - t0) * 1e-9)
+                stats.latency("estimate_core", took_s)
+            if took_s > FRAME_BUDGET_S:
+                if not stats.counters.get("slow_frames"):
+                    log.warning("a frame of cycle %d took %.1f ms, over CPU2's budget of %.1f ms: the estimator %r "
+                                "(%s) may be too slow for a realtime bench; later ones are counted in slow_frames",
+                                msg.cycle0, took_s * 1e3, FRAME_BUDGET_S * 1e3, core.estimator.name,
+                                core.estimator.target)
+                stats.count("slow_frames")
             for est in estimates:
                 est.header.wall_ns = arrived
                 bus.publish("estimates", est)
