@@ -76,8 +76,8 @@ class _Handlers:
             if took_s > DECISION_BUDGET_S:
                 if not stats.counters.get("slow_decisions"):
                     log.warning("the command for cycle %d took %.1f ms, over CPU1's budget of %.1f ms: the control "
-                                "law %r (%s) may be too slow for a realtime bench; later ones are counted in "
-                                "slow_decisions", cmd.cycle, took_s * 1e3, DECISION_BUDGET_S * 1e3, core.law.name,
+                                "law %r (%s) is too slow for a realtime bench, or the machine held CPU1 up; later "
+                                "ones are counted in slow_decisions", cmd.cycle, took_s * 1e3, DECISION_BUDGET_S * 1e3, core.law.name,
                                 core.law.target)
                 stats.count("slow_decisions")
             stats.count("events")

@@ -71,7 +71,8 @@ class _Handlers:
             if took_s > FRAME_BUDGET_S:
                 if not stats.counters.get("slow_frames"):
                     log.warning("a frame of cycle %d took %.1f ms, over CPU2's budget of %.1f ms: the estimator %r "
-                                "(%s) may be too slow for a realtime bench; later ones are counted in slow_frames",
+                                "(%s) is too slow for a realtime bench, or the machine held CPU2 up; later ones are "
+                                "counted in slow_frames",
                                 msg.cycle0, took_s * 1e3, FRAME_BUDGET_S * 1e3, core.estimator.name,
                                 core.estimator.target)
                 stats.count("slow_frames")
