@@ -15,7 +15,7 @@ import pytest
 
 from valvebench.zenoh_run import free_ports
 
-from helpers import wait_until
+from helpers import alive, children_of, wait_until
 
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -184,8 +184,11 @@ def test_a_killed_run_leaves_a_readable_partial_report_and_recording(tmp_path: P
             if report.exists() and json.loads(report.read_text()).get("cycles_done", 0) >= 300:
                 break
             time.sleep(0.2)
+        recorder = children_of(proc.pid)
         proc.send_signal(how)
         proc.wait(timeout=60)
+        # the recorder finishes what reached it, then exits (after a SIGKILL of the run too)
+        assert wait_until(lambda: not alive(recorder), 60), "the recorder outlived the run"
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -196,9 +199,9 @@ def test_a_killed_run_leaves_a_readable_partial_report_and_recording(tmp_path: P
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         reader = RrdReader(str(out / "recording.rrd"))
-    # SIGTERM finishes the recording (footer and all); SIGKILL leaves it readable by a scan
-    unfinished = any("no footer" in str(w.message) for w in caught)
-    assert unfinished == (how == signal.SIGKILL)
+    # the recording is finished, footer and all: by the run on SIGTERM, by the recorder on its own
+    # after a SIGKILL of the run
+    assert not any("no footer" in str(w.message) for w in caught)
     chunks = reader.stream().filter(content="/plant/frame/lift").to_chunks()
     samples = sum(chunk.to_record_batch().num_rows for chunk in chunks)
     assert samples > 0

@@ -13,9 +13,10 @@ on while it is written.
 - **Failures are the recorder's own**: a file that cannot be written, or a recorder that dies,
   is reported by `close` (``RuntimeError``/``OSError``, as `RerunTracer.close` reports them);
   the run itself never fails for it.
-- **Signals**: the recorder ignores SIGINT (a Ctrl-C reaches the whole process group, and the
-  run then closes the recording itself) and gets SIGTERM when the run's process dies, as the
-  services do.
+- **Signals**: the recorder ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group;
+  the run closes the recording itself). When the run's process dies (SIGKILL), the recorder reads
+  what reached the pipe, finishes the file with its footer and exits: what the run had queued
+  beyond the pipe is lost.
 """
 
 from __future__ import annotations
@@ -55,14 +56,11 @@ class TracerProcess:
     """
 
     def __init__(self, recording_name: str, sinks: RerunSinks) -> None:
-        from common.processes import die_with_parent
-
         self._batch: list[tuple] = []
         self._failure: str | None = None
         self._closed = False
         self._process = subprocess.Popen([sys.executable, "-m", "valvebench.tracer_process"],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         preexec_fn=die_with_parent())
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         _grow(self._process.stdin)
         self._fd = self._process.stdin.fileno()
         os.set_blocking(self._fd, False)
@@ -185,7 +183,8 @@ def _grow(pipe: BinaryIO) -> None:
 
 def serve(source: BinaryIO, reply: BinaryIO) -> int:
     """The recorder's loop: build the `RerunTracer`, feed it every message in order, close it
-    when told (or when the run's end of the pipe closes) and reply how that went."""
+    when told and reply how that went. When the run dies without a close (its end of the pipe
+    closes first) the recording still gets what reached the pipe, and its footer."""
     from valvebench.rerun_adapter import RerunTracer
 
     tracer = None
@@ -194,8 +193,8 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
         while True:
             try:
                 item = pickle.load(source)
-            except EOFError:  # the run ended without a close (it was killed): finish what came
-                break
+            except (EOFError, pickle.UnpicklingError):
+                break  # the run died without a close (SIGKILL, mid-item perhaps): finish what came
             if item[0] == "open":
                 tracer = RerunTracer(item[1], item[2])
                 continue
@@ -221,7 +220,10 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
 
 
 def main() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run closes the recording on Ctrl-C
+    # the run closes the recording on Ctrl-C and SIGTERM (a signal to the whole process group
+    # reaches this process too); when the run dies, the pipe's end is this one's signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # whatever the SDK prints goes to the run's stderr, not into the reply
     sys.exit(serve(stdin, stdout))
