@@ -214,9 +214,13 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
 
         traceback.print_exc()
         outcome = ("failed", "RuntimeError", f"the recorder failed: {type(exc).__name__}: {exc}")
-    pickle.dump(outcome, reply)
-    reply.flush()
-    return 0 if outcome[0] == "closed" else 1
+    code = 0 if outcome[0] == "closed" else 1
+    try:
+        pickle.dump(outcome, reply)
+        reply.flush()
+    except OSError:  # the run is gone (killed): nobody to tell, and nothing to say at exit either
+        os._exit(code)
+    return code
 
 
 def main() -> None:
