@@ -281,6 +281,8 @@ def test_the_next_events_speed_carries_a_ramp_on_and_a_step_not():
     assert control.next_event_rpm(1200.0, nan, nan) == control.next_event_rpm(1200.0, 1000.0, nan) == 1200.0
     assert control.next_event_rpm(1000.0, 3000.0, 5000.0) == 500.0  # at least half the speed now
     assert control.next_event_rpm(3000.0, 1000.0, 500.0) == 3500.0  # by the smaller change (500), not 2000
+    assert control.next_event_rpm(1000.5, 1000.0, 999.5) == 1001.0  # a ramp of half a r/min an event too
+    assert control.next_event_rpm(1000.5, 1000.0, 1000.5) == 1000.5  # and a turn of half a r/min
 
 # -- the core --------------------------------------------------------------------------------
 

@@ -106,14 +106,15 @@ def next_event_rpm(now: float, before: float, earlier: float) -> float:
     smaller of the two changes. A change the event before did not share is a step (or a
     turn) and is not carried on: the speed stays ``now``. Carried on blindly, a step down
     from 5000 to 2500 r/min was predicted as 1250 r/min for the next event, whose solenoid-1
-    off angle then fell short. The prediction stays within [½, 2]·``now``; NaN speeds (not read
-    yet) carry nothing on.
+    off angle then fell short. The prediction is at least ½·``now`` (a fast deceleration is not
+    carried on to a stop); it cannot exceed 2·``now``, the step being less than ``before``. NaN
+    speeds (not read yet) carry nothing on.
     """
     change, change_before = now - before, before - earlier
     if not (math.isfinite(change) and math.isfinite(change_before)) or change * change_before <= 0.0:
         return now
     step = change if abs(change) <= abs(change_before) else change_before
-    return min(max(now + step, 0.5 * now), 2.0 * now)
+    return max(now + step, 0.5 * now)
 
 
 def finite_or(value: float, fallback: float) -> float:
