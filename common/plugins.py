@@ -20,6 +20,7 @@ Imports nothing of the bench.
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import re
 import sys
@@ -81,6 +82,46 @@ def load_class(spec: str, group: str, builtins: Mapping[str, str], kind: str) ->
     """
     target, label = find_target(spec, group, builtins, kind)
     return _import_target(label, target), target
+
+
+def load_checked(spec: str, group: str, builtins: Mapping[str, str], kind: str, base: type,
+                 methods: tuple[tuple[str, bool], ...], argument: str, what: str, doc: str) -> tuple[type, str]:
+    """`load_class`, then the interface checked: each of ``methods`` (``(name, required)``) must
+    take one argument besides self; a required one must be the plug-in's own, not ``base``'s.
+
+    Raises :class:`PluginError`, naming ``what`` the class is not and the ``doc`` that says."""
+    cls, target = load_class(spec, group, builtins, kind)
+    problems = [problem for method, required in methods
+                if (problem := _method_problem(cls, base, method, required, argument))]
+    if problems:
+        raise PluginError(f"{kind} {spec!r}{f' ({target})' if target != spec else ''} is not {what}:"
+                          f" {'; '.join(problems)} (see {doc})")
+    return cls, target
+
+
+def target_or_none(spec: str, group: str, builtins: Mapping[str, str], kind: str) -> str | None:
+    """The ``package.module:Class`` ``spec`` names, found without importing it; None where it
+    names nothing (here, now: an entry point of a package not installed)."""
+    try:
+        return find_target(spec, group, builtins, kind)[0]
+    except PluginError:
+        return None
+
+
+def _method_problem(cls: type, base: type, method: str, required: bool, argument: str) -> str | None:
+    """Why ``cls.method(self, argument)`` cannot be called, or None."""
+    function = getattr(cls, method, None)
+    if function is None or (required and function is getattr(base, method)):
+        return f"it has no {method}(self, {argument}) method" if required else None
+    if not callable(function):
+        return f"its {method!r} is not a method"
+    try:
+        inspect.signature(function).bind(None, None)
+    except TypeError:
+        return f"{method}{inspect.signature(function)} does not take one argument besides self"
+    except ValueError:  # no signature to read (a builtin): let the call tell
+        return None
+    return None
 
 
 def _import_target(label: str, target: str) -> type:

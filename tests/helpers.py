@@ -145,6 +145,10 @@ def doc_example(doc: Path, section: str) -> str:
     return re.search(r"```python\n(.*?)```", text, re.DOTALL)[1]
 
 
+BROKEN_MODULE = "import math\n\nRATIO = 1 / 0\n"
+"""A plug-in module whose import fails (a ZeroDivisionError)."""
+
+
 def user_package_site(site: Path, package: str, modules: dict[str, str], entry_points: str) -> Path:
     """A folder holding a user's plug-in package and its dist-info, as ``pip install`` would leave
     them: ``modules`` maps module names (``__init__`` too) to their source; ``entry_points`` is the
@@ -160,6 +164,25 @@ def user_package_site(site: Path, package: str, modules: dict[str, str], entry_p
     (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 1.0\n")
     (dist / "entry_points.txt").write_text(entry_points)
     return site
+
+
+def user_package_fixtures(package: str, doc: Path, section: str, faulty: str, entry_points: str):
+    """The ``user_site`` (module scope) and ``on_path`` fixtures of a plug-in test module: the user's
+    package, its ``__init__`` the worked example under ``## {section}`` of ``doc``, ``faulty`` and a
+    ``broken`` module beside it; ``on_path`` makes it importable, its entry points found, here."""
+    import pytest
+
+    @pytest.fixture(scope="module", name="user_site")
+    def user_site(tmp_path_factory) -> Path:
+        modules = {"__init__": doc_example(doc, section), "faulty": faulty, "broken": BROKEN_MODULE}
+        return user_package_site(tmp_path_factory.mktemp("site"), package, modules, entry_points)
+
+    @pytest.fixture(name="on_path")
+    def on_path(user_site: Path, monkeypatch) -> Path:
+        monkeypatch.syspath_prepend(str(user_site))
+        return user_site
+
+    return user_site, on_path
 
 
 def env_with_path(folder: Path) -> dict[str, str]:

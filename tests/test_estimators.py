@@ -21,8 +21,7 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import (assert_same_columns, closed_loop_9mm, doc_example, env_with_path, short_steps,
-                     user_package_site)
+from helpers import assert_same_columns, closed_loop_9mm, env_with_path, short_steps, user_package_fixtures
 from services.cpu2_fast.estimator import (BUILTIN_ESTIMATORS, EstimatorSetup, EstimatorWindow, ZetaEstimate,
                                           load_estimator)
 from services.cpu2_fast.mras import ZETA_START
@@ -123,23 +122,7 @@ broken-import = {PACKAGE}.broken:Estimator
 """
 
 
-def minimal_estimator_text() -> str:
-    """The complete estimator of docs/estimators.md's "A minimal estimator"."""
-    return doc_example(DOCS, "A minimal estimator")
-
-
-@pytest.fixture(scope="module")
-def user_site(tmp_path_factory) -> Path:
-    """A folder with the user's package and its dist-info, as an install would leave them."""
-    modules = {"__init__": minimal_estimator_text(), "faulty": FAULTY, "broken": "import math\n\nRATIO = 1 / 0\n"}
-    return user_package_site(tmp_path_factory.mktemp("site"), PACKAGE, modules, ENTRY_POINTS)
-
-
-@pytest.fixture
-def on_path(user_site: Path, monkeypatch) -> Path:
-    """The user's package importable, and its entry points found, in this process."""
-    monkeypatch.syspath_prepend(str(user_site))
-    return user_site
+user_site, on_path = user_package_fixtures(PACKAGE, DOCS, "A minimal estimator", FAULTY, ENTRY_POINTS)
 
 
 def _naming(text: str, estimator: str) -> str:

@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import assert_same_columns, doc_example, env_with_path, short_steps, user_package_site
+from helpers import assert_same_columns, env_with_path, short_steps, user_package_fixtures
 from services.cpu1_event.law import BUILTIN_LAWS, LawCommand, LawEvent, LawSetup, load_law
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
@@ -129,23 +129,7 @@ broken-import = {PACKAGE}.broken:Law
 """
 
 
-def minimal_law_text() -> str:
-    """The complete law of docs/laws.md's "A minimal law"."""
-    return doc_example(DOCS, "A minimal law")
-
-
-@pytest.fixture(scope="module")
-def user_site(tmp_path_factory) -> Path:
-    """A folder with the user's package and its dist-info, as an install would leave them."""
-    modules = {"__init__": minimal_law_text(), "faulty": FAULTY, "broken": "import math\n\nRATIO = 1 / 0\n"}
-    return user_package_site(tmp_path_factory.mktemp("site"), PACKAGE, modules, ENTRY_POINTS)
-
-
-@pytest.fixture
-def on_path(user_site: Path, monkeypatch) -> Path:
-    """The user's package importable, and its entry points found, in this process."""
-    monkeypatch.syspath_prepend(str(user_site))
-    return user_site
+user_site, on_path = user_package_fixtures(PACKAGE, DOCS, "A minimal law", FAULTY, ENTRY_POINTS)
 
 
 def _scenario_file(tmp_path: Path, extra: str = "") -> Path:

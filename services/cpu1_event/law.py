@@ -27,14 +27,13 @@ a built-in (`BUILTIN_LAWS`), an entry point of the group ``valvebench.laws``, or
 
 from __future__ import annotations
 
-import inspect
 import math
 import numbers
 from dataclasses import dataclass
 
 from common.messages import EventCommand, EventEstimates
 from common.params import NominalModel
-from common.plugins import LoadedPlugin, PluginError, find_target, load_class
+from common.plugins import LoadedPlugin, load_checked, target_or_none
 from common.quantities import LAG_COMMAND_MS
 from common.timebase import quantise_deg, quantise_s_to_tick
 
@@ -134,39 +133,15 @@ class LoadedLaw(LoadedPlugin):
 
 def load_law(name: str) -> LoadedLaw:
     """The law ``name`` names, its interface checked; raises `PluginError` with what is wrong."""
-    cls, target = load_class(name, ENTRY_POINT_GROUP, BUILTIN_LAWS, "law")
-    problems = [problem for method, required in (("command", True), ("observe", False))
-                if (problem := _method_problem(cls, method, required))]
-    if problems:
-        raise PluginError(f"law {name!r}{f' ({target})' if target != name else ''} is not a control law:"
-                          f" {'; '.join(problems)}"
-                          " (see docs/laws.md)")
+    cls, target = load_checked(name, ENTRY_POINT_GROUP, BUILTIN_LAWS, "law", Law,
+                               (("command", True), ("observe", False)), "...", "a control law", "docs/laws.md")
     return LoadedLaw(name, target, cls)
 
 
 def law_target(name: str) -> str | None:
     """The ``package.module:Class`` the law ``name`` names, found without importing it; None
     where it names nothing (here, now: an entry point of a package not installed)."""
-    try:
-        return find_target(name, ENTRY_POINT_GROUP, BUILTIN_LAWS, "law")[0]
-    except PluginError:
-        return None
-
-
-def _method_problem(cls: type, method: str, required: bool) -> str | None:
-    """Why ``cls.method(self, one_argument)`` cannot be called, or None."""
-    function = getattr(cls, method, None)
-    if function is None or (required and function is getattr(Law, method)):
-        return f"it has no {method}(self, ...) method" if required else None
-    if not callable(function):
-        return f"its {method!r} is not a method"
-    try:
-        inspect.signature(function).bind(None, None)
-    except TypeError:
-        return f"{method}{inspect.signature(function)} does not take one argument besides self"
-    except ValueError:  # no signature to read (a builtin): let the call tell
-        return None
-    return None
+    return target_or_none(name, ENTRY_POINT_GROUP, BUILTIN_LAWS, "law")
 
 
 def command_problem(cmd: object, event: LawEvent) -> str | None:

@@ -26,7 +26,6 @@ command line: a built-in (`BUILTIN_ESTIMATORS`), an entry point of the group
 
 from __future__ import annotations
 
-import inspect
 import math
 import numbers
 from dataclasses import dataclass
@@ -34,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.params import NominalModel
-from common.plugins import LoadedPlugin, PluginError, find_target, load_class
+from common.plugins import LoadedPlugin, load_checked, target_or_none
 from services.cpu2_fast.mras import ZETA_BOUNDS, ZETA_START
 
 ENTRY_POINT_GROUP = "valvebench.estimators"
@@ -125,38 +124,16 @@ class LoadedEstimator(LoadedPlugin):
 
 def load_estimator(name: str) -> LoadedEstimator:
     """The estimator ``name`` names, its interface checked; raises `PluginError` with what is wrong."""
-    cls, target = load_class(name, ENTRY_POINT_GROUP, BUILTIN_ESTIMATORS, "estimator")
-    problems = [problem for method in WINDOWS if (problem := _method_problem(cls, method))]
-    if problems:
-        raise PluginError(f"estimator {name!r}{f' ({target})' if target != name else ''} is not an estimator:"
-                          f" {'; '.join(problems)}"
-                          " (see docs/estimators.md)")
+    cls, target = load_checked(name, ENTRY_POINT_GROUP, BUILTIN_ESTIMATORS, "estimator", Estimator,
+                               tuple((method, True) for method in WINDOWS), "window", "an estimator",
+                               "docs/estimators.md")
     return LoadedEstimator(name, target, cls)
 
 
 def estimator_target(name: str) -> str | None:
-    """The ``package.module:Class`` the estimator ``name`` names, found without importing it;
-    None where it names nothing (here, now: an entry point of a package not installed)."""
-    try:
-        return find_target(name, ENTRY_POINT_GROUP, BUILTIN_ESTIMATORS, "estimator")[0]
-    except PluginError:
-        return None
-
-
-def _method_problem(cls: type, method: str) -> str | None:
-    """Why ``cls.method(self, window)`` cannot be called, or None."""
-    function = getattr(cls, method, None)
-    if function is None or function is getattr(Estimator, method):
-        return f"it has no {method}(self, window) method"
-    if not callable(function):
-        return f"its {method!r} is not a method"
-    try:
-        inspect.signature(function).bind(None, None)
-    except TypeError:
-        return f"{method}{inspect.signature(function)} does not take one argument besides self"
-    except ValueError:  # no signature to read (a builtin): let the call tell
-        return None
-    return None
+    """The ``package.module:Class`` the estimator ``name`` names, found without importing it; None
+    where it names nothing (here, now: an entry point of a package not installed)."""
+    return target_or_none(name, ENTRY_POINT_GROUP, BUILTIN_ESTIMATORS, "estimator")
 
 
 def estimate_problem(out: object) -> str | None:
