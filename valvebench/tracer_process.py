@@ -24,9 +24,11 @@ from __future__ import annotations
 import collections
 import os
 import pickle
+import select
 import signal
 import subprocess
 import sys
+import time
 from typing import BinaryIO
 
 from valvebench.rerun_adapter import RerunSinks
@@ -140,9 +142,6 @@ class TracerProcess:
     def _pump(self, until_bytes: int, timeout_s: float | None = None) -> None:
         """Write queued bytes while the pipe takes them; then, while more than ``until_bytes`` are
         left, wait for the pipe (at most ``timeout_s``, then the recorder counts as stuck)."""
-        import select
-        import time
-
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while self._backlog and self._failure is None:
             head = self._backlog[0]
