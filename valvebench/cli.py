@@ -129,14 +129,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
-    def interrupt(signum, frame) -> None:  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    # SIGTERM ends the run like Ctrl-C, at any stage: the recording is closed, the last checkpoint stays
-    # SIGINT explicitly too: started with it ignored (a background job of a script), Python would
-    # not turn it into KeyboardInterrupt, and Ctrl-C or `kill -INT` would not stop the run
-    signal_mod.signal(signal_mod.SIGTERM, interrupt)
-    signal_mod.signal(signal_mod.SIGINT, interrupt)
+    _interrupt_on_signals()  # at any stage: the recording is closed, the last checkpoint stays
     try:
         original = load_scenario(scenario)
         sc = original.with_overrides(seed=seed, cycles=cycles, law=law, estimator=estimator)
@@ -250,6 +243,19 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
                    f"{log_path.stat().st_size / 1e6:.1f} MB)")
     _echo_failures(failures, out)
     sys.exit(3 if failures else 0 if rep["passed"] else 1)
+
+
+def _interrupt_on_signals() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt, so a batch command ends the same way on both.
+    SIGINT explicitly too: started with it ignored (a background job of a script), Python would not
+    turn it into KeyboardInterrupt, and Ctrl-C or `kill -INT` would not stop the command."""
+    import signal
+
+    def interrupt(signum, frame) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
 
 
 def _check_plugins(sc, law: str | None = None, estimator: str | None = None) -> None:
@@ -421,13 +427,7 @@ def campaign(scenarios: tuple[str, ...], seeds: str | None, cycles: int | None, 
         executor = campaign_mod.DaskExecutor(scheduler, dask_local, retries)
     else:
         executor = campaign_mod.LocalPool(workers, retries)
-    import signal as signal_mod
-
-    def interrupt(signum, frame) -> None:  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    signal_mod.signal(signal_mod.SIGTERM, interrupt)  # like Ctrl-C: the runs done so far are aggregated
-    signal_mod.signal(signal_mod.SIGINT, interrupt)  # Ctrl-C itself, even when started with it ignored
+    _interrupt_on_signals()  # the runs done so far are aggregated
     n_tasks = len(campaign_mod.tasks_of(entries))
     label = f"campaign, {len(entries)} runs" + (f" ({n_tasks} groups)" if n_tasks != len(entries) else "")
     try:
