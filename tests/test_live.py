@@ -151,7 +151,9 @@ def test_up_prints_the_address_that_shows_the_live_bench_and_status_shows_it(tmp
         with urllib.request.urlopen(address, timeout=30) as page:
             assert page.status == 200 and b"re_viewer.js" in page.read()
         per_second = _read_live_stream(grpc_url, 8.0)
-        assert all(n > 0 for n in per_second[2:]), f"the live stream stops: {per_second}"
+        # a send per simulated second (LIVE_BATCH_S): on a loaded machine one can slip past a
+        # one-second bin into the next, so the stream flows if every two seconds bring data
+        assert all(a + b > 0 for a, b in zip(per_second[2:], per_second[3:])), f"the live stream stops: {per_second}"
         for port in (up.web_port, up.grpc_port):  # loopback only, like the services
             assert _listeners(port) == {"127.0.0.1"}, (port, _listeners(port))
         text = up.status(as_json=False)
