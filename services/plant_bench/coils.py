@@ -65,10 +65,14 @@ def _fill(out, tick0, dt, t_on, t_off, delta_e, delta_m, i_ss, tau_l, i_th, i_p2
             out[k] = i_off * math.exp(-(t - t_off) / TAU_OFF_S)
 
 
-def coil_current(tick0: int, dt_s: float, n: int, act: CoilActivation | None) -> np.ndarray:
-    """Coil current in amperes at run times (tick0 + k)·dt_s, k < n, for activation ``act``."""
-    out = np.zeros(n)
+def coil_current(tick0: int, dt_s: float, n: int, act: CoilActivation | None,
+                 out: np.ndarray | None = None) -> np.ndarray:
+    """Coil current in amperes at run times (tick0 + k)·dt_s, k < n, for activation ``act``
+    (written into ``out`` when given)."""
+    if out is None:
+        out = np.empty(n)
     if act is None:
+        out[:] = 0.0
         return out
     r_ratio = 1.0 + COIL_TEMPCO_PER_K * (act.temp_c - 40.0)
     i_ss = STEADY_CURRENT_40_A / r_ratio

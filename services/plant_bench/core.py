@@ -268,6 +268,8 @@ class PlantCore:
         self._apply_due(truths)
         out = {name: np.empty(n) for name in ("lift", "coil1", "coil2", "supply", "crank")}
         solenoids = np.empty(n, dtype=np.uint8)
+        lift_offset_m = np.empty(n)
+        dropouts: list[tuple[slice, float]] = []
         cycle0 = self.cycle
         rpm0 = self.rpm
         j = 0
@@ -280,19 +282,24 @@ class PlantCore:
                        if tick is not None)
             count = max(stop - self.tick, 1)
             part = slice(j, j + count)
-            x = out["lift"][part]
             self._advance(self.state, self._event_params(), self.events, self._record(), self.tick,
-                          count, TICK_S, self.config.substeps, x)
-            out["lift"][part] = self._lift_sensor(x)
-            out["coil1"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[1]), 1)
-            out["coil2"][part] = self._current_sensor(coil_current(self.tick, TICK_S, count, self._coil[2]), 2)
-            out["supply"][part] = self._supply_sensor(count)
+                          count, TICK_S, self.config.substeps, out["lift"][part])
+            # what the sensors add is drawn for the whole frame below; here what holds in this part
+            v = self._cycle_values
+            lift_offset_m[part] = v["lift_sensor_offset_mm"] * 1e-3
+            if v["lift_sensor_dropout"] > 0.0:
+                dropouts.append((part, v["lift_sensor_dropout"]))
+            coil_current(self.tick, TICK_S, count, self._coil[1], out["coil1"][part])
+            coil_current(self.tick, TICK_S, count, self._coil[2], out["coil2"][part])
+            out["supply"][part] = (self._event.supply_pa if self._event is not None
+                                   else v["supply_pressure_kpa"] * 1e3)
             out["crank"][part] = self._segment.angle_at(np.arange(self.tick, self.tick + count))
             solenoids[part] = self._sol[1] | (self._sol[2] << 1)
             self._last_angle = float(out["crank"][j + count - 1])
             self.tick += count
             j += count
             self._finish_event_if_seated(truths)
+        self._sense(out, lift_offset_m, dropouts)
         self._speed_now()  # so that `ticks_before` sees the segment the next tick is in
         frame = Frame(
             header=self._header("frame", tick0),
@@ -541,25 +548,24 @@ class PlantCore:
             late_edges=self.late_edges,
         )
 
-    def _lift_sensor(self, x: np.ndarray) -> np.ndarray:
-        v = self._cycle_values
-        noise = self._sensor_rng[0].standard_normal(x.shape[0]) * (LIFT_NOISE_M if self.config.noise else 0.0)
-        reading = np.round((x + noise + v["lift_sensor_offset_mm"] * 1e-3) / LIFT_QUANTUM_M) * LIFT_QUANTUM_M
-        share = v["lift_sensor_dropout"]
-        if share > 0.0:
+    def _sense(self, out: dict[str, np.ndarray], lift_offset_m: np.ndarray,
+               dropouts: list[tuple[slice, float]]) -> None:
+        """The sensors' readings of a frame's true values, in place: lift noise, offset and 15 µm
+        quantisation, dropped lift samples, current and supply noise. Each sensor has its own
+        generator and one draw per tick, so a frame's draws at once are the same numbers as
+        its parts' draws one after another: frame sizes change nothing."""
+        n = lift_offset_m.shape[0]
+        on = self.config.noise
+        noise = self._sensor_rng[0].standard_normal(n) * (LIFT_NOISE_M if on else 0.0)
+        out["lift"] = np.round((out["lift"] + noise + lift_offset_m) / LIFT_QUANTUM_M) * LIFT_QUANTUM_M
+        for part, share in dropouts:
             # each sample is lost (reads 0) with probability ``share``; drawn only while the
             # fault is on, one draw per tick, so frame sizes do not change which ones
-            reading[self._sensor_rng[4].random(x.shape[0]) < share] = 0.0
-        return reading
-
-    def _current_sensor(self, i: np.ndarray, channel: int) -> np.ndarray:
-        noise = self._sensor_rng[channel].standard_normal(i.shape[0])
-        return i + noise * (CURRENT_NOISE_A if self.config.noise else 0.0)
-
-    def _supply_sensor(self, n: int) -> np.ndarray:
-        level = self._event.supply_pa if self._event is not None else self._cycle_values["supply_pressure_kpa"] * 1e3
-        noise = self._sensor_rng[3].standard_normal(n)
-        return level + noise * (SUPPLY_NOISE_PA if self.config.noise else 0.0)
+            reading = out["lift"][part]
+            reading[self._sensor_rng[4].random(reading.shape[0]) < share] = 0.0
+        for channel, name in ((1, "coil1"), (2, "coil2")):
+            out[name] += self._sensor_rng[channel].standard_normal(n) * (CURRENT_NOISE_A if on else 0.0)
+        out["supply"] += self._sensor_rng[3].standard_normal(n) * (SUPPLY_NOISE_PA if on else 0.0)
 
 
 def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
