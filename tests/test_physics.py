@@ -20,7 +20,14 @@ from common.messages import Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams
 from common.timebase import TICK_S, cycle_period_s
 from services.plant_bench import physics
-from services.plant_bench.core import LIFT_QUANTUM_M, PlantConfig, PlantCore
+from services.plant_bench.core import (
+    CURRENT_NOISE_A,
+    LIFT_NOISE_M,
+    LIFT_QUANTUM_M,
+    SUPPLY_NOISE_PA,
+    PlantConfig,
+    PlantCore,
+)
 from services.plant_bench.oil import at_temperature
 from valvebench.sweep import sweep_point
 
@@ -249,6 +256,41 @@ def test_noise_on_lift_is_quantised_but_noisy():
     counts = noisy["lift_m"] / LIFT_QUANTUM_M
     assert np.max(np.abs(counts - np.round(counts))) < 1e-9
     assert not np.array_equal(noisy["coil1_a"], clean["coil1_a"])
+
+
+def _idle_readings(noise: bool, ticks: int = 10_000, frame_ticks: int = 2500) -> dict[str, np.ndarray]:
+    """A plant with no event at all: the coils carry no current, the valve rests, the supply is steady."""
+    plant = PlantCore(PlantConfig(seed=3, noise=noise))
+    chunks = {name: [] for name in FRAME_FIELDS}
+    while plant.tick < ticks:
+        frame, _ = plant.step(min(frame_ticks, ticks - plant.tick))
+        for name in FRAME_FIELDS:
+            chunks[name].append(getattr(frame, name))
+    return {name: np.concatenate(v) for name, v in chunks.items()}
+
+
+def test_each_sensor_adds_noise_of_its_own_size_from_its_own_generator():
+    quiet = _idle_readings(noise=False)
+    supply = ACTUATOR.supply_pressure_pa
+    assert not quiet["coil1_a"].any() and not quiet["coil2_a"].any() and not quiet["lift_m"].any()
+    assert np.all(quiet["supply_pa"] == supply)
+    noisy = _idle_readings(noise=True)
+    noise = {"coil1_a": noisy["coil1_a"], "coil2_a": noisy["coil2_a"], "supply_pa": noisy["supply_pa"] - supply}
+    n = len(noisy["coil1_a"])
+    for name, sigma in (("coil1_a", CURRENT_NOISE_A), ("coil2_a", CURRENT_NOISE_A), ("supply_pa", SUPPLY_NOISE_PA)):
+        # white Gaussian noise of that sigma: its sample sigma within 5 % (7 standard errors), mean within 5 of them
+        assert np.std(noise[name]) == pytest.approx(sigma, rel=0.05), name
+        assert abs(np.mean(noise[name])) < 5 * sigma / math.sqrt(n), name
+    # one generator each: no two channels carry the same (or correlated) noise
+    names = list(noise)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert abs(np.corrcoef(noise[a], noise[b])[0, 1]) < 0.1, (a, b)
+    # the resting valve reads 0 but for 3 µm noise crossing half a 15 µm step: P(|z| > 2.5) = 1.2 %
+    readings = noisy["lift_m"] / LIFT_QUANTUM_M
+    assert set(np.round(readings).astype(int).tolist()) <= {-1, 0, 1}
+    crossing = 2 * 0.5 * math.erfc(0.5 * LIFT_QUANTUM_M / LIFT_NOISE_M / math.sqrt(2))
+    assert np.mean(readings != 0) == pytest.approx(crossing, abs=5 * math.sqrt(crossing / n))
 
 
 def test_sol1_interlock_trips_once_and_is_counted():
