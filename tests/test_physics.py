@@ -286,6 +286,13 @@ def test_each_sensor_adds_noise_of_its_own_size_from_its_own_generator():
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             assert abs(np.corrcoef(noise[a], noise[b])[0, 1]) < 0.1, (a, b)
+    # and each channel draws the very numbers it always drew (seed 3): one that took another's
+    # generator, or its draws, would change every run made before
+    golden = {"coil1_a": [0.0035139172683936342, -0.000578017274017101, -0.0006468454194486896],
+              "coil2_a": [0.001736240518554657, 0.0028628044062673583, 0.0014600267469587944],
+              "supply_pa": [-935.7750525504816, 131.86330479965545, -221.39192665973678]}
+    for name, first in golden.items():
+        assert noise[name][:3].tolist() == pytest.approx(first, rel=1e-9), name
     # the resting valve reads 0 but for 3 µm noise crossing half a 15 µm step: P(|z| > 2.5) = 1.2 %
     readings = noisy["lift_m"] / LIFT_QUANTUM_M
     assert set(np.round(readings).astype(int).tolist()) <= {-1, 0, 1}
