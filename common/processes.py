@@ -1,9 +1,14 @@
-"""Child processes that never outlive the process that started them."""
+"""Child processes that never outlive the process that started them, work forked alongside, a
+command's quick exit."""
 
 from __future__ import annotations
 
+import atexit
+import json
 import os
 import signal
+import sys
+import threading
 
 
 def die_with_parent():
@@ -28,3 +33,94 @@ def die_with_parent():
             os._exit(1)
 
     return in_child
+
+
+def exit_now(code: object) -> None:
+    """End the process with ``code`` as ``sys.exit(code)`` would, without the interpreter's teardown.
+
+    After a run, freeing every module and object (numba's and the SDKs' included) took some
+    0.3 s of a 5 s main job. What an exit must do is done here: the ``atexit`` handlers run,
+    standard output and error are flushed, and the exit code is Python's (None is 0, an
+    integer itself, anything else is printed and is 1). Where a non-daemon thread is still
+    alive (the interpreter would wait for it), or when an ``atexit`` handler fails, the
+    ordinary exit runs instead. Every file a command writes is closed by then.
+    """
+    if any(t is not threading.main_thread() and t.is_alive() and not t.daemon for t in threading.enumerate()):
+        sys.exit(code)
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:
+        print(code, file=sys.stderr)
+        status = 1
+    try:
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()
+    except Exception:  # noqa: BLE001 - the ordinary exit reports it as it always would
+        sys.exit(code)
+    os._exit(status & 0xFF)
+
+
+class Forked:
+    """A call running in a forked copy of this process (`fork_call`); `result` waits for its value."""
+
+    def __init__(self, pid: int, fd: int) -> None:
+        self.pid = pid
+        self._fd = fd
+
+    def result(self) -> object:
+        """The call's value (JSON), once the child has exited; ChildProcessError if it failed or died."""
+        chunks = []
+        with os.fdopen(self._fd, "rb") as stream:
+            while chunk := stream.read(1 << 16):
+                chunks.append(chunk)
+        _, status = os.waitpid(self.pid, 0)
+        code = os.waitstatus_to_exitcode(status)
+        if code != 0 or not chunks:
+            raise ChildProcessError(f"the forked process {self.pid} " + (
+                f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"))
+        return json.loads(b"".join(chunks))
+
+
+def fork_call(call) -> Forked | None:
+    """Run ``call()`` (returning JSON-able data) in a forked copy of this process, alongside it.
+
+    The child has this process's memory as it is (nothing is sent), ends on SIGINT and SIGTERM,
+    prints its traceback if ``call`` raises and leaves by ``os._exit`` (none of this process's
+    ``atexit`` work runs twice). None where forking is not safe or not possible (another Python
+    thread is running, or Zenoh's runtime threads, loaded with it: a lock one of them holds would
+    stay held in the child; no ``os.fork``; no process left): the caller then does the work itself.
+    """
+    if not hasattr(os, "fork") or threading.active_count() > 1 or "zenoh" in sys.modules:
+        return None
+    try:
+        read_fd, write_fd = os.pipe()
+    except OSError:
+        return None
+    try:
+        pid = os.fork()
+    except OSError:
+        os.close(read_fd)
+        os.close(write_fd)
+        return None
+    if pid == 0:  # the child
+        status = 1
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.close(read_fd)
+            data = json.dumps(call()).encode()
+            with os.fdopen(write_fd, "wb") as stream:
+                stream.write(data)
+            status = 0
+        except BaseException:  # noqa: BLE001 - whatever it is, it must not run on as the parent
+            import traceback
+
+            traceback.print_exc()
+        finally:
+            os._exit(status)
+    os.close(write_fd)
+    return Forked(pid, read_fd)

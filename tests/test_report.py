@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -563,6 +564,17 @@ def test_write_outputs_writes_every_file(tmp_path: Path) -> None:
         "zeta_convergence.png",
     ]
     assert read_report(folder) == report
+    # with another thread running the plots are drawn in this process, not a forked one: the same files
+    release = threading.Event()
+    thread = threading.Thread(target=release.wait)
+    thread.start()
+    try:
+        write_outputs(tmp_path / "here", steps_cycles(), steps_scenario(), RUN_INFO)
+    finally:
+        release.set()
+        thread.join()
+    for path in folder.iterdir():
+        assert (tmp_path / "here" / path.name).read_bytes() == path.read_bytes(), path.name
 
 
 def test_cycles_csv_holds_every_column(tmp_path: Path) -> None:

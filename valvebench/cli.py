@@ -130,6 +130,11 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     import signal as signal_mod
 
     _interrupt_on_signals()  # at any stage: the recording is closed, the last checkpoint stays
+    tracer = None
+    if transport == "inproc" and record:  # its process loads Rerun while the scenario and kernels load
+        from valvebench.tracer_process import TracerProcess
+
+        tracer = TracerProcess()  # opened below; a run refused before that leaves no file
     try:
         original = load_scenario(scenario)
         sc = original.with_overrides(seed=seed, cycles=cycles, law=law, estimator=estimator)
@@ -155,12 +160,10 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _room_for_a_recording(out)
     message_log = None if log_path is None else _open_message_log(
         log_path, sc, {"transport": transport, "frame_ticks": frame_ticks or INPROC_FRAME_TICKS})
-    tracer = None
-    if transport == "inproc" and record:  # its process starts while the kernels load
+    if tracer is not None:
         from valvebench.rerun_adapter import RerunSinks
-        from valvebench.tracer_process import TracerProcess
 
-        tracer = TracerProcess(sc.name, RerunSinks(rrd_path=out / "recording.rrd", rrd_full_rate=rrd_full_rate))
+        tracer.open(sc.name, RerunSinks(rrd_path=out / "recording.rrd", rrd_full_rate=rrd_full_rate))
     t0 = time.perf_counter()
     if transport == "inproc":
         warm_up()
@@ -1083,5 +1086,16 @@ def replay_cmd(log: Path, service: str, settings: tuple[str, ...], law: str | No
     sys.exit(0 if result.identical else 1)
 
 
+def entry() -> None:
+    """The ``valvebench`` command: `main`, then `common.processes.exit_now` (no interpreter teardown)."""
+    from common.processes import exit_now
+
+    try:
+        main()
+    except SystemExit as exc:
+        exit_now(exc.code)
+        raise
+
+
 if __name__ == "__main__":
-    main()
+    entry()

@@ -505,6 +505,13 @@ def has_display() -> bool:
 # -- the envelope ----------------------------------------------------------------------------
 
 
+def warm_up() -> None:
+    """Import the SDK and load the envelope kernel, so that a recorder's first frames find them ready."""
+    import rerun  # noqa: F401
+
+    envelope(np.arange(4), np.zeros((4, 1)), 2)
+
+
 def envelope(ticks: np.ndarray, values: np.ndarray, bucket_ticks: int) -> tuple[np.ndarray, np.ndarray]:
     """Reduce samples to two rows per bucket: each column's least and greatest sample, in the order they came.
 

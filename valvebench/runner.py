@@ -333,7 +333,7 @@ def warm_up() -> None:
     warm = parse_scenario('name = "warm-up"\nrpm = 5000\ncycles = 3\n[identification]\ncycles = 1\n'
                           '[[reference]]\ncycle = 1\nlift_mm = 8.0\n', "<warm-up>")
     run_inproc(warm)
-    envelope(np.arange(4), np.zeros((4, 1)), 2)  # the recording's kernel
+    envelope(np.arange(4), np.zeros((4, 1)), 2)  # the recording's kernel (its SDK is the recorder's to load)
 
 
 def software_versions() -> dict[str, str]:

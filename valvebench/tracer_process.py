@@ -31,6 +31,7 @@ import sys
 import time
 from typing import BinaryIO
 
+from common.processes import exit_now
 from valvebench.rerun_adapter import RerunSinks
 
 PIPE_BYTES = 1 << 20
@@ -49,15 +50,18 @@ CLOSE_TIMEOUT_S = 600.0
 class TracerProcess:
     """A `valvebench.rerun_adapter.Tracer` whose `RerunTracer` runs in a child process.
 
+    The recorder starts at once and loads Rerun and its kernel while the caller goes on;
+    `open` (or the arguments here) names the recording and where it goes.
+
     Parameters
     ----------
-    recording_name : str
-        As for `RerunTracer`.
-    sinks : RerunSinks
+    recording_name : str, optional
+        As for `RerunTracer`; with ``sinks``, the recording is opened at once.
+    sinks : RerunSinks, optional
         As for `RerunTracer` (a file; a live viewer works too).
     """
 
-    def __init__(self, recording_name: str, sinks: RerunSinks) -> None:
+    def __init__(self, recording_name: str | None = None, sinks: RerunSinks | None = None) -> None:
         self._batch: list[tuple] = []
         self._failure: str | None = None
         self._closed = False
@@ -70,6 +74,11 @@ class TracerProcess:
         # GIL at every write and cost it a third of its speed)
         self._backlog: collections.deque[memoryview] = collections.deque()
         self._backlog_bytes = 0
+        if recording_name is not None and sinks is not None:
+            self.open(recording_name, sinks)
+
+    def open(self, recording_name: str, sinks: RerunSinks) -> None:
+        """Start the recording ``recording_name`` into ``sinks``; before any message."""
         self._send(("open", recording_name, sinks))
 
     def on_message(self, topic_name: str, msg: object) -> None:
@@ -184,8 +193,9 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
     """The recorder's loop: build the `RerunTracer`, feed it every message in order, close it
     when told and reply how that went. When the run dies without a close (its end of the pipe
     closes first) the recording still gets what reached the pipe, and its footer."""
-    from valvebench.rerun_adapter import RerunTracer
+    from valvebench.rerun_adapter import RerunTracer, warm_up
 
+    warm_up()  # while the run loads its scenario and kernels: before the first message, not after
     tracer = None
     outcome: tuple = ("closed",)
     try:
@@ -229,7 +239,7 @@ def main() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # whatever the SDK prints goes to the run's stderr, not into the reply
-    sys.exit(serve(stdin, stdout))
+    exit_now(serve(stdin, stdout))  # the file is closed: the run waits for this exit, not for a teardown
 
 
 if __name__ == "__main__":

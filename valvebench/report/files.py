@@ -4,6 +4,7 @@ and ``cycles.parquet``."""
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 from collections.abc import Callable, Mapping
@@ -12,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from common.processes import fork_call
 from common.scenario import Scenario
 from valvebench.report.markdown import write_summary
 from valvebench.report.metrics import compute_report
@@ -92,6 +94,23 @@ def _replace_report_json(report: Mapping[str, Any], out_dir: Path) -> None:
         raise
 
 
+def _plot_failures(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: Path) -> dict[str, str]:
+    """Draw the plots into ``out_dir``; the ones that could not be written, with why (none is left half written)."""
+    failures: dict[str, str] = {}
+    write_plots(cycles, report, out_dir, functools.partial(_attempt, failures, out_dir))
+    return failures
+
+
+def _attempt(failures: dict[str, str], out_dir: Path, name: str, write: Callable[[], None]) -> None:
+    """``write()`` the file ``name``; if it fails (OSError), note why in ``failures`` and leave no half of it."""
+    try:
+        write()
+    except OSError as exc:
+        failures[name] = exc.strerror or str(exc)
+        if name != "report.json":  # the last checkpoint, if any, stays
+            (out_dir / name).unlink(missing_ok=True)
+
+
 class OutputsNotWritten(RuntimeError):
     """Some outputs of a run could not be written; every other one was.
 
@@ -115,7 +134,9 @@ def write_outputs(
     Each file is attempted whatever became of the others, the report first; a file
     that could not be written (``OSError``: a full disk, a file size limit) is not left
     half written (``report.json`` keeps its last checkpoint) and raises
-    `OutputsNotWritten` once the rest are written.
+    `OutputsNotWritten` once the rest are written. The plots are drawn by a forked copy of
+    this process while it writes the files (matplotlib took a second of a five-second main
+    job), or here where forking is not safe.
 
     Parameters
     ----------
@@ -132,24 +153,20 @@ def write_outputs(
     out_dir = Path(out_dir)
     report = compute_report(cycles, scenario, run_info)
     failures: dict[str, str] = {}
-
-    def attempt(name: str, write: Callable[[], None]) -> None:
-        try:
-            write()
-        except OSError as exc:
-            failures[name] = exc.strerror or str(exc)
-            if name != "report.json":  # the last checkpoint, if any, stays
-                (out_dir / name).unlink(missing_ok=True)
-
+    attempt = functools.partial(_attempt, failures, out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputsNotWritten(report, {str(out_dir): exc.strerror or str(exc)}) from None
+    plots = fork_call(lambda: _plot_failures(cycles, report, out_dir))  # drawn alongside the files below
     attempt("report.json", lambda: _replace_report_json(report, out_dir))
     attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
-    write_plots(cycles, report, out_dir, attempt)
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
     attempt("cycles.parquet", lambda: write_cycles_parquet(cycles, out_dir / "cycles.parquet"))
+    try:
+        failures.update(plots.result() if plots is not None else _plot_failures(cycles, report, out_dir))
+    except ChildProcessError:  # the plotting process died (a signal): its message is on stderr; draw them here
+        failures.update(_plot_failures(cycles, report, out_dir))
     if failures:
         raise OutputsNotWritten(report, failures)
     return report
