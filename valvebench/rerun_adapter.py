@@ -505,11 +505,17 @@ def has_display() -> bool:
 # -- the envelope ----------------------------------------------------------------------------
 
 
+def load_kernels() -> None:
+    """Load (or compile into numba's cache) the recording's kernels: `envelope`'s and `polyline_knots`'."""
+    envelope(np.arange(4), np.zeros((4, 1)), 2)
+    polyline_knots(np.arange(3), np.zeros(3))
+
+
 def warm_up() -> None:
-    """Import the SDK and load the envelope kernel, so that a recorder's first frames find them ready."""
+    """Import the SDK and load the kernels, so that a recorder's first frames find them ready."""
     import rerun  # noqa: F401
 
-    envelope(np.arange(4), np.zeros((4, 1)), 2)
+    load_kernels()
 
 
 def envelope(ticks: np.ndarray, values: np.ndarray, bucket_ticks: int) -> tuple[np.ndarray, np.ndarray]:
@@ -606,13 +612,34 @@ def polyline_knots(ticks: np.ndarray, values: np.ndarray) -> np.ndarray:
     n = len(ticks)
     if n <= 2:
         return np.arange(n)
-    t = ticks.astype(np.float64)
-    before, here, after = values[:-2], values[1:-1], values[2:]
-    line = before + (after - before) * ((t[1:-1] - t[:-2]) / (t[2:] - t[:-2]))
-    finite = np.isfinite(values)
-    scale = max(float(np.max(np.abs(values[finite]))) if finite.any() else 1.0, 1.0)
-    on_line = np.abs(here - line) <= KNOT_TOLERANCE * scale  # False with a NaN about
-    return np.flatnonzero(np.concatenate(([True], ~on_line, [True])))
+    knots = np.empty(n, dtype=np.int64)
+    m = _knots_kernel(np.ascontiguousarray(ticks, dtype=np.int64), np.ascontiguousarray(values, dtype=np.float64),
+                      KNOT_TOLERANCE, knots)
+    return knots[:m]
+
+
+@numba.njit(cache=True, nogil=True)
+def _knots_kernel(ticks, values, tolerance, knots):  # pragma: no cover - compiled
+    """`polyline_knots` in one pass over the samples: their indices into ``knots``, how many returned."""
+    n = ticks.shape[0]
+    largest = 1.0
+    for k in range(n):
+        v = abs(values[k])
+        if v > largest:  # False for NaN and ±inf alike (inf is not finite: not a magnitude)
+            if math.isfinite(v):
+                largest = v
+    bound = tolerance * largest
+    knots[0] = 0
+    m = 1
+    for k in range(1, n - 1):
+        t0, t1, t2 = float(ticks[k - 1]), float(ticks[k]), float(ticks[k + 1])
+        before, after = values[k - 1], values[k + 1]
+        line = before + (after - before) * ((t1 - t0) / (t2 - t0))
+        if not abs(values[k] - line) <= bound:  # a NaN about is never on the line
+            knots[m] = k
+            m += 1
+    knots[m] = n - 1
+    return m + 1
 
 
 # -- the live stream ---------------------------------------------------------------------------
@@ -1232,10 +1259,11 @@ class RerunTracer:
             ticks, cycles, columns = (np.concatenate([a, b]) for a, b in zip(held, (ticks, cycles, columns)))
         bucket = self._bucket
         if not final and bucket > 1 and (int(ticks[-1]) + 1) % bucket:
-            keep = ticks // bucket == ticks[-1] // bucket
-            if not keep.all():
-                self._carry = (ticks[keep], cycles[keep], columns[keep])
-                ticks, cycles, columns = ticks[~keep], cycles[~keep], columns[~keep]
+            # the unfinished last bucket, a suffix (ticks increase), waits for the next batch
+            cut = int(np.searchsorted(ticks, (int(ticks[-1]) // bucket) * bucket))
+            if cut > 0:
+                self._carry = (ticks[cut:], cycles[cut:], columns[cut:])
+                ticks, cycles, columns = ticks[:cut], cycles[:cut], columns[:cut]
         rows, out = envelope(ticks, columns, bucket)
         row_ticks, row_cycles = ticks[rows], cycles[rows]
         at = {column: j for j, column in enumerate(self._envelope_layout)}

@@ -23,7 +23,7 @@ from common.scenario import Scenario
 from services.cpu1_event.core import Cpu1Core, cpu1_from_scenario
 from services.cpu2_fast.core import Cpu2Core, cpu2_from_scenario
 from services.plant_bench.core import PlantCore, plant_from_scenario
-from valvebench.rerun_adapter import NULL_TRACER, Tracer, envelope
+from valvebench.rerun_adapter import NULL_TRACER, Tracer, load_kernels
 
 INPROC_FRAME_TICKS = 2500
 """Default frame size in process: 100 ms, one or two frames per engine cycle."""
@@ -333,7 +333,7 @@ def warm_up() -> None:
     warm = parse_scenario('name = "warm-up"\nrpm = 5000\ncycles = 3\n[identification]\ncycles = 1\n'
                           '[[reference]]\ncycle = 1\nlift_mm = 8.0\n', "<warm-up>")
     run_inproc(warm)
-    envelope(np.arange(4), np.zeros((4, 1)), 2)  # the recording's kernel (its SDK is the recorder's to load)
+    load_kernels()  # the recording's (its SDK is the recorder's to load)
 
 
 def software_versions() -> dict[str, str]:
