@@ -9,6 +9,7 @@ must never change what the bench computes.
 from __future__ import annotations
 
 import inspect
+import math
 import signal
 import subprocess
 import threading
@@ -18,13 +19,15 @@ from collections import defaultdict
 import numpy as np
 import pyarrow as pa
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rerun.chunk import RrdReader
 
 from common.bus import LocalNetwork
 from common.messages import Ack, EventCommand, Frame, Header, Injection
 from common.scenario import parse_scenario
 from common.timebase import TICK_NS
-from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT,
+from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT, KNOT_TOLERANCE,
                                       FRAME_ROOT, FRAME_SERIES, LIVE_BATCH_S, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S,
                                       LIVE_FAST_WINDOW_S, LIVE_PLOTS, NULL_TRACER, PLOTS, REF_HELD, SIM_TIME, STATS_ROOT,
                                       SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope,
@@ -286,6 +289,56 @@ def test_polyline_knots_keep_the_ends_bends_and_gaps_of_a_trace():
     assert polyline_knots(ticks, crank).tolist() == [0, 10, 11]
     gappy = np.array([0, 1, 2, 10, 11, 12], dtype=np.int64)  # a straight line across a gap stays out
     assert polyline_knots(gappy, gappy * 2.0).tolist() == [0, 5]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 3), st.sampled_from([0.0, 0.0, 1.0, -2.5, 0.015, math.nan]),
+                          st.integers(1, 12)), min_size=1, max_size=30),
+       st.sampled_from([1e-3, 1.0, 6e5]))
+def test_polyline_knots_give_back_every_sample_and_keep_only_what_is_off_the_line(stretches, scale):
+    # a trace of straight stretches (slope, length) over ticks with gaps, NaN slopes making gaps in value
+    ticks, values, t, v = [], [], 0, 0.0
+    for step, slope, length in stretches:
+        for _ in range(length):
+            t += step
+            v = math.nan if math.isnan(slope) else (0.0 if math.isnan(v) else v) + slope * step * scale
+            ticks.append(t)
+            values.append(v)
+    ticks, values = np.array(ticks, dtype=np.int64), np.array(values)
+    knots = polyline_knots(ticks, values)
+    assert knots[0] == 0 and knots[-1] == len(ticks) - 1 and np.all(np.diff(knots) > 0)
+    bound = KNOT_TOLERANCE * max(np.max(np.abs(values[np.isfinite(values)]), initial=1.0), 1.0)
+    finite = np.isfinite(values)
+    assert set(np.flatnonzero(~finite).tolist()) <= set(knots.tolist()), "a NaN is always kept"
+    # between two consecutive finite knots, every sample lies on their straight line
+    for a, b in zip(knots[:-1], knots[1:]):
+        if b - a > 1 and finite[a] and finite[b]:
+            inside = np.arange(a + 1, b)
+            line = values[a] + (values[b] - values[a]) * (ticks[inside] - ticks[a]) / (ticks[b] - ticks[a])
+            assert np.all(np.abs(values[inside] - line) <= 4 * bound * (b - a)), (a, b)
+    # and every inner knot is needed: off the line through its neighbours, or a NaN or next to one
+    for k in knots[1:-1]:
+        near = values[k - 1:k + 2]
+        if np.all(np.isfinite(near)):
+            line = near[0] + (near[2] - near[0]) * (ticks[k] - ticks[k - 1]) / (ticks[k + 1] - ticks[k - 1])
+            assert abs(near[1] - line) > bound, k
+
+
+def test_polyline_knots_tolerance_is_relative_to_the_largest_finite_magnitude_but_at_least_one():
+    ticks = np.arange(5, dtype=np.int64)
+
+    def middle_kept(level: float, bump: float, extra: float = 0.0) -> bool:
+        values = np.array([level, level, level + bump, level, level + extra])
+        return 2 in polyline_knots(ticks, values).tolist()
+
+    assert polyline_knots(ticks[:3], np.array([1.0, 2.0, 3.0])).tolist() == [0, 2]  # three on a line: two knots
+    bound = KNOT_TOLERANCE * 6e5  # supply pressure in kPa-scaled units: the bound grows with the magnitude
+    assert not middle_kept(6e5, 0.5 * bound) and middle_kept(6e5, 2 * bound)
+    # below 1 the bound stays KNOT_TOLERANCE (a lift in mm near 0.01 is not held to 1e-11)
+    assert not middle_kept(0.01, 0.5 * KNOT_TOLERANCE) and middle_kept(0.01, 1.5 * KNOT_TOLERANCE)
+    # NaN and infinity are no magnitudes: they do not loosen the bound
+    for odd in (math.nan, math.inf):
+        assert middle_kept(0.01, 1.5 * KNOT_TOLERANCE, extra=odd)
 
 
 def test_reference_steps_at_cycle_60_and_edges_alternate(recorded):
