@@ -9,6 +9,7 @@ import os
 import signal
 import sys
 import threading
+from typing import NoReturn
 
 
 def die_with_parent():
@@ -35,7 +36,7 @@ def die_with_parent():
     return in_child
 
 
-def exit_now(code: object) -> None:
+def exit_now(code: object) -> NoReturn:
     """End the process with ``code`` as ``sys.exit(code)`` would, without the interpreter's teardown.
 
     After a run, freeing every module and object (numba's and the SDKs' included) took some
@@ -45,7 +46,7 @@ def exit_now(code: object) -> None:
     alive (the interpreter would wait for it), or when an ``atexit`` handler fails, the
     ordinary exit runs instead. Every file a command writes is closed by then.
     """
-    if any(t is not threading.main_thread() and t.is_alive() and not t.daemon for t in threading.enumerate()):
+    if any(t is not threading.main_thread() and not t.daemon for t in threading.enumerate()):  # the living ones
         sys.exit(code)
     if code is None:
         status = 0
@@ -73,16 +74,14 @@ class Forked:
 
     def result(self) -> object:
         """The call's value (JSON), once the child has exited; ChildProcessError if it failed or died."""
-        chunks = []
         with os.fdopen(self._fd, "rb") as stream:
-            while chunk := stream.read(1 << 16):
-                chunks.append(chunk)
+            data = stream.read()  # to the end: the child has exited, or closed its end
         _, status = os.waitpid(self.pid, 0)
         code = os.waitstatus_to_exitcode(status)
-        if code != 0 or not chunks:
+        if code != 0 or not data:
             raise ChildProcessError(f"the forked process {self.pid} " + (
                 f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"))
-        return json.loads(b"".join(chunks))
+        return json.loads(data)
 
 
 def fork_call(call) -> Forked | None:

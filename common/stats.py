@@ -91,6 +91,15 @@ class LoopStats:
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
 
+    def over_budget(self, name: str, seconds: float, budget_s: float) -> bool:
+        """Count ``name`` if ``seconds`` is over ``budget_s``; True for the first one counted (the
+        caller logs it, with who was too slow), False for every later one and within budget."""
+        if seconds <= budget_s:
+            return False
+        first = not self.counters.get(name)
+        self.count(name)
+        return first
+
     def snapshot(self) -> dict:
         """A plain map for msgpack: service, counters, values and latency summaries."""
         return {

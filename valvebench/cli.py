@@ -1091,10 +1091,9 @@ def entry() -> None:
     from common.processes import exit_now
 
     try:
-        main()
+        main()  # click ends every command with SystemExit
     except SystemExit as exc:
         exit_now(exc.code)
-        raise
 
 
 if __name__ == "__main__":

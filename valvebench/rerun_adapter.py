@@ -620,14 +620,13 @@ def polyline_knots(ticks: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def _knots_kernel(ticks, values, tolerance, knots):  # pragma: no cover - compiled
-    """`polyline_knots` in one pass over the samples: their indices into ``knots``, how many returned."""
+    """`polyline_knots` in one pass: the knots' indices written into ``knots``; returns how many."""
     n = ticks.shape[0]
     largest = 1.0
     for k in range(n):
         v = abs(values[k])
-        if v > largest:  # False for NaN and ±inf alike (inf is not finite: not a magnitude)
-            if math.isfinite(v):
-                largest = v
+        if v > largest and math.isfinite(v):  # NaN compares False; an infinity is no magnitude
+            largest = v
     bound = tolerance * largest
     knots[0] = 0
     m = 1

@@ -73,13 +73,11 @@ class _Handlers:
             self.bus.publish("command", cmd)
             took_s = (clock.now_ns() - t0) * 1e-9
             stats.latency("event_exec", took_s)
-            if took_s > DECISION_BUDGET_S:
-                if not stats.counters.get("slow_decisions"):
-                    log.warning("the command for cycle %d took %.1f ms, over CPU1's budget of %.1f ms: the control "
-                                "law %r (%s) is too slow for a realtime bench, or the machine held CPU1 up; later "
-                                "ones are counted in slow_decisions", cmd.cycle, took_s * 1e3, DECISION_BUDGET_S * 1e3, core.law.name,
-                                core.law.target)
-                stats.count("slow_decisions")
+            if stats.over_budget("slow_decisions", took_s, DECISION_BUDGET_S):
+                log.warning("the command for cycle %d took %.1f ms, over CPU1's budget of %.1f ms: the control "
+                            "law %r (%s) is too slow for a realtime bench, or the machine held CPU1 up; later "
+                            "ones are counted in slow_decisions", cmd.cycle, took_s * 1e3, DECISION_BUDGET_S * 1e3,
+                            core.law.name, core.law.target)
             stats.count("events")
             stats.count("invalid_events", 0 if msg.valid else 1)
             stats.count("timing_saturated", 1 if cmd.timing_saturated else 0)

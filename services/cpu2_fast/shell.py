@@ -68,14 +68,11 @@ class _Handlers:
             took_s = (clock.now_ns() - t0) * 1e-9
             if estimates:
                 stats.latency("estimate_core", took_s)
-            if took_s > FRAME_BUDGET_S:
-                if not stats.counters.get("slow_frames"):
-                    log.warning("a frame of cycle %d took %.1f ms, over CPU2's budget of %.1f ms: the estimator %r "
-                                "(%s) is too slow for a realtime bench, or the machine held CPU2 up; later ones are "
-                                "counted in slow_frames",
-                                msg.cycle0, took_s * 1e3, FRAME_BUDGET_S * 1e3, core.estimator.name,
-                                core.estimator.target)
-                stats.count("slow_frames")
+            if stats.over_budget("slow_frames", took_s, FRAME_BUDGET_S):
+                log.warning("a frame of cycle %d took %.1f ms, over CPU2's budget of %.1f ms: the estimator %r "
+                            "(%s) is too slow for a realtime bench, or the machine held CPU2 up; later ones are "
+                            "counted in slow_frames", msg.cycle0, took_s * 1e3, FRAME_BUDGET_S * 1e3,
+                            core.estimator.name, core.estimator.target)
             for est in estimates:
                 est.header.wall_ns = arrived
                 bus.publish("estimates", est)

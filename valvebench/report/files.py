@@ -164,9 +164,10 @@ def write_outputs(
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
     attempt("cycles.parquet", lambda: write_cycles_parquet(cycles, out_dir / "cycles.parquet"))
     try:
-        failures.update(plots.result() if plots is not None else _plot_failures(cycles, report, out_dir))
-    except ChildProcessError:  # the plotting process died (a signal): its message is on stderr; draw them here
-        failures.update(_plot_failures(cycles, report, out_dir))
+        drawn = plots.result() if plots is not None else None
+    except ChildProcessError:  # the plotting process died (a signal): its message is on stderr
+        drawn = None
+    failures.update(drawn if drawn is not None else _plot_failures(cycles, report, out_dir))  # else drawn here
     if failures:
         raise OutputsNotWritten(report, failures)
     return report
