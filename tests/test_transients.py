@@ -13,10 +13,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.scenario import parse_scenario
+from common.timebase import cycle_period_s
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
 
 SPEED_BOUNDS = (500, 7000)
+SHORTEST_RUN_CYCLES = 90
+FIRST_POINT_BEFORE_S = SHORTEST_RUN_CYCLES * cycle_period_s(SPEED_BOUNDS[1])
+"""A profile's first point comes before this: within a run of `SHORTEST_RUN_CYCLES` at the top speed (1.54 s)."""
 
 PROFILE = """
 name = "profile"
@@ -36,7 +40,9 @@ def speed_profiles(draw: st.DrawFn) -> tuple[int, list[tuple[float, int]]]:
     """A start speed and a table of (time, speed): ramps and steps (two points 40 µs apart), both ways."""
     rpm0 = draw(st.integers(*SPEED_BOUNDS))
     points: list[tuple[float, int]] = []
-    t_s = draw(st.floats(0.5, 3.0))
+    # the first point lies within the shortest run made of it: one past the run's end is a bad
+    # scenario the parser refuses (3.0 s drawn with 90 cycles at 3600 r/min, 3.0 s long, failed CI)
+    t_s = draw(st.floats(0.5, FIRST_POINT_BEFORE_S, exclude_max=True))
     for _ in range(draw(st.integers(1, 5))):
         target = draw(st.integers(*SPEED_BOUNDS))
         if draw(st.booleans()):  # a step: the previous speed up to t, the new one a tick later
@@ -91,7 +97,7 @@ def zenoh_report(tmp_path: Path, text: str, name: str) -> dict:
 @given(speed_profiles())
 def test_a_speed_profile_gives_the_same_report_in_process_and_over_zenoh(tmp_path: Path, profile) -> None:
     rpm0, points = profile
-    text = scenario_text(rpm0, points, cycles=90)
+    text = scenario_text(rpm0, points, cycles=SHORTEST_RUN_CYCLES)
     here = run_text(text)
     there = zenoh_report(tmp_path, text, f"z{abs(hash(text)) % 10**8}")
     for report in (here, there):
