@@ -25,9 +25,9 @@ import numpy as np
 from common.messages import Header, SolenoidSchedule
 from common.scenario import load_scenario
 from common.timebase import TICK_S
+from common.topics import PLACEMENTS
 from services.plant_bench.core import PlantConfig, PlantCore
 from valvebench.runner import run_inproc, warm_up
-from valvebench.zenoh_run import REALTIME_PLACEMENTS
 
 
 def machine() -> dict:
@@ -278,7 +278,7 @@ def main() -> None:
     p.add_argument("--log-dir", default="runs/benchmark-realtime")
     p.add_argument("--no-poll-idle", action="store_true",
                    help="Let idle cores halt (the kernel's default) instead of polling while the bench runs.")
-    p.add_argument("--placement", choices=list(REALTIME_PLACEMENTS), default="shared",
+    p.add_argument("--placement", choices=PLACEMENTS, default=PLACEMENTS[0],
                    help="shared: all three services on one core; split: the plant on one, the controllers on another.")
     p = sub.add_parser("campaign")
     p.add_argument("--scenarios", nargs="+", default=["paper-steps-1200", "paper-steps-5000"])

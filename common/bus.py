@@ -116,6 +116,12 @@ class _BusBase:
             self.subscribe(topic, (on_message or {}).get(topic))
         self.declare_alive()
 
+    def join_as_node(self, shell: object | None = None) -> None:
+        """`join` as this bus's service is wired in the node table (``common.topics.NODES``):
+        its topics, those it handles on arrival to ``shell.on_<topic>``, the rest to the inbox."""
+        node = topics.NODES[self.service]
+        self.join(node.subscribes, node.handlers(shell))
+
     def publish_stats(self, stats) -> None:
         """Publish a loop's statistics (``common.stats.LoopStats``) with the bus's own:
         payloads rejected, handler errors, the link faults set on this publisher, and

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from common import topics
 
-SERVICE_USERS = ("plant", "cpu2", "cpu1", "viewer", "operator", "runner")
+SERVICE_USERS = topics.SERVICES
+"""Every service logs in as itself."""
 
 
 def _keys(bench_id: str, topic: topics.Topic, service: str | None) -> str:

@@ -15,7 +15,8 @@ Each running service also declares a liveliness token at ``alive/<service>``;
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 from common.messages import (
@@ -30,9 +31,6 @@ from common.messages import (
 
 ROOT = "valvebench"
 """First chunk of every key expression."""
-
-SERVICES: tuple[str, ...] = ("plant", "cpu2", "cpu1", "viewer", "operator", "runner")
-"""Every service that takes part in a bench."""
 
 ANY_SERVICE = "*"
 """As a publisher: each service publishes its own key. As the ``service``
@@ -99,6 +97,98 @@ TOPICS: MappingProxyType[str, Topic] = MappingProxyType(
 """Every topic of the bench, by name."""
 
 _LIVELINESS_SUFFIX = "alive/{service}"
+
+
+@dataclass(frozen=True)
+class Node:
+    """One service of the bench: what it is, the program that runs it, where it handles what.
+
+    What it publishes and subscribes to is in `TOPICS` (`subscribes`, `publishes`).
+
+    Parameters
+    ----------
+    name : str
+        The service's name on the bus (keys, liveliness, user name).
+    role : str
+        ``"plant"`` (the simulated valve and engine), ``"controller"`` (CPU2, CPU1) or
+        ``"tool"`` (the viewer bridge and the parts the CLI plays).
+    module : str or None
+        The program, ``python -m <module>``; None for a part the CLI plays in its own process.
+    on_arrival : tuple of str
+        Topics handled on the bus's receiving thread as they arrive (the control path: no
+        queue, no thread wake-up); the shell gives an ``on_<topic>`` method for each
+        (`handlers`). The rest of its topics go to the service loop's inbox.
+    rt_priority : int or None
+        SCHED_FIFO priority on a realtime bench (where the system permits it); None for a
+        service off the control path.
+    cores : mapping of str to int
+        On a realtime bench, the core of each placement (`PLACEMENTS`), as an index into the
+        cores the bench may use (−1: the last).
+    """
+
+    name: str
+    role: str
+    module: str | None = None
+    on_arrival: tuple[str, ...] = ()
+    rt_priority: int | None = None
+    cores: MappingProxyType[str, int] = field(default_factory=lambda: MappingProxyType({}))
+
+    @property
+    def subscribes(self) -> tuple[str, ...]:
+        """Names of the topics this service subscribes to, in `TOPICS` order."""
+        return tuple(topic.name for topic in topics_subscribed_by(self.name))
+
+    @property
+    def publishes(self) -> tuple[str, ...]:
+        """Names of the topics this service publishes, per-service ones included."""
+        return tuple(topic.name for topic in topics_published_by(self.name))
+
+    def handlers(self, shell: object) -> dict[str, Callable[[object], None]]:
+        """``{topic: shell.on_<topic>}`` for each topic handled on arrival."""
+        return {topic: getattr(shell, f"on_{topic}") for topic in self.on_arrival}
+
+
+PLACEMENTS: tuple[str, ...] = ("shared", "split")
+"""Where a realtime bench puts the control path (`Node.cores`). ``shared``, the default: all
+three on one core, so that when the host stops that core the plant stops with the
+controllers and slips, rather than running on while they miss; the viewer bridge keeps off
+it. ``split``: the plant on one core, CPU2 and CPU1 together on another (lower frame
+lateness; a stall of the controllers' core alone is a miss). 5 minutes at 5000 r/min on this
+project's VM (docs/architecture.md): shared, no miss in ten runs, least schedule margin
+6.4 ms; split, 1.4–5.4 ms and 5 misses in one run of five, from a ~100 ms stall of the
+controllers' core alone."""
+
+_LAST_CORE = MappingProxyType({"shared": -1, "split": -1})
+
+NODES: MappingProxyType[str, Node] = MappingProxyType(
+    {
+        node.name: node
+        for node in (
+            # priorities: CPU1 above CPU2, so that the estimates, once published, are taken at
+            # once rather than after CPU2's next frame; the plant below both, so that on their
+            # shared core it yields to them (the plant on top: estimate latency p99 1.75 ms and
+            # misses), and above the rest of the machine so that its pacing holds
+            Node("plant", "plant", "services.plant_bench", rt_priority=10,
+                 cores=MappingProxyType({"shared": -1, "split": 0})),
+            Node("cpu2", "controller", "services.cpu2_fast", ("frame", "command"), rt_priority=20, cores=_LAST_CORE),
+            Node("cpu1", "controller", "services.cpu1_event", ("estimates",), rt_priority=30, cores=_LAST_CORE),
+            Node("viewer", "tool", "valvebench.viewer"),
+            Node("operator", "tool"),
+            Node("runner", "tool"),
+        )
+    }
+)
+"""Every service of the bench, by name: the one table the shells, the runners, ``up`` and
+the deployment (compose.yaml, checked against it by a test) read."""
+
+SERVICES: tuple[str, ...] = tuple(NODES)
+"""Every service that takes part in a bench."""
+
+CONTROL_PATH: tuple[str, ...] = tuple(name for name, node in NODES.items() if node.role != "tool")
+"""The services a bench cannot run without, in start order: the plant, CPU2, CPU1."""
+
+CONTROLLERS: tuple[str, ...] = tuple(name for name, node in NODES.items() if node.role == "controller")
+"""CPU2 and CPU1: what the plant waits for, what a log can be replayed against."""
 
 
 def validate_bench_id(bench_id: str) -> str:

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.messages import Header, SolenoidSchedule
+from common.messages import EventEstimates, Header, SolenoidSchedule
+from common.params import ActuatorParams
 from common.scenario import Scenario, parse_scenario
 from common.timebase import TICK_S, cycle_period_s
 
@@ -209,3 +210,17 @@ def wait_or_dump(proc, timeout_s: float) -> int:
             err = ""
         err = err.decode(errors="replace") if isinstance(err, bytes) else (err or "")
         raise AssertionError(f"{proc.args[:5]} did not exit within {timeout_s:g} s; its threads:\n{err[-6000:]}")
+
+
+def event_estimates(cycle: int, converged: bool = True, lift_m: float = 9e-3, lag_s: float = 5e-3, valid: bool = True,
+               zeta_open: float = 1.14, zeta_close: float = 1.34, delta1_s: float = 3.5e-3,
+               delta2_s: float = 1.0e-3, rpm: float = 1200.0, event_rpm: float = 1200.0) -> EventEstimates:
+    """CPU2's estimates of one event, by default a converged 9 mm event at 1200 r/min."""
+    return EventEstimates(
+        header=Header(seq=cycle + 1, t_ns=cycle * 100_000_000 + 35_000_000, sample_t_ns=cycle * 100_000_000,
+                      sender="cpu2"),
+        cycle=cycle, valid=valid, lift_m=lift_m, area_m_s=1.8e-4, open_s=3.81e-3, close_s=30.2e-3,
+        open_deg=10.0 + 3.81e-3 * 6.0 * event_rpm, close_deg=10.0 + 30.2e-3 * 6.0 * event_rpm,
+        zeta_open_hat=zeta_open, zeta_close_hat=zeta_close, zeta_open_converged=converged,
+        zeta_close_converged=converged, delta1_hat_s=delta1_s, delta2_hat_s=delta2_s, delta1_off_hat_s=1.8e-3,
+        lag_s=lag_s, sol1_on_deg=10.0, supply_pa=ActuatorParams().nominal().supply_pressure_pa, rpm=rpm)

@@ -21,6 +21,8 @@ from services.cpu1_event.law import LoadedLaw
 from services.cpu1_event.paper import PaperLaw
 from services.cpu2_fast.mras import ZETA_START
 
+from helpers import event_estimates as _estimates
+
 NOMINAL = ActuatorParams().nominal()
 WN = NOMINAL.omega_n_rad_s
 X_E0 = NOMINAL.x_e0_m
@@ -285,19 +287,6 @@ def test_the_next_events_speed_carries_a_ramp_on_and_a_step_not():
     assert control.next_event_rpm(1000.5, 1000.0, 1000.5) == 1000.5  # and a turn of half a r/min
 
 # -- the core --------------------------------------------------------------------------------
-
-
-def _estimates(cycle: int, converged: bool = True, lift_m: float = 9e-3, lag_s: float = 5e-3, valid: bool = True,
-               zeta_open: float = 1.14, zeta_close: float = 1.34, delta1_s: float = 3.5e-3,
-               delta2_s: float = 1.0e-3, rpm: float = 1200.0, event_rpm: float = 1200.0) -> EventEstimates:
-    return EventEstimates(
-        header=Header(seq=cycle + 1, t_ns=cycle * 100_000_000 + 35_000_000, sample_t_ns=cycle * 100_000_000,
-                      sender="cpu2"),
-        cycle=cycle, valid=valid, lift_m=lift_m, area_m_s=1.8e-4, open_s=3.81e-3, close_s=30.2e-3,
-        open_deg=10.0 + 3.81e-3 * 6.0 * event_rpm, close_deg=10.0 + 30.2e-3 * 6.0 * event_rpm,
-        zeta_open_hat=zeta_open, zeta_close_hat=zeta_close, zeta_open_converged=converged,
-        zeta_close_converged=converged, delta1_hat_s=delta1_s, delta2_hat_s=delta2_s, delta1_off_hat_s=1.8e-3,
-        lag_s=lag_s, sol1_on_deg=10.0, supply_pa=NOMINAL.supply_pressure_pa, rpm=rpm)
 
 
 def _core(**changes) -> Cpu1Core:

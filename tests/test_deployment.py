@@ -21,6 +21,7 @@ import pytest
 import yaml
 
 from common.bus import ZenohBus
+from common.topics import CONTROL_PATH, NODES
 from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog, run_inproc
 from valvebench.zenoh_run import collect
@@ -28,7 +29,7 @@ from valvebench.zenoh_run import collect
 from helpers import assert_same_columns, short_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-SERVICE_MODULES = {"plant": "services.plant_bench", "cpu2": "services.cpu2_fast", "cpu1": "services.cpu1_event"}
+SERVICE_MODULES = {name: NODES[name].module for name in CONTROL_PATH}
 
 
 def compose_config() -> dict:
@@ -50,10 +51,12 @@ def test_compose_file_is_valid_and_wired_through_the_router() -> None:
                            for p in services["router"].get("ports", [])]
     images = {svc.get("image") for svc in services.values()}
     assert images == {"valvebench:latest"}, "one image built from the project's Dockerfile"
+    assert services["viewer"]["entrypoint"] == ["python", "-m", NODES["viewer"].module]
     for name, module in SERVICE_MODULES.items():
         svc = services[name]
         assert svc["entrypoint"] == ["python", "-m", module]
         env = svc["environment"]
+        assert env["VALVEBENCH_RT_PRIORITY"] == str(NODES[name].rt_priority), "priorities as the node table has them"
         assert env["VALVEBENCH_ZENOH_MODE"] == "client"
         assert env["VALVEBENCH_CONNECT"] == "tcp/router:7447", "services reach the router by service name"
         assert "router" in svc["depends_on"]
@@ -174,7 +177,7 @@ from common.zenoh_conf import ZenohOptions
 from valvebench.runner import CycleLog
 from valvebench.zenoh_run import Bench, collect, join_as_listener
 bus = ZenohBus.open(ZenohOptions(mode="client", connect=("{endpoint}",)), "hosts", "runner")
-join_as_listener(bus, ("estimates", "command", "truth"))
+join_as_listener(bus)
 log = CycleLog()
 collect(bus, log, {cycles}, Bench())
 bus.close()

@@ -14,7 +14,7 @@ from mcap.writer import Writer
 
 from common.codec import decode, encode
 from common.scenario import parse_scenario
-from common.topics import TOPICS
+from common.topics import NODES, TOPICS
 from services.cpu2_fast import mras
 from valvebench.message_log import GROUP_TOPIC, RUN_METADATA, LogError, read_info, read_log
 from valvebench.replay import replay
@@ -266,7 +266,7 @@ def test_the_viewer_bridge_writes_a_log_that_replays_bit_for_bit(logged, tmp_pat
     _, scenario = logged
     network = LocalNetwork()
     bridge = network.bus("bench", "viewer")
-    for topic in viewer.subscriptions():
+    for topic in NODES["viewer"].subscribes:
         bridge.subscribe(topic)
     run_inproc(scenario, tracer=_Publish(network.bus("bench", "runner")))
     path = tmp_path / "live.mcap"

@@ -15,12 +15,13 @@ from pathlib import Path
 
 import pytest
 
+from common.topics import CONTROL_PATH, NODES
 from valvebench.zenoh_run import free_ports
 
 from helpers import alive, processes_with, wait_or_dump, wait_until
 
 PYTHON = sys.executable
-SERVICE_MODULES = ("services.plant_bench", "services.cpu2_fast", "services.cpu1_event")
+SERVICE_MODULES = tuple(NODES[name].module for name in CONTROL_PATH)
 
 
 def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -263,15 +263,6 @@ def test_up_runs_on_when_its_status_output_goes_away_and_still_stops_cleanly(tmp
             up.kill()
 
 
-def test_every_service_subscribes_to_what_the_wiring_says() -> None:
-    from services.cpu1_event import shell as cpu1_shell
-    from services.cpu2_fast import shell as cpu2_shell
-    from services.plant_bench import shell as plant_shell
-
-    for service, shell in (("plant", plant_shell), ("cpu2", cpu2_shell), ("cpu1", cpu1_shell)):
-        assert set(shell.subscriptions()) == {t.name for t in topics.topics_subscribed_by(service)}, service
-
-
 def test_a_service_refuses_a_bad_endpoint_with_a_clear_error() -> None:
     result = subprocess.run([sys.executable, "-m", "services.plant_bench", "--connect", "localhost"],
                             capture_output=True, text=True, timeout=60)
@@ -401,7 +392,7 @@ def test_a_realtime_bench_runs_cpu1_above_cpu2_above_the_plant_under_sched_fifo(
 
     (numpy's BLAS starts idle helper threads at import, before the priority is set.)
     """
-    from valvebench.zenoh_run import REALTIME_PRIORITY
+    priority = {name: topics.NODES[name].rt_priority for name in topics.CONTROL_PATH}
 
     probe = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"])
     try:
@@ -425,8 +416,8 @@ def test_a_realtime_bench_runs_cpu1_above_cpu2_above_the_plant_under_sched_fifo(
             assert len(zenoh_threads) >= 3  # Zenoh's runtime: app, net, acc, rx, tx …
             for tid in [process.pid, *zenoh_threads]:
                 assert os.sched_getscheduler(tid) == os.SCHED_FIFO, (name, tid)
-                assert os.sched_getparam(tid).sched_priority == REALTIME_PRIORITY[name], (name, tid)
-        assert REALTIME_PRIORITY["cpu1"] > REALTIME_PRIORITY["cpu2"] > REALTIME_PRIORITY["plant"]
+                assert os.sched_getparam(tid).sched_priority == priority[name], (name, tid)
+        assert priority["cpu1"] > priority["cpu2"] > priority["plant"]
     finally:
         bench.stop()
 

@@ -5,9 +5,14 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from common.messages import MESSAGE_TYPES
+from common.bus import LocalNetwork
+from common.messages import MESSAGE_TYPES, Header, Injection
 from common.topics import (
     ANY_SERVICE,
+    CONTROL_PATH,
+    CONTROLLERS,
+    NODES,
+    PLACEMENTS,
     SERVICES,
     TOPICS,
     bench_wildcard,
@@ -18,8 +23,9 @@ from common.topics import (
     validate_bench_id,
 )
 
+from helpers import event_estimates
+
 BENCH_ID = "bench-1_a"
-CONTROLLERS = ("cpu1", "cpu2")
 
 
 def every_concrete_key(bench_id: str) -> list[str]:
@@ -159,3 +165,43 @@ def test_unknown_services_are_rejected() -> None:
         topics_published_by("cpu3")
     with pytest.raises(ValueError, match="unknown service"):
         topics_subscribed_by(ANY_SERVICE)
+
+
+def test_the_control_path_starts_with_the_plant_and_is_prioritised_towards_cpu1() -> None:
+    assert CONTROL_PATH == ("plant", "cpu2", "cpu1")
+    assert CONTROLLERS == ("cpu2", "cpu1")
+    priority = [NODES[name].rt_priority for name in CONTROL_PATH]
+    assert priority == sorted(priority) and len(set(priority)) == 3 and all(1 <= p <= 99 for p in priority)
+    for name, node in NODES.items():
+        assert (node.rt_priority is not None) == (name in CONTROL_PATH), name
+        assert set(node.cores) == (set(PLACEMENTS) if name in CONTROL_PATH else set()), name
+        assert set(node.on_arrival) <= set(node.subscribes), name
+    # shared: one core for the whole control path; split: the plant apart from the controllers
+    assert len({NODES[name].cores["shared"] for name in CONTROL_PATH}) == 1
+    assert NODES["plant"].cores["split"] != NODES["cpu2"].cores["split"] == NODES["cpu1"].cores["split"]
+
+
+def test_a_node_handles_on_arrival_what_the_table_says_and_queues_the_rest() -> None:
+    """`join_as_node` wires each on-arrival topic to the shell's ``on_<topic>`` and the rest to the inbox."""
+    network = LocalNetwork()
+    cpu2, cpu1 = network.bus(BENCH_ID, "cpu2"), network.bus(BENCH_ID, "cpu1")
+    operator = network.bus(BENCH_ID, "operator")
+
+    class Shell:
+        def __init__(self) -> None:
+            self.handled: list[str] = []
+
+        def on_estimates(self, msg) -> None:
+            self.handled.append(type(msg).__name__)
+
+    shell = Shell()
+    cpu1.join_as_node(shell)
+    assert "cpu1" in operator.alive()  # liveliness declared once it listens
+    cpu2.publish("estimates", event_estimates(0))
+    operator.publish("injection", Injection(header=Header(seq=1, sender="operator"), quantity="lift_mm", value=8.0))
+    assert shell.handled == ["EventEstimates"]
+    topic, msg = cpu1.inbox.get_nowait()
+    assert topic == "injection" and isinstance(msg, Injection)
+    assert cpu1.inbox.empty()
+    with pytest.raises(AttributeError, match="on_frame"):
+        network.bus(BENCH_ID, "cpu2").join_as_node(shell)

@@ -25,6 +25,7 @@ from rerun.chunk import RrdReader
 
 from common.bus import LocalNetwork
 from common.messages import Ack, EventCommand, Frame, Header, Injection
+from common.topics import NODES
 from common.scenario import parse_scenario
 from common.timebase import TICK_NS
 from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, ESTIMATE_SERIES, EVENT_ROOT, KNOT_TOLERANCE,
@@ -479,7 +480,7 @@ def _frame(tick0: int, n: int) -> Frame:
 def test_the_viewer_logs_hand_made_messages_and_survives_garbage(tmp_path):
     network = LocalNetwork()
     bus = network.bus("bench", "viewer")
-    for topic in viewer.subscriptions():
+    for topic in NODES["viewer"].subscribes:
         bus.subscribe(topic)
     plant = network.bus("bench", "plant")
     plant.publish("frame", _frame(0, 25))
@@ -544,7 +545,7 @@ class _FailingTracer:
 def test_a_failing_tracer_does_not_stop_the_viewer():
     network = LocalNetwork()
     bus = network.bus("bench", "viewer")
-    for topic in viewer.subscriptions():
+    for topic in NODES["viewer"].subscribes:
         bus.subscribe(topic)
     plant = network.bus("bench", "plant")
     plant.publish("frame", _frame(0, 25))
@@ -573,12 +574,6 @@ def test_sinks_are_checked():
         RerunSinks()
     with pytest.raises(ValueError, match="is not rerun"):
         RerunSinks(live_url="http://localhost:9876")
-
-
-def test_the_viewer_subscribes_to_what_the_wiring_says():
-    from common.topics import topics_subscribed_by
-
-    assert viewer.subscriptions() == tuple(topic.name for topic in topics_subscribed_by("viewer"))
 
 
 # -- the envelope and the live stream ------------------------------------------------------

@@ -19,6 +19,7 @@ from pathlib import Path
 import click
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
+from common.topics import CONTROL_PATH, PLACEMENTS
 
 
 def _scenario_argument(sc) -> str:
@@ -535,7 +536,7 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Realtime: while the bench runs, idle cores poll instead of halting (PM QoS; needs root). "
                    "On a VM this keeps the host from waking the bench's core late; it costs the cores' "
                    "idle time.")
-@click.option("--placement", type=click.Choice(["shared", "split"]), default="shared", show_default=True,
+@click.option("--placement", type=click.Choice(PLACEMENTS), default=PLACEMENTS[0], show_default=True,
               help="Realtime: all three services on one core (a host stall of it stops the plant too, which "
                    "slips), or the plant on one core and CPU2 + CPU1 on another (lower frame lateness).")
 @click.option("--law", default=None, help="CPU1's control law instead of the scenario's (as `valvebench run --law`).")
@@ -780,7 +781,7 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
         st = gather_status(bus, wait_s)
     finally:
         bus.close()
-    missing = [s for s in ("plant", "cpu2", "cpu1") if s not in st["alive"]]
+    missing = [s for s in CONTROL_PATH if s not in st["alive"]]
     if as_json:
         from valvebench.report import json_clean
 

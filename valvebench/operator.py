@@ -43,7 +43,7 @@ def open_operator(bench_id: str, connect: tuple[str, ...]):
     from common.bus import ZenohBus
 
     bus = ZenohBus.open(ZenohOptions(mode="peer", connect=connect or DEFAULT_CONNECT), bench_id, "operator")
-    for topic in ("ack", "stats", "estimates", "command"):
+    for topic in topics.NODES["operator"].subscribes:
         bus.subscribe(topic)
     bus.watch_alive()
     return bus

@@ -18,6 +18,7 @@ estimator or law, whose differences the replay reports.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import logging
 import math
 import os
@@ -33,30 +34,30 @@ from common.codec import SCHEMAS
 from common.messages import SETPOINT_QUANTITIES, Injection
 from common.stats import LoopStats
 from common.timebase import TICK_NS
-from common.topics import topics_published_by
+from common.topics import CONTROLLERS, NODES, Node, topics_published_by
 from valvebench.message_log import LogError, read_info, read_log
 
-REPLAY_SERVICES = ("cpu2", "cpu1")
+REPLAY_SERVICES = CONTROLLERS
 """The services a log can be replayed against."""
 HEADER_FIELDS = ("seq", "t_ns", "sample_t_ns", "sender")
 """Header fields compared (the wall-clock stamps are not results)."""
 
 
-def _shell(service: str):
-    if service == "cpu2":
-        from services.cpu2_fast import shell
-    elif service == "cpu1":
-        from services.cpu1_event import shell
-    else:
+def _check_replayable(service: str) -> Node:
+    if service not in REPLAY_SERVICES:
         raise LogError(f"cannot replay service {service!r}: expected one of {', '.join(REPLAY_SERVICES)}")
-    return shell
+    return NODES[service]
+
+
+def _shell(service: str):
+    return importlib.import_module(f"{_check_replayable(service).module}.shell")
 
 
 def service_topics(service: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(inputs, outputs) of ``service``: the topics its shell subscribes to, and those it alone publishes."""
-    inputs = _shell(service).subscriptions()
+    """(inputs, outputs) of ``service``: the topics it subscribes to, and those it alone publishes."""
+    node = _check_replayable(service)
     outputs = tuple(topic.name for topic in topics_published_by(service) if topic.publisher == service)
-    return inputs, outputs
+    return node.subscribes, outputs
 
 
 # -- settings --------------------------------------------------------------------------------

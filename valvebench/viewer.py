@@ -43,7 +43,7 @@ import click
 from common.clock import MonotonicClock
 from common.messages import Frame
 from common.service_cli import pin_cpus, service_options, setup_logging, stop_on_signals, zenoh_options
-from common.topics import TOPICS
+
 from valvebench.rerun_adapter import (LIVE_BATCH_S, NULL_TRACER, SERVER_MEMORY_LIMIT, VIEWER_MEMORY_LIMIT, RerunSinks,
                                       RerunTracer, Tracer, has_display, web_viewer_address)
 
@@ -54,11 +54,6 @@ INBOX_LIMIT = 2000
 """Messages waiting in the bridge (2 s of 1 ms frames) beyond which it drops frames until it has caught up."""
 VIEWER_START_S = 20.0
 """How long a live viewer may take to listen."""
-
-
-def subscriptions() -> tuple[str, ...]:
-    """Topics the viewer listens to: all of them (checked against common.topics by a test)."""
-    return tuple(TOPICS)
 
 
 class ViewerError(RuntimeError):
@@ -211,7 +206,7 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
     Parameters
     ----------
     bus : common.bus.ZenohBus or common.bus.LocalBus
-        Subscribed to `subscriptions`; its inbox holds ``(topic_name, message)``.
+        Subscribed to every topic (``common.topics.NODES``); its inbox holds ``(topic_name, message)``.
     tracer : Tracer
         Where the messages go.
     stop : threading.Event
@@ -435,9 +430,7 @@ def _open_bus(options, bench_id: str):
     from common.bus import ZenohBus
 
     bus = ZenohBus.open(options, bench_id, SERVICE)
-    for topic in subscriptions():
-        bus.subscribe(topic)
-    bus.declare_alive()
+    bus.join_as_node()
     return bus
 
 

@@ -29,25 +29,11 @@ from dataclasses import dataclass, field
 from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.scenario import Scenario
 from common.processes import die_with_parent
+from common.topics import CONTROL_PATH, NODES
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
 from valvebench.runner import CHECKPOINT_EVERY_S, Checkpoints, CycleLog, RunResult, merge_columns
 
-SERVICES = (("plant", "services.plant_bench"), ("cpu2", "services.cpu2_fast"), ("cpu1", "services.cpu1_event"))
 _RUN_NUMBER = itertools.count()
-REALTIME_PLACEMENTS = {"shared": {"plant": -1, "cpu2": -1, "cpu1": -1}, "split": {"plant": 0, "cpu2": -1, "cpu1": -1}}
-"""Realtime pinning, as indices into the cores this process may use (two or more; with one,
-nothing is pinned). ``shared``, the default: all three on one core, so that when the host
-stops that core the plant stops with the controllers and slips, rather than running on while
-they miss; the viewer bridge keeps off it. ``split``: the plant on one core, CPU2 and CPU1
-together on another (lower frame lateness; a stall of the controllers' core alone is a miss).
-5 minutes at 5000 r/min on this project's VM, docs/architecture.md: shared, no miss in ten
-runs, least schedule margin 6.4 ms; split, 1.4–5.4 ms and 5 misses in one run of five, from a
-~100 ms stall of the controllers' core alone."""
-REALTIME_PRIORITY = {"plant": 10, "cpu2": 20, "cpu1": 30}
-"""Realtime SCHED_FIFO priorities (where permitted): CPU1 above CPU2 so that the estimates,
-once published, are taken at once rather than after CPU2's next frame; the plant below both,
-so that on their shared core it yields to them (the plant on top: estimate latency p99
-1.75 ms and misses), and above the rest of the machine so that its pacing holds."""
 REALTIME_CPU_LATENCY_US = 0
 """Realtime benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores
 poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~10 ms late
@@ -228,7 +214,7 @@ def realtime_cores(placement: str, allowed: set[int]) -> dict[str, int]:
     if len(allowed) < 2:
         return {}
     ordered = sorted(allowed)
-    return {name: ordered[index] for name, index in REALTIME_PLACEMENTS[placement].items()}
+    return {name: ordered[NODES[name].cores[placement]] for name in CONTROL_PATH}
 
 
 def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
@@ -244,15 +230,15 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
     """
     bench = Bench()
     if router is None:
-        listens = [loopback_endpoint(p) for p in (ports or free_ports(len(SERVICES)))]
+        listens = [loopback_endpoint(p) for p in (ports or free_ports(len(CONTROL_PATH)))]
         sweep_socket_dirs()
         bench.socket_dir = tempfile.mkdtemp(prefix=f"{SOCKET_DIR_PREFIX}{os.getpid()}-")
-        sockets = [f"unixsock-stream/{bench.socket_dir}/{name}.sock" for name, _ in SERVICES]
+        sockets = [f"unixsock-stream/{bench.socket_dir}/{name}.sock" for name in CONTROL_PATH]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cores = realtime_cores(placement, os.sched_getaffinity(0)) if mode == "realtime" else {}
     bench.control_cpus = frozenset(cores.values())
-    for i, (name, module) in enumerate(SERVICES):
-        args = [sys.executable, "-m", module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
+    for i, name in enumerate(CONTROL_PATH):
+        args = [sys.executable, "-m", NODES[name].module, "--bench-id", bench_id, "--mode", mode, *scenario_arg]
         if router is None:
             args += ["--listen", listens[i], "--listen", sockets[i]]
             for ep in sockets[:i]:
@@ -264,7 +250,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
         if mode == "realtime":
             if name in cores:
                 args += ["--cpus", str(cores[name])]
-            args += ["--rt-priority", str(REALTIME_PRIORITY[name])]
+            args += ["--rt-priority", str(NODES[name].rt_priority)]
             if poll_idle:
                 args += ["--cpu-latency-us", str(REALTIME_CPU_LATENCY_US)]
         args += (extra or {}).get(name, [])
@@ -281,7 +267,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
 
 def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str | None = None) -> None:
     """Add the Rerun viewer bridge to ``bench``, connected to its services (off the control path)."""
-    args = [sys.executable, "-m", "valvebench.viewer", "--bench-id", bench_id, *sink_args]
+    args = [sys.executable, "-m", NODES["viewer"].module, "--bench-id", bench_id, *sink_args]
     elsewhere = set(os.sched_getaffinity(0)) - bench.control_cpus
     if bench.control_cpus and elsewhere:
         args += ["--cpus", ",".join(str(c) for c in sorted(elsewhere))]
@@ -297,8 +283,8 @@ SETTLE_S = 0.3
 """After the links are up, time for the subscriptions to reach every publisher."""
 
 
-def join_as_listener(bus, topic_names: tuple[str, ...], bench: Bench | None = None, timeout_s: float = 60.0) -> None:
-    """Subscribe, and declare liveliness only once every service is reachable.
+def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -> None:
+    """Subscribe to the runner's topics, and declare liveliness only once every service is reachable.
 
     A peer session's links come up in the background after ``open()``; the
     lockstep plant starts when this session's token appears, so the token is
@@ -306,10 +292,10 @@ def join_as_listener(bus, topic_names: tuple[str, ...], bench: Bench | None = No
     up) and the subscriptions have had time to propagate.
     """
     bus.watch_alive()
-    for topic in topic_names:
+    for topic in NODES["runner"].subscribes:
         bus.subscribe(topic)
     deadline = time.monotonic() + timeout_s
-    while not {"plant", "cpu2", "cpu1"} <= bus.alive():
+    while not set(CONTROL_PATH) <= bus.alive():
         if bench is not None and bench.failed():
             raise BenchFailure(f"service(s) {', '.join(bench.failed())} exited at start-up", CycleLog())
         if time.monotonic() > deadline:
@@ -384,7 +370,7 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
             hint = " (is a Zenoh router, e.g. `valvebench router`, listening there?)" if exc.unreachable else ""
             raise BenchFailure(f"{'the router: ' if router else ''}{exc}{hint}", log) from None
         try:
-            join_as_listener(bus, ("estimates", "command", "truth", "schedule"), bench)
+            join_as_listener(bus, bench)
             collect(bus, log, scenario.cycles, bench, on_cycle)
         finally:
             bus.close()

@@ -34,11 +34,6 @@ decision that takes longer is counted (``slow_decisions``) and the first one log
 name: on a realtime bench a law that is too slow for it makes deadline misses."""
 
 
-def subscriptions() -> tuple[str, ...]:
-    """Topics CPU1 listens to (checked against common.topics by a test)."""
-    return ("estimates", "injection")
-
-
 def apply_setpoint(core: Cpu1Core, msg: Injection) -> tuple[bool, str]:
     """Apply an operator set-point (an injection of one of ``SETPOINT_QUANTITIES``) to ``core``:
     (accepted, what was applied or why it was refused). The service and ``valvebench replay`` use it."""
@@ -93,7 +88,7 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
     """The CPU1 loop; joins the bus and returns when ``stop`` is set. ``open_the_run``: lockstep start-up."""
     stats = LoopStats("cpu1")
     handlers = _Handlers(bus, clock, core, stats, started=not open_the_run)
-    bus.join(subscriptions(), {"estimates": handlers.on_estimates})
+    bus.join_as_node(handlers)
     next_start = clock.now_ns()
     next_stats = clock.now_ns() + int(stats_period_s * 1e9)
     while not stop.is_set():

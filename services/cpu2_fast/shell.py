@@ -1,7 +1,7 @@
 """The CPU2 service's shell: frames in, estimates out; commands in, edges out.
 
 Frames and commands are handled the moment the bus receives them, on its
-receiving thread (``bus.subscribe(..., on_message=...)``), under the shell's
+receiving thread (``on_arrival`` in ``common.topics.NODES``), under the shell's
 lock: the estimates of an event leave within the handling of the frame that
 ends its closing window, with no thread hand-off in between. The loop itself
 answers injections and publishes the statistics once a second.
@@ -32,11 +32,6 @@ FRAME_BUDGET_S = 2e-3
 event's windows call it): with CPU1's 2 ms (`services.cpu1_event.shell`), within the least time to
 spare a realtime bench left at 5000 r/min (6.4 ms). A frame over it is counted (``slow_frames``)
 and the first one logged with the estimator's name."""
-
-
-def subscriptions() -> tuple[str, ...]:
-    """Topics CPU2 listens to (checked against common.topics by a test)."""
-    return ("frame", "command", "injection")
 
 
 class _Handlers:
@@ -105,10 +100,10 @@ class _Handlers:
 
 
 def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
-    """The CPU2 loop; joins the bus (`subscriptions`) and returns when ``stop`` is set."""
+    """The CPU2 loop; joins the bus (``common.topics.NODES``) and returns when ``stop`` is set."""
     stats = LoopStats("cpu2")
     handlers = _Handlers(bus, clock, core, stats)
-    bus.join(subscriptions(), {"frame": handlers.on_frame, "command": handlers.on_command})
+    bus.join_as_node(handlers)
     next_stats = clock.now_ns() + int(stats_period_s * 1e9)
     while not stop.is_set():
         try:

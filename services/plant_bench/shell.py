@@ -24,6 +24,7 @@ from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, Frame, Header, Injection, SolenoidSchedule
 from common.stats import LoopStats
 from common.timebase import TICK_NS, cycle_period_s
+from common.topics import CONTROLLERS
 from services.plant_bench.core import PlantCore
 
 log = logging.getLogger("plant")
@@ -37,7 +38,7 @@ class ParticipantLost(RuntimeError):
 class PlantShellSettings:
     mode: str = "realtime"
     frame_ticks: int = 25
-    participants: tuple[str, ...] = ("cpu2", "cpu1")
+    participants: tuple[str, ...] = CONTROLLERS
     lost_after_s: float = 3.0
     """Lockstep: how long a participant may be missing while the plant waits."""
     start_timeout_s: float = 30.0
@@ -54,7 +55,7 @@ class PlantShellSettings:
 
 def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSettings, stop: threading.Event) -> None:
     """The plant loop; returns when ``stop`` is set or ``max_cycles`` are done."""
-    bus.join(subscriptions())
+    bus.join_as_node()
     stats = LoopStats("plant")
     horizon = -math.inf  # lockstep: no tick may be simulated before the first schedule
     t_start = clock.now_ns()
@@ -222,9 +223,4 @@ def _wait_for(bus, services: tuple[str, ...], timeout_s: float, stop: threading.
         time.sleep(0.02)
 
 
-def subscriptions() -> tuple[str, ...]:
-    """Topics the plant listens to (checked against common.topics by a test)."""
-    return ("schedule", "injection")
-
-
-__all__ = ["Frame", "ParticipantLost", "PlantShellSettings", "run", "subscriptions"]
+__all__ = ["Frame", "ParticipantLost", "PlantShellSettings", "run"]
