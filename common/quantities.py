@@ -147,6 +147,12 @@ QUANTITIES: MappingProxyType[str, Quantity] = MappingProxyType({q.name: q for q 
 PLANT_QUANTITIES = tuple(name for name, q in QUANTITIES.items() if q.owner == "plant")
 """Plant inputs and faults: what a scenario's ``[[disturbance]]`` and ``valvebench inject`` change."""
 
+DISTURBANCE_BOUNDS: MappingProxyType[str, tuple[float, float]] = MappingProxyType(
+    {QUANTITIES[name].file_key: (QUANTITIES[name].bounds.low, QUANTITIES[name].bounds.high)
+     for name in PLANT_QUANTITIES}
+)
+"""Injectable plant quantities (by scenario-file name) and the closed bounds of their target values."""
+
 SETPOINTS = tuple(name for name, q in QUANTITIES.items() if q.owner == "cpu1")
 """References CPU1 takes from the operator (``valvebench set``)."""
 

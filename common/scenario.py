@@ -32,10 +32,9 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
-from common.quantities import ANGLE_DEG, BY_FILE_KEY, LAG_CONTROL_MS, LIFT_MM, PLANT_QUANTITIES, QUANTITIES, Bounds
+from common.quantities import ANGLE_DEG, BY_FILE_KEY, DISTURBANCE_BOUNDS, LAG_CONTROL_MS, LIFT_MM, Bounds
 from common.timebase import cycle_period_s
 
 CONTROL_MODES: tuple[str, ...] = ("closed", "open")
@@ -53,12 +52,6 @@ MAX_GROUPS = 100
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 """A scenario name: it names the default output folder, so it is a plain name, never a path."""
 
-
-DISTURBANCE_BOUNDS: Mapping[str, tuple[float, float]] = MappingProxyType(
-    {QUANTITIES[name].file_key: (QUANTITIES[name].bounds.low, QUANTITIES[name].bounds.high)
-     for name in PLANT_QUANTITIES}
-)
-"""Injectable quantities and the closed bounds of their target values."""
 
 LEVEL_METRICS: tuple[str, ...] = (
     "cycles_to_within_0p5mm",

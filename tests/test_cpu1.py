@@ -12,7 +12,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from common import com
-from common.messages import EventCommand, EventEstimates, Header
+from common.messages import EventCommand
 from common.params import ActuatorParams, Interlocks
 from common.timebase import CRANK_RESOLUTION_DEG, TICK_S
 from services.cpu1_event import control

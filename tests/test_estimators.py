@@ -386,11 +386,11 @@ def test_frames_over_cpu2s_budget_are_counted_and_the_first_logged_with_the_esti
     from common.clock import MonotonicClock
     from common.params import ActuatorParams
     from common.stats import LoopStats
-    from services.cpu1_event.core import cpu1_from_scenario
+    from services.cpu1_event.configure import cpu1_from_scenario
     from services.cpu2_fast import shell
     from services.cpu2_fast.core import Cpu2Config, Cpu2Core
     from services.cpu2_fast.estimator import LoadedEstimator
-    from services.plant_bench.core import plant_from_scenario
+    from services.plant_bench.configure import plant_from_scenario
 
     scenario = parse_scenario(short_steps(5000), "<short>")
     nominal = ActuatorParams().nominal()

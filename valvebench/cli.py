@@ -268,8 +268,8 @@ def _check_plugins(sc, law: str | None = None, estimator: str | None = None) -> 
     command line's options, None where the scenario named it)."""
     from common.params import ActuatorParams
     from common.plugins import PluginError
-    from services.cpu1_event.core import cpu1_from_scenario
-    from services.cpu2_fast.core import cpu2_from_scenario
+    from services.cpu1_event.configure import cpu1_from_scenario
+    from services.cpu2_fast.configure import cpu2_from_scenario
 
     for build, option, key in ((cpu1_from_scenario, "--law" if law is not None else None, "[control] law"),
                                (cpu2_from_scenario, "--estimator" if estimator is not None else None,

@@ -20,9 +20,12 @@ import numpy as np
 from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.params import ActuatorParams
 from common.scenario import Scenario
-from services.cpu1_event.core import Cpu1Core, cpu1_from_scenario
-from services.cpu2_fast.core import Cpu2Core, cpu2_from_scenario
-from services.plant_bench.core import PlantCore, plant_from_scenario
+from services.cpu1_event.configure import cpu1_from_scenario
+from services.cpu1_event.core import Cpu1Core
+from services.cpu2_fast.configure import cpu2_from_scenario
+from services.cpu2_fast.core import Cpu2Core
+from services.plant_bench.configure import plant_from_scenario
+from services.plant_bench.core import PlantCore
 from valvebench.rerun_adapter import NULL_TRACER, Tracer, load_kernels
 
 INPROC_FRAME_TICKS = 2500

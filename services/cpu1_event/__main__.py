@@ -8,7 +8,8 @@ from common.clock import MonotonicClock
 from common.params import ActuatorParams
 from common.service_cli import ServiceContext, service_options
 from services.cpu1_event import shell
-from services.cpu1_event.core import cpu1_from_scenario, warm_up
+from services.cpu1_event.configure import cpu1_from_scenario
+from services.cpu1_event.core import warm_up
 
 
 @click.command()

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from common.messages import SETPOINT_QUANTITIES, EventCommand, EventEstimates, Header
 from common.params import NominalModel
 from common.plugins import describe_exception
-from common.scenario import Scenario
 from common.params import Interlocks
 from common.quantities import BY_FILE_KEY
 from common.timebase import CRANK_RESOLUTION_DEG, DEG_PER_CYCLE, deg_per_s, quantise_deg, quantise_s_to_tick
@@ -188,48 +187,20 @@ class Cpu1Core:
         return self._open_loop_command(0, self.config.identification_lag_s)
 
     def on_estimates(self, est: EventEstimates) -> EventCommand:
-        """Command for the event after ``est.cycle``."""
-        cfg = self.config
+        """Command for the event after ``est.cycle``: track the speed, learn from the measured
+        event, take the identification (or hold the last good one), find the references, then
+        decide, open loop or by the law."""
         self._stamp = est.header
         cycle = est.cycle + 1
-        measured = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else cfg.rpm
-        # the next event runs a cycle later: if the engine is on a speed ramp, it will have gone on
-        rpm = control.next_event_rpm(measured, *self._speeds)
-        self._speeds = (measured, self._speeds[0])
-        dps = deg_per_s(rpm)
-        # the on-time limit is a time: at the slower of the two speeds an angle lasts longer
-        self._slowest_dps = deg_per_s(min(rpm, measured))
-        open_meas = est.open_deg if est.valid else math.nan
-        close_meas = est.close_deg if est.valid else math.nan
-        self._rpm = measured
-        if math.isfinite(open_meas):
-            self._open_offset_deg = open_meas - est.sol1_on_deg
-        if not self.closed_loop and est.valid and est.cycle < cfg.identification_cycles:
-            _remember(self._learned.open_deg, open_meas)
-            _remember(self._learned.close_deg, close_meas)
-        if est.valid:
-            self._delta1.update(est.delta1_hat_s)
-            self._delta1_off.update(est.delta1_off_hat_s)
+        dps = self._track_speed(est)
+        self._learn(est)
         # the law sees copies: what it does to them changes neither CPU1 nor what the run records
         law_failed = self._observe is not None and not self._call_law(self._observe, _copy(est), cycle)[0]
-        converged = est.zeta_open_converged and est.zeta_close_converged
-        zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
-        self._zeta_close = zeta_close
-        if converged:
-            self._held = (zeta_open, zeta_close)
-            self.degraded = False
-        elif self._held is not None:
-            # CPU2 lost its identification (restarted): go on with the last good estimates
-            zeta_open, zeta_close = self._held
-            converged, self.degraded = True, True
-        lift_ref, open_ref, close_ref = self.reference(cycle)
-        if self.closed_loop and not math.isfinite(lift_ref) and self._last is not None:
-            # the plant restarted and counts its cycles from 0 again: the loop is
-            # identified already, so hold the last reference instead of starting over
-            lift_ref = self._last.ref_lift_m
+        converged, zeta_open, zeta_close = self._identification(est)
+        lift_ref, open_ref, close_ref = self._references(cycle)
+        cfg = self.config
         identified = cycle >= cfg.identification_cycles or self.closed_loop
-        want_closed = cfg.closed_loop and identified and converged and math.isfinite(lift_ref)
-        if not want_closed:
+        if not (cfg.closed_loop and identified and converged and math.isfinite(lift_ref)):
             lag = cfg.identification_lag_s if cycle < cfg.identification_cycles else cfg.open_loop_lag_s
             return self._open_loop_command(cycle, lag, law_error=law_failed)
         if not cfg.timing_control:
@@ -239,7 +210,57 @@ class Cpu1Core:
                          degraded=self.degraded, lift_ref_m=lift_ref, open_ref_deg=open_ref, close_ref_deg=close_ref,
                          last=_copy(self._last), deg_per_s=dps, sol1_on_range_deg=self._sol1_on_range(),
                          max_on_deg=self._max_on_deg(self._slowest_dps))
-        ok, decided = (False, None) if law_failed else self._call_law(self._law.command, event, cycle)
+        return self._decide(event, law_failed)
+
+    def _track_speed(self, est: EventEstimates) -> float:
+        """The crank speed (°/s) expected at the next event; keeps the slower of it and the measured one."""
+        measured = est.rpm if math.isfinite(est.rpm) and est.rpm > 0 else self.config.rpm
+        # the next event runs a cycle later: if the engine is on a speed ramp, it will have gone on
+        rpm = control.next_event_rpm(measured, *self._speeds)
+        self._speeds = (measured, self._speeds[0])
+        # the on-time limit is a time: at the slower of the two speeds an angle lasts longer
+        self._slowest_dps = deg_per_s(min(rpm, measured))
+        self._rpm = measured
+        return deg_per_s(rpm)
+
+    def _learn(self, est: EventEstimates) -> None:
+        """What a measured event teaches: the opening's offset from its command, the angles of
+        the identification phase (for references without their own), the filtered delays."""
+        open_meas = est.open_deg if est.valid else math.nan
+        if math.isfinite(open_meas):
+            self._open_offset_deg = open_meas - est.sol1_on_deg
+        if not self.closed_loop and est.valid and est.cycle < self.config.identification_cycles:
+            _remember(self._learned.open_deg, open_meas)
+            _remember(self._learned.close_deg, est.close_deg)
+        if est.valid:
+            self._delta1.update(est.delta1_hat_s)
+            self._delta1_off.update(est.delta1_off_hat_s)
+
+    def _identification(self, est: EventEstimates) -> tuple[bool, float, float]:
+        """(converged, ζ̂_o, ζ̂_c) to act on: CPU2's, or the last good ones held (degraded mode)
+        when CPU2 lost its identification (restarted)."""
+        converged = est.zeta_open_converged and est.zeta_close_converged
+        zeta_open, zeta_close = est.zeta_open_hat, est.zeta_close_hat
+        self._zeta_close = zeta_close
+        if converged:
+            self._held = (zeta_open, zeta_close)
+            self.degraded = False
+        elif self._held is not None:
+            zeta_open, zeta_close = self._held
+            converged, self.degraded = True, True
+        return converged, zeta_open, zeta_close
+
+    def _references(self, cycle: int) -> tuple[float, float | None, float | None]:
+        """`reference` for ``cycle``; a closed loop whose plant restarted (counting its cycles
+        from 0 again) is identified already and holds its last lift reference instead of starting over."""
+        lift_ref, open_ref, close_ref = self.reference(cycle)
+        if self.closed_loop and not math.isfinite(lift_ref) and self._last is not None:
+            lift_ref = self._last.ref_lift_m
+        return lift_ref, open_ref, close_ref
+
+    def _decide(self, event: LawEvent, law_failed: bool) -> EventCommand:
+        """The law's command for ``event``, or the stand-in if the law failed (now or at `observe`)."""
+        ok, decided = (False, None) if law_failed else self._call_law(self._law.command, event, event.cycle)
         cmd = self._law_command(event, decided) if ok else None
         if cmd is None:
             return self._stand_in(event)
@@ -376,27 +397,6 @@ def _remember(values: list[float], value: float) -> None:
 
 def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
-
-
-def cpu1_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu1Core:
-    """CPU1 configured by ``scenario``: mode, feedforward reading, references (SI), its law.
-
-    Raises `common.plugins.PluginError` for a law that cannot be loaded or built."""
-    ctl = scenario.control
-    return Cpu1Core(Cpu1Config(
-        nominal=nominal,
-        rpm=scenario.rpm,
-        closed_loop=ctl.mode == "closed",
-        feedforward=ctl.feedforward,
-        identification_cycles=scenario.identification.cycles,
-        identification_lag_s=scenario.identification.lag_ms * 1e-3,
-        open_loop_lag_s=ctl.lag_ms * 1e-3,
-        timing_control=ctl.timing_control,
-        open_deg=ctl.open_deg,
-        close_deg=ctl.close_deg,
-        references=tuple(Reference(r.cycle, r.lift_mm * 1e-3, r.open_deg, r.close_deg) for r in scenario.references),
-        law=load_law(ctl.law),
-    ))
 
 
 def warm_up() -> None:

@@ -8,7 +8,8 @@ from common.clock import MonotonicClock
 from common.params import ActuatorParams
 from common.service_cli import ServiceContext, service_options
 from services.cpu2_fast import shell
-from services.cpu2_fast.core import cpu2_from_scenario, warm_up
+from services.cpu2_fast.configure import cpu2_from_scenario
+from services.cpu2_fast.core import warm_up
 
 
 @click.command()

@@ -35,7 +35,6 @@ from common.messages import EventCommand, EventEstimates, Frame, Header, Solenoi
 from common.params import Interlocks, NominalModel
 from common.plugins import describe_exception
 from common.quantities import LAG_COMMAND_MS
-from common.scenario import Scenario
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, ticks_to_reach
 from services.cpu2_fast import mras, windows
 from services.cpu2_fast.delays import detect_delays
@@ -548,15 +547,6 @@ class Cpu2Core:
             log.warning("estimator %r failed for the event of cycle %d: %s; ζ̂ kept as it was%s",
                         self.estimator.name, cycle, why, more)
         return before
-
-
-def cpu2_from_scenario(scenario: Scenario, nominal: NominalModel) -> Cpu2Core:
-    """CPU2 configured for ``scenario``: its start-up engine speed, its estimator and MIT-rule gain.
-
-    Raises `common.plugins.PluginError` for an estimator that cannot be loaded or built."""
-    ident = scenario.identification
-    return Cpu2Core(Cpu2Config(nominal=nominal, rpm=scenario.rpm, mras_gain=ident.mras_gain,
-                               estimator=load_estimator(ident.estimator)))
 
 
 def warm_up() -> None:

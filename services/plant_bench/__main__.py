@@ -10,7 +10,8 @@ from common.clock import MonotonicClock
 from common.service_cli import ServiceContext, service_options
 from common.topics import CONTROL_PATH, CONTROLLERS, SERVICES
 from services.plant_bench import shell
-from services.plant_bench.core import plant_from_scenario, warm_up
+from services.plant_bench.configure import plant_from_scenario
+from services.plant_bench.core import warm_up
 
 
 @click.command()

@@ -20,7 +20,7 @@ import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams, Interlocks
-from common.scenario import DISTURBANCE_BOUNDS, Scenario, speed_profile_disturbances
+from common.quantities import DISTURBANCE_BOUNDS
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s
 from services.plant_bench import physics
 from services.plant_bench.coils import CoilActivation, coil_current
@@ -566,17 +566,6 @@ class PlantCore:
         for channel, name in ((1, "coil1"), (2, "coil2")):
             out[name] += self._sensor_rng[channel].standard_normal(n) * (CURRENT_NOISE_A if on else 0.0)
         out["supply"] += self._sensor_rng[3].standard_normal(n) * (SUPPLY_NOISE_PA if on else 0.0)
-
-
-def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
-    """A plant configured by ``scenario`` with its timed disturbances queued."""
-    actuator = ActuatorParams()
-    plant = PlantCore(PlantConfig(rpm=scenario.rpm, oil_temp_c=scenario.oil_temp_c, seed=seed, noise=scenario.noise,
-                                  actuator=actuator))
-    for d in (*scenario.disturbances, *speed_profile_disturbances(scenario)):
-        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
-                                        ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
-    return plant
 
 
 def warm_up() -> None:
