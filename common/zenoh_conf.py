@@ -16,6 +16,10 @@ MODES = ("peer", "client", "router")
 DEFAULT_PORT = 7447
 CONNECT_TIMEOUT_S = 10.0
 """A client gives up on its router after this long (a peer's links come up in the background)."""
+CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 1000, "period_increase_factor": 2}
+"""How often an endpoint that does not answer yet is tried again: after 20 ms, then twice as long
+each time up to once a second. Zenoh's own first retry comes after a full second, and the
+processes of a bench start together, so most of a lockstep run's start-up was that second."""
 IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 PATH_PROTOCOLS = ("unixsock-stream",)
 
@@ -90,6 +94,7 @@ def build_config(opts: ZenohOptions):
     conf.insert_json5("scouting/multicast/enabled", "false")
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if opts.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(opts.shared_memory))
