@@ -15,20 +15,21 @@ import math
 
 import numpy as np
 
-from valvebench.operator import collect_events, deadline_misses, gather_status, open_operator, send_request
+from valvebench.operator import (collect_events, deadline_misses, gather_status, open_operator, resolve_request,
+                                 send_request)
 from valvebench.zenoh_run import free_ports, start_bench
 
 SETTINGS = [
     ("none", None, 0.0),
-    ("estimates +2 ms", "link_delay_ms:estimates", 2.0),
-    ("estimates +5 ms", "link_delay_ms:estimates", 5.0),
-    ("estimates +10 ms", "link_delay_ms:estimates", 10.0),
-    ("estimates +15 ms", "link_delay_ms:estimates", 15.0),
-    ("command +5 ms", "link_delay_ms:command", 5.0),
-    ("estimates jitter 3 ms", "link_jitter_ms:estimates", 3.0),
-    ("frame jitter 1 ms", "link_jitter_ms:frame", 1.0),
-    ("estimates drop 5 %", "link_drop:estimates", 0.05),
-    ("estimates drop 20 %", "link_drop:estimates", 0.20),
+    ("estimates +2 ms", "link-delay:estimates", 2.0),
+    ("estimates +5 ms", "link-delay:estimates", 5.0),
+    ("estimates +10 ms", "link-delay:estimates", 10.0),
+    ("estimates +15 ms", "link-delay:estimates", 15.0),
+    ("command +5 ms", "link-delay:command", 5.0),
+    ("estimates jitter 3 ms", "link-jitter:estimates", 3.0),
+    ("frame jitter 1 ms", "link-jitter:frame", 1.0),
+    ("estimates drop 5 %", "link-drop:estimates", 0.05),
+    ("estimates drop 20 %", "link-drop:estimates", 0.20),
     ("command drop 5 %", "link_drop:command", 0.05),
     ("schedule drop 5 %", "link_drop:schedule", 0.05),
     ("frame drop 1 %", "link_drop:frame", 0.01),
@@ -62,7 +63,7 @@ def main() -> None:
             status0 = gather_status(bus, 1.2)
             misses0, cpu2_0 = sum(deadline_misses(status0)), status0["stats"].get("cpu2", {}).get("counters", {})
             if quantity:
-                send_request(bus, quantity, value, 0.0, False)
+                send_request(bus, *resolve_request(quantity, value, False), 0.0, False)
             row = {"fault": label, **measure(bus, args.seconds)}
             status1 = gather_status(bus, 1.2)
             misses1, cpu2_1 = sum(deadline_misses(status1)), status1["stats"].get("cpu2", {}).get("counters", {})
@@ -71,7 +72,7 @@ def main() -> None:
             for counter in ("plant_restarts", "frames_lost", "frames_late"):
                 row[counter] = cpu2_1.get(counter, 0) - cpu2_0.get(counter, 0)
             if quantity:
-                send_request(bus, quantity, 0.0, 0.0, True)
+                send_request(bus, *resolve_request(quantity, None, True), 0.0, True)
             measure(bus, 1.0)
             rows.append(row)
             print(json.dumps(row))

@@ -2,7 +2,8 @@
 
 They emulate a worse link than loopback Zenoh (the rig's IEEE 1394 bus, a busy
 lab network) on one topic at a time. An injection names them
-``link_delay_ms:<topic>``, ``link_jitter_ms:<topic>`` or ``link_drop:<topic>``;
+``link_delay_s:<topic>``, ``link_jitter_s:<topic>`` or ``link_drop:<topic>`` (values in SI,
+as every injection's; ``common.quantities``);
 the service that publishes the topic applies it to what it sends. A link keeps
 the order of what it carries, as the bench's links do (TCP, Unix sockets,
 Zenoh's channels): delayed messages leave from a delay line, and none leaves
@@ -23,16 +24,14 @@ from collections.abc import Callable
 
 import numpy as np
 
+from common.quantities import LINK_FAULTS, QUANTITIES, Quantity
+
 LINK_TOPICS = ("frame", "schedule", "estimates", "command")
-LINK_QUANTITIES: dict[str, tuple[float, float]] = {
-    "link_delay_ms": (0.0, 100.0),
-    "link_jitter_ms": (0.0, 100.0),
-    "link_drop": (0.0, 1.0),
-}
+LINK_QUANTITIES: dict[str, Quantity] = {name: QUANTITIES[name] for name in LINK_FAULTS}
 
 
 def parse_link_quantity(quantity: str) -> tuple[str, str] | None:
-    """``"link_delay_ms:estimates"`` → ("link_delay_ms", "estimates"); None if not a link fault.
+    """``"link_delay_s:estimates"`` → ("link_delay_s", "estimates"); None if not a link fault.
 
     Raises ``ValueError`` for a link fault with an unknown kind or topic.
     """
@@ -46,14 +45,6 @@ def parse_link_quantity(quantity: str) -> tuple[str, str] | None:
     if topic not in LINK_TOPICS:
         raise ValueError(f"unknown topic {topic!r} for link fault {kind}; topics: {', '.join(LINK_TOPICS)}")
     return kind, topic
-
-
-def link_bounds(quantity: str) -> tuple[float, float]:
-    """Value bounds of a link-fault quantity."""
-    parsed = parse_link_quantity(quantity)
-    if parsed is None:
-        raise ValueError(f"{quantity!r} is not a link fault")
-    return LINK_QUANTITIES[parsed[0]]
 
 
 class LinkFaults:
@@ -71,12 +62,10 @@ class LinkFaults:
         kind, topic = parse_link_quantity(quantity) or (None, None)
         if kind is None:
             raise ValueError(f"{quantity!r} is not a link fault")
-        lo, hi = LINK_QUANTITIES[kind]
-        if not lo <= value <= hi:
-            raise ValueError(f"{kind} = {value} is outside [{lo:g}, {hi:g}]")
+        LINK_QUANTITIES[kind].check_si(value)
         with self._lock:
             self._settings.setdefault(topic, {})[kind] = float(value)
-        return f"{kind} = {value:g} on {topic}"
+        return f"{kind} = {LINK_QUANTITIES[kind].shown(value)} on {topic}"
 
     def clear(self, quantity: str) -> str:
         kind, topic = parse_link_quantity(quantity) or (None, None)
@@ -99,10 +88,10 @@ class LinkFaults:
             if s.get("link_drop", 0.0) > 0.0 and self._rng.random() < s["link_drop"]:
                 self.dropped += 1
                 return True, 0.0
-            delay = s.get("link_delay_ms", 0.0) + s.get("link_jitter_ms", 0.0) * abs(self._rng.standard_normal())
-        if delay > 0.0:
+            delay_s = s.get("link_delay_s", 0.0) + s.get("link_jitter_s", 0.0) * abs(self._rng.standard_normal())
+        if delay_s > 0.0:
             self.delayed += 1
-        return False, delay * 1e-3
+        return False, delay_s
 
 
 class DelayLine:

@@ -20,6 +20,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from common.quantities import SETPOINTS
+
 FRAME_SAMPLES = (1, 10_000)
 """Samples a frame may carry (10 000 ticks: 0.4 s)."""
 TEXT = (0, 64)
@@ -238,16 +240,22 @@ class GroundTruth:
     """Schedules the plant dropped because they came after their solenoid-1 angle, so far."""
 
 
-SETPOINT_QUANTITIES: tuple[str, ...] = ("lift_mm", "open_deg", "close_deg")
-"""Injections CPU1 takes as references; every other quantity is the plant's."""
+SETPOINT_QUANTITIES: tuple[str, ...] = SETPOINTS
+"""Injections CPU1 takes as references; link faults are their topic's publisher's, every other
+quantity is the plant's."""
 
 
 @dataclass
 class Injection:
-    """Operator → plant/controllers: set or ramp a quantity, or clear it."""
+    """Operator → plant/controllers: set or ramp a quantity, or clear it.
+
+    ``quantity`` is a name of ``common.quantities.QUANTITIES`` (a link fault's with
+    ``:<topic>``) and ``value`` is in SI: 480 kPa of supply is ``supply_pressure_pa`` =
+    480000, a lift reference of 8 mm ``lift_m`` = 0.008. (Version 1 carried the scenario
+    file's names and units.)"""
 
     SCHEMA: ClassVar[str] = "injection"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: Header
     quantity: str = wire(length=(1, 64))
     value: float = wire()

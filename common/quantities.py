@@ -101,6 +101,12 @@ class Quantity:
         """A value in SI as people read it: ``90 °C``, ``480 kPa``."""
         return f"{self.from_si(value_si):g} {self.unit}".rstrip()
 
+    def check_si(self, value_si: float) -> float:
+        """Return ``value_si``, or raise ``ValueError`` saying, in ``unit``, that it is out of bounds."""
+        if not self.si_bounds.contains(value_si):
+            raise ValueError(f"{self.name} = {self.shown(value_si)} is outside {self.bounds.text()} {self.unit}".rstrip())
+        return value_si
+
 
 ANGLE_DEG = Bounds(0.0, 720.0, high_open=True)
 """A crank angle within the four-stroke cycle."""

@@ -69,8 +69,8 @@ CLI_CASES = [
     (["inject", "oil-temp", "90", "--connect", "no-such-protocol/x"], 2, "endpoint"),
     (["inject", "oil-temp", "90", "--connect", UNUSED], 3, "not running on bench"),
     (["set", "height", "7"], 2, "'height' is not one of 'lift', 'open', 'close'"),
-    (["set", "open", "-10"], 2, "open_deg = -10 is outside [0, 720)"),
-    (["set", "open", "720"], 2, "open_deg = 720 is outside [0, 720)"),
+    (["set", "open", "-10"], 2, "open = -10 is outside [0, 720) deg"),
+    (["set", "open", "720"], 2, "open = 720 is outside [0, 720) deg"),
     (["set", "lift", "12"], 2, "outside [0.5, 11.5]"),
     (["set", "lift", "7", "--connect", UNUSED], 3, "not running on bench"),
     # router, credentials, scenarios

@@ -130,10 +130,10 @@ def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(l
     bench = live_bench  # CLI arguments that name the bench and reach it
     oil = cli("inject", "oil-temp", "90", "--ramp", "30s", *bench)
     assert oil.returncode == 0, oil.stdout + oil.stderr
-    assert "plant: applied" in oil.stdout and "oil_temp_c -> 90 over 30 s" in oil.stdout
+    assert "plant: applied" in oil.stdout and "oil_temp_c -> 90 °C over 30 s" in oil.stdout
     lift = cli("set", "lift", "7.0", *bench)
     assert lift.returncode == 0, lift.stdout + lift.stderr
-    assert "cpu1: applied" in lift.stdout and "lift_mm = 7" in lift.stdout
+    assert "cpu1: applied" in lift.stdout and "lift_m = 7 mm" in lift.stdout
     applied_at_s = float(re.search(r"applied at t=([0-9.]+) s", lift.stdout)[1])
     assert applied_at_s > 1.0  # the simulated time of the event CPU1 last acted on, not 0
     unreachable = cli("set", "open", "719.9", *bench)  # solenoid 1 may not switch on there
@@ -144,10 +144,10 @@ def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(l
     injections = st["stats"]["plant"]["values"]["injections"]
     assert injections["oil_temp_c"]["state"] == "ramping" and injections["oil_temp_c"]["target"] == 90.0
     assert 40.0 < st["stats"]["plant"]["values"]["oil_temp_c"] < 90.0
-    assert st["stats"]["cpu1"]["values"]["setpoints"] == {"lift_mm": 7.0}
+    assert st["stats"]["cpu1"]["values"]["setpoints"] == {"lift_m": pytest.approx(7e-3)}
     assert st["stats"]["cpu1"]["values"]["ref_mm"] == pytest.approx(7.0)
     plain = cli("status", *bench).stdout
-    assert "injection oil_temp_c: " in plain and "target 90" in plain and "set-point lift_mm = 7" in plain
+    assert "injection oil_temp_c: " in plain and "target 90" in plain and "set-point lift_m = 7 mm" in plain
     cleared = cli("set", "lift", "--clear", *bench)
     assert cleared.returncode == 0 and "back to the scenario" in cleared.stdout
     time.sleep(1.5)
@@ -159,12 +159,12 @@ def test_link_faults_are_applied_by_the_publisher_and_show_in_status(live_bench)
     bench = live_bench  # CLI arguments that name the bench and reach it
     delay = cli("inject", "link-delay", "20", "--topic", "estimates", *bench)
     assert delay.returncode == 0, delay.stdout + delay.stderr
-    assert delay.stdout.startswith("cpu2: applied") and "link_delay_ms = 20 on estimates" in delay.stdout
+    assert delay.stdout.startswith("cpu2: applied") and "link_delay_s = 20 ms on estimates" in delay.stdout
     bad = cli("inject", "link-delay", "20", "--topic", "bogus", *bench)
     assert bad.returncode == 2 and "unknown topic 'bogus'" in bad.stderr
     time.sleep(2.5)
     st = json.loads(cli("status", "--json", *bench).stdout)
-    assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_ms": 20.0}}
+    assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_s": pytest.approx(0.02)}}
     assert st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0
     cleared = cli("inject", "link-delay", "--clear", "--topic", "estimates", *bench)
     assert cleared.returncode == 0 and "cleared on estimates" in cleared.stdout

@@ -366,8 +366,8 @@ def test_commands_are_quantised(lift_mm, ref_mm, zeta_open, zeta_close, delta1_m
         assert cmd.sol1_on_deg < cmd.sol1_off_deg
 
 
-@pytest.mark.parametrize(("quantity", "value"), [("lift", 9.0), ("lift_m", 0.009), ("lift_mm", 0.4),
-                                                 ("lift_mm", 11.6), ("lift_mm", math.nan), ("open_deg", -1.0),
+@pytest.mark.parametrize(("quantity", "value"), [("lift", 9e-3), ("lift_mm", 9.0), ("lift_m", 0.4e-3),
+                                                 ("lift_m", 11.6e-3), ("lift_m", math.nan), ("open_deg", -1.0),
                                                  ("close_deg", 721.0), ("close_deg", math.inf)])
 def test_set_reference_refuses_unknown_names_and_out_of_range_values(quantity, value):
     core = _core()
@@ -381,7 +381,7 @@ def test_set_reference_overrides_the_schedule():
     core = _core()
     assert core.reference(100)[0] == 9e-3 and core.reference(130)[0] == 7e-3
     assert math.isnan(core.reference(10)[0])
-    core.set_reference("lift_mm", 8.0)
+    core.set_reference("lift_m", 8e-3)
     core.set_reference("open_deg", 40.0)
     lift, open_deg, _ = core.reference(130)
     assert lift == pytest.approx(8e-3) and open_deg == 40.0

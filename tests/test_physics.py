@@ -334,7 +334,7 @@ def _injection(quantity: str, value: float, ramp_s: float = 0.0) -> Injection:
 
 @pytest.mark.parametrize(("quantity", "value"), [("oil_temperature", 80.0), ("oil_temp_c", 151.0),
                                                  ("oil_temp_c", -31.0), ("rpm", math.nan), ("rpm", math.inf),
-                                                 ("supply_pressure_kpa", 50.0)])
+                                                 ("supply_pressure_pa", 50e3), ("supply_pressure_kpa", 480.0)])
 def test_bad_injection_is_refused_and_changes_nothing(quantity, value):
     def run(inject: bool):
         plant = PlantCore(PlantConfig(seed=3))

@@ -345,7 +345,7 @@ def test_cpu1_takes_operator_set_points_where_the_log_has_them(logged, tmp_path)
     log, scenario = logged
     metadata = {k: v for k, v in read_info(log).metadata.items() if k not in ("format", "format_version")}
     cpu1 = build_core("cpu1", scenario, scenario.seed)
-    setpoint = Injection(header=Header(seq=1, sender="operator"), quantity="lift_mm", value=8.0)
+    setpoint = Injection(header=Header(seq=1, sender="operator"), quantity="lift_m", value=8e-3)
     with_setpoint = tmp_path / "setpoint.mcap"
     with McapTracer(with_setpoint, metadata) as writer:
         writer.on_message("command", cpu1.start())

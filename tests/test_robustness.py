@@ -572,11 +572,11 @@ def test_a_jittered_topic_arrives_in_order_even_once_the_jitter_is_cleared() -> 
     try:
         listener.join(("command",), {"command": lambda m: got.append(m.cycle)})
         assert wait_until(lambda: (talker.publish("command", command(10_000)), bool(got))[1], 10, 0.05)
-        talker.faults.set("link_jitter_ms:command", 5.0)
+        talker.faults.set("link_jitter_s:command", 5e-3)
         for cycle in range(200):
             talker.publish("command", command(cycle))
             if cycle == 150:
-                talker.faults.clear("link_jitter_ms:command")
+                talker.faults.clear("link_jitter_s:command")
             time.sleep(0.0005)
         assert wait_until(lambda: len([c for c in got if c < 200]) >= 200, 20)
     finally:
@@ -591,7 +591,7 @@ def test_a_service_refuses_a_link_fault_with_a_ramp_in_its_acknowledgement() -> 
     from common.messages import Header, Injection
 
     cpu2 = LocalNetwork().bus("t", "cpu2")
-    ramped = Injection(header=Header(seq=4, sender="operator"), quantity="link_delay_ms:estimates", value=5.0,
+    ramped = Injection(header=Header(seq=4, sender="operator"), quantity="link_delay_s:estimates", value=5e-3,
                        ramp_s=10.0, clear=False)
     ack = answer_link_injection(cpu2, ramped)
     assert ack is not None and not ack.accepted and "ramp" in ack.detail

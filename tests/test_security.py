@@ -75,7 +75,7 @@ def test_only_the_operator_s_set_points_arrive(secure_router) -> None:
     time.sleep(0.5)
     for who, sess in (("operator", operator), ("viewer", viewer)):
         sess.put(topics.key(BENCH, "injection"),
-                 encode(Injection(header=Header(sender=who), quantity="lift_mm", value=7.0)))
+                 encode(Injection(header=Header(sender=who), quantity="lift_m", value=7e-3)))
     time.sleep(0.5)
     assert len(got) == 1, "exactly one set-point arrived"
     assert decode(got[0]).header.sender == "operator"

@@ -94,7 +94,7 @@ def test_which_samples_drop_out_does_not_depend_on_the_frame_size():
 
 @pytest.mark.parametrize("offset_mm", [1.0, -0.5])
 def test_a_sensor_offset_shifts_the_readings_and_not_the_valve(offset_mm):
-    lift, truths = _run({"lift_sensor_offset_mm": offset_mm}, noise=False)
+    lift, truths = _run({"lift_sensor_offset_m": offset_mm * 1e-3}, noise=False)
     clean_lift, clean_truths = _run(noise=False)
     # noise off: the reading is the physics quantised, so an offset moves it by the offset,
     # give or take the quantisation of each side (half a quantum each)

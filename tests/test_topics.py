@@ -198,7 +198,7 @@ def test_a_node_handles_on_arrival_what_the_table_says_and_queues_the_rest() -> 
     cpu1.join_as_node(shell)
     assert "cpu1" in operator.alive()  # liveliness declared once it listens
     cpu2.publish("estimates", event_estimates(0))
-    operator.publish("injection", Injection(header=Header(seq=1, sender="operator"), quantity="lift_mm", value=8.0))
+    operator.publish("injection", Injection(header=Header(seq=1, sender="operator"), quantity="lift_m", value=8e-3))
     assert shell.handled == ["EventEstimates"]
     topic, msg = cpu1.inbox.get_nowait()
     assert topic == "injection" and isinstance(msg, Injection)

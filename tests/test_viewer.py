@@ -514,7 +514,7 @@ def test_the_viewer_logs_hand_made_messages_and_survives_garbage(tmp_path):
     rec = _Recording(path)
     assert len(rec.scalars("plant/frame/lift")[2]) == 50
     assert rec.by_cycle("cpu1/command/ref_lift") == {0: pytest.approx(9.0)}
-    assert rec.texts("operator/injection") == ["set oil_temp_c = 90 over 30 s (operator #7)"]
+    assert rec.texts("operator/injection") == ["set oil_temp_c = 90 °C over 30 s (operator #7)"]
     assert rec.texts("operator/ack") == ["plant accepted oil_temp_c (operator #7): ramp to 90 °C over 30 s from tick 1"]
     latency = rec.column("stats/cpu2/latency/frame_exec", "Scalars:scalars").to_pylist()
     assert latency == [[0.1, 0.2, 0.3]]
@@ -765,10 +765,10 @@ def test_the_operator_log_shows_an_ack_after_the_injection_it_answers(tmp_path):
         tracer.on_message("injection", Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c",
                                                  value=90.0, ramp_s=30.0))
         # CPU1 acks a set-point without a simulated time of its own
-        tracer.on_message("injection", Injection(header=Header(seq=8, sender="operator"), quantity="lift_mm",
-                                                 value=7.0))
+        tracer.on_message("injection", Injection(header=Header(seq=8, sender="operator"), quantity="lift_m",
+                                                 value=7e-3))
         tracer.on_message("ack", Ack(header=Header(seq=2, sender="cpu1"), request_seq=8, request_sender="operator",
-                                     quantity="lift_mm", accepted=True, detail="lift 7 mm from cycle 21"))
+                                     quantity="lift_m", accepted=True, detail="lift 7 mm from cycle 21"))
     rec = _Recording(path)
     rows = []
     for entity in ("operator/injection", "operator/ack"):
@@ -777,7 +777,7 @@ def test_the_operator_log_shows_an_ack_after_the_injection_it_answers(tmp_path):
             rows += [(t, entity, text) for t, text in zip(times, batch.column("TextLog:text").flatten().to_pylist())]
     # the text log view lists rows by time, and rows of one time by entity path: operator/ack before operator/injection
     listed = [text for _, _, text in sorted(rows)]
-    for request, answer in (("set oil_temp_c", "plant accepted oil_temp_c"), ("set lift_mm", "cpu1 accepted lift_mm")):
+    for request, answer in (("set oil_temp_c", "plant accepted oil_temp_c"), ("set lift_m = 7 mm", "cpu1 accepted lift_m")):
         asked = next(i for i, text in enumerate(listed) if text.startswith(request))
         acked = next(i for i, text in enumerate(listed) if text.startswith(answer))
         assert asked < acked, listed

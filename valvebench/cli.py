@@ -810,42 +810,55 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
         _fail_bench(_not_running(bench_id, missing, connect))
 
 
+def _shown(name: str, value: object) -> str:
+    """A value of quantity ``name`` as reported (SI) in its unit; as it is where it is not one."""
+    from common.quantities import QUANTITIES
+
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return QUANTITIES[name].shown(value) if name in QUANTITIES else f"{value:g}"
+    return f"{value}"
+
+
 def _changes_in_force(values: dict) -> list[str]:
     """Injections, set-points and link faults a service reports as in force, one line each."""
     lines = []
     for name, state in sorted((values.get("injections") or {}).items()):
         if isinstance(state, dict):
-            shown = ", ".join(f"{key} {value:g}" if isinstance(value, (int, float)) else f"{value}"
+            shown = ", ".join(f"{key} {_shown(name, value) if key != 'state' else value}"
                               for key, value in state.items())
             lines.append(f"injection {name}: {shown}")
     for name, value in sorted((values.get("setpoints") or {}).items()):
-        lines.append(f"set-point {name} = {value:g}")
+        lines.append(f"set-point {name} = {_shown(name, value)}")
     for topic, faults in sorted((values.get("link_faults") or {}).items()):
         if isinstance(faults, dict):
-            lines.append(f"link faults on {topic}: " + ", ".join(f"{k} {v:g}" for k, v in sorted(faults.items())))
+            lines.append(f"link faults on {topic}: "
+                         + ", ".join(f"{k} {_shown(k, v)}" for k, v in sorted(faults.items())))
     return lines
 
 
-def _request(bench_id: str, connect: tuple[str, ...], quantity: str, value: float | None, ramp: str | None,
-             clear: bool) -> None:
-    from valvebench.operator import answering_service, parse_duration_s, send_request, validate_request
+def _request(bench_id: str, connect: tuple[str, ...], name: str, value: float | None, ramp: str | None,
+             clear: bool, topic: str | None = None) -> None:
+    """Send the operator's request for ``name`` (any name the CLI takes) at ``value`` (in its unit)."""
+    from valvebench.operator import answering_service, parse_duration_s, resolve_request, send_request
 
     try:
-        validate_request(quantity, value, clear)
+        quantity, value_si = resolve_request(name, value, clear, topic)
+        if quantity.startswith("link_") and ramp is not None:
+            raise ValueError(f"--ramp does not apply to a link fault ({name}): it is set at once")
         ramp_s = parse_duration_s(ramp) if ramp else 0.0
     except ValueError as exc:
         _fail_input(str(exc))
     bus = _open_operator(bench_id, connect)
     try:
-        acks = send_request(bus, quantity, value, ramp_s, clear)
+        acks = send_request(bus, quantity, value_si, ramp_s, clear)
         alive = bus.alive()
     finally:
         bus.close()
     if not acks:
         wanted = answering_service(quantity)
         if wanted not in alive:
-            _fail_bench(_not_running(bench_id, [wanted], connect) + f"; {quantity} was not applied")
-        _fail_bench(f"{wanted} on bench {bench_id!r} did not acknowledge {quantity} in time; "
+            _fail_bench(_not_running(bench_id, [wanted], connect) + f"; {name} was not applied")
+        _fail_bench(f"{wanted} on bench {bench_id!r} did not acknowledge {name} in time; "
                     "it may or may not have been applied (`valvebench status` shows it)")
     for ack in acks:
         state = "applied" if ack.accepted else "REFUSED"
@@ -871,16 +884,7 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
     Short names work: oil-temp, supply-pressure, engine-speed, delay1, delay2, lift-sensor-offset,
     lift-sensor-dropout, link-delay (ms), link-jitter (ms), link-drop (0..1) with --topic.
     """
-    aliases = {"oil-temp": "oil_temp_c", "supply-pressure": "supply_pressure_kpa", "engine-speed": "rpm",
-               "rpm": "rpm", "delay1": "delay1_offset_ms", "delay2": "delay2_offset_ms",
-               "lift-sensor-offset": "lift_sensor_offset_mm", "lift-sensor-dropout": "lift_sensor_dropout",
-               "link-delay": "link_delay_ms", "link-jitter": "link_jitter_ms", "link-drop": "link_drop"}
-    name = aliases.get(quantity, quantity)
-    if name.startswith("link_") and ":" not in name:
-        name = f"{name}:{topic or ''}"
-    if name.startswith("link_") and ramp is not None:
-        _fail_input(f"--ramp does not apply to a link fault ({quantity}): it is set at once")
-    _request(bench_id, connect, name, value, ramp, clear)
+    _request(bench_id, connect, quantity, value, ramp, clear, topic)
 
 
 @main.command("set", context_settings={"ignore_unknown_options": True})
@@ -891,8 +895,7 @@ def inject(quantity: str, value: float | None, ramp: str | None, clear: bool, to
 @click.option("--connect", multiple=True, callback=_endpoints())
 def set_cmd(reference: str, value: float | None, clear: bool, bench_id: str, connect: tuple[str, ...]) -> None:
     """Set a reference on a running bench: lift (mm), open or close (crank degrees)."""
-    quantity = {"lift": "lift_mm", "open": "open_deg", "close": "close_deg"}[reference]
-    _request(bench_id, connect, quantity, value, None, clear)
+    _request(bench_id, connect, reference, value, None, clear)
 
 
 @main.command()

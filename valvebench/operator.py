@@ -13,29 +13,45 @@ import queue
 import time
 
 from common import topics
-from common.messages import SETPOINT_QUANTITIES, Ack, EventCommand, EventEstimates, Header, Injection
-from common.link_faults import link_bounds, parse_link_quantity
-from common.quantities import BY_FILE_KEY, Bounds
+from common.messages import Ack, EventCommand, EventEstimates, Header, Injection
+from common.link_faults import parse_link_quantity
+from common.quantities import BY_ALIAS, QUANTITIES, quantity_of
 from common.zenoh_conf import ZenohOptions, loopback_endpoint
-from services.plant_bench.core import QUANTITIES as PLANT_QUANTITIES
 
 UP_PORTS = (7447, 7448, 7449)
 """Loopback ports of plant, CPU2 and CPU1 under ``valvebench up``."""
 DEFAULT_CONNECT = tuple(loopback_endpoint(p) for p in UP_PORTS)
 
 
-def validate_request(quantity: str, value: float | None, clear: bool) -> None:
-    """Refuse an unknown quantity or an out-of-range value before anything is sent."""
-    bounds = {name: BY_FILE_KEY[name].bounds for name in (*PLANT_QUANTITIES, *SETPOINT_QUANTITIES)}
-    if quantity.startswith("link_"):
-        bounds[quantity] = Bounds(*link_bounds(quantity))  # ValueError names the problem
-    if quantity not in bounds:
-        raise ValueError(f"unknown quantity {quantity!r}; known: {', '.join(sorted(bounds))}")
+def resolve_request(name: str, value: float | None, clear: bool, topic: str | None = None) -> tuple[str, float]:
+    """What an operator's request becomes on the wire: the quantity's wire name (a link fault's
+    with ``:<topic>``) and the value in SI.
+
+    ``name`` is any name the CLI takes (an alias such as ``oil-temp``, a wire name, a scenario
+    key; a link fault's topic also as ``NAME:TOPIC``), ``value`` is in the quantity's unit.
+    Raises ``ValueError``, saying why, for an unknown name or topic or a value out of bounds:
+    nothing is sent then.
+    """
+    if topic is None and ":" in name:
+        name, _, topic = name.partition(":")
+    quantity = BY_ALIAS.get(name)
+    if quantity is None:
+        known = sorted(q.aliases[0] if q.aliases else q.name for q in QUANTITIES.values())
+        raise ValueError(f"unknown quantity {name!r}; known: {', '.join(known)}")
+    wire_name = quantity.name
+    if quantity.owner == "publisher":
+        wire_name = f"{quantity.name}:{topic or ''}"
+        parse_link_quantity(wire_name)  # ValueError: no topic, or an unknown one
+    elif topic:
+        raise ValueError(f"--topic is for link faults only; {name} is applied by {quantity.owner}")
     if clear:
-        return
+        return wire_name, 0.0
+    unit = f" {quantity.unit}" if quantity.unit else ""
     if value is None:
-        raise ValueError(f"{quantity} needs a value in {bounds[quantity].text()} (or --clear to remove it)")
-    bounds[quantity].check(quantity, value)
+        raise ValueError(f"{name} needs a value in {quantity.bounds.text()}{unit} (or --clear to remove it)")
+    if not quantity.bounds.contains(value):
+        raise ValueError(f"{name} = {value:g} is outside {quantity.bounds.text()}{unit}")
+    return wire_name, quantity.to_si(value)
 
 
 def open_operator(bench_id: str, connect: tuple[str, ...]):
@@ -162,14 +178,16 @@ def collect_events(bus, seconds: float, lifts: list[float] | None = None) -> lis
     return [(estimates[c], commands.get(c)) for c in sorted(estimates)]
 
 
-def answering_service(quantity: str) -> str:
-    """The service that applies ``quantity`` and acknowledges it (a link fault: its topic's publisher)."""
-    link = parse_link_quantity(quantity)
-    return "cpu1" if quantity in SETPOINT_QUANTITIES else topics.TOPICS[link[1]].publisher if link else "plant"
+def answering_service(wire_name: str) -> str:
+    """The service that applies the quantity ``wire_name`` and acknowledges it (a link fault: its
+    topic's publisher)."""
+    link = parse_link_quantity(wire_name)
+    return topics.TOPICS[link[1]].publisher if link else quantity_of(wire_name).owner
 
 
 def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0) -> list[Ack]:
-    """Publish an injection or set-point and return the acknowledgements that answer it."""
+    """Publish an injection or set-point (``quantity`` a wire name, ``value`` in SI: see
+    `resolve_request`) and return the acknowledgements that answer it."""
     seq = int(time.time_ns() % (1 << 62))
     # let the session's routes to the services settle before the one publication
     deadline = time.monotonic() + timeout_s

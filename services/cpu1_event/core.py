@@ -19,7 +19,7 @@ from common.messages import SETPOINT_QUANTITIES, EventCommand, EventEstimates, H
 from common.params import NominalModel
 from common.plugins import describe_exception
 from common.params import Interlocks
-from common.quantities import BY_FILE_KEY
+from common.quantities import QUANTITIES
 from common.timebase import CRANK_RESOLUTION_DEG, DEG_PER_CYCLE, deg_per_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 from services.cpu1_event.law import DEFAULT_LAW, LawCommand, LawEvent, LawSetup, LoadedLaw, command_problem, load_law
@@ -129,14 +129,14 @@ class Cpu1Core:
     # -- references -----------------------------------------------------------
 
     def set_reference(self, quantity: str, value: float) -> None:
-        """Operator set-point: 'lift_mm', 'open_deg' or 'close_deg'.
+        """Operator set-point, in SI: 'lift_m', 'open_deg' or 'close_deg'.
 
         Raises ValueError, changing nothing, for a value out of bounds or one the valve
         cannot reach now (an angle outside what solenoid 1's window and delays allow).
         """
         if quantity not in SETPOINT_QUANTITIES:
             raise ValueError(f"unknown reference {quantity!r}; known: {', '.join(SETPOINT_QUANTITIES)}")
-        BY_FILE_KEY[quantity].bounds.check(quantity, value)
+        QUANTITIES[quantity].check_si(value)
         reach = self.reachable(quantity)
         if reach is not None and not reach[0] <= value <= reach[1]:
             window_lo, window_hi = self.config.interlocks.on_window_deg
@@ -169,8 +169,8 @@ class Cpu1Core:
             lift = ref.lift_m
             open_deg = ref.open_deg if ref.open_deg is not None else open_deg
             close_deg = ref.close_deg if ref.close_deg is not None else close_deg
-        if "lift_mm" in self._overrides:
-            lift = self._overrides["lift_mm"] * 1e-3
+        if "lift_m" in self._overrides:
+            lift = self._overrides["lift_m"]
         open_deg = self._overrides.get("open_deg", open_deg)
         close_deg = self._overrides.get("close_deg", close_deg)
         if open_deg is None and len(self._learned.open_deg) >= 1:

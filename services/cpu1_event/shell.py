@@ -22,6 +22,7 @@ import threading
 from common.clock import MonotonicClock
 from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, EventEstimates, Header, Injection
+from common.quantities import QUANTITIES
 from common.stats import LoopStats
 from services.cpu1_event.core import Cpu1Core
 
@@ -42,7 +43,8 @@ def apply_setpoint(core: Cpu1Core, msg: Injection) -> tuple[bool, str]:
             core.clear_reference(msg.quantity)
             return True, f"{msg.quantity} back to the scenario's schedule"
         core.set_reference(msg.quantity, msg.value)
-        return True, f"{msg.quantity} = {msg.value:g} from the next event (after cycle {core.last_cycle})"
+        shown = QUANTITIES[msg.quantity].shown(msg.value)
+        return True, f"{msg.quantity} = {shown} from the next event (after cycle {core.last_cycle})"
     except ValueError as exc:
         return False, str(exc)
 

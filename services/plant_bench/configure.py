@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from common.messages import Header, Injection
 from common.params import ActuatorParams
+from common.quantities import BY_FILE_KEY
 from common.scenario import Scenario, speed_profile_disturbances
 from services.plant_bench.core import PlantConfig, PlantCore
 
@@ -15,6 +16,7 @@ def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
     plant = PlantCore(PlantConfig(rpm=scenario.rpm, oil_temp_c=scenario.oil_temp_c, seed=seed, noise=scenario.noise,
                                   actuator=actuator))
     for d in (*scenario.disturbances, *speed_profile_disturbances(scenario)):
-        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=d.quantity, value=d.value,
-                                        ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
+        quantity = BY_FILE_KEY[d.quantity]  # the file's name and unit → the wire's, SI
+        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=quantity.name,
+                                        value=quantity.to_si(d.value), ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
     return plant

@@ -20,7 +20,8 @@ import numpy as np
 
 from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSchedule
 from common.params import ActuatorParams, Interlocks
-from common.quantities import DISTURBANCE_BOUNDS
+from common.quantities import PLANT_QUANTITIES, Quantity
+from common.quantities import QUANTITIES as ALL_QUANTITIES
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s
 from services.plant_bench import physics
 from services.plant_bench.coils import CoilActivation, coil_current
@@ -53,8 +54,8 @@ class PlantConfig:
     """Solenoid 1's switch-on window and longest on time, enforced here."""
 
 
-QUANTITIES: dict[str, tuple[float, float]] = dict(DISTURBANCE_BOUNDS)
-"""Quantities the plant accepts as injections, with their bounds."""
+QUANTITIES: dict[str, Quantity] = {name: ALL_QUANTITIES[name] for name in PLANT_QUANTITIES}
+"""Quantities the plant accepts as injections (by wire name; values in SI)."""
 
 
 @dataclass
@@ -206,15 +207,16 @@ class PlantCore:
         (nothing changes then). The change takes effect at the next cycle start
         at or after ``at_cycle``/``at_s`` (default: the next cycle start).
         """
-        if msg.quantity not in QUANTITIES:
+        quantity = QUANTITIES.get(msg.quantity)
+        if quantity is None:
             raise ValueError(f"unknown quantity {msg.quantity!r}; known: {', '.join(QUANTITIES)}")
-        lo, hi = QUANTITIES[msg.quantity]
-        if not msg.clear and not (lo <= msg.value <= hi and math.isfinite(msg.value)):
-            raise ValueError(f"{msg.quantity} = {msg.value} is outside [{lo}, {hi}]")
+        if not msg.clear:
+            quantity.check_si(msg.value)
         if not (msg.ramp_s >= 0.0 and math.isfinite(msg.ramp_s)):
             raise ValueError(f"ramp_s = {msg.ramp_s} must be finite and >= 0")
         self._pending.append((at_s, at_cycle, msg))
-        what = "clear" if msg.clear else f"{msg.value:g}" + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else "")
+        what = ("clear" if msg.clear else quantity.shown(msg.value)
+                + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else ""))
         return f"{msg.quantity} -> {what} from the next cycle start after t={self.tick * TICK_S:.3f} s"
 
     def time_to_angle_s(self, angle_deg: float) -> float:
@@ -286,13 +288,13 @@ class PlantCore:
                           count, TICK_S, self.config.substeps, out["lift"][part])
             # what the sensors add is drawn for the whole frame below; here what holds in this part
             v = self._cycle_values
-            lift_offset_m[part] = v["lift_sensor_offset_mm"] * 1e-3
+            lift_offset_m[part] = v["lift_sensor_offset_m"]
             if v["lift_sensor_dropout"] > 0.0:
                 dropouts.append((part, v["lift_sensor_dropout"]))
             coil_current(self.tick, TICK_S, count, self._coil[1], out["coil1"][part])
             coil_current(self.tick, TICK_S, count, self._coil[2], out["coil2"][part])
             out["supply"][part] = (self._event.supply_pa if self._event is not None
-                                   else v["supply_pressure_kpa"] * 1e3)
+                                   else v["supply_pressure_pa"])
             out["crank"][part] = self._segment.angle_at(np.arange(self.tick, self.tick + count))
             solenoids[part] = self._sol[1] | (self._sol[2] << 1)
             self._last_angle = float(out["crank"][j + count - 1])
@@ -437,11 +439,11 @@ class PlantCore:
         cfg = self.config
         return {
             "oil_temp_c": cfg.oil_temp_c,
-            "supply_pressure_kpa": cfg.actuator.supply_pressure_pa / 1e3,
-            "oil_pressure_kpa": cfg.actuator.oil_pressure_pa / 1e3,
-            "delay1_offset_ms": 0.0,
-            "delay2_offset_ms": 0.0,
-            "lift_sensor_offset_mm": 0.0,
+            "supply_pressure_pa": cfg.actuator.supply_pressure_pa,
+            "oil_pressure_pa": cfg.actuator.oil_pressure_pa,
+            "delay1_offset_s": 0.0,
+            "delay2_offset_s": 0.0,
+            "lift_sensor_offset_m": 0.0,
             "lift_sensor_dropout": 0.0,
         }
 
@@ -486,15 +488,15 @@ class PlantCore:
         v = self._cycle_values
         oil = at_temperature(self.config.actuator, v["oil_temp_c"])
         var = self._variation.draw(self.tick * TICK_S)
-        p = replace(oil.params, oil_pressure_pa=v["oil_pressure_kpa"] * 1e3)
+        p = replace(oil.params, oil_pressure_pa=v["oil_pressure_pa"])
         self._event = _Event(
             cycle=self._event_cycle,
             t1_tick=self.tick,
             params=p,
-            delta1_s=p.delta1_electrical_s + p.delta1_magnetic_s + var.delta1_offset_s + v["delay1_offset_ms"] * 1e-3,
-            delta2_s=p.delta2_electrical_s + p.delta2_magnetic_s + var.delta2_offset_s + v["delay2_offset_ms"] * 1e-3,
+            delta1_s=p.delta1_electrical_s + p.delta1_magnetic_s + var.delta1_offset_s + v["delay1_offset_s"],
+            delta2_s=p.delta2_electrical_s + p.delta2_magnetic_s + var.delta2_offset_s + v["delay2_offset_s"],
             delta1_off_s=max(p.delta1_off_s + var.delta1_off_offset_s, 0.1e-3),
-            supply_pa=v["supply_pressure_kpa"] * 1e3 * var.supply_factor,
+            supply_pa=v["supply_pressure_pa"] * var.supply_factor,
             friction_n=p.coulomb_friction_n * var.friction_factor,
             short_lag_normal=var.short_lag_normal,
             record=physics.new_record(),
