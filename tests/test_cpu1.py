@@ -608,3 +608,36 @@ def test_a_decision_over_cpu1s_budget_is_counted_and_the_first_logged_with_the_l
         assert len(warned) == (1 if slow else 0)
         if slow:
             assert "'slow' (tests.test_cpu1:_SlowLaw)" in warned[0] and "cycle 61" in warned[0]
+
+
+class _ObserveFailsOnce(PaperLaw):
+    """The paper's law, whose observe() raises for cycle 65's estimates."""
+
+    def observe(self, estimates):
+        if estimates.cycle == 65:
+            raise KeyError("no such delay")
+        super().observe(estimates)
+
+
+def test_a_law_that_fails_to_observe_costs_one_counted_failure_and_its_events_stand_in():
+    core, cmd = _closed_at_9mm(law=LoadedLaw("once", "tests.test_cpu1:_ObserveFailsOnce", _ObserveFailsOnce))
+    for c in range(62, 65):
+        cmd = core.on_estimates(_estimates(c, lift_m=9e-3, lag_s=cmd.lag_s))
+    good = cmd
+    stood_in = core.on_estimates(_estimates(65, lift_m=9.4e-3, lag_s=cmd.lag_s))
+    assert core.law_errors == 1, "one failure, counted once (the law's command() is not called for it)"
+    assert stood_in.law_error and stood_in.closed_loop
+    assert (stood_in.lag_s, stood_in.sol1_on_deg, stood_in.sol1_off_deg) == (good.lag_s, good.sol1_on_deg,
+                                                                              good.sol1_off_deg)
+    after = core.on_estimates(_estimates(66, lift_m=9.4e-3, lag_s=stood_in.lag_s))
+    assert not after.law_error and core.law_errors == 1
+
+
+@pytest.mark.parametrize("timing_control", [True, False])
+def test_timing_references_reach_the_law_only_under_timing_control(timing_control):
+    core, cmd = _closed_at_9mm(timing_control=timing_control)
+    if timing_control:
+        assert (cmd.ref_open_deg, cmd.ref_close_deg) == (30.0, 230.0)
+    else:
+        assert math.isnan(cmd.ref_open_deg) and math.isnan(cmd.ref_close_deg)
+        assert cmd.sol1_on_deg == 10.0  # the open-loop switch-on angle is kept: nothing moves it

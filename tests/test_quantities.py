@@ -45,10 +45,18 @@ def test_the_service_that_answers_a_request_is_its_quantitys_owner(wire, service
     ("oil-temp", 90.0, "frame", "--topic is for link faults only"),
     ("link-delay", 5.0, None, "needs a topic"),
     ("lift_sensor_offset_m", None, None, "needs a value in [-2, 2] mm"),
+    ("link-delay:frame", 5.0, "estimates", "unknown quantity 'link-delay:frame'"),  # a topic twice
+    ("warp-drive", 1.0, None, "unknown quantity 'warp-drive'; known: .*engine-speed.*oil-temp.*supply-pressure"),
 ])
 def test_a_bad_request_says_why_in_the_users_units(name, value, topic, message) -> None:
-    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+    pattern = message if ".*" in message else message.replace("[", r"\[").replace("]", r"\]")
+    with pytest.raises(ValueError, match=pattern):
         resolve_request(name, value, False, topic)
+
+
+def test_a_clear_needs_no_value_and_sends_none() -> None:
+    assert resolve_request("oil-temp", None, True) == ("oil_temp_c", 0.0)
+    assert resolve_request("link-drop", None, True, "frame") == ("link_drop:frame", 0.0)
 
 
 def test_the_plant_refuses_a_value_in_the_files_unit_and_says_so_in_it() -> None:
