@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 from common.messages import EventEstimates
+from common.quantities import LAG_CONTROL_MS
 from common.timebase import quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 from services.cpu1_event.law import Law, LawCommand, LawEvent, LawSetup
@@ -41,9 +42,9 @@ class PaperLaw(Law):
     kp_lift_s = 0.06e-3
     ki_lift_s = 0.4e-3
     """PI gains on the relative lift error (e in units of x_ref, output in s) [P]."""
-    lag_min_s = 2.5e-3
-    lag_max_s = 8.0e-3
-    """The lift PI's anti-windup limits (``common.quantities.LAG_CONTROL_MS``)."""
+    lag_min_s = LAG_CONTROL_MS.low * 1e-3
+    lag_max_s = LAG_CONTROL_MS.high * 1e-3
+    """The lift PI's anti-windup limits: the lags CPU1 may command (2.5 and 8 ms, exactly)."""
     delay_filter_alpha = 0.2
     """Weight of the newest event in the filtered delays (1 = raw, as the paper)."""
     kp_timing = 0.05
