@@ -174,27 +174,19 @@ BY_ALIAS: MappingProxyType[str, Quantity] = MappingProxyType(
 """Quantities by every name the CLI takes (aliases, wire names, file keys)."""
 
 
-def split_link(name: str) -> tuple[Quantity, str] | None:
-    """``"link_delay_s:estimates"`` → (its quantity, "estimates"); None if not a link fault.
-
-    Raises
-    ------
-    ValueError
-        A link fault of an unknown kind, or without a topic.
-    """
-    kind, sep, topic = name.partition(":")
-    if not kind.startswith("link_"):
-        return None
-    if kind not in LINK_FAULTS:
-        raise ValueError(f"unknown link fault {kind!r}; known: {', '.join(LINK_FAULTS)}")
-    return QUANTITIES[kind], topic
-
-
 def quantity_of(name: str) -> Quantity:
-    """The quantity a wire name (``link_…:<topic>`` included) stands for; ValueError if none."""
-    link = split_link(name)
-    if link is not None:
-        return link[0]
-    if name not in QUANTITIES:
+    """The quantity a wire name stands for (a link fault's ``link_…:<topic>`` by its kind; the
+    topic is checked where link faults are applied, ``common.link_faults``); ValueError if none."""
+    kind = name.partition(":")[0] if name.startswith("link_") else name
+    if kind not in QUANTITIES:
         raise ValueError(f"unknown quantity {name!r}; known: {', '.join(QUANTITIES)}")
-    return QUANTITIES[name]
+    return QUANTITIES[kind]
+
+
+def shown(name: str, value_si: float) -> str:
+    """A value of the quantity named ``name`` (a wire name), in SI, as people read it
+    (``90 °C``); as it is, for a name that is no quantity."""
+    try:
+        return quantity_of(name).shown(value_si)
+    except ValueError:
+        return f"{value_si:g}"

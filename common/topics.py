@@ -103,7 +103,7 @@ _LIVELINESS_SUFFIX = "alive/{service}"
 class Node:
     """One service of the bench: what it is, the program that runs it, where it handles what.
 
-    What it publishes and subscribes to is in `TOPICS` (`subscribes`, `publishes`).
+    What it publishes and subscribes to is in `TOPICS` (`subscribes`; `topics_published_by`).
 
     Parameters
     ----------
@@ -137,11 +137,6 @@ class Node:
     def subscribes(self) -> tuple[str, ...]:
         """Names of the topics this service subscribes to, in `TOPICS` order."""
         return tuple(topic.name for topic in topics_subscribed_by(self.name))
-
-    @property
-    def publishes(self) -> tuple[str, ...]:
-        """Names of the topics this service publishes, per-service ones included."""
-        return tuple(topic.name for topic in topics_published_by(self.name))
 
     def handlers(self, shell: object) -> dict[str, Callable[[object], None]]:
         """``{topic: shell.on_<topic>}`` for each topic handled on arrival."""

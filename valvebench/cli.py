@@ -811,12 +811,10 @@ def status(bench_id: str, connect: tuple[str, ...], as_json: bool, wait_s: float
 
 
 def _shown(name: str, value: object) -> str:
-    """A value of quantity ``name`` as reported (SI) in its unit; as it is where it is not one."""
-    from common.quantities import QUANTITIES
+    """A reported value of quantity ``name`` (SI) in its unit; a value that is no number as it is."""
+    from common.quantities import shown
 
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        return QUANTITIES[name].shown(value) if name in QUANTITIES else f"{value:g}"
-    return f"{value}"
+    return shown(name, value) if isinstance(value, (int, float)) and not isinstance(value, bool) else f"{value}"
 
 
 def _changes_in_force(values: dict) -> list[str]:

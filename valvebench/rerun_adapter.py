@@ -63,7 +63,7 @@ import numba
 import numpy as np
 
 from common.messages import Ack, EventCommand, EventEstimates, Frame, GroundTruth, Injection, SolenoidSchedule
-from common.quantities import quantity_of
+from common.quantities import shown
 from common.timebase import TICK_NS, TICK_S
 from common.topics import TOPICS
 
@@ -360,14 +360,6 @@ def _tru(name: str) -> Series:
 
 def _cmd(name: str) -> Series:
     return _find(COMMAND_SERIES, f"{COMMAND_ROOT}/{name}")
-
-
-def _shown_value(quantity: str, value_si: float) -> str:
-    """An injection's SI value in its quantity's unit (``90 °C``); as sent for a name the registry lacks."""
-    try:
-        return quantity_of(quantity).shown(value_si)
-    except ValueError:
-        return f"{value_si:g}"
 
 
 def _frame(name: str) -> Series:
@@ -1077,7 +1069,7 @@ class RerunTracer:
             text = f"clear {inj.quantity} ({who})"
         else:
             ramp = f" over {inj.ramp_s:g} s" if inj.ramp_s > 0 else " (step)"
-            text = f"set {inj.quantity} = {_shown_value(inj.quantity, inj.value)}{ramp} ({who})"
+            text = f"set {inj.quantity} = {shown(inj.quantity, inj.value)}{ramp} ({who})"
         key = (inj.header.sender or "?", int(inj.header.seq))
         tick = self._marker_tick()
         self._injections[key] = tick
