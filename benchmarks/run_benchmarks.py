@@ -65,8 +65,10 @@ def bench_inproc(args) -> dict:
 
 
 def bench_zenoh(args) -> dict:
+    from valvebench.service_processes import start_fork_server
     from valvebench.zenoh_run import run_zenoh
 
+    start_fork_server()  # it loads the services while this process warms up: a runner's later runs
     warm_up()
     sc = load_scenario("paper-steps-1200")
     if args.cycles:

@@ -19,9 +19,12 @@ from collections.abc import Callable
 
 import click
 
+from common.topics import CONTROL_PATH, SERVICES
 from common.zenoh_conf import CONNECT_TIMEOUT_S, MODES, ZenohOptions
 
 MODES_OF_TIME = ("lockstep", "realtime")
+BENCH_TOOLS = tuple(n for n in SERVICES if n not in CONTROL_PATH)
+"""Participants other than the control path, which a service may be told to wait for."""
 
 
 def service_options(func: Callable) -> Callable:
@@ -59,6 +62,9 @@ def service_options(func: Callable) -> Callable:
                           "(PM QoS, /dev/cpu_dma_latency; 0: idle cores poll instead of halting, which on a VM "
                           "keeps the hypervisor from parking them). Needs write access to the device; without "
                           "it the service warns and runs normally."),
+        click.option("--wait-for", "wait_for", multiple=True, type=click.Choice(BENCH_TOOLS),
+                     help="Also wait for these participants before taking part in the run (lockstep batch runs "
+                          "wait for their runner: nothing the runner must log is published before it listens)."),
         click.option("--log-level", type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"]), default="INFO",
                      show_default=True),
     ]

@@ -16,10 +16,16 @@ MODES = ("peer", "client", "router")
 DEFAULT_PORT = 7447
 CONNECT_TIMEOUT_S = 10.0
 """A client gives up on its router after this long (a peer's links come up in the background)."""
-CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 1000, "period_increase_factor": 2}
+CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 2}
 """How often an endpoint that does not answer yet is tried again: after 20 ms, then twice as long
-each time up to once a second. Zenoh's own first retry comes after a full second, and the
-processes of a bench start together, so most of a lockstep run's start-up was that second."""
+each time up to every 100 ms. Zenoh's own first retry comes after a full second, and the
+processes of a bench start together, so most of a lockstep run's start-up was that second; a cap
+of a second still let a service that came up ~1 s after its peer started connecting wait 0.3 s more."""
+PEER_OPEN_WAIT_MS = 0
+"""How long opening a peer session waits for its links (Zenoh's ``scouting/delay``): not at all.
+Zenoh waits 500 ms by default when an endpoint it connects to is not up yet, and the processes
+of a bench start together; the links come up in the background and each service waits for the
+liveliness of the ones it needs."""
 IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 PATH_PROTOCOLS = ("unixsock-stream",)
 
@@ -95,6 +101,8 @@ def build_config(opts: ZenohOptions):
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    if opts.mode == "peer":
+        conf.insert_json5("scouting/delay", str(PEER_OPEN_WAIT_MS))
     if opts.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(opts.shared_memory))

@@ -149,8 +149,8 @@ def test_lockstep_across_hosts_through_a_router_equals_in_process(hosts, tmp_pat
     common = ["--bench-id", "hosts", "--mode", "lockstep", "--zenoh-mode", "client", *arg, "--seed",
               str(scenario.seed), "--cycles", str(scenario.cycles)]
     for (name, module), ns in zip(SERVICE_MODULES.items(), ("vbp", "vbc2", "vbc1")):
-        wait = ["--wait-for", "runner"] if name == "plant" else []  # start once the runner listens
-        spawn(name, ns, ["-m", module, *common, *wait, "--connect", f"tcp/{hosts[ns]}:7447"])
+        # each takes part once the runner listens, as `valvebench run --transport zenoh` tells them
+        spawn(name, ns, ["-m", module, *common, "--wait-for", "runner", "--connect", f"tcp/{hosts[ns]}:7447"])
 
     # the runner is a fifth host: enter its namespace for the session's sockets
     runner = subprocess.run(

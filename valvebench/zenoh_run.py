@@ -31,14 +31,17 @@ from common.scenario import Scenario
 from common.processes import die_with_parent
 from common.topics import CONTROL_PATH, NODES
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
+from valvebench.service_processes import ServiceProcess
 from valvebench.runner import CHECKPOINT_EVERY_S, Checkpoints, CycleLog, RunResult, merge_columns
 
 _RUN_NUMBER = itertools.count()
-REALTIME_CPU_LATENCY_US = 0
-"""Realtime benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores
-poll instead of halting. On this project's VM a halted vCPU is sometimes woken ~10 ms late
-by the host (5 minutes at 5000 r/min, all on one core: letting cores halt, estimate latency
-p99 0.98 ms and 3.5 s slipped; polling, 0.45-0.71 ms and ~1 s; docs/architecture.md)."""
+BENCH_CPU_LATENCY_US = 0
+"""Benches ask for zero CPU wake-up latency (PM QoS, where permitted): idle cores poll instead
+of halting, while the bench runs. On this project's VM a halted vCPU is sometimes woken ~10 ms
+late by the host (realtime, 5 minutes at 5000 r/min, all on one core: letting cores halt,
+estimate latency p99 0.98 ms and 3.5 s slipped; polling, 0.45-0.71 ms and ~1 s;
+docs/architecture.md). A lockstep cycle hands the work from process to process four times, each
+a wake-up: polling took a cycle from 2.1 to 1.8 ms (docs/speed.md)."""
 QUIET_S = 30.0
 """A run with no new estimates, command, truth or schedule for this long has stalled."""
 FINISHED_QUIET_S = 3.0
@@ -146,7 +149,8 @@ def claim_log_dir(log_dir: str, holder: str):
 class Bench:
     """Child processes of one bench and how to reach them."""
 
-    processes: dict[str, subprocess.Popen] = field(default_factory=dict)
+    processes: dict[str, subprocess.Popen | ServiceProcess] = field(default_factory=dict)
+    """Realtime services are programs of their own; lockstep ones forks of a warm fork server."""
     endpoints: tuple[str, ...] = ()
     socket_dir: str | None = None
     """Where the services' Unix sockets live (peer-to-peer benches); removed by `stop`."""
@@ -179,9 +183,12 @@ class Bench:
     def restart(self, name: str) -> None:
         """Start service ``name`` again with the arguments it had (fault tests)."""
         old = self.processes[name]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if isinstance(old, ServiceProcess):
+            self.processes[name] = ServiceProcess(old.args, env)
+            return
         self.processes[name] = subprocess.Popen(old.args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-                                                env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                preexec_fn=die_with_parent())
+                                                env=env, preexec_fn=die_with_parent())
 
 
 SOCKET_DIR_PREFIX = "valvebench-"
@@ -225,8 +232,9 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
     """Spawn plant, CPU2 and CPU1; peer-to-peer on loopback, or as clients of ``router``
     (each gives up, exit 3, if the router does not answer within ``connect_timeout_s``).
 
-    Realtime benches are pinned, run under SCHED_FIFO and (``poll_idle``) keep idle
-    cores polling, each where the system permits it.
+    Realtime benches are pinned and run under SCHED_FIFO; every bench (``poll_idle``) keeps
+    idle cores polling, each where the system permits it. Lockstep services are forked from
+    a warm fork server (`valvebench.service_processes`), realtime ones are programs of their own.
     """
     bench = Bench()
     if router is None:
@@ -251,14 +259,18 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
             if name in cores:
                 args += ["--cpus", str(cores[name])]
             args += ["--rt-priority", str(NODES[name].rt_priority)]
-            if poll_idle:
-                args += ["--cpu-latency-us", str(REALTIME_CPU_LATENCY_US)]
+        if poll_idle:
+            args += ["--cpu-latency-us", str(BENCH_CPU_LATENCY_US)]
         args += (extra or {}).get(name, [])
         if credentials is not None:
             env_name = dict(env, VALVEBENCH_USER=name, VALVEBENCH_PASSWORD=credentials[name])
         else:
             env_name = env
-        out = open(os.path.join(log_dir, f"{name}.log"), "w") if log_dir else subprocess.DEVNULL
+        log_path = os.path.join(log_dir, f"{name}.log") if log_dir else None
+        if mode == "lockstep":  # forked from the warm fork server: no second of start-up per service
+            bench.processes[name] = ServiceProcess(args, env_name, log_path)
+            continue
+        out = open(log_path, "w") if log_path else subprocess.DEVNULL
         bench.processes[name] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env_name,
                                                  preexec_fn=die_with_parent())
     bench.endpoints = tuple(listens) if router is None else (router,)
@@ -279,17 +291,15 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
                                                  preexec_fn=die_with_parent())
 
 
-SETTLE_S = 0.3
-"""After the links are up, time for the subscriptions to reach every publisher."""
-
-
 def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -> None:
     """Subscribe to the runner's topics, and declare liveliness only once every service is reachable.
 
-    A peer session's links come up in the background after ``open()``; the
-    lockstep plant starts when this session's token appears, so the token is
-    declared only after the three services' tokens were seen (their links are
-    up) and the subscriptions have had time to propagate.
+    A peer session's links come up in the background after ``open()``. The token is
+    declared once the three services' tokens were seen (their links are up); each service
+    is told to wait for it (``--wait-for runner``) before it publishes anything the runner
+    logs, and on each link Zenoh delivers this session's subscriptions before its token,
+    so a service that sees the token has them. (A fixed 0.3 s for the subscriptions to
+    propagate was a sixth of a lockstep run.)
     """
     bus.watch_alive()
     for topic in NODES["runner"].subscribes:
@@ -301,7 +311,6 @@ def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -
         if time.monotonic() > deadline:
             raise BenchFailure(f"services not up after {timeout_s:.0f} s: {sorted(bus.alive())}", CycleLog())
         time.sleep(0.02)
-    time.sleep(SETTLE_S)
     bus.declare_alive()
 
 
@@ -352,12 +361,13 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
     from common.bus import ZenohBus, ZenohOpenError
 
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
-    # the plant also waits for this runner, so that nothing is sent before it listens; CPU1 loads
+    # every service waits for this runner (`join_as_listener`), so that nothing is sent before it listens; CPU1 loads
     # the scenario's law, which an override (`valvebench run --law`) may have changed; CPU2 its estimator
     bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
-                        credentials=credentials, extra={"plant": ["--wait-for", "runner"],
-                                                        "cpu1": ["--law", scenario.control.law],
-                                                        "cpu2": ["--estimator", scenario.identification.estimator]},
+                        credentials=credentials,
+                        extra={"plant": ["--wait-for", "runner"],
+                               "cpu1": ["--wait-for", "runner", "--law", scenario.control.law],
+                               "cpu2": ["--wait-for", "runner", "--estimator", scenario.identification.estimator]},
                         connect_timeout_s=connect_timeout_s)
     log = log if log is not None else CycleLog(group=group)
     try:

@@ -24,9 +24,9 @@ def main(estimator: str | None, **options) -> None:
     def build(scenario):
         return cpu2_from_scenario(scenario.with_overrides(estimator=estimator), ActuatorParams().nominal())
 
-    with ServiceContext("cpu2", options, False, warm_up, build) as ctx:
+    with ServiceContext("cpu2", options, bool(options["wait_for"]), warm_up, build) as ctx:
         ctx.log.info("estimator %r (%s)", ctx.core.estimator.name, ctx.core.estimator.target)
-        shell.run(ctx.bus, MonotonicClock(), ctx.core, ctx.stop)
+        shell.run(ctx.bus, MonotonicClock(), ctx.core, ctx.stop, wait_for=options["wait_for"])
 
 
 if __name__ == "__main__":

@@ -37,8 +37,10 @@ and the first one logged with the estimator's name."""
 class _Handlers:
     """What CPU2 does with a frame or a command; called on the bus's receiving threads."""
 
-    def __init__(self, bus, clock: MonotonicClock, core: Cpu2Core, stats: LoopStats) -> None:
+    def __init__(self, bus, clock: MonotonicClock, core: Cpu2Core, stats: LoopStats,
+                 wait_for: tuple[str, ...] = ()) -> None:
         self.bus, self.clock, self.core, self.stats = bus, clock, core, stats
+        self.wait_for = frozenset(wait_for)
         self.lock = threading.Lock()
         self.last_seq: int | None = None
         self.scheduled: set[int] = set()
@@ -85,6 +87,9 @@ class _Handlers:
             if msg.cycle in self.scheduled:  # CPU1 repeats its first command until it is heard
                 self.stats.count("duplicate_commands")
                 return
+            if not self.wait_for <= self.bus.alive():  # answered when CPU1 repeats it, once they listen
+                self.stats.count("commands_before_start")
+                return
             self.scheduled.add(msg.cycle)
             self.scheduled.discard(msg.cycle - 64)
             late = self.core.late_commands
@@ -99,10 +104,12 @@ class _Handlers:
                 log.warning("deadline miss: the command of cycle %d came too late to apply", msg.cycle)
 
 
-def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0) -> None:
-    """The CPU2 loop; joins the bus (``common.topics.NODES``) and returns when ``stop`` is set."""
+def run(bus, clock: MonotonicClock, core: Cpu2Core, stop: threading.Event, stats_period_s: float = 1.0,
+        wait_for: tuple[str, ...] = ()) -> None:
+    """The CPU2 loop; joins the bus (``common.topics.NODES``) and returns when ``stop`` is set.
+    A command is answered only once the participants ``wait_for`` are seen (`_Handlers.on_command`)."""
     stats = LoopStats("cpu2")
-    handlers = _Handlers(bus, clock, core, stats)
+    handlers = _Handlers(bus, clock, core, stats, wait_for)
     bus.join_as_node(handlers)
     next_stats = clock.now_ns() + int(stats_period_s * 1e9)
     while not stop.is_set():

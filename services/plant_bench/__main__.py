@@ -8,7 +8,7 @@ import click
 
 from common.clock import MonotonicClock
 from common.service_cli import ServiceContext, service_options
-from common.topics import CONTROL_PATH, CONTROLLERS, SERVICES
+from common.topics import CONTROLLERS
 from services.plant_bench import shell
 from services.plant_bench.configure import plant_from_scenario
 from services.plant_bench.core import warm_up
@@ -18,14 +18,12 @@ from services.plant_bench.core import warm_up
 @service_options
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True,
               envvar="VALVEBENCH_FRAME_TICKS", help="40 µs ticks per published frame.")
-@click.option("--wait-for", "wait_for", multiple=True, type=click.Choice([n for n in SERVICES if n not in CONTROL_PATH]),
-              help="Also wait for these services before the run starts (lockstep batch runs wait for the runner).")
-def main(frame_ticks: int, wait_for: tuple[str, ...], **options) -> None:
+def main(frame_ticks: int, **options) -> None:
     """The EPVA plant: physics, sensors, crank; the bench's time master."""
     with ServiceContext("plant", options, True, warm_up) as ctx:
         sc = ctx.scenario
         settings = shell.PlantShellSettings(mode=ctx.mode, frame_ticks=frame_ticks,
-                                            participants=(*CONTROLLERS, *wait_for),
+                                            participants=(*CONTROLLERS, *options["wait_for"]),
                                             max_cycles=None if options["cycles"] is None else sc.cycles + 1)
         try:
             shell.run(ctx.bus, MonotonicClock(), plant_from_scenario(sc, sc.seed), settings, ctx.stop)
