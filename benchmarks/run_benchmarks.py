@@ -77,11 +77,20 @@ def bench_zenoh(args) -> dict:
     out = {"benchmark": "lockstep over zenoh, paper-steps-1200", "machine": machine(), "sim_s": inproc.sim_s,
            "rtf_inproc": inproc.rtf}
     for ft in args.frame_ticks:
-        z = run_zenoh(sc, ["--scenario", "paper-steps-1200"], frame_ticks=ft)
+        marks: dict[str, float] = {}
+        t0 = time.perf_counter()
+
+        def reported(done: int, total: int) -> None:  # start-up: to the first cycle; then the chain's pace
+            marks.setdefault("first", time.perf_counter() - t0)
+            marks["last"], marks["done"] = time.perf_counter() - t0, done
+
+        z = run_zenoh(sc, ["--scenario", "paper-steps-1200"], frame_ticks=ft, on_cycle=reported)
         same = all(np.array_equal(z.cycles[k], inproc.cycles[k], equal_nan=z.cycles[k].dtype.kind == "f")
                    for k in z.cycles)
         out[f"rtf_zenoh_frames_{ft}"] = z.rtf
         out[f"identical_to_inproc_frames_{ft}"] = same
+        out[f"startup_s_frames_{ft}"] = marks["first"]
+        out[f"cycle_ms_frames_{ft}"] = (marks["last"] - marks["first"]) / max(marks["done"] - 1, 1) * 1e3
     return out
 
 

@@ -66,22 +66,24 @@ os.environ[SESSION_MARK[0]] = SESSION_MARK[1]
 
 
 def started_by_this_session(pid: int) -> bool:
-    """Marked by its environment as it began, or a descendant of this session's process (a
-    lockstep service forked from a fork server writes its title over where its environment was)."""
+    """Marked by its environment as it began; or forked by a fork server so marked (a lockstep
+    service, `valvebench.service_processes`, writes its title over where its environment was)."""
+    if _marked(pid):
+        return True
+    try:
+        parent = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        cmdline = Path(f"/proc/{parent}/cmdline").read_bytes()
+    except (OSError, IndexError, ValueError):
+        return False
+    return b"multiprocessing.forkserver" in cmdline and _marked(parent)
+
+
+def _marked(pid: int) -> bool:
     try:
         environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
     except OSError:
         return False
-    if "=".join(SESSION_MARK).encode() in environ:
-        return True
-    while pid > 1:
-        try:
-            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            return False
-        if pid == os.getpid():
-            return True
-    return False
+    return "=".join(SESSION_MARK).encode() in environ
 
 
 def alive(pids: list[int]) -> list[int]:

@@ -569,3 +569,34 @@ def test_socket_directories_of_dead_benches_are_swept_and_live_ones_kept(tmp_pat
         (tmp_path / name / "plant.sock").touch()
     assert sweep_socket_dirs(str(tmp_path)) == [f"valvebench-{dead.pid}-abc"]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f"valvebench-{os.getpid()}-def", "valvebench-x-1", "other"])
+
+
+def test_cpu2_answers_no_command_before_the_participants_it_waits_for_are_seen() -> None:
+    """A lockstep runner's handshake: CPU2 told to wait for the runner publishes no schedule
+    (which the runner logs) before it sees the runner's token, and answers CPU1's repeat after."""
+    from common.bus import LocalNetwork
+    from common.clock import MonotonicClock
+    from common.params import ActuatorParams
+    from common.scenario import parse_scenario
+    from common.stats import LoopStats
+    from helpers import short_steps
+    from services.cpu1_event.configure import cpu1_from_scenario
+    from services.cpu2_fast import shell
+    from services.cpu2_fast.configure import cpu2_from_scenario
+
+    scenario = parse_scenario(short_steps(), "<short>")
+    nominal = ActuatorParams().nominal()
+    network = LocalNetwork()
+    bus, plant = network.bus("t", "cpu2"), network.bus("t", "plant")
+    schedules = []
+    plant.subscribe("schedule", schedules.append)
+    stats = LoopStats("cpu2")
+    handlers = shell._Handlers(bus, MonotonicClock(), cpu2_from_scenario(scenario, nominal), stats, ("runner",))
+    start = cpu1_from_scenario(scenario, nominal).start()
+    handlers.on_command(start)
+    assert schedules == [] and stats.counters["commands_before_start"] == 1
+    network.bus("t", "runner").declare_alive()
+    handlers.on_command(start)  # CPU1's repeat
+    assert [s.cycle for s in schedules] == [start.cycle]
+    handlers.on_command(start)
+    assert len(schedules) == 1 and stats.counters["duplicate_commands"] == 1

@@ -87,7 +87,7 @@ class _Handlers:
             if msg.cycle in self.scheduled:  # CPU1 repeats its first command until it is heard
                 self.stats.count("duplicate_commands")
                 return
-            if not self.wait_for <= self.bus.alive():  # answered when CPU1 repeats it, once they listen
+            if self.wait_for and not self.wait_for <= self.bus.alive():  # answered when CPU1 repeats it
                 self.stats.count("commands_before_start")
                 return
             self.scheduled.add(msg.cycle)
