@@ -4,9 +4,10 @@ Estimates are handled the moment the bus receives them, on its receiving
 thread and under the shell's lock, so the command leaves with no thread
 hand-off in between; the loop answers set-points and publishes statistics.
 
-In lockstep CPU1 opens the run: it repeats its command for cycle 0 until the
-first estimates arrive (a publication before CPU2's subscription is routed
-would be lost; CPU2 drops the repeats). In realtime the plant runs on its own
+In lockstep CPU1 opens the run: once the participants it waits for are seen, it
+repeats its command for cycle 0 until the first estimates arrive (a publication
+before CPU2's subscription is routed would be lost, and CPU2 answers none before
+it sees the participants it waits for; CPU2 drops the repeats). In realtime the plant runs on its own
 and CPU2 reports every cycle, complete or not, so CPU1 simply answers the
 estimates it gets: a CPU1 that (re)joins a running bench takes over at the
 next cycle. Operator set-points arrive as injections of
