@@ -136,6 +136,10 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         from valvebench.tracer_process import TracerProcess
 
         tracer = TracerProcess()  # opened below; a run refused before that leaves no file
+    if transport == "zenoh":  # it loads the services while this process loads the scenario and the report
+        from valvebench.service_processes import start_fork_server
+
+        start_fork_server()
     try:
         original = load_scenario(scenario)
         sc = original.with_overrides(seed=seed, cycles=cycles, law=law, estimator=estimator)
