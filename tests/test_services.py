@@ -600,3 +600,24 @@ def test_cpu2_answers_no_command_before_the_participants_it_waits_for_are_seen()
     assert [s.cycle for s in schedules] == [start.cycle]
     handlers.on_command(start)
     assert len(schedules) == 1 and stats.counters["duplicate_commands"] == 1
+
+
+def test_a_script_that_runs_a_lockstep_bench_unguarded_runs_once(tmp_path: Path) -> None:
+    """The services are forked from a fork server (`valvebench.service_processes`); Python's
+    ``multiprocessing`` would have each child run the caller's main script again, and a user's
+    script calling the runner at its top level (no ``if __name__ == "__main__"``) would then
+    start benches within benches. It must run once and get its run."""
+    scenario, arg = short_scenario(tmp_path, cycles=70)
+    marks = tmp_path / "marks.txt"
+    script = tmp_path / "user_script.py"
+    script.write_text(
+        "from common.scenario import load_scenario\n"
+        "from valvebench.zenoh_run import run_zenoh\n"
+        f"open({str(marks)!r}, 'a').write('ran\\n')\n"
+        f"result = run_zenoh(load_scenario({arg[1]!r}), {arg!r}, frame_ticks=2500)\n"
+        f"open({str(marks)!r}, 'a').write(f\"cycles {{len(result.cycles['cycle'])}}\\n\")\n")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=180, env=env,
+                          cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert marks.read_text().splitlines() == ["ran", f"cycles {scenario.cycles}"]
