@@ -12,8 +12,9 @@ import threading
 from typing import NoReturn
 
 
-def die_with_parent():
-    """A ``preexec_fn``: the child gets SIGTERM when this process dies, so no service is orphaned.
+def die_with_parent(parent: int | None = None):
+    """A ``preexec_fn``: the child gets SIGTERM when this process (or ``parent``) dies, so no
+    service is orphaned. A child forked by another process calls it with that parent's pid.
 
     The services stop on SIGTERM at every stage, start-up included
     (``common.service_cli``: a client still waiting for its router used to miss it,
@@ -22,7 +23,7 @@ def die_with_parent():
     """
     import ctypes
 
-    parent = os.getpid()
+    parent = os.getpid() if parent is None else parent
     try:  # looked up here: between fork and exec the child only calls it (no dlopen, whose lock
         prctl = ctypes.CDLL(None, use_errno=True).prctl  # another thread may have held at the fork)
     except (OSError, AttributeError):

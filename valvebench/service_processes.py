@@ -25,6 +25,8 @@ import signal
 import subprocess
 import sys
 
+from common.processes import die_with_parent
+
 PRELOAD = "valvebench.service_preload"
 
 _context = None
@@ -64,16 +66,11 @@ def _let_the_fork_server_go() -> None:
 
 def _serve(module: str, argv: list[str], env: dict[str, str], cwd: str, log_path: str | None) -> None:
     """In the forked child: become ``python -m module argv…`` with ``env``, output to ``log_path``."""
-    import ctypes
-
     import setproctitle
 
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: end with the fork server
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() == 1:  # the fork server is gone already
-        os._exit(1)
+    end_with_the_fork_server = die_with_parent(os.getppid())
+    if end_with_the_fork_server is not None:
+        end_with_the_fork_server()
     _let_the_fork_server_go()
     out = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     os.dup2(out, 1)
@@ -138,9 +135,6 @@ class ServiceProcess:
                 os.kill(self.pid, sig)
             except ProcessLookupError:
                 pass
-
-    def terminate(self) -> None:
-        self.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
         self.send_signal(signal.SIGKILL)

@@ -363,11 +363,10 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
     seed_args = ["--seed", str(scenario.seed + group), "--cycles", str(scenario.cycles)]
     # every service waits for this runner (`join_as_listener`), so that nothing is sent before it listens; CPU1 loads
     # the scenario's law, which an override (`valvebench run --law`) may have changed; CPU2 its estimator
+    own = {"cpu1": ["--law", scenario.control.law], "cpu2": ["--estimator", scenario.identification.estimator]}
     bench = start_bench(scenario_arg + seed_args, bench_id, "lockstep", frame_ticks, router, log_dir,
                         credentials=credentials,
-                        extra={"plant": ["--wait-for", "runner"],
-                               "cpu1": ["--wait-for", "runner", "--law", scenario.control.law],
-                               "cpu2": ["--wait-for", "runner", "--estimator", scenario.identification.estimator]},
+                        extra={name: ["--wait-for", "runner", *own.get(name, [])] for name in CONTROL_PATH},
                         connect_timeout_s=connect_timeout_s)
     log = log if log is not None else CycleLog(group=group)
     try:

@@ -25,7 +25,7 @@ def main(law: str | None, **options) -> None:
 
     with ServiceContext("cpu1", options, True, warm_up, build) as ctx:
         ctx.log.info("control law %r (%s)", ctx.core.law.name, ctx.core.law.target)
-        shell.run(ctx.bus, MonotonicClock(), ctx.core, ctx.stop, wait_for=("cpu2", "plant", *options["wait_for"]),
+        shell.run(ctx.bus, MonotonicClock(), ctx.core, ctx.stop, also_wait_for=options["wait_for"],
                   open_the_run=ctx.mode == "lockstep")
 
 

@@ -25,6 +25,7 @@ from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, EventEstimates, Header, Injection
 from common.quantities import QUANTITIES
 from common.stats import LoopStats
+from common.topics import CONTROL_PATH
 from services.cpu1_event.core import Cpu1Core
 
 log = logging.getLogger("cpu1")
@@ -87,8 +88,10 @@ class _Handlers:
 
 
 def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats_period_s: float = 1.0,
-        wait_for: tuple[str, ...] = ("cpu2", "plant"), open_the_run: bool = True) -> None:
-    """The CPU1 loop; joins the bus and returns when ``stop`` is set. ``open_the_run``: lockstep start-up."""
+        also_wait_for: tuple[str, ...] = (), open_the_run: bool = True) -> None:
+    """The CPU1 loop; joins the bus and returns when ``stop`` is set. ``open_the_run``: lockstep start-up,
+    once CPU2, the plant and ``also_wait_for`` are seen."""
+    wait_for = (*(name for name in CONTROL_PATH if name != "cpu1"), *also_wait_for)
     stats = LoopStats("cpu1")
     handlers = _Handlers(bus, clock, core, stats, started=not open_the_run)
     bus.join_as_node(handlers)
