@@ -197,13 +197,16 @@ def _two_cycle_schedule(rpm: float = 1200.0) -> list[SolenoidSchedule]:
 FRAME_FIELDS = ("lift_m", "coil1_a", "coil2_a", "supply_pa", "crank_abs_deg", "solenoids")
 
 
-def _run_plant(frame_ticks: int, seed: int = 1, noise: bool = True, total: int = 5000):
+def _run_plant(frame_ticks: int, seed: int = 1, noise: bool = True, total: int = 5000, ahead=()):
+    """The plant's frames, concatenated; before frame k it draws ``ahead[k]`` ticks' noise ahead."""
     plant = PlantCore(PlantConfig(seed=seed, noise=noise))
     for schedule in _two_cycle_schedule():
         plant.apply_schedule(schedule)
     chunks = {name: [] for name in FRAME_FIELDS}
     truths = []
     while plant.tick < total:
+        if len(chunks["lift_m"]) < len(ahead):
+            plant.draw_ahead(ahead[len(chunks["lift_m"])])
         frame, tr = plant.step(min(frame_ticks, total - plant.tick))
         for name in FRAME_FIELDS:
             chunks[name].append(getattr(frame, name))
@@ -224,6 +227,15 @@ def test_plant_results_do_not_depend_on_frame_size():
             assert reference[name].tobytes() == other[name].tobytes(), (frame_ticks, name)
         # the truth is not quantised, so this also checks the kernel's times are formed from whole ticks
         assert [_truth_fields(t) for t in truths] == [_truth_fields(t) for t in truths_ref]
+
+
+def test_noise_drawn_ahead_gives_the_same_frames():
+    """A shell draws the next frame's noise while it waits (more, fewer or as many ticks as
+    the frame takes, or several times): the frames are those of a plant that never does."""
+    reference, _ = _run_plant(250)
+    other, _ = _run_plant(250, ahead=(250, 100, 600, 0, 250, 1, 0, 0, 3000))
+    for name in FRAME_FIELDS:
+        assert reference[name].tobytes() == other[name].tobytes(), name
 
 
 def test_same_seed_same_frames_different_seed_different_frames():

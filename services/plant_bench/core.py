@@ -33,6 +33,8 @@ LIFT_QUANTUM_M = 15e-6
 LIFT_NOISE_M = 3e-6
 CURRENT_NOISE_A = 0.004
 SUPPLY_NOISE_PA = 1000.0
+_NOISE_CHANNELS = 4
+"""Sensor generators whose draws `draw_ahead` may make early: lift, coil 1, coil 2, supply."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +150,10 @@ class PlantCore:
         self._sensor_rng = [np.random.Generator(np.random.PCG64(s)) for s in seeds]
         """Lift noise, coil 1 and 2 noise, supply noise, lift-sample dropout (the first four
         are what spawn(4) gave before the fifth was added: earlier runs are unchanged)."""
+        self._ahead = [np.empty(0) for _ in range(_NOISE_CHANNELS)]
+        """Standard normals the first four sensor generators drew ahead (`draw_ahead`), next in line."""
+        self._oil_memo: tuple[tuple[float, float], ActuatorParams] | None = None
+        """The last event's (oil temperature, oil pressure) and the parameters they gave."""
         self._seq = {"frame": 0, "truth": 0}
         self.values = self._defaults()
         self._ramps: dict[str, _Ramp] = {}
@@ -261,6 +267,16 @@ class PlantCore:
         return out
 
     # -- stepping -----------------------------------------------------------
+
+    def draw_ahead(self, n_ticks: int) -> None:
+        """Draw the sensor noise of the next ``n_ticks`` ticks now, while there is time (a
+        shell calls this while it waits for its next frame). The draws are the ones `step`
+        would make: results do not change, only when the work is done."""
+        for channel in range(_NOISE_CHANNELS):
+            ahead = self._ahead[channel]
+            if ahead.shape[0] < n_ticks:
+                more = self._sensor_rng[channel].standard_normal(n_ticks - ahead.shape[0])
+                self._ahead[channel] = np.concatenate((ahead, more)) if ahead.shape[0] else more
 
     def step(self, n_ticks: int) -> tuple[Frame, list[GroundTruth]]:
         """Advance ``n_ticks`` ticks; return the sensor frame and finished events' truth."""
@@ -486,9 +502,8 @@ class PlantCore:
         if self._event is not None and not self._event.published:
             truths.append(self._truth(self._event))
         v = self._cycle_values
-        oil = at_temperature(self.config.actuator, v["oil_temp_c"])
+        p = self._oil_params(v["oil_temp_c"], v["oil_pressure_pa"])
         var = self._variation.draw(self.tick * TICK_S)
-        p = replace(oil.params, oil_pressure_pa=v["oil_pressure_pa"])
         self._event = _Event(
             cycle=self._event_cycle,
             t1_tick=self.tick,
@@ -505,6 +520,14 @@ class PlantCore:
         )
         self._event.delta1_s = max(self._event.delta1_s, p.delta1_electrical_s + 0.2e-3)
         self._event_prm = physics.param_vector(p, supply_pa=self._event.supply_pa, friction_n=self._event.friction_n)
+
+    def _oil_params(self, temp_c: float, oil_pressure_pa: float) -> ActuatorParams:
+        """The actuator at this oil temperature and pressure (the last event's, if unchanged)."""
+        key = (temp_c, oil_pressure_pa)
+        if self._oil_memo is None or self._oil_memo[0] != key:
+            oil = at_temperature(self.config.actuator, temp_c)
+            self._oil_memo = (key, replace(oil.params, oil_pressure_pa=oil_pressure_pa))
+        return self._oil_memo[1]
 
     def _event_params(self) -> np.ndarray:
         return self._idle_prm if self._event is None else self._event_prm
@@ -558,7 +581,7 @@ class PlantCore:
         its parts' draws one after another: frame sizes change nothing."""
         n = lift_offset_m.shape[0]
         on = self.config.noise
-        noise = self._sensor_rng[0].standard_normal(n) * (LIFT_NOISE_M if on else 0.0)
+        noise = self._normals(0, n) * (LIFT_NOISE_M if on else 0.0)
         out["lift"] = np.round((out["lift"] + noise + lift_offset_m) / LIFT_QUANTUM_M) * LIFT_QUANTUM_M
         for part, share in dropouts:
             # each sample is lost (reads 0) with probability ``share``; drawn only while the
@@ -566,8 +589,18 @@ class PlantCore:
             reading = out["lift"][part]
             reading[self._sensor_rng[4].random(reading.shape[0]) < share] = 0.0
         for channel, name in ((1, "coil1"), (2, "coil2")):
-            out[name] += self._sensor_rng[channel].standard_normal(n) * (CURRENT_NOISE_A if on else 0.0)
-        out["supply"] += self._sensor_rng[3].standard_normal(n) * (SUPPLY_NOISE_PA if on else 0.0)
+            out[name] += self._normals(channel, n) * (CURRENT_NOISE_A if on else 0.0)
+        out["supply"] += self._normals(3, n) * (SUPPLY_NOISE_PA if on else 0.0)
+
+    def _normals(self, channel: int, n: int) -> np.ndarray:
+        """The next ``n`` standard normals of sensor generator ``channel``: those drawn ahead first."""
+        ahead = self._ahead[channel]
+        if ahead.shape[0] >= n:
+            self._ahead[channel] = ahead[n:]
+            return ahead[:n]
+        self._ahead[channel] = ahead[:0]
+        more = self._sensor_rng[channel].standard_normal(n - ahead.shape[0])
+        return np.concatenate((ahead, more)) if ahead.shape[0] else more
 
 
 def warm_up() -> None:

@@ -139,6 +139,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         if settings.mode == "lockstep":
             n = core.ticks_before(horizon, settings.frame_ticks)
             if n <= 0:
+                core.draw_ahead(settings.frame_ticks)  # the next frame's noise, while the controllers work
                 waited = clock.now_ns()
                 got = drain(block_s=0.05)
                 stats.latency("horizon_wait", (clock.now_ns() - waited) * 1e-9)
@@ -162,6 +163,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                     log.warning("watchdog: no solenoid schedule for %.1f cycles; solenoids off",
                                 settings.watchdog_cycles)
             due = t_start + slipped_ns + (core.tick + n) * TICK_NS
+            core.draw_ahead(n)  # before the sleep, so that the frame goes out sooner after it
             clock.sleep_until(due)
             late = clock.now_ns() - due
             stats.latency("frame_lateness", max(late, 0) * 1e-9)
