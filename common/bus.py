@@ -124,10 +124,12 @@ class _BusBase:
 
     def publish_stats(self, stats) -> None:
         """Publish a loop's statistics (``common.stats.LoopStats``) with the bus's own:
-        payloads rejected, handler errors, the link faults set on this publisher, and
-        how the process is scheduled."""
+        payloads rejected, handler errors, the link faults set on this publisher and the
+        messages they dropped and delayed, and how the process is scheduled."""
         stats.counters["rejected"] = self.rejects.total
         stats.counters["handler_errors"] = self.handler_errors
+        stats.counters["link_dropped"] = self.faults.dropped
+        stats.counters["link_delayed"] = self.faults.delayed
         stats.values["link_faults"] = self.faults.active()
         stats.values["scheduling"] = self.scheduling
         self.publish_map("stats", stats.snapshot())

@@ -19,16 +19,6 @@ CRANK_RESOLUTION_DEG: float = 1.0 / 3.0
 """CPU1's digital outputs are synchronised to crank angle at 1/3 degree (docs/control.md §3.9)."""
 
 
-def ticks_to_ns(ticks: int) -> int:
-    """Return the simulated time of tick ``ticks`` in nanoseconds."""
-    return int(ticks) * TICK_NS
-
-
-def ns_to_s(t_ns: int) -> float:
-    """Convert integer nanoseconds to float seconds (edges only)."""
-    return t_ns * 1e-9
-
-
 def s_to_ticks(t_s: float) -> int:
     """Round a duration in seconds to the nearest whole tick (halves away from zero,
     so that a bound on the 40 µs grid, 2.5 ms say, stays on it)."""

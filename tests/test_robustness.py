@@ -517,14 +517,18 @@ def test_jitter_on_the_frame_link_delays_frames_but_keeps_them_in_order_and_even
         assert wait_until(lambda: any(e.valid for e, _ in collect_events(bus, 1.0)), 60)
         applied = cli("inject", "link-jitter", "1", "--topic", "frame", "--bench-id", "jitter", *connect)
         assert applied.returncode == 0 and "plant: applied" in applied.stdout, applied.stdout + applied.stderr
-        before = gather_status(bus, 1.5)["stats"]["cpu2"]["counters"]
+        stats_before = gather_status(bus, 1.5)["stats"]
         events = collect_events(bus, 5.0)
-        after = gather_status(bus, 1.5)["stats"]["cpu2"]["counters"]
+        stats_after = gather_status(bus, 1.5)["stats"]
     finally:
         if bus is not None:
             bus.close()
         up.send_signal(signal.SIGTERM)
         up.wait(timeout=30)
+    before, after = stats_before["cpu2"]["counters"], stats_after["cpu2"]["counters"]
+    # the plant, whose frames the fault holds back, counts them; it dropped none
+    delayed = stats_after["plant"]["counters"]["link_delayed"] - stats_before["plant"]["counters"]["link_delayed"]
+    assert delayed >= 40 and stats_after["plant"]["counters"]["link_dropped"] == 0
     assert after.get("plant_restarts", 0) == 0
     assert after.get("frames_late", 0) == 0  # delivered in order
     assert after.get("frames_lost", 0) == before.get("frames_lost", 0)

@@ -755,11 +755,6 @@ class RerunTracer:
         file alone takes large batches (`FILE_BATCH_S`); a live viewer wants them short.
     bucket_ticks : int
         Samples per envelope bucket (the live stream, and the noisy traces of a compact file).
-
-    Attributes
-    ----------
-    frame_samples : int
-        Frame samples taken so far.
     """
 
     def __init__(self, recording_name: str, sinks: RerunSinks | str | os.PathLike[str], *,
@@ -774,7 +769,6 @@ class RerunTracer:
         if bucket_ticks < 1:
             raise ValueError(f"bucket_ticks must be >= 1, got {bucket_ticks}")
         self.sinks = sinks
-        self.frame_samples = 0
         self._batch_ticks = max(int(round(batch_s / TICK_S)), 1)
         self._bucket = bucket_ticks
         recording_id = recording_id or uuid.uuid4().hex
@@ -973,7 +967,6 @@ class RerunTracer:
             return
         self._frames.append(frame)
         self._pending_ticks += n
-        self.frame_samples += n
         self._see(frame.tick0 + self._tick_offset + n - 1, frame.cycle0 + self._cycle_offset)
 
     def _frame_columns(self) -> tuple[np.ndarray, ...]:
