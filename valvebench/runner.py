@@ -344,7 +344,7 @@ def software_versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
-    for name in ("valvebench", "numpy", "numba", "scipy", "msgpack", "eclipse-zenoh", "rerun-sdk"):
+    for name in ("valvebench", "numpy", "numba", "msgpack", "eclipse-zenoh", "rerun-sdk"):
         try:
             out[name] = version(name)
         except PackageNotFoundError:
