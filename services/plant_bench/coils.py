@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -38,6 +39,18 @@ class CoilActivation:
     delta_m_s: float
     delta_e40_s: float
     temp_c: float
+
+    @cached_property
+    def _kernel_args(self) -> tuple[float, ...]:
+        """(t_on, t_off, δe, δm, i_ss, τ_L, i_th, i_p2): what `_fill` takes, worked out once
+        per activation rather than once per stretch of samples."""
+        r_ratio = 1.0 + COIL_TEMPCO_PER_K * (self.temp_c - 40.0)
+        i_ss = STEADY_CURRENT_40_A / r_ratio
+        tau_l = self.delta_e40_s / -math.log(1.0 - ELECTRICAL_THRESHOLD_FRACTION) / r_ratio
+        i_th = ELECTRICAL_THRESHOLD_FRACTION * STEADY_CURRENT_40_A
+        i_p2 = SECOND_PEAK_40_A / r_ratio + SECOND_PEAK_OFFSET_A
+        t_off = self.t_off_s if math.isfinite(self.t_off_s) else 1e301
+        return self.t_on_s, t_off, self.delta_e_s, self.delta_m_s, i_ss, tau_l, i_th, i_p2
 
 
 @numba.njit(cache=True)
@@ -74,11 +87,5 @@ def coil_current(tick0: int, dt_s: float, n: int, act: CoilActivation | None,
     if act is None:
         out[:] = 0.0
         return out
-    r_ratio = 1.0 + COIL_TEMPCO_PER_K * (act.temp_c - 40.0)
-    i_ss = STEADY_CURRENT_40_A / r_ratio
-    tau_l = act.delta_e40_s / -math.log(1.0 - ELECTRICAL_THRESHOLD_FRACTION) / r_ratio
-    i_th = ELECTRICAL_THRESHOLD_FRACTION * STEADY_CURRENT_40_A
-    i_p2 = SECOND_PEAK_40_A / r_ratio + SECOND_PEAK_OFFSET_A
-    t_off = act.t_off_s if math.isfinite(act.t_off_s) else 1e301
-    _fill(out, tick0, dt_s, act.t_on_s, t_off, act.delta_e_s, act.delta_m_s, i_ss, tau_l, i_th, i_p2)
+    _fill(out, tick0, dt_s, *act._kernel_args)
     return out

@@ -152,6 +152,8 @@ class PlantCore:
         are what spawn(4) gave before the fifth was added: earlier runs are unchanged)."""
         self._ahead = [np.empty(0) for _ in range(_NOISE_CHANNELS)]
         """Standard normals the first four sensor generators drew ahead (`draw_ahead`), next in line."""
+        self._cycle_tick_memo: tuple[tuple[Segment, int] | None, int | None] = (None, None)
+        """(segment, cycle) and the tick the next cycle starts at (`_next_cycle_tick`)."""
         self._oil_memo: tuple[tuple[float, float], ActuatorParams] | None = None
         """The last event's (oil temperature, oil pressure) and the parameters they gave."""
         self._seq = {"frame": 0, "truth": 0}
@@ -311,7 +313,7 @@ class PlantCore:
             coil_current(self.tick, TICK_S, count, self._coil[2], out["coil2"][part])
             out["supply"][part] = (self._event.supply_pa if self._event is not None
                                    else v["supply_pressure_pa"])
-            out["crank"][part] = self._segment.angle_at(np.arange(self.tick, self.tick + count))
+            self._segment.angles_into(self.tick, out["crank"][part])
             solenoids[part] = self._sol[1] | (self._sol[2] << 1)
             self._last_angle = float(out["crank"][j + count - 1])
             self.tick += count
@@ -342,7 +344,10 @@ class PlantCore:
 
     def _next_cycle_tick(self) -> int | None:
         """Where the next cycle starts, if within the present speed segment."""
-        return self._segment.first_tick_at_or_past(DEG_PER_CYCLE * (self.cycle + 1))
+        key = (self._segment, self.cycle)
+        if self._cycle_tick_memo[0] != key:  # the segment and the cycle stay for several stretches
+            self._cycle_tick_memo = (key, self._segment.first_tick_at_or_past(DEG_PER_CYCLE * (self.cycle + 1)))
+        return self._cycle_tick_memo[1]
 
     def _next_angle_edge_tick(self) -> int | None:
         """Where the next solenoid-1 edge at a crank angle fires, if within the present segment."""
@@ -491,7 +496,8 @@ class PlantCore:
         elif level == 0:
             act = self._coil[channel]
             if act is not None:
-                self._coil[channel] = replace(act, t_off_s=t_s)
+                self._coil[channel] = CoilActivation(act.t_on_s, t_s, act.delta_e_s, act.delta_m_s, act.delta_e40_s,
+                                                     act.temp_c)
             if channel == 1 and self._event is not None:
                 self._forced_off_tick = None
                 self.events[physics.E_RELEASE] = t_s + self._event.delta1_off_s

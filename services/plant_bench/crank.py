@@ -56,6 +56,14 @@ class Segment:
         t_s = n * TICK_S
         return self.deg0 + DEG_PER_S_PER_RPM * (self.rpm0 * t_s + 0.5 * self.rpm_per_s * t_s * t_s)
 
+    def angles_into(self, tick: int, out: np.ndarray) -> None:
+        """``out[k] = angle_at(tick + k)``, the same numbers, written in place."""
+        if self.rpm_per_s != 0.0:
+            out[:] = self.angle_at(np.arange(tick, tick + out.shape[0]))
+            return
+        np.multiply(np.arange(tick - self.tick0, tick - self.tick0 + out.shape[0]), deg_per_tick(self.rpm0), out=out)
+        out += self.deg0
+
     def rpm_at(self, tick: int) -> float:
         """Engine speed (r/min) at ``tick``."""
         return self.rpm0 + self.rpm_per_s * (tick - self.tick0) * TICK_S
