@@ -307,8 +307,10 @@ class Cpu2Core:
         one before it: then it is dated at the gap, so the event counts as one with samples
         lost.
         """
-        bit1 = (frame.solenoids & 1).astype(np.int8)
-        changes = np.flatnonzero(np.diff(bit1, prepend=np.int8(self._last_solenoids & 1)))
+        bit1 = frame.solenoids & 1
+        changes = np.flatnonzero(bit1[1:] != bit1[:-1]) + 1
+        if bit1.shape[0] and bit1[0] != (self._last_solenoids & 1):
+            changes = np.concatenate(([0], changes))
         crank = frame.crank_abs_deg
         step_deg = float(crank[1] - crank[0]) if len(crank) > 1 else 0.0
         for index in changes.tolist():
