@@ -826,5 +826,8 @@ def test_a_stalled_viewer_loses_frames_and_never_holds_up_the_bridge(tmp_path):
         sender.abandon()
     finally:
         saver.send_signal(signal.SIGCONT)
+        # the viewer takes what the SDK still holds, so that nothing is left to fail at exit
+        rec.flush(timeout_sec=20)
+        rec.disconnect()
         saver.kill()
         saver.wait()
