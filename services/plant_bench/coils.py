@@ -40,6 +40,11 @@ class CoilActivation:
     delta_e40_s: float
     temp_c: float
 
+    def switched_off(self, t_off_s: float) -> CoilActivation:
+        """This activation, switched off at ``t_off_s`` (built directly: ``dataclasses.replace``
+        costs 5 µs, at every edge)."""
+        return CoilActivation(self.t_on_s, t_off_s, self.delta_e_s, self.delta_m_s, self.delta_e40_s, self.temp_c)
+
     @cached_property
     def _kernel_args(self) -> tuple[float, ...]:
         """(t_on, t_off, δe, δm, i_ss, τ_L, i_th, i_p2): what `_fill` takes, worked out once

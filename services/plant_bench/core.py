@@ -15,6 +15,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -154,8 +155,6 @@ class PlantCore:
         """Standard normals the first four sensor generators drew ahead (`draw_ahead`), next in line."""
         self._cycle_tick_memo: tuple[tuple[Segment, int] | None, int | None] = (None, None)
         """(segment, cycle) and the tick the next cycle starts at (`_next_cycle_tick`)."""
-        self._oil_memo: tuple[tuple[float, float], ActuatorParams] | None = None
-        """The last event's (oil temperature, oil pressure) and the parameters they gave."""
         self._seq = {"frame": 0, "truth": 0}
         self.values = self._defaults()
         self._ramps: dict[str, _Ramp] = {}
@@ -275,10 +274,14 @@ class PlantCore:
         shell calls this while it waits for its next frame). The draws are the ones `step`
         would make: results do not change, only when the work is done."""
         for channel in range(_NOISE_CHANNELS):
-            ahead = self._ahead[channel]
-            if ahead.shape[0] < n_ticks:
-                more = self._sensor_rng[channel].standard_normal(n_ticks - ahead.shape[0])
-                self._ahead[channel] = np.concatenate((ahead, more)) if ahead.shape[0] else more
+            self._top_up(channel, n_ticks)
+
+    def _top_up(self, channel: int, n: int) -> None:
+        """At least ``n`` standard normals of sensor generator ``channel`` drawn ahead."""
+        ahead = self._ahead[channel]
+        if ahead.shape[0] < n:
+            more = self._sensor_rng[channel].standard_normal(n - ahead.shape[0])
+            self._ahead[channel] = np.concatenate((ahead, more)) if ahead.shape[0] else more
 
     def step(self, n_ticks: int) -> tuple[Frame, list[GroundTruth]]:
         """Advance ``n_ticks`` ticks; return the sensor frame and finished events' truth."""
@@ -496,8 +499,7 @@ class PlantCore:
         elif level == 0:
             act = self._coil[channel]
             if act is not None:
-                self._coil[channel] = CoilActivation(act.t_on_s, t_s, act.delta_e_s, act.delta_m_s, act.delta_e40_s,
-                                                     act.temp_c)
+                self._coil[channel] = act.switched_off(t_s)
             if channel == 1 and self._event is not None:
                 self._forced_off_tick = None
                 self.events[physics.E_RELEASE] = t_s + self._event.delta1_off_s
@@ -508,7 +510,7 @@ class PlantCore:
         if self._event is not None and not self._event.published:
             truths.append(self._truth(self._event))
         v = self._cycle_values
-        p = self._oil_params(v["oil_temp_c"], v["oil_pressure_pa"])
+        p = _actuator_at(self.config.actuator, v["oil_temp_c"], v["oil_pressure_pa"])
         var = self._variation.draw(self.tick * TICK_S)
         self._event = _Event(
             cycle=self._event_cycle,
@@ -526,14 +528,6 @@ class PlantCore:
         )
         self._event.delta1_s = max(self._event.delta1_s, p.delta1_electrical_s + 0.2e-3)
         self._event_prm = physics.param_vector(p, supply_pa=self._event.supply_pa, friction_n=self._event.friction_n)
-
-    def _oil_params(self, temp_c: float, oil_pressure_pa: float) -> ActuatorParams:
-        """The actuator at this oil temperature and pressure (the last event's, if unchanged)."""
-        key = (temp_c, oil_pressure_pa)
-        if self._oil_memo is None or self._oil_memo[0] != key:
-            oil = at_temperature(self.config.actuator, temp_c)
-            self._oil_memo = (key, replace(oil.params, oil_pressure_pa=oil_pressure_pa))
-        return self._oil_memo[1]
 
     def _event_params(self) -> np.ndarray:
         return self._idle_prm if self._event is None else self._event_prm
@@ -600,13 +594,16 @@ class PlantCore:
 
     def _normals(self, channel: int, n: int) -> np.ndarray:
         """The next ``n`` standard normals of sensor generator ``channel``: those drawn ahead first."""
+        self._top_up(channel, n)
         ahead = self._ahead[channel]
-        if ahead.shape[0] >= n:
-            self._ahead[channel] = ahead[n:]
-            return ahead[:n]
-        self._ahead[channel] = ahead[:0]
-        more = self._sensor_rng[channel].standard_normal(n - ahead.shape[0])
-        return np.concatenate((ahead, more)) if ahead.shape[0] else more
+        self._ahead[channel] = ahead[n:]
+        return ahead[:n]
+
+
+@lru_cache(maxsize=8)
+def _actuator_at(base: ActuatorParams, temp_c: float, oil_pressure_pa: float) -> ActuatorParams:
+    """``base`` at this oil temperature and pressure: the same for every event while they hold."""
+    return replace(at_temperature(base, temp_c).params, oil_pressure_pa=oil_pressure_pa)
 
 
 def warm_up() -> None:
