@@ -10,4 +10,6 @@ if [ ${#need[@]} -gt 0 ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 
   apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
 fi
 scripts/setup.sh test
-exec .venv/bin/python -m pytest -q "$@"
+# on every core (at most 4: the live benches run in real time), a test module to a worker so that
+# the benches a module shares start once; -n 0 runs them one after another
+exec .venv/bin/python -m pytest -q -n auto --maxprocesses 4 --dist loadscope "$@"

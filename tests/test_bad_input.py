@@ -15,8 +15,9 @@ import pytest
 
 from valvebench.zenoh_run import free_ports
 
-UNUSED = f"tcp/127.0.0.1:{free_ports(1)[0]}"
-"""A loopback endpoint nothing listens on: no bench is there."""
+UNUSED = "{unused}"
+"""Stands for a loopback endpoint nothing listens on (no bench is there), drawn as the test runs: the
+tests' names stay the same from one collection to the next."""
 
 
 def bad_toml(tmp_path: Path) -> str:
@@ -87,7 +88,8 @@ CLI_CASES = [
                          if isinstance(case, list) else None)
 def test_a_bad_cli_argument_gets_a_clear_error_and_no_traceback(tmp_path: Path, args: list[str], code: int,
                                                                 message: str) -> None:
-    args = [arg.format(bad_toml=bad_toml(tmp_path), a_file=a_file(tmp_path)) for arg in args]
+    args = [arg.format(bad_toml=bad_toml(tmp_path), a_file=a_file(tmp_path), unused=f"tcp/127.0.0.1:{free_ports(1)[0]}")
+            for arg in args]
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True,
                           timeout=120, cwd=tmp_path)
     output = done.stdout + done.stderr
