@@ -460,16 +460,36 @@ def _status_once_up(bench, bench_id: str, timeout_s: float = 30.0) -> dict:
         bus.close()
 
 
+def _latency_request_holders() -> set[int]:
+    """Processes holding /dev/cpu_dma_latency open: each one's request is in force while it does."""
+    holders = set()
+    for fd_dir in Path("/proc").glob("[0-9]*/fd"):
+        try:
+            links = [os.readlink(fd) for fd in fd_dir.iterdir()]
+        except OSError:  # gone, or not ours to read
+            continue
+        if "/dev/cpu_dma_latency" in links:
+            holders.add(int(fd_dir.parent.name))
+    return holders
+
+
 def test_a_realtime_bench_shares_one_core_and_holds_idle_cores_polling_only_while_it_runs(tmp_path: Path) -> None:
     """All three services on one core (the default placement; `split` parts the plant from the controllers);
-    the PM QoS request is in force (the kernel reports 0 µs) only while the services run."""
-    before = _cpu_latency_request_us()
-    if before is None:
+    each service holds the PM QoS request (the kernel reports 0 µs) only while it runs.
+
+    The kernel's figure is the strictest request of any process on the machine (other tests' benches
+    too, when the suite runs on every core): what this bench holds is read from its processes' open
+    files, and the kernel's figure is compared with the one before only when no one else holds one."""
+    if _cpu_latency_request_us() is None:
         pytest.skip("/dev/cpu_dma_latency is not readable here (needs root; CI runs as root)")
-    assert before > 0, "another process already holds a zero-latency request: the test could not tell"
+    others = _latency_request_holders()
+    before = _cpu_latency_request_us()
+    assert others or before > 0, "a zero-latency request nobody holds open: the test could not tell"
     bench = start_bench(["--scenario", "paper-cl-5000"], "qos", "realtime", 25, log_dir=str(tmp_path))
     try:
         status = _status_once_up(bench, "qos")
+        pids = {name: process.pid for name, process in bench.processes.items()}
+        assert {name for name, pid in pids.items() if pid in _latency_request_holders()} == {"plant", "cpu2", "cpu1"}
         assert _cpu_latency_request_us() == 0
         for name in ("plant", "cpu2", "cpu1"):
             assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] == 0, name
@@ -486,7 +506,9 @@ def test_a_realtime_bench_shares_one_core_and_holds_idle_cores_polling_only_whil
             assert summary["n"] > 0 and 0.0 <= summary["p50_ms"] < 24.0, (service, figure, summary)
     finally:
         bench.stop()
-    assert _cpu_latency_request_us() == before
+    assert not set(pids.values()) & _latency_request_holders()
+    if not _latency_request_holders():
+        assert _cpu_latency_request_us() == before
     # a bench told not to poll leaves the kernel's default alone
     bench = start_bench(["--scenario", "paper-cl-5000"], "qos2", "realtime", 25, log_dir=str(tmp_path),
                         poll_idle=False, placement="split")
@@ -494,7 +516,7 @@ def test_a_realtime_bench_shares_one_core_and_holds_idle_cores_polling_only_whil
         status = _status_once_up(bench, "qos2")
         for name in ("plant", "cpu2", "cpu1"):
             assert status["stats"][name]["values"]["scheduling"]["cpu_latency_us"] is None, name
-        assert _cpu_latency_request_us() == before
+        assert not {process.pid for process in bench.processes.values()} & _latency_request_holders()
         cores = _cores(status)
         if (os.cpu_count() or 1) >= 2:  # split: the plant apart from the controllers, which share a core
             assert cores["cpu2"] == cores["cpu1"] != cores["plant"], cores
