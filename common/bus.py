@@ -17,6 +17,11 @@ between a message's arrival and the work it triggers (the handler must be
 short and take the service's lock; one that raises is logged with its traceback and
 counted in ``handler_errors``, and the topic keeps flowing). Undecodable payloads are counted in
 ``rejects`` and dropped; the service goes on.
+
+The operator repeats a request until it is answered (``valvebench.operator.send_request``):
+its first copy may go out before the bench's routes to it are in place, or an answer may be
+lost the same way. Each bus delivers a request, and each answer to it, once (``_Requests``);
+a repeated request that this service has answered gets the same answer again.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import queue
 import re
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 
 import msgpack
@@ -39,6 +45,51 @@ log = logging.getLogger(__name__)
 MAX_MAP_BYTES = 65536
 
 _receiving_thread = threading.local()
+
+REQUESTS_REMEMBERED = 256
+"""Requests and answers a bus remembers to deliver each once (an operator has one in flight at a time)."""
+
+
+class _Requests:
+    """The operator's requests (injections) and their answers (acks) a bus has delivered, and
+    the answers its own service published: a repeat is not delivered again, and a repeated
+    request this service has answered is answered again (`answer_to_repeat`)."""
+
+    def __init__(self) -> None:
+        self._delivered: OrderedDict[tuple, None] = OrderedDict()
+        self._answers: OrderedDict[tuple, object] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _remember(table: OrderedDict, key: tuple, value) -> None:
+        table[key] = value
+        while len(table) > REQUESTS_REMEMBERED:
+            table.popitem(last=False)
+
+    def first_delivery(self, topic_name: str, msg) -> bool:
+        """True the first time this request or answer arrives (other topics: always)."""
+        if topic_name == "injection":
+            key = ("injection", msg.header.sender, msg.header.seq)
+        elif topic_name == "ack":
+            key = ("ack", msg.header.sender, msg.request_sender, msg.request_seq)
+        else:
+            return True
+        with self._lock:
+            if key in self._delivered:
+                return False
+            self._remember(self._delivered, key, None)
+            return True
+
+    def published(self, topic_name: str, msg) -> None:
+        """Note an answer this bus's service publishes."""
+        if topic_name == "ack":
+            with self._lock:
+                self._remember(self._answers, (msg.request_sender, msg.request_seq), msg)
+
+    def answer_to_repeat(self, msg):
+        """This service's answer to the request ``msg`` repeats, if it has answered it; else None."""
+        with self._lock:
+            return self._answers.get((msg.header.sender, msg.header.seq))
 
 
 def keep_thread_state() -> None:
@@ -83,6 +134,7 @@ class _BusBase:
         """How the process is scheduled (real-time priority, CPU latency request), as set up."""
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
+        self._requests = _Requests()
 
     def _deliver(self, topic_name: str, data: bytes, on_message: Callable[[object], None] | None = None) -> None:
         rx_wall_ns = time.time_ns()
@@ -99,6 +151,11 @@ class _BusBase:
         if msg is None:
             return
         msg.header.rx_wall_ns = rx_wall_ns
+        if not self._requests.first_delivery(topic_name, msg):
+            answer = self._requests.answer_to_repeat(msg) if topic_name == "injection" else None
+            if answer is not None:
+                self.publish("ack", answer)
+            return
         if on_message is None:
             self.inbox.put((topic_name, msg))
             return
@@ -252,6 +309,7 @@ class ZenohBus(_BusBase):
         service = self.service if topics.TOPICS[topic_name].per_service else None
         publisher = self._publisher(topic_name, service)
         data = encode(msg)
+        self._requests.published(topic_name, msg)
         drop, delay_s = self.faults.plan(topic_name)
         if drop:
             return
@@ -347,7 +405,9 @@ class LocalBus(_BusBase):
         self.faults = LinkFaults()
 
     def publish(self, topic_name: str, msg) -> None:
-        self._network._route(topic_name, encode(msg))
+        data = encode(msg)
+        self._requests.published(topic_name, msg)
+        self._network._route(topic_name, data)
 
     def publish_map(self, topic_name: str, value: dict) -> None:
         self._network._route(topic_name, msgpack.packb(value, use_bin_type=True))

@@ -100,15 +100,15 @@ def reject_non_json(constant: str) -> None:
     raise AssertionError(f"status --json wrote {constant}, which is not JSON")
 
 
-@pytest.fixture
-def live_bench(tmp_path: Path, request):
-    """``valvebench up`` at 5000 r/min in realtime; yields the CLI arguments that reach it."""
+@pytest.fixture(scope="module")
+def live_bench(tmp_path_factory):
+    """``valvebench up`` at 5000 r/min in realtime, shared by this module's tests of a running
+    bench (each touches quantities of its own); yields the CLI arguments that reach it."""
     base = free_ports(3, contiguous=True)[0]
-    bench_id = request.node.name.replace("[", "").replace("]", "")[:24].replace("test_", "")
-    args = ["--bench-id", "".join(c for c in bench_id if c.isalnum())[:24]]
+    args = ["--bench-id", f"cli{base}"]
     args += [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", *args[:2], "--port-base", str(base),
-                           "--logs", str(tmp_path), "--scenario", "paper-cl-5000", "--no-viewer"],
+                           "--logs", str(tmp_path_factory.mktemp("up")), "--scenario", "paper-cl-5000", "--no-viewer"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def running() -> bool:  # the three services up and the loop closed, however loaded the machine
@@ -168,6 +168,48 @@ def test_link_faults_are_applied_by_the_publisher_and_show_in_status(live_bench)
     assert st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0
     cleared = cli("inject", "link-delay", "--clear", "--topic", "estimates", *bench)
     assert cleared.returncode == 0 and "cleared on estimates" in cleared.stdout
+
+
+def test_a_request_sent_many_times_is_applied_once_and_answered_once(live_bench) -> None:
+    """The operator repeats a request until it is answered; here every 0.1 ms, so copies cross
+    the ack on its way back: the plant applies one, answers the repeats with the same ack, and the
+    operator's session delivers that ack once."""
+    from valvebench.operator import gather_status, open_operator, send_request
+
+    bench_id = live_bench[1]
+    bus = open_operator(bench_id, live_bench[3::2])
+    try:
+        def injections() -> int | None:
+            plant = gather_status(bus, 1.5)["stats"].get("plant")
+            return None if plant is None else plant["counters"].get("injections", 0)
+
+        before = injections()
+        assert before is not None
+        sent = []
+        publish = bus.publish
+        bus.publish = lambda topic, msg: (sent.append(topic), publish(topic, msg))[1]
+        acks = send_request(bus, "lift_sensor_offset_m", 0.0, 0.0, False, timeout_s=20.0, resend_s=1e-4)
+        bus.publish = publish
+        assert [(a.header.sender, a.accepted) for a in acks] == [("plant", True)]
+        assert sent.count("injection") >= 2, sent  # else the repeat was not exercised
+        again = [m for _, m in iter_inbox(bus, 1.0) if getattr(m, "request_seq", None) == acks[0].request_seq]
+        assert again == []
+        assert wait_until(lambda: (injections() or 0) > before, 30, 0.0)
+        assert injections() == before + 1
+    finally:
+        bus.close()
+
+
+def iter_inbox(bus, seconds: float):
+    """What reaches ``bus``'s inbox in the next ``seconds``."""
+    import queue
+
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            yield bus.inbox.get(timeout=left)
+        except queue.Empty:
+            return
 
 
 @pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])

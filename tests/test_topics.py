@@ -205,3 +205,43 @@ def test_a_node_handles_on_arrival_what_the_table_says_and_queues_the_rest() -> 
     assert cpu1.inbox.empty()
     with pytest.raises(AttributeError, match="on_frame"):
         network.bus(BENCH_ID, "cpu2").join_as_node(shell)
+
+
+def test_a_repeated_request_is_delivered_once_and_a_lost_answer_is_given_again() -> None:
+    """What lets the operator repeat a request until it is answered (`send_request`): its first
+    answer is lost (the operator's session does not listen yet); the repeat is not applied again
+    but answered with the same ack, which the operator's bus then delivers once however often it comes."""
+    from common.bus import REQUESTS_REMEMBERED
+    from common.messages import Ack
+
+    network = LocalNetwork()
+    plant, operator, viewer = (network.bus(BENCH_ID, s) for s in ("plant", "operator", "viewer"))
+    plant.subscribe("injection")
+    viewer.subscribe("injection")
+    request = Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c", value=60.0)
+    operator.publish("injection", request)
+    plant.publish("ack", Ack(header=Header(sender="plant"), request_seq=7, request_sender="operator",
+                             quantity="oil_temp_c", accepted=True, detail="applied"))
+    operator.subscribe("ack")
+    viewer.subscribe("ack")
+    for _ in range(3):
+        operator.publish("injection", request)
+    assert [type(m).__name__ for _, m in _drained(plant)] == ["Injection"]  # applied once
+    answers = _drained(operator)
+    assert [(t, m.request_seq, m.detail) for t, m in answers] == [("ack", 7, "applied")]
+    assert [t for t, _ in _drained(viewer)] == ["injection", "ack"]  # the log shows each once
+    # another request, and the first forgotten once many more have passed: a bounded memory
+    operator.publish("injection", Injection(header=Header(seq=8, sender="operator"), quantity="oil_temp_c", value=1.0))
+    assert [m.header.seq for _, m in _drained(plant)] == [8]
+    for seq in range(100, 100 + REQUESTS_REMEMBERED):
+        operator.publish("injection", Injection(header=Header(seq=seq, sender="operator"), quantity="rpm", value=1e3))
+    _drained(plant)
+    operator.publish("injection", request)
+    assert [m.header.seq for _, m in _drained(plant)] == [7]
+
+
+def _drained(bus) -> list:
+    out = []
+    while not bus.inbox.empty():
+        out.append(bus.inbox.get_nowait())
+    return out

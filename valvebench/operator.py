@@ -185,26 +185,35 @@ def answering_service(wire_name: str) -> str:
     return topics.TOPICS[link[1]].publisher if link else quantity_of(wire_name).owner
 
 
-def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0) -> list[Ack]:
+RESEND_S = 0.25
+"""An unanswered request goes out again after this long, with the same sequence number: the
+first copy can go out before the bench's routes to this session are in place, and each bus
+delivers a request once (``common.bus``), so the bench applies it once however often it came."""
+
+
+def send_request(bus, quantity: str, value: float, ramp_s: float, clear: bool, timeout_s: float = 3.0,
+                 resend_s: float = RESEND_S) -> list[Ack]:
     """Publish an injection or set-point (``quantity`` a wire name, ``value`` in SI: see
-    `resolve_request`) and return the acknowledgements that answer it."""
+    `resolve_request`), again every ``resend_s`` until answered, and return the acknowledgements
+    that answer it (none if ``timeout_s`` passes first)."""
     seq = int(time.time_ns() % (1 << 62))
-    # let the session's routes to the services settle before the one publication
     deadline = time.monotonic() + timeout_s
     wanted = answering_service(quantity)
     while wanted not in bus.alive() and time.monotonic() < deadline:
         time.sleep(0.02)
-    time.sleep(0.2)
-    bus.publish("injection", Injection(header=Header(seq=seq, sender="operator"), quantity=quantity,
-                                       value=0.0 if value is None else float(value), ramp_s=ramp_s, clear=clear))
+    request = Injection(header=Header(seq=seq, sender="operator"), quantity=quantity,
+                        value=0.0 if value is None else float(value), ramp_s=ramp_s, clear=clear)
     acks: list[Ack] = []
-    while time.monotonic() < deadline and not acks:
-        try:
-            topic, msg = bus.inbox.get(timeout=0.05)
-        except queue.Empty:
-            continue
-        if isinstance(msg, Ack) and msg.request_seq == seq:
-            acks.append(msg)
+    while not acks and time.monotonic() < deadline:
+        bus.publish("injection", request)
+        resend_at = min(time.monotonic() + resend_s, deadline)
+        while not acks and (left := resend_at - time.monotonic()) > 0:
+            try:
+                topic, msg = bus.inbox.get(timeout=min(left, 0.05))
+            except queue.Empty:
+                continue
+            if isinstance(msg, Ack) and msg.request_seq == seq:
+                acks.append(msg)
     return acks
 
 
