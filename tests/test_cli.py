@@ -126,6 +126,19 @@ def live_bench(tmp_path_factory):
         up.wait(timeout=30)
 
 
+def status_once(bench: list[str], condition, timeout_s: float = 60.0) -> dict:
+    """The bench's ``status --json`` once ``condition(status)`` holds (statistics come once a second)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = json.loads(cli("status", "--json", *bench).stdout or "{}", parse_constant=reject_non_json)
+        try:
+            if condition(st):
+                return st
+        except (KeyError, TypeError):  # a service's statistics not in yet
+            pass
+        assert time.monotonic() < deadline, f"the bench's status never showed it: {st}"
+
+
 def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(live_bench) -> None:
     bench = live_bench  # CLI arguments that name the bench and reach it
     oil = cli("inject", "oil-temp", "90", "--ramp", "30s", *bench)
@@ -139,8 +152,8 @@ def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(l
     unreachable = cli("set", "open", "719.9", *bench)  # solenoid 1 may not switch on there
     assert unreachable.returncode == 2 and "cpu1: REFUSED" in unreachable.stdout
     assert "out of reach" in unreachable.stdout
-    time.sleep(2.5)
-    st = json.loads(cli("status", "--json", *bench).stdout, parse_constant=reject_non_json)
+    st = status_once(bench, lambda st: "oil_temp_c" in st["stats"]["plant"]["values"]["injections"]
+                     and st["stats"]["cpu1"]["values"]["ref_mm"] == pytest.approx(7.0))
     injections = st["stats"]["plant"]["values"]["injections"]
     assert injections["oil_temp_c"]["state"] == "ramping" and injections["oil_temp_c"]["target"] == 90.0
     assert 40.0 < st["stats"]["plant"]["values"]["oil_temp_c"] < 90.0
@@ -150,9 +163,7 @@ def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(l
     assert "injection oil_temp_c: " in plain and "target 90" in plain and "set-point lift_m = 7 mm" in plain
     cleared = cli("set", "lift", "--clear", *bench)
     assert cleared.returncode == 0 and "back to the scenario" in cleared.stdout
-    time.sleep(1.5)
-    st = json.loads(cli("status", "--json", *bench).stdout)
-    assert st["stats"]["cpu1"]["values"]["setpoints"] == {}
+    status_once(bench, lambda st: st["stats"]["cpu1"]["values"]["setpoints"] == {})
 
 
 def test_link_faults_are_applied_by_the_publisher_and_show_in_status(live_bench) -> None:
@@ -162,22 +173,20 @@ def test_link_faults_are_applied_by_the_publisher_and_show_in_status(live_bench)
     assert delay.stdout.startswith("cpu2: applied") and "link_delay_s = 20 ms on estimates" in delay.stdout
     bad = cli("inject", "link-delay", "20", "--topic", "bogus", *bench)
     assert bad.returncode == 2 and "unknown topic 'bogus'" in bad.stderr
-    time.sleep(2.5)
-    st = json.loads(cli("status", "--json", *bench).stdout)
+    st = status_once(bench, lambda st: st["stats"]["cpu2"]["values"]["link_faults"]
+                     and st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0)
     assert st["stats"]["cpu2"]["values"]["link_faults"] == {"estimates": {"link_delay_s": pytest.approx(0.02)}}
-    assert st["stats"]["cpu1"]["latency"]["estimate_latency"]["max_ms"] >= 20.0
     cleared = cli("inject", "link-delay", "--clear", "--topic", "estimates", *bench)
     assert cleared.returncode == 0 and "cleared on estimates" in cleared.stdout
 
 
-def test_a_request_sent_many_times_is_applied_once_and_answered_once(live_bench) -> None:
-    """The operator repeats a request until it is answered; here every 0.1 ms, so copies cross
-    the ack on its way back: the plant applies one, answers the repeats with the same ack, and the
-    operator's session delivers that ack once."""
+def test_a_request_whose_first_copy_is_lost_is_sent_again_and_applied_once(live_bench) -> None:
+    """What a new session's first publication may meet: it goes nowhere. The operator sends the
+    request again until it is answered; here every later copy goes out twice, and the plant
+    applies one and the operator takes one answer."""
     from valvebench.operator import gather_status, open_operator, send_request
 
-    bench_id = live_bench[1]
-    bus = open_operator(bench_id, live_bench[3::2])
+    bus = open_operator(live_bench[1], live_bench[3::2])
     try:
         def injections() -> int | None:
             plant = gather_status(bus, 1.5)["stats"].get("plant")
@@ -185,13 +194,19 @@ def test_a_request_sent_many_times_is_applied_once_and_answered_once(live_bench)
 
         before = injections()
         assert before is not None
-        sent = []
-        publish = bus.publish
-        bus.publish = lambda topic, msg: (sent.append(topic), publish(topic, msg))[1]
-        acks = send_request(bus, "lift_sensor_offset_m", 0.0, 0.0, False, timeout_s=20.0, resend_s=1e-4)
+        publish, sent = bus.publish, []
+
+        def lossy_publish(topic: str, msg) -> None:
+            sent.append(topic)
+            if topic == "injection" and len(sent) > 1:  # the first copy is lost, each later one doubled
+                publish(topic, msg)
+                publish(topic, msg)
+
+        bus.publish = lossy_publish
+        acks = send_request(bus, "lift_sensor_offset_m", 0.0, 0.0, False, timeout_s=20.0, resend_s=0.05)
         bus.publish = publish
         assert [(a.header.sender, a.accepted) for a in acks] == [("plant", True)]
-        assert sent.count("injection") >= 2, sent  # else the repeat was not exercised
+        assert len(sent) >= 2
         again = [m for _, m in iter_inbox(bus, 1.0) if getattr(m, "request_seq", None) == acks[0].request_seq]
         assert again == []
         assert wait_until(lambda: (injections() or 0) > before, 30, 0.0)
