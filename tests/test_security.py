@@ -22,7 +22,7 @@ from common.zenoh_conf import ZenohOptions, build_config
 from valvebench.runner import run_inproc
 from valvebench.zenoh_run import free_ports, run_zenoh
 
-from helpers import assert_same_columns, short_scenario
+from helpers import assert_same_columns, short_scenario, wait_until
 
 BENCH = "secure"
 
@@ -66,19 +66,33 @@ def test_a_session_without_or_with_wrong_credentials_cannot_connect(secure_route
     session(endpoint, "operator", users["operator"]).close()
 
 
+def _until_allowed_arrives(send, got: list[bytes], allowed: str, timeout_s: float = 30.0) -> list[str]:
+    """Call ``send()`` (the forbidden publication, then the allowed one) every 0.1 s until a
+    message from ``allowed`` has arrived (the routes of new sessions take a moment, longer on a
+    loaded machine), then listen 0.5 s more; the senders of what arrived."""
+    deadline = time.monotonic() + timeout_s
+    while allowed not in (senders := [decode(data).header.sender for data in got]):
+        assert time.monotonic() < deadline, f"nothing from {allowed} arrived"
+        send()
+        time.sleep(0.1)
+    time.sleep(0.5)
+    return [decode(data).header.sender for data in got]
+
+
 def test_only_the_operator_s_set_points_arrive(secure_router) -> None:
     endpoint, users = secure_router
     cpu1 = session(endpoint, "cpu1", users["cpu1"])
     operator = session(endpoint, "operator", users["operator"])
     viewer = session(endpoint, "viewer", users["viewer"])
     got, sub = listen(cpu1, topics.key(BENCH, "injection"))
-    time.sleep(0.5)
-    for who, sess in (("operator", operator), ("viewer", viewer)):
-        sess.put(topics.key(BENCH, "injection"),
-                 encode(Injection(header=Header(sender=who), quantity="lift_m", value=7e-3)))
-    time.sleep(0.5)
-    assert len(got) == 1, "exactly one set-point arrived"
-    assert decode(got[0]).header.sender == "operator"
+
+    def send() -> None:
+        for who, sess in (("viewer", viewer), ("operator", operator)):
+            sess.put(topics.key(BENCH, "injection"),
+                     encode(Injection(header=Header(sender=who), quantity="lift_m", value=7e-3)))
+
+    senders = _until_allowed_arrives(send, got, "operator")
+    assert set(senders) == {"operator"}, senders  # the viewer's, sent first each time, never
     for s in (cpu1, operator, viewer):
         s.close()
 
@@ -92,21 +106,25 @@ def test_only_the_plant_publishes_frames_and_controllers_never_get_the_truth(sec
     frames_at_cpu2, sub1 = listen(cpu2, topics.key(BENCH, "frame"))
     truth_at_cpu2, sub2 = listen(cpu2, topics.key(BENCH, "truth"))
     truth_at_viewer, sub3 = listen(viewer, topics.key(BENCH, "truth"))
-    time.sleep(0.5)
     zeros = np.zeros(5)
-    frame = Frame(header=Header(sender="x"), tick0=0, rpm=1200.0, cycle0=0, lift_m=zeros, coil1_a=zeros,
-                  coil2_a=zeros, supply_pa=zeros, crank_abs_deg=zeros, solenoids=zeros.astype(np.uint8))
-    plant.put(topics.key(BENCH, "frame"), encode(frame))
-    operator.put(topics.key(BENCH, "frame"), encode(frame))
+
+    def frame(who: str) -> Frame:
+        return Frame(header=Header(sender=who), tick0=0, rpm=1200.0, cycle0=0, lift_m=zeros, coil1_a=zeros,
+                     coil2_a=zeros, supply_pa=zeros, crank_abs_deg=zeros, solenoids=zeros.astype(np.uint8))
+
     truth = GroundTruth(header=Header(sender="plant"), cycle=0, t1_tick=0, lift_m=9e-3, area_m_s=0.0, open_s=0.0,
                         peak_s=0.0, dwell_s=0.0, close_s=0.0, seat_s=0.0, seat_speed_m_s=0.0, zeta_open=0.95,
                         zeta_close=1.0, delta1_s=3.5e-3, delta2_s=1e-3, delta1_off_s=1.8e-3, oil_temp_c=40.0,
                         supply_pa=5.5e5, rpm=1200.0, interlock_trips=0)
-    plant.put(topics.key(BENCH, "truth"), encode(truth))
-    time.sleep(0.5)
-    assert len(frames_at_cpu2) == 1  # the plant's, not the operator's
-    assert truth_at_cpu2 == []
-    assert len(truth_at_viewer) == 1
+
+    def send() -> None:
+        operator.put(topics.key(BENCH, "frame"), encode(frame("operator")))
+        plant.put(topics.key(BENCH, "frame"), encode(frame("plant")))
+        plant.put(topics.key(BENCH, "truth"), encode(truth))
+
+    assert set(_until_allowed_arrives(send, frames_at_cpu2, "plant")) == {"plant"}  # not the operator's
+    assert wait_until(lambda: truth_at_viewer, 30)  # the truth reaches the viewer
+    assert truth_at_cpu2 == []  # and never a controller
     for s in (plant, operator, cpu2, viewer):
         s.close()
 

@@ -41,6 +41,7 @@ from valvebench.zenoh_run import (
     BenchFailure,
     collect,
     free_ports,
+    ports_in_use,
     realtime_cores,
     run_zenoh,
     start_bench,
@@ -62,7 +63,7 @@ def test_lockstep_through_a_router_equals_in_process(tmp_path: Path) -> None:
     router = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        time.sleep(1.0)
+        assert wait_until(lambda: ports_in_use([port]), 60), "the router never listened"
         scenario, arg = short_scenario(tmp_path, cycles=80)
         through_router = run_zenoh(scenario, arg, frame_ticks=250, router=f"tcp/127.0.0.1:{port}",
                                    log_dir=str(tmp_path))
