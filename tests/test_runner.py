@@ -103,6 +103,29 @@ def test_closed_loop_follows_the_reference_steps(runs):
     assert np.max(np.abs(cycles["true_lift_mm"][122:] - 7.0)) < 1.3
 
 
+def test_what_is_heard_of_the_cycle_after_the_last_is_not_the_runs(runs):
+    """Over Zenoh the runner may hear the next cycle's estimates, truth and a late schedule before
+    the bench stops (a lockstep run once reported 0.1 s more than in process); `CycleLog.upto`
+    keeps the run's own cycles, so the simulated time and the counts are those of the run."""
+    import copy
+
+    log = CycleLog()
+    run_cores(build_cores(SCENARIO, SCENARIO.seed), log, SCENARIO.cycles, 2500)
+    n = SCENARIO.cycles
+    assert max(log.estimates) == n - 1
+    heard = copy.deepcopy(log)
+    last = heard.estimates[n - 1]
+    heard.estimates[n] = dataclasses.replace(last, cycle=n, header=dataclasses.replace(
+        last.header, sample_t_ns=last.header.sample_t_ns + 100_000_000))
+    heard.schedules[n] = dataclasses.replace(heard.schedules[n - 1], cycle=n, late=True)
+    heard.truths[n] = dataclasses.replace(heard.truths[n - 1], cycle=n, late_edges=3, interlock_trips=2)
+    assert heard.sim_s() > log.sim_s() and heard.counts() != log.counts()  # what the log alone would say
+    ran = heard.upto(n)
+    assert ran.sim_s() == log.sim_s() == runs["a"].sim_s
+    assert ran.counts() == log.counts()
+    _assert_identical(ran.columns(n), log.columns(n))
+
+
 def test_builtin_steps_scenario_shortened_runs_and_closes_the_loop():
     scenario = load_scenario("paper-steps-1200").with_overrides(cycles=90)
     result = run_inproc(scenario)

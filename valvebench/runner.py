@@ -77,6 +77,15 @@ class CycleLog:
         refused = sum(not schedule.active and not schedule.late for schedule in self.schedules.values())
         return (late + (last.late_edges if last else 0), last.interlock_trips if last else 0, refused)
 
+    def upto(self, n_cycles: int) -> "CycleLog":
+        """Cycles 0 … ``n_cycles`` − 1 of this log: over Zenoh the runner can hear of the cycle after
+        the run's last (its estimates, truth or schedule) before the bench stops, which is not the run's."""
+
+        def kept(by_cycle: dict) -> dict:
+            return {c: m for c, m in by_cycle.items() if c < n_cycles}
+
+        return CycleLog(self.group, kept(self.commands), kept(self.estimates), kept(self.truths), kept(self.schedules))
+
     def sim_s(self) -> float:
         """Simulated time at which the last event was reported (transport-independent)."""
         if not self.estimates:
@@ -191,7 +200,8 @@ def run_group(scenario: Scenario, group: int, frame_ticks: int | None = None,
     log = log if log is not None else CycleLog(group=group)
     tracer.begin_run(f"group {group}, seed {seed}")
     run_cores(cores, log, scenario.cycles, frame_ticks or INPROC_FRAME_TICKS, progress, tracer)
-    return GroupResult(log.columns(scenario.cycles), log.sim_s(), *log.counts())
+    ran = log.upto(scenario.cycles)
+    return GroupResult(ran.columns(scenario.cycles), ran.sim_s(), *ran.counts())
 
 
 def merge_groups(groups: list[GroupResult], wall_s: float) -> RunResult:
@@ -238,7 +248,7 @@ class Checkpoints:
             return
         first = not self._written and done >= FIRST_CHECKPOINT_CYCLES
         if first or time.monotonic() >= self._due:
-            self.write(merge_columns([*self.columns, log.columns(done)]), self.sim_s + log.sim_s())
+            self.write(merge_columns([*self.columns, log.columns(done)]), self.sim_s + log.upto(done).sim_s())
             self._written = True
             self._due = time.monotonic() + self.every_s
 

@@ -385,7 +385,7 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
             bus.close()
     finally:
         bench.stop()
-    return log, log.sim_s()
+    return log, log.upto(scenario.cycles).sim_s()
 
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
@@ -419,7 +419,7 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
             exc.sim_s += done.sim_s
             raise
         done.group_done(log.columns(scenario.cycles), s)
-        counts = [total + n for total, n in zip(counts, log.counts())]
+        counts = [total + n for total, n in zip(counts, log.upto(scenario.cycles).counts())]
     wall = time.perf_counter() - t0
     return RunResult(merge_columns(done.columns), done.sim_s, wall, *counts)
 
