@@ -123,6 +123,14 @@ def wait_until(condition, timeout_s: float, interval_s: float = 0.1) -> bool:
         if time.monotonic() > deadline:
             return False
         time.sleep(interval_s)
+def drained(bus) -> list:
+    """What ``bus``'s inbox holds now, taken out: (topic, message) pairs."""
+    out = []
+    while not bus.inbox.empty():
+        out.append(bus.inbox.get_nowait())
+    return out
+
+
 def solenoid_schedule(on_tick: int, lag_ticks: int, off_tick: int | None, hold_ticks: int = 100, cycle: int = 0,
                       rpm: float = 1200.0) -> SolenoidSchedule:
     """One event as CPU2 schedules it, with its solenoid-1 edges on the given ticks of a run at a

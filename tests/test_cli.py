@@ -128,15 +128,17 @@ def live_bench(tmp_path_factory):
 
 def status_once(bench: list[str], condition, timeout_s: float = 60.0) -> dict:
     """The bench's ``status --json`` once ``condition(status)`` holds (statistics come once a second)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        st = json.loads(cli("status", "--json", *bench).stdout or "{}", parse_constant=reject_non_json)
+    seen: dict = {}
+
+    def holds() -> bool:
+        seen["status"] = json.loads(cli("status", "--json", *bench).stdout or "{}", parse_constant=reject_non_json)
         try:
-            if condition(st):
-                return st
+            return bool(condition(seen["status"]))
         except (KeyError, TypeError):  # a service's statistics not in yet
-            pass
-        assert time.monotonic() < deadline, f"the bench's status never showed it: {st}"
+            return False
+
+    assert wait_until(holds, timeout_s, 0.0), f"the bench's status never showed it: {seen.get('status')}"
+    return seen["status"]
 
 
 def test_inject_and_set_on_a_running_bench_are_acknowledged_and_seen_in_status(live_bench) -> None:
@@ -184,7 +186,7 @@ def test_a_request_whose_first_copy_is_lost_is_sent_again_and_applied_once(live_
     """What a new session's first publication may meet: it goes nowhere. The operator sends the
     request again until it is answered; here every later copy goes out twice, and the plant
     applies one and the operator takes one answer."""
-    from valvebench.operator import gather_status, open_operator, send_request
+    from valvebench.operator import _drain, gather_status, open_operator, send_request
 
     bus = open_operator(live_bench[1], live_bench[3::2])
     try:
@@ -207,24 +209,12 @@ def test_a_request_whose_first_copy_is_lost_is_sent_again_and_applied_once(live_
         bus.publish = publish
         assert [(a.header.sender, a.accepted) for a in acks] == [("plant", True)]
         assert len(sent) >= 2
-        again = [m for _, m in iter_inbox(bus, 1.0) if getattr(m, "request_seq", None) == acks[0].request_seq]
+        again = [m for _, m in _drain(bus, 1.0) if getattr(m, "request_seq", None) == acks[0].request_seq]
         assert again == []
         assert wait_until(lambda: (injections() or 0) > before, 30, 0.0)
         assert injections() == before + 1
     finally:
         bus.close()
-
-
-def iter_inbox(bus, seconds: float):
-    """What reaches ``bus``'s inbox in the next ``seconds``."""
-    import queue
-
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
-        try:
-            yield bus.inbox.get(timeout=left)
-        except queue.Empty:
-            return
 
 
 @pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])

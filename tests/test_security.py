@@ -70,13 +70,12 @@ def _until_allowed_arrives(send, got: list[bytes], allowed: str, timeout_s: floa
     """Call ``send()`` (the forbidden publication, then the allowed one) every 0.1 s until a
     message from ``allowed`` has arrived (the routes of new sessions take a moment, longer on a
     loaded machine), then listen 0.5 s more; the senders of what arrived."""
-    deadline = time.monotonic() + timeout_s
-    while allowed not in (senders := [decode(data).header.sender for data in got]):
-        assert time.monotonic() < deadline, f"nothing from {allowed} arrived"
-        send()
-        time.sleep(0.1)
+    def senders() -> list[str]:
+        return [decode(data).header.sender for data in got]
+
+    assert wait_until(lambda: send() or allowed in senders(), timeout_s), f"nothing from {allowed} arrived"
     time.sleep(0.5)
-    return [decode(data).header.sender for data in got]
+    return senders()
 
 
 def test_only_the_operator_s_set_points_arrive(secure_router) -> None:

@@ -25,6 +25,7 @@ from helpers import (
     alive,
     assert_same_columns,
     children_of,
+    drained,
     short_scenario,
     started_by_this_session,
     wait_or_dump,
@@ -338,8 +339,7 @@ def test_the_bus_stamps_arrival_hands_handled_topics_over_directly_and_never_sen
             talker.publish("injection", Injection(header=Header(seq=1, sender="operator"), quantity="oil_temp_c",
                                                   value=40.0, ramp_s=0.0, clear=False))
             time.sleep(0.05)
-            while not listener.inbox.empty():
-                queued.append(listener.inbox.get_nowait())
+            queued += drained(listener)
         assert handled, "the handler never ran"
         msg, thread = handled[0]
         assert msg.cycle == 4 and sent_after <= msg.header.rx_wall_ns <= time.time_ns()

@@ -23,7 +23,7 @@ from common.topics import (
     validate_bench_id,
 )
 
-from helpers import event_estimates
+from helpers import drained, event_estimates
 
 BENCH_ID = "bench-1_a"
 
@@ -226,22 +226,15 @@ def test_a_repeated_request_is_delivered_once_and_a_lost_answer_is_given_again()
     viewer.subscribe("ack")
     for _ in range(3):
         operator.publish("injection", request)
-    assert [type(m).__name__ for _, m in _drained(plant)] == ["Injection"]  # applied once
-    answers = _drained(operator)
+    assert [type(m).__name__ for _, m in drained(plant)] == ["Injection"]  # applied once
+    answers = drained(operator)
     assert [(t, m.request_seq, m.detail) for t, m in answers] == [("ack", 7, "applied")]
-    assert [t for t, _ in _drained(viewer)] == ["injection", "ack"]  # the log shows each once
+    assert [t for t, _ in drained(viewer)] == ["injection", "ack"]  # the log shows each once
     # another request, and the first forgotten once many more have passed: a bounded memory
     operator.publish("injection", Injection(header=Header(seq=8, sender="operator"), quantity="oil_temp_c", value=1.0))
-    assert [m.header.seq for _, m in _drained(plant)] == [8]
+    assert [m.header.seq for _, m in drained(plant)] == [8]
     for seq in range(100, 100 + REQUESTS_REMEMBERED):
         operator.publish("injection", Injection(header=Header(seq=seq, sender="operator"), quantity="rpm", value=1e3))
-    _drained(plant)
+    drained(plant)
     operator.publish("injection", request)
-    assert [m.header.seq for _, m in _drained(plant)] == [7]
-
-
-def _drained(bus) -> list:
-    out = []
-    while not bus.inbox.empty():
-        out.append(bus.inbox.get_nowait())
-    return out
+    assert [m.header.seq for _, m in drained(plant)] == [7]
