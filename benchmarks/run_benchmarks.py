@@ -5,6 +5,7 @@
     python benchmarks/run_benchmarks.py realtime --rpm 5000 --duration 300 [--runs 5]
     python benchmarks/run_benchmarks.py campaign    # campaign runs/min: 1 core, every core, a 2-worker LocalCluster
     python benchmarks/run_benchmarks.py mainjob     # ./scripts/run.sh end to end, its recording, its parts
+    python benchmarks/run_benchmarks.py all         # inproc, mainjob, zenoh (100 ms frames) and campaign in one run
 
 Each prints a JSON object; ``--out FILE`` writes it too. Timings are wall-clock
 on a shared machine: compare the ratios measured in one run, not across runs.
@@ -274,6 +275,38 @@ def positive_int(text: str) -> int:
     return value
 
 
+HEADLINE = {
+    "rtf_inproc": ("inproc", "rtf_inproc_full_bench"),
+    "rtf_pure_python_plant": ("inproc", "rtf_plant_pure_python_1us_rk4"),
+    "inproc_vs_pure_python": ("inproc", "speedup_full_bench_vs_pure_python_plant"),
+    "main_job_wall_s": ("mainjob", "wall_s"),
+    "recording_mb_per_sim_s": ("mainjob", "recording_mb_per_sim_s"),
+    "rtf_lockstep": ("zenoh", "rtf_zenoh_frames_2500"),
+    "lockstep_identical_to_inproc": ("zenoh", "identical_to_inproc_frames_2500"),
+    "campaign_runs_per_min_1_core": ("campaign", "runs_per_min_1_core"),
+    "campaign_runs_per_min_all_cores": ("campaign", "runs_per_min_all_cores"),
+    "campaign_runs_per_min_local_cluster_2": ("campaign", "runs_per_min_local_cluster_2"),
+}
+"""The figures the README's speed table quotes: (benchmark, its key)."""
+
+
+def bench_all(args, defaults: dict[str, argparse.Namespace]) -> dict:
+    """Every benchmark but the realtime one, one after another in one run, and the headline figures."""
+    out: dict = {"benchmark": "all: inproc, mainjob, zenoh, campaign", "machine": machine(),
+                 "load_average_start": os.getloadavg()}
+    own = {"mainjob": {"runs": args.runs}, "campaign": {"repeat": args.repeat}, "zenoh": {"frame_ticks": [2500]}}
+    for name, bench in (("inproc", bench_inproc), ("mainjob", bench_main_job), ("zenoh", bench_zenoh),
+                        ("campaign", bench_campaign)):
+        options = argparse.Namespace(**{**vars(defaults[name]), **own.get(name, {})})
+        t0 = time.perf_counter()
+        out[name] = bench(options)
+        out[name]["benchmark_wall_s"] = time.perf_counter() - t0
+        print(f"{name}: done in {out[name]['benchmark_wall_s']:.0f} s", file=sys.stderr, flush=True)
+    out["load_average_end"] = os.getloadavg()
+    out["headline"] = {label: out[name].get(key) for label, (name, key) in HEADLINE.items()}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="which", required=True)
@@ -298,11 +331,17 @@ def main() -> None:
     p.add_argument("--repeat", type=positive_int, default=1, help="Turns of each executor; each keeps its best.")
     p = sub.add_parser("mainjob")
     p.add_argument("--runs", type=positive_int, default=3, help="Runs of each variant; each keeps its fastest.")
+    p = sub.add_parser("all")
+    p.add_argument("--runs", type=positive_int, default=3, help="Main-job runs of each variant (as mainjob --runs).")
+    p.add_argument("--repeat", type=positive_int, default=1, help="Campaign turns of each executor (as campaign --repeat).")
     for p in sub.choices.values():
         p.add_argument("--out", default=None)
     args = parser.parse_args()
-    result = {"inproc": bench_inproc, "zenoh": bench_zenoh, "realtime": bench_realtime,
-              "campaign": bench_campaign, "mainjob": bench_main_job}[args.which](args)
+    if args.which == "all":
+        result = bench_all(args, {name: p.parse_args([]) for name, p in sub.choices.items()})
+    else:
+        result = {"inproc": bench_inproc, "zenoh": bench_zenoh, "realtime": bench_realtime,
+                  "campaign": bench_campaign, "mainjob": bench_main_job}[args.which](args)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -7,7 +7,7 @@ import csv
 import functools
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,7 @@ from common.processes import fork_call
 from common.scenario import Scenario
 from valvebench.report.markdown import write_summary
 from valvebench.report.metrics import compute_report
-from valvebench.report.plots import write_plots
+from valvebench.report.plots import PLOT_SHARES, write_plots
 
 def write_cycles_csv(cycles: Mapping[str, np.ndarray], path: str | Path) -> None:
     """Write every column, one row per cycle: NaN as an empty field, booleans as true/false.
@@ -53,7 +53,22 @@ def write_cycles_parquet(cycles: Mapping[str, np.ndarray], path: str | Path) -> 
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    pq.write_table(pa.table({name: np.asarray(column) for name, column in cycles.items()}), str(path))
+    names = list(cycles)
+    pq.write_table(pa.Table.from_arrays([_arrow_array(pa, np.asarray(cycles[name])) for name in names], names),
+                   str(path))
+
+
+def _arrow_array(pa: Any, column: np.ndarray) -> Any:
+    """``pa.array(column)`` for the table's kinds (float64, int64, bool) built from the column's buffers:
+    ``pa.array`` imports pandas to look for a pandas type, 0.3 s of a five-second main job."""
+    column = np.ascontiguousarray(column)
+    kind = {np.dtype(np.float64): pa.float64(), np.dtype(np.int64): pa.int64()}.get(column.dtype)
+    if kind is not None:
+        return pa.Array.from_buffers(kind, len(column), [None, pa.py_buffer(column)])
+    if column.dtype == np.bool_:
+        bits = np.packbits(column, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), len(column), [None, pa.py_buffer(bits)])
+    return pa.array(column)
 
 
 def _csv_field(value: Any) -> str:
@@ -94,10 +109,12 @@ def _replace_report_json(report: Mapping[str, Any], out_dir: Path) -> None:
         raise
 
 
-def _plot_failures(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: Path) -> dict[str, str]:
-    """Draw the plots into ``out_dir``; the ones that could not be written, with why (none is left half written)."""
+def _plot_failures(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: Path,
+                   names: Collection[str]) -> dict[str, str]:
+    """Draw the plots ``names`` into ``out_dir``; the ones that could not be written, with why (none is left
+    half written)."""
     failures: dict[str, str] = {}
-    write_plots(cycles, report, out_dir, functools.partial(_attempt, failures, out_dir))
+    write_plots(cycles, report, out_dir, functools.partial(_attempt, failures, out_dir), names)
     return failures
 
 
@@ -134,9 +151,9 @@ def write_outputs(
     Each file is attempted whatever became of the others, the report first; a file
     that could not be written (``OSError``: a full disk, a file size limit) is not left
     half written (``report.json`` keeps its last checkpoint) and raises
-    `OutputsNotWritten` once the rest are written. The plots are drawn by a forked copy of
-    this process while it writes the files (matplotlib took a second of a five-second main
-    job), or here where forking is not safe.
+    `OutputsNotWritten` once the rest are written. The plots are drawn by two forked copies of
+    this process, half each, while it writes the files (matplotlib took 1.7 s of a six-second
+    main job in one process), or here where forking is not safe.
 
     Parameters
     ----------
@@ -158,16 +175,19 @@ def write_outputs(
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputsNotWritten(report, {str(out_dir): exc.strerror or str(exc)}) from None
-    plots = fork_call(lambda: _plot_failures(cycles, report, out_dir))  # drawn alongside the files below
+    # drawn alongside the files below, by two processes at once
+    plots = [(names, fork_call(lambda names=names: _plot_failures(cycles, report, out_dir, names)))
+             for names in PLOT_SHARES]
     attempt("report.json", lambda: _replace_report_json(report, out_dir))
     attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
     attempt("cycles.parquet", lambda: write_cycles_parquet(cycles, out_dir / "cycles.parquet"))
-    try:
-        drawn = plots.result() if plots is not None else None
-    except ChildProcessError:  # the plotting process died (a signal): its message is on stderr
-        drawn = None
-    failures.update(drawn if drawn is not None else _plot_failures(cycles, report, out_dir))  # else drawn here
+    for names, forked in plots:
+        try:
+            drawn = forked.result() if forked is not None else None
+        except ChildProcessError:  # the plotting process died (a signal): its message is on stderr
+            drawn = None
+        failures.update(drawn if drawn is not None else _plot_failures(cycles, report, out_dir, names))  # else here
     if failures:
         raise OutputsNotWritten(report, failures)
     return report

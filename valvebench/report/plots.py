@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,11 @@ from valvebench.report.metrics import (
     zeta_convergence,
 )
 
+HISTOGRAMS_PNG, STEP_RESPONSE_PNG, ZETA_PNG, OIL_PNG, TIMING_PNG = PLOT_FILES = (
+    "lift_histograms.png", "step_response.png", "zeta_convergence.png", "oil_temperature.png", "timing.png")
+"""The plots `write_plots` draws, in its order."""
+PLOT_SHARES = ((HISTOGRAMS_PNG, ZETA_PNG), (STEP_RESPONSE_PNG, OIL_PNG, TIMING_PNG))
+"""The plots split in two of about equal work (0.6 s each here), for two processes to draw at once."""
 HISTOGRAM_SKIP_CYCLES = 20
 """Open-loop cycles of each group left out of the histograms while ζ̂ and the rig settle."""
 
@@ -33,7 +38,7 @@ OIL_VARIATION_C = 1.0
 
 def write_plots(
     cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: str | Path,
-    attempt: Callable[[str, Callable[[], None]], None] | None = None,
+    attempt: Callable[[str, Callable[[], None]], None] | None = None, names: Collection[str] | None = None,
 ) -> list[Path]:
     """Draw the paper-style plots of a run as PNG files.
 
@@ -54,6 +59,8 @@ def write_plots(
     attempt : callable or None
         ``attempt(name, write)`` writes each file (`write_outputs` goes on past a file
         that cannot be written); by default each is written directly.
+    names : collection of str or None
+        Draw only these of `PLOT_FILES`; None: every one.
 
     Returns
     -------
@@ -70,14 +77,16 @@ def write_plots(
     identification_cycles = report["scenario"]["identification"]["cycles"]
     window_cycles = report["scenario"].get("statistics", {}).get("cycles")
     drawers = (
-        ("lift_histograms.png", lambda: _plot_histograms(plt, cycles, window_cycles)),
-        ("step_response.png", lambda: _plot_step_response(plt, group0)),
-        ("zeta_convergence.png", lambda: _plot_zeta(plt, group0, identification_cycles)),
-        ("oil_temperature.png", lambda: _plot_oil(plt, group0)),
-        ("timing.png", lambda: _plot_timing(plt, group0)),
+        (HISTOGRAMS_PNG, lambda: _plot_histograms(plt, cycles, window_cycles)),
+        (STEP_RESPONSE_PNG, lambda: _plot_step_response(plt, group0)),
+        (ZETA_PNG, lambda: _plot_zeta(plt, group0, identification_cycles)),
+        (OIL_PNG, lambda: _plot_oil(plt, group0)),
+        (TIMING_PNG, lambda: _plot_timing(plt, group0)),
     )
     written = []
     for name, draw in drawers:
+        if names is not None and name not in names:
+            continue
         figure = draw()
         if figure is None:
             continue
