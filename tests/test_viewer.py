@@ -442,13 +442,14 @@ def test_the_run_queues_a_bounded_backlog_ahead_of_a_stalled_recorder(tmp_path, 
     import valvebench.tracer_process as tracer_process
 
     monkeypatch.setattr(tracer_process, "BACKLOG_BYTES", 4 << 20)
+    frames = [_frame(k * 2500, 2500, varied=True) for k in range(400)]  # 40 MB of frames
     tracer = TracerProcess("stalled", RerunSinks(rrd_path=tmp_path / "stalled.rrd"))
     tracer._process.send_signal(signal.SIGSTOP)  # the recorder takes nothing more
     sent = {"frames": 0}
 
     def feed() -> None:
-        for k in range(400):  # 40 MB of frames
-            tracer.on_message("frame", _frame(k * 2500, 2500))
+        for frame in frames:
+            tracer.on_message("frame", frame)
             sent["frames"] += 1
 
     feeder = threading.Thread(target=feed, daemon=True)
@@ -464,17 +465,23 @@ def test_the_run_queues_a_bounded_backlog_ahead_of_a_stalled_recorder(tmp_path, 
     feeder.join(120)
     assert not feeder.is_alive() and sent["frames"] == 400
     tracer.close()
-    assert sum(1 for chunk in RrdReader(str(tmp_path / "stalled.rrd")).stream().to_chunks()
-               if chunk.entity_path == "/plant/frame/lift") > 0
+    # every frame reached the file, as the run would have written it itself
+    with RerunTracer("stalled", tmp_path / "here.rrd") as here:
+        for frame in frames:
+            here.on_message("frame", frame)
+    assert _contents(tmp_path / "stalled.rrd") == _contents(tmp_path / "here.rrd")
 
 
-def _frame(tick0: int, n: int) -> Frame:
-    crank = np.arange(tick0, tick0 + n) * 0.288
+def _frame(tick0: int, n: int, varied: bool = False) -> Frame:
+    """A frame of ``n`` samples from ``tick0``; ``varied``: every trace changes from sample to sample."""
+    ticks = np.arange(tick0, tick0 + n)
+    crank = ticks * 0.288
+    wave = (ticks % 700) / 700.0 if varied else np.zeros(n)
     return Frame(header=Header(seq=1 + tick0 // n, t_ns=(tick0 + n) * TICK_NS, sample_t_ns=tick0 * TICK_NS,
                                sender="plant"),
-                 tick0=tick0, rpm=1200.0, cycle0=0, lift_m=np.full(n, 1e-3), coil1_a=np.zeros(n),
-                 coil2_a=np.ones(n), supply_pa=np.full(n, 551.6e3), crank_abs_deg=crank,
-                 solenoids=np.zeros(n, dtype=np.uint8))
+                 tick0=tick0, rpm=1200.0, cycle0=0, lift_m=1e-3 + 9e-3 * wave, coil1_a=2.0 * wave,
+                 coil2_a=1.0 - wave, supply_pa=551.6e3 + 1e3 * wave, crank_abs_deg=crank,
+                 solenoids=(ticks // 300 % 4).astype(np.uint8) if varied else np.zeros(n, dtype=np.uint8))
 
 
 def test_the_viewer_logs_hand_made_messages_and_survives_garbage(tmp_path):
