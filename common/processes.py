@@ -6,6 +6,7 @@ from __future__ import annotations
 import atexit
 import json
 import os
+import pickle
 import signal
 import sys
 import threading
@@ -124,3 +125,75 @@ def fork_call(call) -> Forked | None:
             os._exit(status)
     os.close(write_fd)
     return Forked(pid, read_fd)
+
+
+class Ready:
+    """A forked copy of this process that has prepared itself (`fork_ready`) and waits for its one call."""
+
+    def __init__(self, pid: int, to_child: int, from_child: int) -> None:
+        self.pid = pid
+        self._to_child = to_child
+        self._forked = Forked(pid, from_child)
+
+    def call(self, function, *args) -> Forked:
+        """Run ``function(*args)`` there (both pickled: a module-level function, data made since the fork);
+        its `Forked.result` is the call's value. A child that died meanwhile fails in `Forked.result`."""
+        try:
+            with os.fdopen(self._to_child, "wb") as stream:
+                pickle.dump((function, args), stream, protocol=pickle.HIGHEST_PROTOCOL)
+        except OSError:  # it is gone: result() says so
+            pass
+        return self._forked
+
+
+def fork_ready(setup) -> Ready | None:
+    """Fork now a copy of this process that runs ``setup()`` (imports, say) and then waits for the one
+    call `Ready.call` sends it: for work that comes once this process can no longer fork (`fork_call`
+    refuses once Zenoh's threads run), or to have the imports done by then.
+
+    As `fork_call`: None where forking is not safe; SIGINT and SIGTERM end the child; a failure
+    prints its traceback. The child also ends with this process (SIGTERM when it exits or dies,
+    called or not).
+    """
+    if not hasattr(os, "fork") or threading.active_count() > 1 or "zenoh" in sys.modules:
+        return None
+    try:
+        call_read, call_write = os.pipe()
+        result_read, result_write = os.pipe()
+    except OSError:
+        return None
+    on_parent_death = die_with_parent()
+    try:
+        pid = os.fork()
+    except OSError:
+        for fd in (call_read, call_write, result_read, result_write):
+            os.close(fd)
+        return None
+    if pid == 0:  # the child
+        status = 1
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            if on_parent_death is not None:
+                on_parent_death()
+            os.close(call_write)
+            os.close(result_read)
+            setup()
+            with os.fdopen(call_read, "rb") as stream:
+                try:
+                    function, args = pickle.load(stream)
+                except EOFError:  # never called: the parent is done without it
+                    os._exit(0)
+            data = json.dumps(function(*args)).encode()
+            with os.fdopen(result_write, "wb") as stream:
+                stream.write(data)
+            status = 0
+        except BaseException:  # noqa: BLE001 - whatever it is, it must not run on as the parent
+            import traceback
+
+            traceback.print_exc()
+        finally:
+            os._exit(status)
+    os.close(call_read)
+    os.close(result_write)
+    return Ready(pid, call_write, result_read)

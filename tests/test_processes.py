@@ -13,6 +13,8 @@ import textwrap
 
 import pytest
 
+from helpers import alive, wait_until
+
 
 def _python(code: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60)
@@ -91,3 +93,31 @@ def test_no_fork_while_another_thread_runs_or_zenoh_is_loaded() -> None:
         print(fork_call(lambda: 1))
     """)
     assert done.stdout == "None\n1\nNone\n", done.stderr
+
+
+def test_a_process_made_ready_prepares_first_then_runs_one_call_on_data_made_since() -> None:
+    done = _python("""
+        import os
+        from common.processes import fork_call, fork_ready
+        def summed(rows):
+            return {"total": sum(rows), "prepared": os.environ.get("PREPARED"), "pid": os.getpid()}
+        ready = fork_ready(lambda: os.environ.update(PREPARED="in the child"))
+        import zenoh  # this process may not fork from here on; the ready one still takes its call
+        print(fork_call(lambda: 1))
+        value = ready.call(summed, list(range(1000))).result()  # the rows are made after the fork: sent
+        print(value["total"], value["prepared"], value["pid"] == ready.pid != os.getpid(), os.environ.get("PREPARED"))
+    """)
+    assert done.stdout == "None\n499500 in the child True None\n", done.stderr
+
+
+def test_a_process_made_ready_and_never_called_ends_with_its_parent(tmp_path) -> None:
+    pid_file = tmp_path / "pid"
+    done = subprocess.run([sys.executable, "-c", textwrap.dedent(f"""
+        import pathlib, time
+        from common.processes import fork_ready
+        ready = fork_ready(lambda: time.sleep(60))  # still preparing when this process exits
+        pathlib.Path({str(pid_file)!r}).write_text(str(ready.pid))
+    """)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=60)
+    assert done.returncode == 0
+    child = int(pid_file.read_text())
+    assert wait_until(lambda: not alive([child]), 10.0), "the ready process outlived its parent"

@@ -136,9 +136,14 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         from valvebench.tracer_process import TracerProcess
 
         tracer = TracerProcess()  # opened below; a run refused before that leaves no file
+    plotter = None
     if transport == "zenoh":  # it loads the services while this process loads the scenario and the report
+        from common.processes import fork_ready
+        from valvebench.report.files import preload_plots
         from valvebench.service_processes import start_fork_server
 
+        # once Zenoh runs here this process may not fork: the plots would be drawn here, one after another
+        plotter = fork_ready(preload_plots)
         start_fork_server()
     try:
         original = load_scenario(scenario)
@@ -211,7 +216,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
             n = exc.cycles_done
             failures = {}
             if n:
-                _, failures = _write_outputs(report_mod, out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)))
+                _, failures = _write_outputs(report_mod, out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)),
+                                             plotter)
             click.echo(f"error: {exc}; " + (f"partial report of {n} cycles in {out}" if n else "no cycle was run"),
                        err=True)
             _echo_failures(failures, out)
@@ -242,7 +248,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         **_shortening(original, sc),
     }
     # the report before the recording is finished: a recording that cannot be written loses only itself
-    rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info)
+    rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info, plotter)
     failures.update(_close_recording(tracer))
     failures.update(_close_message_log(message_log))
     _print_outcome(rep, out, "report.json" not in failures)
@@ -284,10 +290,10 @@ def _check_plugins(sc, law: str | None = None, estimator: str | None = None) -> 
             _fail_input(f"{option or f'{sc.source}: {key}'}: {exc}")
 
 
-def _write_outputs(report_mod, out: Path, cycles, sc, run_info) -> tuple[dict, dict[str, str]]:
+def _write_outputs(report_mod, out: Path, cycles, sc, run_info, plotter=None) -> tuple[dict, dict[str, str]]:
     """Write the run's outputs; the report and the files that could not be written, with why."""
     try:
-        return report_mod.write_outputs(out, cycles, sc, run_info), {}
+        return report_mod.write_outputs(out, cycles, sc, run_info, plotter), {}
     except report_mod.OutputsNotWritten as exc:
         return exc.report, exc.failures
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from common.processes import fork_call
+from common.processes import Forked, Ready, fork_call
 from common.scenario import Scenario
 from valvebench.report.markdown import write_summary
 from valvebench.report.metrics import compute_report
@@ -118,6 +118,34 @@ def _plot_failures(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], 
     return failures
 
 
+def preload_plots() -> None:
+    """What drawing the plots imports (matplotlib: 0.4 s), for a process made ready to draw them (`fork_ready`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+
+def draw_plots(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: Path) -> dict[str, str]:
+    """Draw every plot into ``out_dir``, the shares after the first (`PLOT_SHARES`) in forked copies of this
+    process at once (here where forking is not safe); the ones that could not be written, with why."""
+    others = [(names, fork_call(lambda names=names: _plot_failures(cycles, report, out_dir, names)))
+              for names in PLOT_SHARES[1:]]
+    failures = _plot_failures(cycles, report, out_dir, PLOT_SHARES[0])
+    for names, forked in others:
+        drawn = _drawn(forked)
+        failures.update(drawn if drawn is not None else _plot_failures(cycles, report, out_dir, names))  # else here
+    return failures
+
+
+def _drawn(forked: Forked | None) -> dict[str, str] | None:
+    """What a forked drawing reported, or None where there was none or it died (its message is on stderr)."""
+    try:
+        return forked.result() if forked is not None else None
+    except ChildProcessError:
+        return None
+
+
 def _attempt(failures: dict[str, str], out_dir: Path, name: str, write: Callable[[], None]) -> None:
     """``write()`` the file ``name``; if it fails (OSError), note why in ``failures`` and leave no half of it."""
     try:
@@ -145,6 +173,7 @@ def write_outputs(
     cycles: Mapping[str, np.ndarray],
     scenario: Scenario | Mapping[str, Any],
     run_info: Mapping[str, Any],
+    plotter: Ready | None = None,
 ) -> dict[str, Any]:
     """Write a run's output folder: ``report.json``, ``summary.md``, plots, ``cycles.csv``, ``cycles.parquet``.
 
@@ -153,7 +182,8 @@ def write_outputs(
     half written (``report.json`` keeps its last checkpoint) and raises
     `OutputsNotWritten` once the rest are written. The plots are drawn by two forked copies of
     this process, half each, while it writes the files (matplotlib took 1.7 s of a six-second
-    main job in one process), or here where forking is not safe.
+    main job in one process), or here where forking is not safe; or by ``plotter``, and a copy
+    of it.
 
     Parameters
     ----------
@@ -161,6 +191,10 @@ def write_outputs(
         The folder, created with its parents if missing; files in it are overwritten.
     cycles, scenario, run_info
         As for :func:`compute_report`.
+    plotter : Ready or None
+        A process made ready to draw the plots (``fork_ready(preload_plots)``, before this
+        process loaded Zenoh, after which it may not fork); by default a forked copy of this
+        process, or this process itself.
 
     Returns
     -------
@@ -175,19 +209,15 @@ def write_outputs(
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputsNotWritten(report, {str(out_dir): exc.strerror or str(exc)}) from None
-    # drawn alongside the files below, by two processes at once
-    plots = [(names, fork_call(lambda names=names: _plot_failures(cycles, report, out_dir, names)))
-             for names in PLOT_SHARES]
+    # drawn alongside the files below: by the process made ready for it, else by a forked copy of this one
+    plots = plotter.call(draw_plots, cycles, report, out_dir) if plotter is not None else (
+        fork_call(lambda: draw_plots(cycles, report, out_dir)))
     attempt("report.json", lambda: _replace_report_json(report, out_dir))
     attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
     attempt("cycles.parquet", lambda: write_cycles_parquet(cycles, out_dir / "cycles.parquet"))
-    for names, forked in plots:
-        try:
-            drawn = forked.result() if forked is not None else None
-        except ChildProcessError:  # the plotting process died (a signal): its message is on stderr
-            drawn = None
-        failures.update(drawn if drawn is not None else _plot_failures(cycles, report, out_dir, names))  # else here
+    drawn = _drawn(plots)
+    failures.update(drawn if drawn is not None else draw_plots(cycles, report, out_dir))  # else drawn here
     if failures:
         raise OutputsNotWritten(report, failures)
     return report
