@@ -95,36 +95,50 @@ def fork_call(call) -> Forked | None:
     thread is running, or Zenoh's runtime threads, loaded with it: a lock one of them holds would
     stay held in the child; no ``os.fork``; no process left): the caller then does the work itself.
     """
-    if not hasattr(os, "fork") or threading.active_count() > 1 or "zenoh" in sys.modules:
+    forked = _safe_fork(1)
+    if forked is None:
         return None
-    try:
-        read_fd, write_fd = os.pipe()
-    except OSError:
-        return None
-    try:
-        pid = os.fork()
-    except OSError:
+    pid, [(read_fd, write_fd)] = forked
+    if pid == 0:
         os.close(read_fd)
-        os.close(write_fd)
-        return None
-    if pid == 0:  # the child
-        status = 1
-        try:
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            os.close(read_fd)
-            data = json.dumps(call()).encode()
-            with os.fdopen(write_fd, "wb") as stream:
-                stream.write(data)
-            status = 0
-        except BaseException:  # noqa: BLE001 - whatever it is, it must not run on as the parent
-            import traceback
-
-            traceback.print_exc()
-        finally:
-            os._exit(status)
+        _child(call, write_fd)
     os.close(write_fd)
     return Forked(pid, read_fd)
+
+
+def _safe_fork(pipes: int) -> tuple[int, list[tuple[int, int]]] | None:
+    """``os.fork()`` where it is safe (see `fork_call`), with ``pipes`` new pipes (read, write) made
+    first; None where it is not, or not possible."""
+    if not hasattr(os, "fork") or threading.active_count() > 1 or "zenoh" in sys.modules:
+        return None
+    made: list[tuple[int, int]] = []
+    try:
+        for _ in range(pipes):
+            made.append(os.pipe())
+        return os.fork(), made
+    except OSError:
+        for fd in (fd for pair in made for fd in pair):
+            os.close(fd)
+        return None
+
+
+def _child(work, result_fd: int) -> NoReturn:
+    """A forked child's life: SIGINT and SIGTERM end it, ``work()``'s value (JSON) goes to ``result_fd``, a
+    failure prints its traceback, and it leaves by ``os._exit`` (none of the parent's ``atexit`` work)."""
+    status = 1
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        data = json.dumps(work()).encode()
+        with os.fdopen(result_fd, "wb") as stream:
+            stream.write(data)
+        status = 0
+    except BaseException:  # noqa: BLE001 - whatever it is, it must not run on as the parent
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        os._exit(status)
 
 
 class Ready:
@@ -155,45 +169,27 @@ def fork_ready(setup) -> Ready | None:
     prints its traceback. The child also ends with this process (SIGTERM when it exits or dies,
     called or not).
     """
-    if not hasattr(os, "fork") or threading.active_count() > 1 or "zenoh" in sys.modules:
-        return None
-    try:
-        call_read, call_write = os.pipe()
-        result_read, result_write = os.pipe()
-    except OSError:
-        return None
     on_parent_death = die_with_parent()
-    try:
-        pid = os.fork()
-    except OSError:
-        for fd in (call_read, call_write, result_read, result_write):
-            os.close(fd)
+    forked = _safe_fork(2)
+    if forked is None:
         return None
-    if pid == 0:  # the child
-        status = 1
-        try:
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    pid, [(call_read, call_write), (result_read, result_write)] = forked
+    if pid == 0:
+        os.close(call_write)
+        os.close(result_read)
+
+        def work():
             if on_parent_death is not None:
                 on_parent_death()
-            os.close(call_write)
-            os.close(result_read)
             setup()
             with os.fdopen(call_read, "rb") as stream:
                 try:
                     function, args = pickle.load(stream)
                 except EOFError:  # never called: the parent is done without it
                     os._exit(0)
-            data = json.dumps(function(*args)).encode()
-            with os.fdopen(result_write, "wb") as stream:
-                stream.write(data)
-            status = 0
-        except BaseException:  # noqa: BLE001 - whatever it is, it must not run on as the parent
-            import traceback
+            return function(*args)
 
-            traceback.print_exc()
-        finally:
-            os._exit(status)
+        _child(work, result_write)
     os.close(call_read)
     os.close(result_write)
     return Ready(pid, call_write, result_read)
