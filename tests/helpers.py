@@ -123,6 +123,8 @@ def wait_until(condition, timeout_s: float, interval_s: float = 0.1) -> bool:
         if time.monotonic() > deadline:
             return False
         time.sleep(interval_s)
+
+
 def drained(bus) -> list:
     """What ``bus``'s inbox holds now, taken out: (topic, message) pairs."""
     out = []

@@ -352,9 +352,9 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
 def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_ticks: int, bench_id: str,
               router: str | None, log_dir: str | None, on_cycle=None,
               credentials: dict[str, str] | None = None, log: CycleLog | None = None,
-              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> tuple[CycleLog, float]:
+              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> CycleLog:
     """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log of the run's own cycles
-    (`CycleLog.upto`) and the simulated seconds.
+    (`CycleLog.upto`).
 
     ``on_cycle(done)`` as cycles are reported; ``log``, if given, is filled. A router
     that does not answer within ``connect_timeout_s`` is a `BenchFailure`.
@@ -386,8 +386,7 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
             bus.close()
     finally:
         bench.stop()
-    ran = log.upto(scenario.cycles)
-    return ran, ran.sim_s()
+    return log.upto(scenario.cycles)
 
 
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
@@ -414,14 +413,13 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
             done.cycle_done(log, n_done, scenario.cycles)
 
         try:
-            ran, s = run_group(scenario, scenario_arg, g, frame_ticks,
-                               bench_id if groups == 1 else f"{bench_id}-g{g}", router, log_dir, progress, credentials,
-                               log, connect_timeout_s)
+            ran = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
+                            router, log_dir, progress, credentials, log, connect_timeout_s)
         except BenchFailure as exc:  # what the run did: the groups before and this one's reported cycles
             exc.columns = merge_columns([*done.columns, exc.columns])
             exc.sim_s += done.sim_s
             raise
-        done.group_done(ran.columns(scenario.cycles), s)
+        done.group_done(ran.columns(scenario.cycles), ran.sim_s())
         counts = [total + n for total, n in zip(counts, ran.counts())]
     wall = time.perf_counter() - t0
     return RunResult(merge_columns(done.columns), done.sim_s, wall, *counts)

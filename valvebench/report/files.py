@@ -133,17 +133,18 @@ def draw_plots(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_
               for names in PLOT_SHARES[1:]]
     failures = _plot_failures(cycles, report, out_dir, PLOT_SHARES[0])
     for names, forked in others:
-        drawn = _drawn(forked)
-        failures.update(drawn if drawn is not None else _plot_failures(cycles, report, out_dir, names))  # else here
+        failures.update(_drawn(forked, lambda names=names: _plot_failures(cycles, report, out_dir, names)))
     return failures
 
 
-def _drawn(forked: Forked | None) -> dict[str, str] | None:
-    """What a forked drawing reported, or None where there was none or it died (its message is on stderr)."""
+def _drawn(forked: Forked | None, here: Callable[[], dict[str, str]]) -> dict[str, str]:
+    """What a forked drawing reported; ``here()`` where there was none or it died (its message is on stderr)."""
     try:
-        return forked.result() if forked is not None else None
+        if forked is not None:
+            return forked.result()
     except ChildProcessError:
-        return None
+        pass
+    return here()
 
 
 def _attempt(failures: dict[str, str], out_dir: Path, name: str, write: Callable[[], None]) -> None:
@@ -216,8 +217,7 @@ def write_outputs(
     attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
     attempt("cycles.parquet", lambda: write_cycles_parquet(cycles, out_dir / "cycles.parquet"))
-    drawn = _drawn(plots)
-    failures.update(drawn if drawn is not None else draw_plots(cycles, report, out_dir))  # else drawn here
+    failures.update(_drawn(plots, lambda: draw_plots(cycles, report, out_dir)))
     if failures:
         raise OutputsNotWritten(report, failures)
     return report
