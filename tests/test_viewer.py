@@ -39,6 +39,8 @@ from valvebench.zenoh_run import free_ports
 from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
 from valvebench import viewer
 
+from helpers import wait_until
+
 CYCLES = 200
 """Long enough for ζ̂_c to settle after the step at cycle 70 (it takes about 100 cycles)."""
 STEP_CYCLE = 70
@@ -816,7 +818,8 @@ def test_a_stalled_viewer_loses_frames_and_never_holds_up_the_bridge(tmp_path):
         time.sleep(0.001)
 
     try:
-        for _ in range(300):  # a viewer that reads: everything goes through
+        for _ in range(300):  # a viewer that reads, fed no faster than it takes: everything goes through
+            assert wait_until(lambda: sender.backlog()[0] < sender.max_items, 30), "the sender stopped sending"
             put()
         deadline = time.monotonic() + 30
         while sender.sent_messages < count[0] and time.monotonic() < deadline:
