@@ -26,6 +26,8 @@ from valvebench.zenoh_run import free_ports
 
 UP_START_S = 90.0
 """Deadline for `up` to print what it prints at start (the machine is shared and often loaded)."""
+LOGGED_CYCLES = 150
+"""Cycles a live log must hold before its bench is stopped and it is replayed."""
 
 
 class Up:
@@ -225,6 +227,26 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
         assert {"plant", "cpu2", "cpu1", "viewer"} <= set(up.status()["alive"])
     finally:
         assert up.stop() == 0
+
+
+def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
+    """`up --log`: the plant and CPU1 wait for the bridge, so the log holds cycle 0's command and schedule
+    (CPU1 used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted)."""
+    from valvebench.replay import replay
+
+    log = tmp_path / "live.mcap"
+    up = Up(tmp_path, "--mode", "lockstep", "--frame-ticks", "250", "--scenario", "paper-cl-1200", "--log", str(log))
+    try:
+        deadline = time.monotonic() + UP_START_S
+        while not any(line.startswith("cycle ") and int(line.split()[1]) >= LOGGED_CYCLES for line in up.lines):
+            assert time.monotonic() < deadline and up.process.poll() is None, up.lines[-5:]
+            time.sleep(0.2)
+    finally:
+        assert up.stop() == 0
+    for service in ("cpu2", "cpu1"):
+        result = replay(log, service)
+        assert result.identical, result.markdown()
+        assert all(t.compared >= LOGGED_CYCLES for t in result.topics.values()), result.markdown()
 
 
 def test_compose_asks_the_viewer_for_every_interface_and_publishes_its_ports_one_to_one():

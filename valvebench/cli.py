@@ -584,12 +584,13 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     # callbacks need, and closing the session then waits for them for ever
     signal_mod.signal(signal_mod.SIGTERM, on_term)
     signal_mod.signal(signal_mod.SIGINT, on_term)
-    # with --log the plant waits for the viewer bridge: the log holds the run from its first frame
+    # with --log the services wait for the viewer bridge before they take part: the log holds the run from its
+    # first frame, command and schedule (CPU1 opens a lockstep run; without the wait the bridge missed cycle 0's)
+    wait = ["--wait-for", "viewer"] if log_path is not None else []
     bench = start_bench(["--scenario", source], bench_id, mode, frame_ticks, log_dir=str(log_dir), ports=ports,
                         poll_idle=poll_idle, placement=placement,
-                        extra={"cpu1": ["--law", sc.control.law],
-                               "cpu2": ["--estimator", sc.identification.estimator],
-                               **({"plant": ["--wait-for", "viewer"]} if log_path is not None else {})})
+                        extra={"cpu1": ["--law", sc.control.law, *wait],
+                               "cpu2": ["--estimator", sc.identification.estimator, *wait], "plant": wait})
     pinned = f" (core {', '.join(map(str, sorted(bench.control_cpus)))})" if bench.control_cpus else ""
     click.echo(f"bench {bench_id!r} up ({mode}); plant, cpu2, cpu1{pinned} on {', '.join(bench.endpoints)}; "
                f"logs in {log_dir}; Ctrl-C stops", err=True)
