@@ -52,6 +52,10 @@ log = logging.getLogger("viewer")
 SERVICE = "viewer"
 INBOX_LIMIT = 2000
 """Messages waiting in the bridge (2 s of 1 ms frames) beyond which it drops frames until it has caught up."""
+STOP_QUIET_S = 0.25
+"""On stop the bridge takes in messages until none has come for this long..."""
+STOP_DRAIN_MAX_S = 3.0
+"""...or this long has passed (a bench that runs on keeps its inbox full)."""
 VIEWER_START_S = 20.0
 """How long a live viewer may take to listen."""
 
@@ -197,7 +201,8 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
         viewer_state: str = "none", message_log: Tracer = NULL_TRACER) -> dict[str, int]:
     """Feed every message of ``bus.inbox`` to ``tracer`` until ``stop`` is set.
 
-    What is already queued when ``stop`` is seen is still logged. Every
+    What is queued when ``stop`` is seen, and what comes until the bus has been quiet for
+    `STOP_QUIET_S` (at most `STOP_DRAIN_MAX_S`), is still logged. Every
     ``stats_period_s`` (and once at the end) the bridge's statistics go to the
     tracer and onto the bus as service ``viewer``: messages per topic, payloads the
     bus rejected, messages the tracer failed on, frames dropped to catch up, and
@@ -318,9 +323,12 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
             next_stats_ns = now_ns + int(stats_period_s * 1e9)
             watch_live()
             report()
-    for _ in range(bus.inbox.qsize()):
+    # what is queued, and what the bus still delivers until it has been quiet a moment (the services
+    # stop first: their last messages may still be on the way), within a bound against a bench that runs on
+    give_up = time.monotonic() + STOP_DRAIN_MAX_S
+    while time.monotonic() < give_up:
         try:
-            handle(*bus.inbox.get_nowait())
+            handle(*bus.inbox.get(timeout=STOP_QUIET_S))
         except queue.Empty:
             break
     watch_live()

@@ -158,17 +158,24 @@ class Bench:
     """Cores the services are pinned to (realtime); the bench's other processes keep off them."""
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """SIGTERM every child, then SIGKILL what is left after ``timeout_s``."""
-        for p in self.processes.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for p in self.processes.values():
-            try:
-                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        """SIGTERM every child, then SIGKILL what is left after ``timeout_s`` (each stage).
+
+        The control path goes first and the bench's tools (the viewer bridge) after it has
+        exited: the bridge then hears the last frames and estimates the services sent, and a
+        message log ends on a whole cycle rather than with estimates of frames it never got."""
+        control = [p for name, p in self.processes.items() if name in CONTROL_PATH]
+        tools = [p for name, p in self.processes.items() if name not in CONTROL_PATH]
+        for stage in (control, tools):
+            for p in stage:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + timeout_s
+            for p in stage:
+                try:
+                    p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
         if self.socket_dir is not None:
             shutil.rmtree(self.socket_dir, ignore_errors=True)
 
