@@ -335,6 +335,27 @@ def test_a_log_that_began_after_the_run_says_so(logged, tmp_path) -> None:
     assert "Note: the recorded command messages of group 0 begin at cycle 1" in result.markdown()
 
 
+def test_a_log_whose_first_output_is_the_services_first_does_not_say_it_began_late(logged, tmp_path) -> None:
+    """A realtime bench has no cycle-0 command: CPU1's first command is cycle 1's, numbered 1. A first cycle
+    above 0 alone is no sign of a late log; a first output numbered above 1 is."""
+    import dataclasses
+
+    from valvebench.message_log import McapTracer
+
+    log, _ = logged
+    metadata = {k: v for k, v in read_info(log).metadata.items() if k not in ("format", "format_version")}
+    renumbered = tmp_path / "from-cycle-1.mcap"
+    with McapTracer(renumbered, metadata) as writer:
+        for _, topic, msg in read_log(log):
+            if topic == "command" and msg.cycle == 0:
+                continue
+            if topic == "command":  # as if cycle 1's were CPU1's first
+                msg = dataclasses.replace(msg, header=dataclasses.replace(msg.header, seq=msg.header.seq - 1))
+            writer.on_message(topic, msg)
+    result = replay(renumbered, "cpu1")
+    assert result.topics["command"].late_start == {} and "the log began" not in result.markdown()
+
+
 def test_cpu1_takes_operator_set_points_where_the_log_has_them(logged, tmp_path) -> None:
     """A live bench's log has injections: CPU1's replay applies a set-point between the estimates it came between."""
     from common.messages import Header, Injection

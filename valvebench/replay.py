@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import itertools
 import logging
 import math
 import os
@@ -234,8 +235,8 @@ class TopicComparison:
     events: list[dict[str, Any]] = field(default_factory=list)
     """Per differing event: group, cycle and {field: |difference| or None (NaN against a number, text)}."""
     late_start: dict[int, int] = field(default_factory=dict)
-    """Groups whose recorded outputs begin after cycle 0, with their first cycle: the log began after
-    the run did (a live bench's bridge may join after CPU1 opened the run)."""
+    """Groups whose log began after the run did (the service's first output in it is not its first: a
+    bridge that joined a live bench late), with the first cycle recorded."""
 
     @property
     def same(self) -> bool:
@@ -423,19 +424,25 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
         quiet.disabled = was_disabled
     if not any(recorded.values()):
         raise LogError(f"{info.path}: the log holds no {' or '.join(outputs)} of {service} to compare with")
-    topics = {name: _compare(name, recorded[name], produced[name]) for name in outputs}
+    # the log began after the run if the service's first output in it is not its first (the cores number
+    # their outputs from 1); a first output at a later cycle alone is no sign (realtime: no cycle-0 command)
+    first_seq: dict[int, int] = {}
+    for (g, _), msg in itertools.chain.from_iterable(r.items() for r in recorded.values()):
+        first_seq[g] = min(first_seq.get(g, msg.header.seq), msg.header.seq)
+    late = {g for g, seq in first_seq.items() if seq > 1}
+    topics = {name: _compare(name, recorded[name], produced[name], late) for name in outputs}
     return ReplayResult(info.path, service, scenario.name, scenario.seed, scenario.cycles, list(settings), fed,
                         topics, time.perf_counter() - t0)
 
 
 def _compare(topic: str, recorded: Mapping[tuple[int, int], object],
-             produced: Mapping[tuple[int, int], object]) -> TopicComparison:
+             produced: Mapping[tuple[int, int], object], late: set[int]) -> TopicComparison:
     result = TopicComparison(topic)
     span: dict[int, tuple[int, int]] = {}
     for g, cycle in recorded:
         lo, hi = span.get(g, (cycle, cycle))
         span[g] = (min(lo, cycle), max(hi, cycle))
-    result.late_start = {g: lo for g, (lo, _) in sorted(span.items()) if lo > 0}
+    result.late_start = {g: lo for g, (lo, _) in sorted(span.items()) if g in late}
     for key in sorted(set(recorded) | set(produced)):
         g, cycle = key
         if key in recorded and key in produced:
