@@ -128,7 +128,9 @@ class McapTracer:
             self._last_t_ns = t_ns
         suffix = topic.suffix.replace("{service}", str(sender or "unknown")) if topic.per_service else topic.suffix
         channel = self._channel(suffix, topic_name, schema_name)
-        self._writer.add_message(channel, log_time=t_ns, publish_time=t_ns, data=data, sequence=seq)
+        # MCAP's sequence is 32 bits; the operator numbers its requests by the clock (the message keeps the
+        # whole number). A field out of range would fail half-way through the record and damage the file.
+        self._writer.add_message(channel, log_time=t_ns, publish_time=t_ns, data=data, sequence=seq % (1 << 32))
         self.messages += 1
 
     def begin_run(self, label: str) -> None:
@@ -246,7 +248,7 @@ def read_log(path: str | os.PathLike[str], topics: tuple[str, ...] | None = None
                 try:
                     yield group, name, decode(message.data, topic.message_type)
                 except DecodeError as exc:
-                    raise LogError(f"{path}: a {name} message does not decode ({exc})") from None
+                    raise LogError(f"{path}: a message of topic {name} does not decode ({exc})") from None
     except LogError:
         raise
     except (McapError, *_READ_ERRORS) as exc:
