@@ -63,13 +63,24 @@ class Up:
             time.sleep(0.1)
         raise AssertionError(f"up never printed {prefix!r}: {self.lines[-5:]}")
 
-    def status(self, as_json: bool = True):
+    def cli(self, *args: str) -> str:
+        """A `valvebench` command (status, set, inject) on this bench; its output (it must succeed)."""
         connect = [a for p in range(self.base, self.base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
-        out = subprocess.run([sys.executable, "-m", "valvebench.cli", "status", "--bench-id", self.bench_id,
-                              "--wait", "2.5", *connect, *(["--json"] if as_json else [])],
+        out = subprocess.run([sys.executable, "-m", "valvebench.cli", *args, "--bench-id", self.bench_id, *connect],
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr
-        return json.loads(out.stdout) if as_json else out.stdout
+        return out.stdout + out.stderr
+
+    def status(self, as_json: bool = True):
+        out = self.cli("status", "--wait", "2.5", *(["--json"] if as_json else []))
+        return json.loads(out) if as_json else out
+
+    def wait_for_cycle(self, cycle: int, timeout_s: float = UP_START_S) -> None:
+        """Until a status line of `up` reports ``cycle`` or later."""
+        deadline = time.monotonic() + timeout_s
+        while not any(line.startswith("cycle ") and int(line.split()[1]) >= cycle for line in self.lines):
+            assert time.monotonic() < deadline and self.process.poll() is None, self.lines[-5:]
+            time.sleep(0.2)
 
     def cycle(self) -> int:
         """The newest cycle the bench reported, from `status` (retried: statistics may be lost)."""
@@ -230,23 +241,24 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
 
 
 def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
-    """`up --log`: the plant and CPU1 wait for the bridge, so the log holds cycle 0's command and schedule
-    (CPU1 used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted)."""
+    """`up --log`: the services wait for the bridge, so the log holds cycle 0's command and schedule (CPU1
+    used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted); an
+    operator's set-point goes in where CPU1 applied it."""
     from valvebench.replay import replay
 
     log = tmp_path / "live.mcap"
     up = Up(tmp_path, "--mode", "lockstep", "--frame-ticks", "250", "--scenario", "paper-cl-1200", "--log", str(log))
     try:
-        deadline = time.monotonic() + UP_START_S
-        while not any(line.startswith("cycle ") and int(line.split()[1]) >= LOGGED_CYCLES for line in up.lines):
-            assert time.monotonic() < deadline and up.process.poll() is None, up.lines[-5:]
-            time.sleep(0.2)
+        up.wait_for_cycle(LOGGED_CYCLES // 3)
+        assert "cpu1: applied" in up.cli("set", "lift", "7.0")  # a set-point in the log, where CPU1 applied it
+        up.wait_for_cycle(LOGGED_CYCLES)
     finally:
         assert up.stop() == 0
     for service in ("cpu2", "cpu1"):
         result = replay(log, service)
         assert result.identical, result.markdown()
         assert all(t.compared >= LOGGED_CYCLES for t in result.topics.values()), result.markdown()
+    assert result.inputs["injection"] == 1
 
 
 def test_compose_asks_the_viewer_for_every_interface_and_publishes_its_ports_one_to_one():

@@ -356,6 +356,50 @@ def test_a_log_whose_first_output_is_the_services_first_does_not_say_it_began_la
     assert result.topics["command"].late_start == {} and "the log began" not in result.markdown()
 
 
+@pytest.mark.parametrize("answered", [True, False])
+def test_cpu1_takes_a_set_point_where_its_answer_says_it_was_applied(logged, tmp_path, answered) -> None:
+    """A live bridge may hear a set-point after estimates CPU1 had not yet taken in when it applied it: the
+    replay goes by CPU1's answer, stamped with the time of the last estimates it had acted on, not by the order
+    of the log. The operator numbers its requests by the clock, beyond MCAP's 32-bit sequence: the log keeps
+    them whole, and so does every message after them."""
+    import time as time_mod
+
+    from common.messages import Ack, Header, Injection
+    from services.cpu1_event.shell import apply_setpoint
+    from valvebench.message_log import McapTracer
+    from valvebench.replay import build_core
+
+    log, scenario = logged
+    metadata = {k: v for k, v in read_info(log).metadata.items() if k not in ("format", "format_version")}
+    cpu1 = build_core("cpu1", scenario, scenario.seed)
+    seq = time_mod.time_ns() % (1 << 62)
+    assert seq >= 1 << 32
+    setpoint = Injection(header=Header(seq=seq, sender="operator"), quantity="lift_m", value=8e-3)
+    late = tmp_path / "heard-late.mcap"
+    with McapTracer(late, metadata) as writer:
+        writer.on_message("command", cpu1.start())
+        for _, topic, msg in read_log(log):
+            if topic == "command":
+                continue  # CPU1's answers are those of a CPU1 that got the set-point after cycle 70
+            writer.on_message(topic, msg)
+            if topic == "estimates" and msg.cycle < CYCLES - 1:
+                writer.on_message("command", cpu1.on_estimates(msg))
+                if msg.cycle == 70:
+                    assert apply_setpoint(cpu1, setpoint)[0]
+                    applied_at_ns = cpu1.now_ns
+                if msg.cycle == 72:  # the bridge heard it two events late
+                    writer.on_message("injection", setpoint)
+                    if answered:
+                        writer.on_message("ack", Ack(header=Header(t_ns=applied_at_ns, sender="cpu1"),
+                                                     request_seq=seq, request_sender="operator",
+                                                     quantity="lift_m", accepted=True, detail="applied"))
+    assert [m.header.seq for _, _, m in read_log(late, ("injection",))] == [seq]
+    assert sum(1 for _, topic, _ in read_log(late, ("truth",))) == CYCLES
+    result = replay(late, "cpu1")
+    assert result.inputs["injection"] == 1
+    assert result.identical is answered, result.markdown()  # unanswered: applied where the log has it, late
+
+
 def test_cpu1_takes_operator_set_points_where_the_log_has_them(logged, tmp_path) -> None:
     """A live bench's log has injections: CPU1's replay applies a set-point between the estimates it came between."""
     from common.messages import Header, Injection

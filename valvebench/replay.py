@@ -347,6 +347,31 @@ def command_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int, 
     return releases
 
 
+def setpoint_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int, int, object]]]:
+    """The operator's set-points the recorded CPU1 answered, and when: per group, (t_ns, n, injection) sorted.
+
+    CPU1 stamps its answer (``ack``) with the simulated time of the last estimates it had acted
+    on, so the set-point goes in just after those estimates. On a live bench the viewer bridge
+    may hear a set-point before or after estimates CPU1 took in the other way round, so the
+    order of the log is not CPU1's. A set-point CPU1's answer to is not in the log goes in where
+    the log has it.
+    """
+    requests: dict[tuple[int, str, int], object] = {}
+    answered: dict[tuple[int, str, int], int] = {}
+    for g, topic, msg in read_log(path, ("injection", "ack")):
+        if topic == "injection" and msg.quantity in SETPOINT_QUANTITIES:
+            requests.setdefault((g, msg.header.sender, msg.header.seq), msg)
+        elif topic == "ack" and msg.header.sender == "cpu1":
+            answered.setdefault((g, msg.request_sender, msg.request_seq), msg.header.t_ns)
+    releases: dict[int, list[tuple[int, int, object]]] = {}
+    for n, (key, msg) in enumerate(requests.items()):
+        if key in answered:
+            releases.setdefault(key[0], []).append((answered[key], n, msg))
+    for group in releases.values():
+        group.sort(key=lambda item: item[:2])
+    return releases
+
+
 def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] = (),
            law: str | None = None, estimator: str | None = None) -> ReplayResult:
     """Replay the log at ``path`` against ``service`` (``"cpu2"`` or ``"cpu1"``) with ``settings``
@@ -355,10 +380,11 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
     ``run --estimator``). `LogError` on a file that is not a valvebench log, ValueError on a bad
     setting, law, estimator or service; `ReplayFailed` if the replayed service raises.
 
-    Inputs go in in the order of the log, but for two that the recorded run shows better:
-    CPU2's commands go in where the recorded CPU2 took them (`command_releases`), and
-    CPU1's start-up command is issued where the log has one (its own timer, repeated
-    in lockstep until CPU2 answers).
+    Inputs go in in the order of the log, but for three that the recorded run shows better:
+    CPU2's commands go in where the recorded CPU2 took them (`command_releases`), CPU1's
+    set-points where the recorded CPU1 applied them (`setpoint_releases`), and CPU1's
+    start-up command is issued where the log has one (its own timer, repeated in lockstep
+    until CPU2 answers).
     """
     inputs, outputs = service_topics(service)
     info = read_info(path)
@@ -376,7 +402,9 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
     recorded: dict[str, dict[tuple[int, int], object]] = {name: {} for name in outputs}
     produced: dict[str, dict[tuple[int, int], object]] = {name: {} for name in outputs}
     fed = {name: 0 for name in inputs}
-    releases = command_releases(path) if service == "cpu2" else {}
+    releases = command_releases(path) if service == "cpu2" else setpoint_releases(path)
+    held_topic = "command" if service == "cpu2" else "injection"
+    held = {(g, msg.header.sender, msg.header.seq) for g, items in releases.items() for _, _, msg in items}
     pending: list[tuple[int, int, object]] = []
     running: _Service | None = None
     group = -1
@@ -396,9 +424,9 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
             if out_topic in produced:
                 keep(produced[out_topic], group, out)
 
-    def release(until_tick: float) -> None:
-        while pending and pending[0][0] <= until_tick:
-            feed("command", pending.pop(0)[2])
+    def release(until: float) -> None:
+        while pending and pending[0][0] <= until:
+            feed(held_topic, pending.pop(0)[2])
 
     quiet = logging.getLogger(service)
     was_disabled, quiet.disabled = quiet.disabled, True  # its deadline-miss warnings are counted in the outputs
@@ -414,10 +442,14 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
                 if service == "cpu1" and msg.cycle == 0:
                     feed("start", None)
                 continue
-            if topic == "command" and releases:
+            if topic == "command" and service == "cpu2" and releases:
                 continue  # taken in where the recorded CPU2 took it
+            if topic == "injection" and (g, msg.header.sender, msg.header.seq) in held:
+                continue  # where the recorded CPU1 applied it
             if topic == "frame":
                 release(msg.tick0)
+            elif topic == "estimates":
+                release(msg.header.t_ns - 1)  # what CPU1 applied after the estimates before these
             feed(topic, msg)
         release(math.inf)
     finally:
