@@ -167,6 +167,9 @@ def test_a_changed_law_reports_its_differences(logged) -> None:
     assert result.returncode == 1, result.stdout + result.stderr
     command = json.loads(result.stdout)["outputs"]["command"]
     assert command["fields"]["lag_s"]["events"] > 0 and command["identical"] >= 60  # open loop is untouched
+    assert json.loads(result.stdout)["plugin"] == "law paper-raw"
+    text = cli("replay", str(log), "--service", "cpu1", "--law", "paper-raw").stdout
+    assert "; law paper-raw." in text and "unchanged" not in text  # the summary says what was replayed
     assert cli("replay", str(log), "--service", "cpu1", "--law", "paper").returncode == 0  # the logged law
     refused = cli("replay", str(log), "--service", "cpu2", "--law", "paper-raw")
     assert refused.returncode == 2 and "cpu1" in refused.stderr and "Traceback" not in refused.stderr

@@ -280,6 +280,8 @@ class ReplayResult:
     inputs: dict[str, int]
     topics: dict[str, TopicComparison]
     replay_s: float
+    plugin: str | None = None
+    """``law NAME`` or ``estimator NAME`` when one was given in place of the logged run's."""
 
     @property
     def identical(self) -> bool:
@@ -289,14 +291,17 @@ class ReplayResult:
         from valvebench.report import json_clean
 
         return json_clean({"log": self.log, "service": self.service, "scenario": self.scenario, "seed": self.seed,
-                           "settings": self.settings, "identical": self.identical, "inputs": self.inputs,
+                           "plugin": self.plugin, "settings": self.settings, "identical": self.identical,
+                           "inputs": self.inputs,
                            "replay_s": round(self.replay_s, 3),
                            "outputs": {name: t.as_dict() for name, t in self.topics.items()}})
 
     def markdown(self) -> str:
+        changes = [*([self.plugin] if self.plugin else []),
+                   *([f"settings: {', '.join(self.settings)}"] if self.settings else [])]
         lines = [f"# Replay of {self.service} against {self.log}", "",
                  f"Scenario {self.scenario}, seed {self.seed}"
-                 + (f"; settings: {', '.join(self.settings)}" if self.settings else "; the service unchanged")
+                 + (f"; {'; '.join(changes)}" if changes else "; the service unchanged")
                  + f". Inputs fed: {', '.join(f'{n} {name}' for name, n in self.inputs.items()) or 'none'}"
                  + f" ({self.replay_s:.2f} s).", "",
                  "| output | events compared | identical | missing | extra |", "|---|--:|--:|--:|--:|"]
@@ -463,8 +468,9 @@ def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] =
         first_seq[g] = min(first_seq.get(g, msg.header.seq), msg.header.seq)
     late = {g for g, seq in first_seq.items() if seq > 1}
     topics = {name: _compare(name, recorded[name], produced[name], late) for name in outputs}
+    plugin = f"law {law}" if law is not None else f"estimator {estimator}" if estimator is not None else None
     return ReplayResult(info.path, service, scenario.name, scenario.seed, scenario.cycles, list(settings), fed,
-                        topics, time.perf_counter() - t0)
+                        topics, time.perf_counter() - t0, plugin)
 
 
 def _compare(topic: str, recorded: Mapping[tuple[int, int], object],
