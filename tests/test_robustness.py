@@ -644,3 +644,45 @@ def test_a_lockstep_run_that_never_moves_fails_though_other_messages_keep_coming
         sleeper.wait()
     assert time.monotonic() - t0 < 30.0  # the bound is 1 s of no run message; generous under load
     assert sent[0] > 20  # acks kept coming meanwhile
+
+
+_STOPPING_CHILD = """
+import os, signal, sys, time
+name, journal = sys.argv[1], sys.argv[2]
+
+def on_term(signum, frame):
+    with open(journal, "a") as f:
+        f.write(f"{name} term {time.monotonic():.6f}\\n")
+    time.sleep(0.3)  # the last messages of a service on their way out
+    with open(journal, "a") as f:
+        f.write(f"{name} exit {time.monotonic():.6f}\\n")
+    os._exit(0)
+
+signal.signal(signal.SIGTERM, on_term)
+open(journal + "." + name, "w").close()
+while True:
+    time.sleep(0.05)
+"""
+
+
+def test_a_bench_stops_its_control_path_before_its_viewer_bridge(tmp_path) -> None:
+    """The bridge must outlive the services' last messages (a message log ends on what they sent), so
+    `Bench.stop` signals it only once the plant, CPU2 and CPU1 have exited."""
+    from valvebench import zenoh_run
+
+    journal = tmp_path / "journal"
+    names = ("viewer", "plant", "cpu2", "cpu1")  # the bridge first in the table: the order is stop's own
+    bench = zenoh_run.Bench(processes={n: subprocess.Popen([sys.executable, "-c", _STOPPING_CHILD, n, str(journal)])
+                                       for n in names})
+    try:
+        assert wait_until(lambda: all(Path(f"{journal}.{n}").exists() for n in names), 60)
+        bench.stop()
+    finally:
+        for p in bench.processes.values():
+            if p.poll() is None:
+                p.kill()
+    events = {(name, what): float(t) for name, what, t in (line.split() for line in journal.read_text().splitlines())}
+    assert len(events) == 2 * len(names)
+    last_service_exit = max(events[(n, "exit")] for n in ("plant", "cpu2", "cpu1"))
+    assert events[("viewer", "term")] >= last_service_exit
+    assert all(p.returncode == 0 for p in bench.processes.values())

@@ -567,6 +567,39 @@ def test_a_failing_tracer_does_not_stop_the_viewer():
     assert tracer.seen == ["frame", "injection", "stats"]
 
 
+def test_a_stopped_bridge_still_logs_what_the_bus_delivers_until_it_is_quiet():
+    """`up` stops the services first and the bridge after: their last messages may reach the bridge's inbox
+    after it was told to stop. Here each frame is published only once the one before was logged."""
+    network = LocalNetwork()
+    bus = network.bus("bench", "viewer")
+    for topic in NODES["viewer"].subscribes:
+        bus.subscribe(topic)
+    plant = network.bus("bench", "plant")
+
+    class ChainLog:
+        def __init__(self) -> None:
+            self.logged: list[int] = []
+
+        def on_message(self, topic, msg) -> None:
+            if topic == "frame":
+                self.logged.append(msg.tick0)
+                if len(self.logged) < 5:
+                    plant.publish("frame", _frame(msg.tick0 + 25, 25))
+
+        def begin_run(self, label) -> None:
+            """Not used by the viewer."""
+
+        def close(self) -> None:
+            """Nothing to finish."""
+
+    plant.publish("frame", _frame(0, 25))
+    stop = threading.Event()
+    stop.set()
+    log = ChainLog()
+    counters = viewer.run(bus, NULL_TRACER, stop, message_log=log)
+    assert log.logged == [0, 25, 50, 75, 100] and counters["frame_messages"] == 5
+
+
 def test_the_null_tracer_is_the_default_and_does_nothing():
     """It takes any message, keeps nothing and answers nothing, however often it is closed."""
     assert NULL_TRACER.on_message("frame", _frame(0, 25)) is None
