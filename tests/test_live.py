@@ -243,17 +243,22 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
 def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
     """`up --log`: the services wait for the bridge, so the log holds cycle 0's command and schedule (CPU1
     used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted); an
-    operator's set-point goes in where CPU1 applied it."""
+    operator's set-point goes in where CPU1 applied it; the law and estimator `up` was given are the log's."""
     from valvebench.replay import replay
 
+    from valvebench.message_log import read_info
+
     log = tmp_path / "live.mcap"
-    up = Up(tmp_path, "--mode", "lockstep", "--frame-ticks", "250", "--scenario", "paper-cl-1200", "--log", str(log))
+    up = Up(tmp_path, "--mode", "lockstep", "--frame-ticks", "250", "--scenario", "paper-cl-1200", "--log", str(log),
+            "--law", "paper-raw", "--estimator", "fast")  # not the scenario's: the log must say what ran
     try:
         up.wait_for_cycle(LOGGED_CYCLES // 3)
         assert "cpu1: applied" in up.cli("set", "lift", "7.0")  # a set-point in the log, where CPU1 applied it
         up.wait_for_cycle(LOGGED_CYCLES)
     finally:
         assert up.stop() == 0
+    scenario = read_info(log).scenario
+    assert (scenario.control.law, scenario.identification.estimator) == ("paper-raw", "fast")
     for service in ("cpu2", "cpu1"):
         result = replay(log, service)
         assert result.identical, result.markdown()

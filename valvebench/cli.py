@@ -597,7 +597,8 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     address = None
     if viewer:
         message_log = () if log_path is None else ("--log", str(log_path.resolve()), "--scenario", source,
-                                                   "--mode", mode)
+                                                   "--mode", mode, "--law", sc.control.law,
+                                                   "--estimator", sc.identification.estimator)
         address = _start_viewer_bridge(bench, bench_id, log_dir, web, rrd_path, rrd_full_rate, bind, web_port,
                                        grpc_port, message_log)
     bus = open_operator(bench_id, bench.endpoints)

@@ -345,6 +345,10 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
               help="The .rrd file keeps every 40 µs sample (about 3 MB per second, 11 GB an hour).")
 @click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, envvar="VALVEBENCH_LOG",
               help="Also write every message of the bench to this MCAP file, for `valvebench replay` (docs/replay.md).")
+@click.option("--law", default=None, help="With --log: CPU1's control law, where the bench runs another than the "
+                                         "scenario's (`up --law`), so that the log describes the run as it was.")
+@click.option("--estimator", default=None, help="With --log: CPU2's estimator, where the bench runs another than the "
+                                               "scenario's (`up --estimator`).")
 @click.option("--spawn", is_flag=True, help="Start the native Rerun viewer (needs a display; else the web viewer).")
 @click.option("--serve-web", is_flag=True, help="Serve Rerun's web viewer and print the address that shows the bench.")
 @click.option("--bind", default="127.0.0.1", show_default=True, envvar="VALVEBENCH_VIEWER_BIND",
@@ -359,21 +363,22 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
               help="History the web viewer's server keeps for a browser that connects later.")
 @click.option("--memory-limit", default=VIEWER_MEMORY_LIMIT, show_default=True,
               help="Memory limit of the native viewer (it drops its oldest data beyond it).")
-def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, rrd_full_rate, log_path, spawn,
-         serve_web, bind, web_port, grpc_port, batch_s, server_memory_limit, memory_limit, cpus=None, user=None,
+def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, rrd_full_rate, log_path, law,
+         estimator, spawn, serve_web, bind, web_port, grpc_port, batch_s, server_memory_limit, memory_limit, cpus=None, user=None,
          password=None, **core_options) -> None:
     """Viewer bridge: log every topic of the bench to Rerun.
 
     With no sink option it starts the native viewer when there is a display and
     serves the web viewer otherwise. A viewer that fails or is closed is reported;
     the bridge goes on (recording to --rrd, if given). --mode and --scenario
-    name the recording; with --log they (and --seed, --cycles) are written into the
-    message log as the run's description, for the replay.
+    name the recording; with --log they (and --seed, --cycles, --law,
+    --estimator) are written into the message log as the run's description, for
+    the replay.
     """
     setup_logging(log_level, SERVICE)
     pin_cpus(cpus)
-    message_log = NULL_TRACER if log_path is None else _open_message_log(log_path, bench_id, mode, scenario,
-                                                                         core_options)
+    message_log = NULL_TRACER if log_path is None else _open_message_log(
+        log_path, bench_id, mode, scenario, {**core_options, "law": law, "estimator": estimator})
     if spawn and not has_display():
         log.warning("no display: serving the web viewer instead of starting the native one")
         spawn, serve_web = False, True
@@ -420,7 +425,9 @@ def _open_message_log(path: str, bench_id: str, mode: str, scenario: str, core_o
     from valvebench.message_log import McapTracer
 
     try:
-        sc = load_scenario(scenario).with_overrides(seed=core_options.get("seed"), cycles=core_options.get("cycles"))
+        sc = load_scenario(scenario).with_overrides(seed=core_options.get("seed"), cycles=core_options.get("cycles"),
+                                                    law=core_options.get("law"),
+                                                    estimator=core_options.get("estimator"))
     except (ScenarioError, FileNotFoundError) as exc:
         log.error("--log: the scenario %s cannot be read (%s)", scenario, exc)
         sys.exit(2)
