@@ -42,7 +42,7 @@ class Up:
             [sys.executable, "-m", "valvebench.cli", "up", "--bench-id", self.bench_id, "--port-base", str(self.base),
              "--web-port", str(self.web_port), "--grpc-port", str(self.grpc_port), "--logs", str(tmp_path),
              "--scenario", "paper-steps-1200", *extra],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env or _headless_env())
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env or _headless_env(), start_new_session=True)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -253,10 +253,14 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
             "--law", "paper-raw", "--estimator", "fast")  # not the scenario's: the log must say what ran
     try:
         up.wait_for_cycle(LOGGED_CYCLES // 3)
+        bridge = next(p for p in children_of(up.process.pid) if "valvebench.viewer" in _command(p))
+        assert os.getpgid(bridge) != os.getpgid(up.process.pid)  # a Ctrl-C reaches it only through `up`, last
         assert "cpu1: applied" in up.cli("set", "lift", "7.0")  # a set-point in the log, where CPU1 applied it
         up.wait_for_cycle(LOGGED_CYCLES)
+        os.killpg(up.process.pid, signal.SIGINT)  # Ctrl-C at a terminal: the whole foreground group
+        assert up.process.wait(timeout=60) == 0
     finally:
-        assert up.stop() == 0
+        up.stop()
     scenario = read_info(log).scenario
     assert (scenario.control.law, scenario.identification.estimator) == ("paper-raw", "fast")
     for service in ("cpu2", "cpu1"):

@@ -293,9 +293,11 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
     for ep in bench.endpoints:
         args += ["--connect", ep]
     out = open(os.path.join(log_dir, "viewer.log"), "w") if log_dir else subprocess.DEVNULL
+    # a process group of its own: a Ctrl-C at the terminal signals the whole foreground group at once, and the
+    # bridge must outlive the services' last messages (`Bench.stop` stops it after them)
     bench.processes["viewer"] = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT,
                                                  env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                 preexec_fn=die_with_parent())
+                                                 preexec_fn=die_with_parent(), process_group=0)
 
 
 def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -> None:
