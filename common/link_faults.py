@@ -56,6 +56,8 @@ class LinkFaults:
         self._lock = threading.Lock()
         self.dropped = 0
         self.delayed = 0
+        self.lockstep = False
+        """A lockstep service waits for each message before it goes on: a drop would stop the bench."""
 
     def set(self, quantity: str, value: float) -> str:
         """Set a fault; returns what was applied. ValueError for bad names or values."""
@@ -63,6 +65,10 @@ class LinkFaults:
         if kind is None:
             raise ValueError(f"{quantity!r} is not a link fault")
         LINK_QUANTITIES[kind].check_si(value)
+        if kind == "link_drop" and value > 0.0 and self.lockstep:
+            raise ValueError(f"link_drop on {topic} is refused on a lockstep bench: each service waits for the "
+                             "message before it, so one dropped stops the bench (drops are for a realtime bench; "
+                             "link-delay and link-jitter apply here)")
         with self._lock:
             self._settings.setdefault(topic, {})[kind] = float(value)
         return f"{kind} = {LINK_QUANTITIES[kind].shown(value)} on {topic}"

@@ -275,6 +275,7 @@ class ServiceContext:
         except PluginError as exc:
             self.log.error("%s", exc)
             raise SystemExit(2) from None
+        self.bus.faults.lockstep = self.mode == "lockstep"
         self.bus.scheduling = {
             "cpus": sorted(os.sched_getaffinity(0)),
             "rt_priority": options["rt_priority"] if self.realtime_priority else None,

@@ -63,12 +63,12 @@ class Up:
             time.sleep(0.1)
         raise AssertionError(f"up never printed {prefix!r}: {self.lines[-5:]}")
 
-    def cli(self, *args: str) -> str:
-        """A `valvebench` command (status, set, inject) on this bench; its output (it must succeed)."""
+    def cli(self, *args: str, code: int = 0) -> str:
+        """A `valvebench` command (status, set, inject) on this bench; its output (it must exit ``code``)."""
         connect = [a for p in range(self.base, self.base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
         out = subprocess.run([sys.executable, "-m", "valvebench.cli", *args, "--bench-id", self.bench_id, *connect],
                              capture_output=True, text=True, timeout=60)
-        assert out.returncode == 0, out.stderr
+        assert out.returncode == code, out.stdout + out.stderr
         return out.stdout + out.stderr
 
     def status(self, as_json: bool = True):
@@ -256,6 +256,7 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
         bridge = next(p for p in children_of(up.process.pid) if "valvebench.viewer" in _command(p))
         assert os.getpgid(bridge) != os.getpgid(up.process.pid)  # a Ctrl-C reaches it only through `up`, last
         assert "cpu1: applied" in up.cli("set", "lift", "7.0")  # a set-point in the log, where CPU1 applied it
+        assert "refused on a lockstep bench" in up.cli("inject", "link-drop", "0.2", "--topic", "estimates", code=2)
         up.wait_for_cycle(LOGGED_CYCLES)
         os.killpg(up.process.pid, signal.SIGINT)  # Ctrl-C at a terminal: the whole foreground group
         assert up.process.wait(timeout=60) == 0
@@ -267,7 +268,7 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
         result = replay(log, service)
         assert result.identical, result.markdown()
         assert all(t.compared >= LOGGED_CYCLES for t in result.topics.values()), result.markdown()
-    assert result.inputs["injection"] == 1
+    assert result.inputs["injection"] == 2  # the set-point and the refused link fault
 
 
 def test_compose_asks_the_viewer_for_every_interface_and_publishes_its_ports_one_to_one():

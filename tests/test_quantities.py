@@ -79,6 +79,24 @@ def test_a_link_fault_travels_in_seconds_and_is_reported_in_ms() -> None:
     assert cpu2.faults.plan("estimates") == (False, 0.02)
 
 
+def test_a_lockstep_service_refuses_to_drop_messages_and_takes_delays() -> None:
+    """Each lockstep service waits for the message before it: one dropped estimate stopped a lockstep bench
+    for good (the plant waited at its horizon for a schedule that never came)."""
+    def ask(bus, quantity: str, value: float, clear: bool = False):
+        return answer_link_injection(bus, Injection(header=Header(seq=1, sender="operator"), quantity=quantity,
+                                                    value=value, clear=clear))
+
+    lockstep, realtime = LocalNetwork().bus("t", "cpu2"), LocalNetwork().bus("t", "cpu2")
+    lockstep.faults.lockstep = True
+    refused = ask(lockstep, "link_drop:estimates", 0.2)
+    assert not refused.accepted and "lockstep" in refused.detail and lockstep.faults.active() == {}
+    assert ask(lockstep, "link_drop:estimates", 0.0).accepted  # no drop at all is no risk
+    assert ask(lockstep, "link_drop:estimates", 0.0, clear=True).accepted
+    assert ask(lockstep, "link_delay_s:estimates", 0.002).accepted
+    assert lockstep.faults.active() == {"estimates": {"link_delay_s": 0.002}}
+    assert ask(realtime, "link_drop:estimates", 0.2).accepted
+
+
 def test_a_scenarios_disturbance_reaches_the_plant_in_si() -> None:
     """The file says kPa and mm; the plant holds Pa and m, the same numbers the file's unit times its scale."""
     scenario = parse_scenario("""
