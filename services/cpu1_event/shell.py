@@ -114,11 +114,12 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
             if ack is not None:
                 bus.publish("ack", ack)
         elif isinstance(msg, Injection) and msg.quantity in SETPOINT_QUANTITIES:
-            with handlers.lock:
+            with handlers.lock:  # the stamp too: estimates handled just after would move it on
                 accepted, detail = apply_setpoint(core, msg)
+                applied_ns = core.now_ns
                 stats.count("setpoints" if accepted else "setpoints_refused")
             log.info("set-point %s: %s", "applied" if accepted else "refused", detail)
-            bus.publish("ack", Ack(header=Header(t_ns=core.now_ns, sender="cpu1"), request_seq=msg.header.seq,
+            bus.publish("ack", Ack(header=Header(t_ns=applied_ns, sender="cpu1"), request_seq=msg.header.seq,
                                    request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
                                    detail=detail))
         if now >= next_stats:
