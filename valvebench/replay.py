@@ -358,8 +358,8 @@ def setpoint_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int,
     CPU1 stamps its answer (``ack``) with the simulated time of the last estimates it had acted
     on, so the set-point goes in just after those estimates. On a live bench the viewer bridge
     may hear a set-point before or after estimates CPU1 took in the other way round, so the
-    order of the log is not CPU1's. A set-point CPU1's answer to is not in the log goes in where
-    the log has it.
+    order of the log is not CPU1's. A set-point whose answer from CPU1 is not in the log goes in
+    where the log has it.
     """
     requests: dict[tuple[int, str, int], object] = {}
     answered: dict[tuple[int, str, int], int] = {}

@@ -364,8 +364,8 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
 @click.option("--memory-limit", default=VIEWER_MEMORY_LIMIT, show_default=True,
               help="Memory limit of the native viewer (it drops its oldest data beyond it).")
 def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_path, rrd_full_rate, log_path, law,
-         estimator, spawn, serve_web, bind, web_port, grpc_port, batch_s, server_memory_limit, memory_limit, cpus=None, user=None,
-         password=None, **core_options) -> None:
+         estimator, spawn, serve_web, bind, web_port, grpc_port, batch_s, server_memory_limit, memory_limit,
+         cpus=None, user=None, password=None, **core_options) -> None:
     """Viewer bridge: log every topic of the bench to Rerun.
 
     With no sink option it starts the native viewer when there is a display and
