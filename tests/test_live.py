@@ -242,8 +242,9 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
 
 def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
     """`up --log`: the services wait for the bridge, so the log holds cycle 0's command and schedule (CPU1
-    used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted); an
-    operator's set-point goes in where CPU1 applied it; the law and estimator `up` was given are the log's."""
+    used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted); the
+    law and estimator `up` was given are the log's. (Set-points in a log: `test_replay.py`; a live one is not
+    here, as the bridge may not hear an operator's first request: docs/replay.md.)"""
     from valvebench.replay import replay
 
     from valvebench.message_log import read_info
@@ -255,7 +256,6 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
         up.wait_for_cycle(LOGGED_CYCLES // 3)
         bridge = next(p for p in children_of(up.process.pid) if "valvebench.viewer" in _command(p))
         assert os.getpgid(bridge) != os.getpgid(up.process.pid)  # a Ctrl-C reaches it only through `up`, last
-        assert "cpu1: applied" in up.cli("set", "lift", "7.0")  # a set-point in the log, where CPU1 applied it
         assert "refused on a lockstep bench" in up.cli("inject", "link-drop", "0.2", "--topic", "estimates", code=2)
         up.wait_for_cycle(LOGGED_CYCLES)
         os.killpg(up.process.pid, signal.SIGINT)  # Ctrl-C at a terminal: the whole foreground group
@@ -268,7 +268,6 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
         result = replay(log, service)
         assert result.identical, result.markdown()
         assert all(t.compared >= LOGGED_CYCLES for t in result.topics.values()), result.markdown()
-    assert result.inputs["injection"] == 2  # the set-point and the refused link fault
 
 
 def test_compose_asks_the_viewer_for_every_interface_and_publishes_its_ports_one_to_one():
