@@ -42,7 +42,7 @@ class Up:
             [sys.executable, "-m", "valvebench.cli", "up", "--bench-id", self.bench_id, "--port-base", str(self.base),
              "--web-port", str(self.web_port), "--grpc-port", str(self.grpc_port), "--logs", str(tmp_path),
              "--scenario", "paper-steps-1200", *extra],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env or _headless_env(), start_new_session=True)
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env or _headless_env(), process_group=0)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
