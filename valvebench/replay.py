@@ -343,10 +343,15 @@ def command_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int, 
             commands.setdefault((g, msg.cycle), msg)
         else:
             ticks.setdefault((g, msg.cycle), msg.header.t_ns // TICK_NS)
+    return _by_group(((g, tick, cycle, commands[(g, cycle)]) for (g, cycle), tick in ticks.items()
+                      if (g, cycle) in commands))
+
+
+def _by_group(items) -> dict[int, list[tuple[int, int, object]]]:
+    """(group, when, order, message) → per group, (when, order, message) sorted by when, then order."""
     releases: dict[int, list[tuple[int, int, object]]] = {}
-    for (g, cycle), tick in ticks.items():
-        if (g, cycle) in commands:
-            releases.setdefault(g, []).append((tick, cycle, commands[(g, cycle)]))
+    for g, when, order, msg in items:
+        releases.setdefault(g, []).append((when, order, msg))
     for group in releases.values():
         group.sort(key=lambda item: item[:2])
     return releases
@@ -368,13 +373,8 @@ def setpoint_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int,
             requests.setdefault((g, msg.header.sender, msg.header.seq), msg)
         elif topic == "ack" and msg.header.sender == "cpu1":
             answered.setdefault((g, msg.request_sender, msg.request_seq), msg.header.t_ns)
-    releases: dict[int, list[tuple[int, int, object]]] = {}
-    for n, (key, msg) in enumerate(requests.items()):
-        if key in answered:
-            releases.setdefault(key[0], []).append((answered[key], n, msg))
-    for group in releases.values():
-        group.sort(key=lambda item: item[:2])
-    return releases
+    return _by_group((key[0], answered[key], n, msg) for n, (key, msg) in enumerate(requests.items())
+                     if key in answered)
 
 
 def replay(path: str | os.PathLike[str], service: str, settings: Sequence[str] = (),
