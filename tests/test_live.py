@@ -76,9 +76,10 @@ class Up:
         return json.loads(out) if as_json else out
 
     def wait_for_cycle(self, cycle: int, timeout_s: float = UP_START_S) -> None:
-        """Until a status line of `up` reports ``cycle`` or later."""
+        """Until a status line of `up` reports ``cycle`` or later (``cycle –`` until the first event)."""
         deadline = time.monotonic() + timeout_s
-        while not any(line.startswith("cycle ") and int(line.split()[1]) >= cycle for line in self.lines):
+        while not any(line.startswith("cycle ") and line.split()[1].isdigit() and int(line.split()[1]) >= cycle
+                      for line in self.lines):
             assert time.monotonic() < deadline and self.process.poll() is None, self.lines[-5:]
             time.sleep(0.2)
 
@@ -156,6 +157,7 @@ def test_up_prints_the_address_that_shows_the_live_bench_and_status_shows_it(tmp
     up = Up(tmp_path)
     try:
         line = up.wait_for("Rerun web viewer: ")
+        up.wait_for_cycle(1)  # the address comes as the viewer starts; the services may still be starting
         address = line.split(": ", 1)[1].split(" ")[0]
         parts = urlsplit(address)
         assert (parts.hostname, parts.port) == ("127.0.0.1", up.web_port), address
@@ -208,6 +210,7 @@ def test_a_viewer_that_dies_leaves_the_bench_running(tmp_path):
     up = Up(tmp_path)
     try:
         up.wait_for("Rerun web viewer: ")
+        up.wait_for_cycle(1)  # status says a service still starting is not running
         bridge = next(p for p in children_of(up.process.pid) if "valvebench.viewer" in _command(p))
         rerun = next(p for p in children_of(bridge) if Path(_command(p)[0]).name == "rerun")
         before = up.cycle()
@@ -233,6 +236,7 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
         up.wait_for("Rerun viewer: the native viewer opens in a window")
         line = up.wait_for("Rerun viewer ")
         assert "the bench runs on" in line and ("failed" in line or "exited" in line), line
+        up.wait_for_cycle(1)
         first = up.cycle()
         assert up.cycle() > first
         assert {"plant", "cpu2", "cpu1", "viewer"} <= set(up.status()["alive"])
