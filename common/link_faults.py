@@ -172,8 +172,7 @@ def answer_link_injection(bus, msg, t_ns: int = 0):
         parsed, error = None, str(exc)
         if bus.service != "plant":  # one service answers a malformed link fault
             return None
-        return Ack(header=Header(t_ns=t_ns, sender=bus.service), request_seq=msg.header.seq,
-                   request_sender=msg.header.sender, quantity=msg.quantity, accepted=False, detail=error)
+        return Ack.answering(msg, Header(t_ns=t_ns, sender=bus.service), False, error)
     if parsed is None or topics.TOPICS[parsed[1]].publisher != bus.service:
         return None
     try:
@@ -183,5 +182,4 @@ def answer_link_injection(bus, msg, t_ns: int = 0):
         accepted = True
     except ValueError as exc:
         detail, accepted = str(exc), False
-    return Ack(header=Header(t_ns=t_ns, sender=bus.service), request_seq=msg.header.seq,
-               request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted, detail=detail)
+    return Ack.answering(msg, Header(t_ns=t_ns, sender=bus.service), accepted, detail)

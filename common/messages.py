@@ -268,7 +268,7 @@ class Ack:
     """Plant or CPU1 → operator, viewer: what became of one injection or set-point."""
 
     SCHEMA: ClassVar[str] = "ack"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: Header
     request_seq: int = wire(lo=0)
     """``header.seq`` of the injection this answers."""
@@ -277,6 +277,23 @@ class Ack:
     accepted: bool = wire()
     detail: str = wire(length=(0, 1024))
     """What was applied and from when, or why it was refused."""
+    request_value: float = wire()
+    """The request's ``value``; with the two below the answer carries the request whole, so a
+    message log that missed the request still has it (version 1 did not)."""
+    request_ramp_s: float = wire("s", lo=0.0)
+    request_clear: bool = wire()
+
+    @classmethod
+    def answering(cls, request: Injection, header: Header, accepted: bool, detail: str) -> Ack:
+        """The answer to ``request``, sent with ``header``."""
+        return cls(header=header, request_seq=request.header.seq, request_sender=request.header.sender,
+                   quantity=request.quantity, accepted=accepted, detail=detail, request_value=request.value,
+                   request_ramp_s=request.ramp_s, request_clear=request.clear)
+
+    def request(self) -> Injection:
+        """The request this answers, rebuilt from what it carries."""
+        return Injection(header=Header(seq=self.request_seq, sender=self.request_sender), quantity=self.quantity,
+                         value=self.request_value, ramp_s=self.request_ramp_s, clear=self.request_clear)
 
 
 MESSAGE_TYPES: tuple[type, ...] = (Frame, SolenoidSchedule, EventEstimates, EventCommand, GroundTruth, Injection, Ack)

@@ -119,6 +119,7 @@ acks = scalar_messages(
     request_sender=st.text(max_size=64),
     quantity=st.text(min_size=1, max_size=64),
     detail=st.text(max_size=200),
+    request_ramp_s=st.floats(min_value=0.0, allow_infinity=False),
 )
 
 MESSAGES = {

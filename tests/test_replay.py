@@ -16,7 +16,7 @@ from common.codec import decode, encode
 from common.scenario import parse_scenario
 from common.topics import NODES, TOPICS
 from services.cpu2_fast import mras
-from valvebench.message_log import GROUP_TOPIC, RUN_METADATA, LogError, read_info, read_log
+from valvebench.message_log import GROUP_TOPIC, LOG_FORMAT_VERSION, RUN_METADATA, LogError, read_info, read_log
 from valvebench.replay import replay
 from valvebench.rerun_adapter import NULL_TRACER
 from valvebench.runner import run_inproc
@@ -226,7 +226,7 @@ def test_read_info_refuses_a_log_whose_scenario_is_damaged(tmp_path) -> None:
     with open(path, "wb") as stream:
         writer = Writer(stream)
         writer.start()
-        writer.add_metadata(RUN_METADATA, {"format": "valvebench-log", "format_version": "1", "scenario": "{}"})
+        writer.add_metadata(RUN_METADATA, {"format": "valvebench-log", "format_version": str(LOG_FORMAT_VERSION), "scenario": "{}"})
         writer.finish()
     with pytest.raises(LogError, match="scenario cannot be read"):
         read_info(path)
@@ -359,11 +359,13 @@ def test_a_log_whose_first_output_is_the_services_first_does_not_say_it_began_la
     assert result.topics["command"].late_start == {} and "the log began" not in result.markdown()
 
 
-@pytest.mark.parametrize("answered", [True, False])
-def test_cpu1_takes_a_set_point_where_its_answer_says_it_was_applied(logged, tmp_path, answered) -> None:
+@pytest.mark.parametrize("heard, answered", [(True, True), (True, False), (False, True)],
+                         ids=["heard-and-answered", "unanswered", "answer-only"])
+def test_cpu1_takes_a_set_point_where_its_answer_says_it_was_applied(logged, tmp_path, heard, answered) -> None:
     """A live bridge may hear a set-point after estimates CPU1 had not yet taken in when it applied it: the
     replay goes by CPU1's answer, stamped with the time of the last estimates it had acted on, not by the order
-    of the log. The operator numbers its requests by the clock, beyond MCAP's 32-bit sequence: the log keeps
+    of the log. It may not hear the set-point at all (the operator's route to it was not there yet): the answer
+    carries it. The operator numbers its requests by the clock, beyond MCAP's 32-bit sequence: the log keeps
     them whole, and so does every message after them."""
     import time as time_mod
 
@@ -391,12 +393,14 @@ def test_cpu1_takes_a_set_point_where_its_answer_says_it_was_applied(logged, tmp
                     assert apply_setpoint(cpu1, setpoint)[0]
                     applied_at_ns = cpu1.now_ns
                 if msg.cycle == 72:  # the bridge heard it two events late
-                    writer.on_message("injection", setpoint)
+                    if heard:
+                        writer.on_message("injection", setpoint)
                     if answered:
-                        writer.on_message("ack", Ack(header=Header(t_ns=applied_at_ns, sender="cpu1"),
-                                                     request_seq=seq, request_sender="operator",
-                                                     quantity="lift_m", accepted=True, detail="applied"))
-    assert [m.header.seq for _, _, m in read_log(late, ("injection",))] == [seq]
+                        writer.on_message("ack", Ack.answering(setpoint, Header(t_ns=applied_at_ns, sender="cpu1"),
+                                                               True, "applied"))
+    assert [m.header.seq for _, _, m in read_log(late, ("injection",))] == ([seq] if heard else [])
+    if answered:
+        assert [m.request() for _, _, m in read_log(late, ("ack",))] == [setpoint]
     assert sum(1 for _, topic, _ in read_log(late, ("truth",))) == CYCLES
     result = replay(late, "cpu1")
     assert result.inputs["injection"] == 1

@@ -609,7 +609,7 @@ def test_a_lockstep_run_that_never_moves_fails_though_other_messages_keep_coming
     import threading
 
     from common.bus import LocalNetwork
-    from common.messages import Ack, Header
+    from common.messages import Ack, Header, Injection
     from valvebench import zenoh_run
     from valvebench.runner import CycleLog
 
@@ -627,8 +627,8 @@ def test_a_lockstep_run_that_never_moves_fails_though_other_messages_keep_coming
         while not stop.is_set():
             sent[0] += 1
             seq = sent[0]
-            chatter.publish("ack", Ack(header=Header(seq=seq, sender="plant"), request_seq=seq,
-                                       request_sender="operator", quantity="oil_temp_c", accepted=True, detail=""))
+            request = Injection(header=Header(seq=seq, sender="operator"), quantity="oil_temp_c", value=60.0)
+            chatter.publish("ack", Ack.answering(request, Header(seq=seq, sender="plant"), True, ""))
             time.sleep(0.02)
 
     worker = threading.Thread(target=chatter_on)

@@ -220,8 +220,7 @@ def test_a_repeated_request_is_delivered_once_and_a_lost_answer_is_given_again()
     viewer.subscribe("injection")
     request = Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c", value=60.0)
     operator.publish("injection", request)
-    plant.publish("ack", Ack(header=Header(sender="plant"), request_seq=7, request_sender="operator",
-                             quantity="oil_temp_c", accepted=True, detail="applied"))
+    plant.publish("ack", Ack.answering(request, Header(sender="plant"), True, "applied"))
     operator.subscribe("ack")
     viewer.subscribe("ack")
     for _ in range(3):

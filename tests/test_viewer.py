@@ -500,11 +500,10 @@ def test_the_viewer_logs_hand_made_messages_and_survives_garbage(tmp_path):
     plant.publish("command", EventCommand(header=Header(seq=1, sender="cpu1"), cycle=0, sol1_on_deg=10.0,
                                           lag_s=5e-3, sol1_off_deg=200.0, closed_loop=False, ref_lift_m=9e-3,
                                           lift_error_m=0.0, lag_ff_s=5e-3, lag_p_s=0.0, lag_i_s=0.0))
-    plant.publish("injection", Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c",
-                                         value=90.0, ramp_s=30.0))
-    plant.publish("ack", Ack(header=Header(seq=1, t_ns=TICK_NS, sender="plant"), request_seq=7,
-                             request_sender="operator", quantity="oil_temp_c", accepted=True,
-                             detail="ramp to 90 °C over 30 s from tick 1"))
+    ramp = Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c", value=90.0, ramp_s=30.0)
+    plant.publish("injection", ramp)
+    plant.publish("ack", Ack.answering(ramp, Header(seq=1, t_ns=TICK_NS, sender="plant"), True,
+                                       "ramp to 90 °C over 30 s from tick 1"))
     plant.publish_map("stats", {"service": "cpu2", "counters": {"frames": 2, "bad": "x"},
                                 "values": {"zeta_open_hat": 1.1, "converged": False, "note": "text"},
                                 "latency": {"frame_exec": {"n": 2, "p50_ms": 0.1, "p99_ms": 0.2, "max_ms": 0.3},
@@ -800,17 +799,16 @@ def test_the_operator_log_shows_an_ack_after_the_injection_it_answers(tmp_path):
     with RerunTracer("log", path) as tracer:
         tracer.on_message("frame", _frame(0, 25_000))  # one simulated second
         # the plant's ack can overtake the operator's injection on the way to the bridge
-        tracer.on_message("ack", Ack(header=Header(seq=1, t_ns=12_500 * TICK_NS, sender="plant"), request_seq=7,
-                                     request_sender="operator", quantity="oil_temp_c", accepted=True,
-                                     detail="ramp to 90 °C over 30 s"))
+        ramp = Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c", value=90.0, ramp_s=30.0)
+        tracer.on_message("ack", Ack.answering(ramp, Header(seq=1, t_ns=12_500 * TICK_NS, sender="plant"), True,
+                                               "ramp to 90 °C over 30 s"))
         tracer.on_message("frame", _frame(25_000, 25_000))
-        tracer.on_message("injection", Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c",
-                                                 value=90.0, ramp_s=30.0))
+        tracer.on_message("injection", ramp)
         # CPU1 acks a set-point without a simulated time of its own
-        tracer.on_message("injection", Injection(header=Header(seq=8, sender="operator"), quantity="lift_m",
-                                                 value=7e-3))
-        tracer.on_message("ack", Ack(header=Header(seq=2, sender="cpu1"), request_seq=8, request_sender="operator",
-                                     quantity="lift_m", accepted=True, detail="lift 7 mm from cycle 21"))
+        setpoint = Injection(header=Header(seq=8, sender="operator"), quantity="lift_m", value=7e-3)
+        tracer.on_message("injection", setpoint)
+        tracer.on_message("ack", Ack.answering(setpoint, Header(seq=2, sender="cpu1"), True,
+                                               "lift 7 mm from cycle 21"))
     rec = _Recording(path)
     rows = []
     for entity in ("operator/injection", "operator/ack"):

@@ -38,8 +38,8 @@ from common.topics import TOPICS
 
 LOG_FORMAT = "valvebench-log"
 """``format`` of the ``valvebench.run`` metadata: what tells a valvebench log from any MCAP file."""
-LOG_FORMAT_VERSION = 1
-"""Raised when the layout of a log changes meaning (the messages have their own versions)."""
+LOG_FORMAT_VERSION = 2
+"""Raised when the layout of a log changes meaning, or a message's version does (2: `ack` carries its request)."""
 RUN_METADATA = "valvebench.run"
 """Name of the metadata record that describes the run."""
 GROUP_TOPIC = "valvebench/group"

@@ -364,7 +364,8 @@ def setpoint_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int,
     on, so the set-point goes in just after those estimates. On a live bench the viewer bridge
     may hear a set-point before or after estimates CPU1 took in the other way round, so the
     order of the log is not CPU1's. A set-point whose answer from CPU1 is not in the log goes in
-    where the log has it.
+    where the log has it; one the bridge never heard (the operator's first copy can go out
+    before the bridge's route to it is there) is rebuilt from the answer, which carries it.
     """
     requests: dict[tuple[int, str, int], object] = {}
     answered: dict[tuple[int, str, int], int] = {}
@@ -372,7 +373,9 @@ def setpoint_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int,
         if topic == "injection" and msg.quantity in SETPOINT_QUANTITIES:
             requests.setdefault((g, msg.header.sender, msg.header.seq), msg)
         elif topic == "ack" and msg.header.sender == "cpu1":
-            answered.setdefault((g, msg.request_sender, msg.request_seq), msg.header.t_ns)
+            key = (g, msg.request_sender, msg.request_seq)
+            answered.setdefault(key, msg.header.t_ns)
+            requests.setdefault(key, msg.request())
     return _by_group((key[0], answered[key], n, msg) for n, (key, msg) in enumerate(requests.items())
                      if key in answered)
 

@@ -119,9 +119,7 @@ def run(bus, clock: MonotonicClock, core: Cpu1Core, stop: threading.Event, stats
                 applied_ns = core.now_ns
                 stats.count("setpoints" if accepted else "setpoints_refused")
             log.info("set-point %s: %s", "applied" if accepted else "refused", detail)
-            bus.publish("ack", Ack(header=Header(t_ns=applied_ns, sender="cpu1"), request_seq=msg.header.seq,
-                                   request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
-                                   detail=detail))
+            bus.publish("ack", Ack.answering(msg, Header(t_ns=applied_ns, sender="cpu1"), accepted, detail))
         if now >= next_stats:
             next_stats = now + int(stats_period_s * 1e9)
             with handlers.lock:

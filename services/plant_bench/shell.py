@@ -100,9 +100,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                 detail, accepted = str(exc), False
                 stats.count("injections_refused")
             log.info("injection %s: %s", "applied" if accepted else "refused", detail)
-            bus.publish("ack", Ack(header=Header(t_ns=core.tick * TICK_NS, sender="plant"), request_seq=msg.header.seq,
-                                   request_sender=msg.header.sender, quantity=msg.quantity, accepted=accepted,
-                                   detail=detail))
+            bus.publish("ack", Ack.answering(msg, Header(t_ns=core.tick * TICK_NS, sender="plant"), accepted, detail))
 
     def drain(block_s: float = 0.0) -> bool:
         got = False
