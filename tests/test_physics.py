@@ -388,6 +388,48 @@ def test_oil_temperature_injection_takes_effect_at_the_next_cycle_start():
     assert t1.lift_m > sweep_point(1200, 40.0, 4.0e-3)["lift_mm"] * 1e-3 + 0.5e-3
 
 
+def _at_cycle_start(plant: PlantCore, cycle: int) -> None:
+    """Step ``plant`` (1200 r/min: 2500 ticks a cycle) just past the start of ``cycle``."""
+    plant.step(2500 * cycle + 1 - plant.tick)
+    assert plant.cycle == cycle
+
+
+def test_a_live_injection_holds_its_quantity_against_the_script_until_it_is_cleared():
+    """The scenario ramps the oil from 40 to 90 °C over 1 s, then steps it to 30 °C at cycle 12. A live
+    injection holds the oil where it says while the script goes on; cleared, the oil goes back to the script:
+    mid-ramp, along a ramp that meets the script's where the script's ends; a script change that comes while
+    it holds waits for the clear, then applies at once."""
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_injection(_injection("oil_temp_c", 90.0, ramp_s=1.0), at_s=0.0, scripted=True)
+    plant.apply_injection(_injection("oil_temp_c", 30.0), at_cycle=12, scripted=True)
+    live = {3: _injection("oil_temp_c", 60.0), 7: _injection("oil_temp_c", 0.0), 10: _injection("oil_temp_c", 50.0),
+            14: _injection("oil_temp_c", 0.0)}  # sent during the cycle before, applied at this one's start
+    live[7].clear = live[14].clear = True
+    seen = []
+    for cycle in range(2, 16):
+        if cycle in live:
+            plant.apply_injection(live[cycle])
+        _at_cycle_start(plant, cycle)
+        seen.append(plant.values["oil_temp_c"])
+    assert seen == pytest.approx([50.0, 60.0, 60.0, 60.0, 60.0, 60.0, 70.0, 80.0, 50.0, 50.0, 50.0, 50.0, 30.0, 30.0])
+
+
+def test_a_live_engine_speed_holds_against_the_speed_profile_until_it_is_cleared():
+    """A [[speed]] profile (1200 → 2400 r/min over 1 s, then 1800 r/min at 2 s): a live 1500 r/min holds
+    past the profile's next point; cleared, the engine runs at the profile's speed of the moment."""
+    plant = PlantCore(PlantConfig(noise=False))
+    plant.apply_injection(_injection("rpm", 2400.0, ramp_s=1.0), at_s=0.0, scripted=True)
+    plant.apply_injection(_injection("rpm", 1800.0), at_s=2.0, scripted=True)
+    plant.step(5000)  # 0.2 s: on the ramp
+    assert 1200.0 < plant.rpm < 2400.0
+    plant.apply_injection(_injection("rpm", 1500.0))
+    plant.step(50_000)  # to 2.2 s: past the profile's 1800 r/min point
+    assert plant.rpm == 1500.0
+    plant.apply_injection(Injection(header=Header(sender="operator"), quantity="rpm", value=0.0, clear=True))
+    plant.step(5000)  # a cycle start comes within 0.1 s at 1500 r/min
+    assert plant.rpm == 1800.0
+
+
 def test_truth_of_a_late_published_event_carries_its_own_conditions():
     plant = PlantCore(PlantConfig(noise=False))
     # cycle 0: a 2 ms lag never opens the valve; cycle 1: a normal event

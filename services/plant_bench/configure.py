@@ -17,6 +17,7 @@ def plant_from_scenario(scenario: Scenario, seed: int) -> PlantCore:
                                   actuator=actuator))
     for d in (*scenario.disturbances, *speed_profile_disturbances(scenario)):
         quantity = BY_FILE_KEY[d.quantity]  # the file's name and unit → the wire's, SI
-        plant.apply_injection(Injection(header=Header(sender="scenario"), quantity=quantity.name,
-                                        value=quantity.to_si(d.value), ramp_s=d.ramp_s), at_cycle=d.at_cycle, at_s=d.at_s)
+        change = Injection(header=Header(sender="scenario"), quantity=quantity.name, value=quantity.to_si(d.value),
+                           ramp_s=d.ramp_s)
+        plant.apply_injection(change, at_cycle=d.at_cycle, at_s=d.at_s, scripted=True)
     return plant

@@ -158,7 +158,12 @@ class PlantCore:
         self._seq = {"frame": 0, "truth": 0}
         self.values = self._defaults()
         self._ramps: dict[str, _Ramp] = {}
-        self._pending: list[tuple[float | None, int | None, Injection]] = []
+        self._pending: list[tuple[float | None, int | None, Injection, bool]] = []
+        """Injections waiting for their time: (at_s, at_cycle, message, from the scenario's script)."""
+        self._script: dict[str, _Ramp] = {}
+        """What the scenario's script has each quantity doing since its last change, applied or not."""
+        self._live: set[str] = set()
+        """Quantities a live injection holds until it is cleared: the script's changes to them wait."""
         self._cycle_values = dict(self.values)
         self._started = False
         self._idle_prm = physics.param_vector(at_temperature(cfg.actuator, cfg.oil_temp_c).params)
@@ -207,12 +212,17 @@ class PlantCore:
         stop = min(ends) if ends else self.tick + limit
         return max(min(stop - self.tick, limit), 0)
 
-    def apply_injection(self, msg: Injection, at_cycle: int | None = None, at_s: float | None = None) -> str:
+    def apply_injection(self, msg: Injection, at_cycle: int | None = None, at_s: float | None = None,
+                        scripted: bool = False) -> str:
         """Set, ramp or clear a plant quantity; returns a one-line acknowledgement.
 
         Raises ``ValueError`` for an unknown quantity or a value out of bounds
         (nothing changes then). The change takes effect at the next cycle start
-        at or after ``at_cycle``/``at_s`` (default: the next cycle start).
+        at or after ``at_cycle``/``at_s`` (default: the next cycle start). A live
+        injection (not ``scripted``, from the scenario) holds its quantity until it
+        is cleared: the script's changes to it wait. Cleared, the quantity goes back
+        to the script: at once to the script's value, or, if the script is ramping
+        it, along a ramp that meets the script's where the script's ends.
         """
         quantity = QUANTITIES.get(msg.quantity)
         if quantity is None:
@@ -221,7 +231,7 @@ class PlantCore:
             quantity.check_si(msg.value)
         if not (msg.ramp_s >= 0.0 and math.isfinite(msg.ramp_s)):
             raise ValueError(f"ramp_s = {msg.ramp_s} must be finite and >= 0")
-        self._pending.append((at_s, at_cycle, msg))
+        self._pending.append((at_s, at_cycle, msg, scripted))
         what = ("clear" if msg.clear else quantity.shown(msg.value)
                 + (f" over {msg.ramp_s:g} s" if msg.ramp_s > 0 else ""))
         return f"{msg.quantity} -> {what} from the next cycle start after t={self.tick * TICK_S:.3f} s"
@@ -263,7 +273,7 @@ class PlantCore:
             out["rpm"] = {"value": rpm, "target": self._speed_target, "state": "ramping"}
         elif rpm != self.config.rpm:
             out["rpm"] = {"value": rpm, "state": "applied"}
-        for _, _, msg in self._pending:
+        for _, _, msg, _ in self._pending:
             out[msg.quantity] = {"target": msg.value, "state": "clear pending" if msg.clear else "pending"}
         return out
 
@@ -365,7 +375,7 @@ class PlantCore:
 
     def _next_speed_change_tick(self) -> int | None:
         """The tick of the next engine-speed change that is timed in seconds (``at_s``)."""
-        ticks = [_tick_at_or_after(at_s) for at_s, at_cycle, msg in self._pending
+        ticks = [_tick_at_or_after(at_s) for at_s, at_cycle, msg, _ in self._pending
                  if msg.quantity == "rpm" and at_s is not None and at_cycle is None]
         return max(min(ticks), self.tick) if ticks else None
 
@@ -436,17 +446,34 @@ class PlantCore:
     def _apply_pending(self, due) -> None:
         """Start the pending injections ``due(at_s, at_cycle, msg)`` selects."""
         t_s = self.tick * TICK_S
-        still: list[tuple[float | None, int | None, Injection]] = []
-        for at_s, at_cycle, msg in self._pending:
+        still: list[tuple[float | None, int | None, Injection, bool]] = []
+        for entry in self._pending:
+            at_s, at_cycle, msg, scripted = entry
             if not due(at_s, at_cycle, msg):
-                still.append((at_s, at_cycle, msg))
-            elif msg.quantity == "rpm":
-                self._change_speed(self.config.rpm if msg.clear else msg.value, 0.0 if msg.clear else msg.ramp_s)
+                still.append(entry)
+                continue
+            name = msg.quantity
+            default = self.config.rpm if name == "rpm" else self._defaults()[name]
+            target, ramp_s = (default, 0.0) if msg.clear else (msg.value, msg.ramp_s)
+            if scripted:
+                before = self._script[name].value(t_s) if name in self._script else default
+                self._script[name] = _Ramp(t_s, before, target, ramp_s)
+                if name in self._live:
+                    continue  # held by a live injection: the script's change waits
             elif msg.clear:
-                self._ramps.pop(msg.quantity, None)
-                self.values[msg.quantity] = self._defaults()[msg.quantity]
+                self._live.discard(name)
+                if name in self._script:  # back to the script: its value, or where its ramp ends
+                    script = self._script[name]
+                    target, ramp_s = script.end_value, max(script.start_s + script.duration_s - t_s, 0.0)
             else:
-                self._ramps[msg.quantity] = _Ramp(t_s, self.values[msg.quantity], msg.value, msg.ramp_s)
+                self._live.add(name)
+            if name == "rpm":
+                self._change_speed(target, ramp_s)
+            elif ramp_s > 0.0:
+                self._ramps[name] = _Ramp(t_s, self.values[name], target, ramp_s)
+            else:
+                self._ramps.pop(name, None)
+                self.values[name] = target
         self._pending = still
 
     def _change_speed(self, rpm: float, ramp_s: float) -> None:
