@@ -396,9 +396,9 @@ def _at_cycle_start(plant: PlantCore, cycle: int) -> None:
 
 def test_a_live_injection_holds_its_quantity_against_the_script_until_it_is_cleared():
     """The scenario ramps the oil from 40 to 90 °C over 1 s, then steps it to 30 °C at cycle 12. A live
-    injection holds the oil where it says while the script goes on; cleared, the oil goes back to the script:
-    mid-ramp, along a ramp that meets the script's where the script's ends; a script change that comes while
-    it holds waits for the clear, then applies at once."""
+    injection holds the oil where it says while the script goes on; cleared, the oil goes back to the script's
+    value of the moment, mid-ramp on along the ramp; a script change that comes while it holds waits for the
+    clear."""
     plant = PlantCore(PlantConfig(noise=False))
     plant.apply_injection(_injection("oil_temp_c", 90.0, ramp_s=1.0), at_s=0.0, scripted=True)
     plant.apply_injection(_injection("oil_temp_c", 30.0), at_cycle=12, scripted=True)
@@ -411,23 +411,27 @@ def test_a_live_injection_holds_its_quantity_against_the_script_until_it_is_clea
             plant.apply_injection(live[cycle])
         _at_cycle_start(plant, cycle)
         seen.append(plant.values["oil_temp_c"])
-    assert seen == pytest.approx([50.0, 60.0, 60.0, 60.0, 60.0, 60.0, 70.0, 80.0, 50.0, 50.0, 50.0, 50.0, 30.0, 30.0])
+        assert ("held" in plant.active_injections().get("oil_temp_c", {})) == (3 <= cycle < 7 or 10 <= cycle < 14)
+    assert seen == pytest.approx([50.0, 60.0, 60.0, 60.0, 60.0, 75.0, 80.0, 85.0, 50.0, 50.0, 50.0, 50.0, 30.0, 30.0])
 
 
 def test_a_live_engine_speed_holds_against_the_speed_profile_until_it_is_cleared():
-    """A [[speed]] profile (1200 → 2400 r/min over 1 s, then 1800 r/min at 2 s): a live 1500 r/min holds
-    past the profile's next point; cleared, the engine runs at the profile's speed of the moment."""
+    """A [[speed]] profile (1200 → 2400 r/min over the first second; from 2 s to 3000 r/min over 2 s): a live
+    1500 r/min holds past the profile's next point; cleared, the engine runs at the profile's speed of the
+    moment and on along its ramp."""
     plant = PlantCore(PlantConfig(noise=False))
     plant.apply_injection(_injection("rpm", 2400.0, ramp_s=1.0), at_s=0.0, scripted=True)
-    plant.apply_injection(_injection("rpm", 1800.0), at_s=2.0, scripted=True)
+    plant.apply_injection(_injection("rpm", 3000.0, ramp_s=2.0), at_s=2.0, scripted=True)
     plant.step(5000)  # 0.2 s: on the ramp
     assert 1200.0 < plant.rpm < 2400.0
     plant.apply_injection(_injection("rpm", 1500.0))
-    plant.step(50_000)  # to 2.2 s: past the profile's 1800 r/min point
-    assert plant.rpm == 1500.0
+    plant.step(60_000 - plant.tick)  # to 2.4 s: past the profile's second point
+    assert plant.rpm == 1500.0 and "held" in plant.active_injections()["rpm"]
     plant.apply_injection(Injection(header=Header(sender="operator"), quantity="rpm", value=0.0, clear=True))
-    plant.step(5000)  # a cycle start comes within 0.1 s at 1500 r/min
-    assert plant.rpm == 1800.0
+    plant.step(75_000 - plant.tick)  # 3.0 s (a cycle start comes within 0.08 s at 1500 r/min)
+    assert plant.rpm == pytest.approx(2700.0, abs=0.5)
+    plant.step(105_000 - plant.tick)  # 4.2 s
+    assert plant.rpm == 3000.0 and "held" not in plant.active_injections().get("rpm", {})
 
 
 def test_truth_of_a_late_published_event_carries_its_own_conditions():

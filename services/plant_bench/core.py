@@ -220,9 +220,9 @@ class PlantCore:
         (nothing changes then). The change takes effect at the next cycle start
         at or after ``at_cycle``/``at_s`` (default: the next cycle start). A live
         injection (not ``scripted``, from the scenario) holds its quantity until it
-        is cleared: the script's changes to it wait. Cleared, the quantity goes back
-        to the script: at once to the script's value, or, if the script is ramping
-        it, along a ramp that meets the script's where the script's ends.
+        is cleared: the script's changes to it wait. Cleared, the quantity goes at
+        once to the script's value of the moment, and on along the script's ramp if
+        one is under way.
         """
         quantity = QUANTITIES.get(msg.quantity)
         if quantity is None:
@@ -275,6 +275,9 @@ class PlantCore:
             out["rpm"] = {"value": rpm, "state": "applied"}
         for _, _, msg, _ in self._pending:
             out[msg.quantity] = {"target": msg.value, "state": "clear pending" if msg.clear else "pending"}
+        for name in self._live:
+            now = {"value": rpm} if name == "rpm" else {"value": self.values[name]}
+            out.setdefault(name, now)["held"] = "live, the scenario waits until --clear"
         return out
 
     # -- stepping -----------------------------------------------------------
@@ -462,9 +465,16 @@ class PlantCore:
                     continue  # held by a live injection: the script's change waits
             elif msg.clear:
                 self._live.discard(name)
-                if name in self._script:  # back to the script: its value, or where its ramp ends
+                if name in self._script:  # back to the script: its value now, then on along its ramp
                     script = self._script[name]
-                    target, ramp_s = script.end_value, max(script.start_s + script.duration_s - t_s, 0.0)
+                    target, ramp_s = script.value(t_s), 0.0
+                    rest_s = script.start_s + script.duration_s - t_s
+                    if rest_s > 0.0 and name == "rpm":
+                        self._change_speed(target, 0.0)
+                        target, ramp_s = script.end_value, rest_s
+                    elif rest_s > 0.0:
+                        self._ramps[name] = script
+                        continue
             else:
                 self._live.add(name)
             if name == "rpm":
