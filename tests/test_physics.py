@@ -422,8 +422,8 @@ def test_a_live_engine_speed_holds_against_the_speed_profile_until_it_is_cleared
     plant = PlantCore(PlantConfig(noise=False))
     plant.apply_injection(_injection("rpm", 2400.0, ramp_s=1.0), at_s=0.0, scripted=True)
     plant.apply_injection(_injection("rpm", 3000.0, ramp_s=2.0), at_s=2.0, scripted=True)
-    plant.step(5000)  # 0.2 s: on the ramp
-    assert 1200.0 < plant.rpm < 2400.0
+    plant.step(5000)  # 0.2 s: on the ramp (the profile's later point is its script, not an injection pending)
+    assert 1200.0 < plant.rpm < 2400.0 and plant.active_injections()["rpm"]["state"] == "ramping"
     plant.apply_injection(_injection("rpm", 1500.0))
     plant.step(60_000 - plant.tick)  # to 2.4 s: past the profile's second point
     assert plant.rpm == 1500.0 and "held" in plant.active_injections()["rpm"]

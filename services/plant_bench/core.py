@@ -273,11 +273,12 @@ class PlantCore:
             out["rpm"] = {"value": rpm, "target": self._speed_target, "state": "ramping"}
         elif rpm != self.config.rpm:
             out["rpm"] = {"value": rpm, "state": "applied"}
-        for _, _, msg, _ in self._pending:
-            out[msg.quantity] = {"target": msg.value, "state": "clear pending" if msg.clear else "pending"}
         for name in self._live:
             now = {"value": rpm} if name == "rpm" else {"value": self.values[name]}
             out.setdefault(name, now)["held"] = "live, the scenario waits until --clear"
+        for _, _, msg, scripted in self._pending:
+            if not scripted:  # the scenario's later changes are its script, not injections in force
+                out[msg.quantity] = {"target": msg.value, "state": "clear pending" if msg.clear else "pending"}
         return out
 
     # -- stepping -----------------------------------------------------------
