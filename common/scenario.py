@@ -20,7 +20,6 @@ scenario file and imports no service.
 
 from __future__ import annotations
 
-import bisect
 import difflib
 import math
 import os
@@ -467,25 +466,6 @@ def builtin_names() -> list[str]:
         for entry in _builtin_folder().iterdir()
         if entry.name.endswith(".toml")
     )
-
-
-def reference_at(s: Scenario, cycle: int) -> ReferenceStep | None:
-    """Return the reference step in force at engine cycle ``cycle``.
-
-    Parameters
-    ----------
-    s : Scenario
-        The scenario whose reference schedule is read.
-    cycle : int
-        Engine cycle, counted from 0.
-
-    Returns
-    -------
-    ReferenceStep or None
-        The last step with ``step.cycle <= cycle``; ``None`` before the first step.
-    """
-    index = bisect.bisect_right(s.references, cycle, key=lambda step: step.cycle)
-    return s.references[index - 1] if index else None
 
 
 # --- schema ---------------------------------------------------------------------------

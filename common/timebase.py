@@ -12,7 +12,6 @@ TICK_NS: int = 40_000
 """One sample period of CPU2 and the plant, in nanoseconds."""
 
 TICK_S: float = TICK_NS * 1e-9
-NS_PER_S: int = 1_000_000_000
 DEG_PER_CYCLE: float = 720.0
 """A four-stroke valve event repeats every two crank revolutions."""
 CRANK_RESOLUTION_DEG: float = 1.0 / 3.0

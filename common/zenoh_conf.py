@@ -13,7 +13,6 @@ import re
 from dataclasses import dataclass, field
 
 MODES = ("peer", "client", "router")
-DEFAULT_PORT = 7447
 CONNECT_TIMEOUT_S = 10.0
 """A client gives up on its router after this long (a peer's links come up in the background)."""
 CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 2}

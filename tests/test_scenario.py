@@ -26,7 +26,6 @@ from common.scenario import (
     builtin_names,
     load_scenario,
     parse_scenario,
-    reference_at,
 )
 
 # --- a valid scenario whose every line number is known ------------------------------
@@ -368,16 +367,6 @@ def test_load_scenario_reports_a_missing_file_and_an_unknown_builtin(tmp_path: P
         ScenarioError, match=r"unknown built-in scenario 'paper-steps-9000' \(built-ins: drive-profile, oil-ramp, oil-ramp-open"
     ):
         load_scenario("paper-steps-9000")
-
-
-def test_reference_at_returns_the_step_in_force() -> None:
-    scenario = load_scenario("paper-steps-1200")
-    assert reference_at(scenario, 0) is None
-    assert reference_at(scenario, 59) is None
-    assert reference_at(scenario, 60).lift_mm == 9.3
-    assert reference_at(scenario, 559).lift_mm == 9.3
-    assert reference_at(scenario, 560).lift_mm == 6.0
-    assert reference_at(scenario, 2559).lift_mm == 9.0
 
 
 # --- strictness: every error names its key and line ------------------------------------

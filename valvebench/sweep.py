@@ -14,8 +14,6 @@ from common.messages import Header, SolenoidSchedule
 from common.timebase import DEG_PER_CYCLE, TICK_S, cycle_period_s, deg_per_tick
 from services.plant_bench.core import PlantConfig, PlantCore
 
-SWEEP_FIELDS = ("rpm", "oil_temp_c", "lag_ms", "lift_mm", "open_ms", "peak_ms", "dwell_ms", "close_ms", "seat_ms",
-                "seat_speed_m_s")
 T1_TICK = 10
 """Solenoid 1 is commanded at this tick of the first cycle."""
 SOL2_HOLD_TICKS = 100
