@@ -221,6 +221,19 @@ def test_bad_input_exits_2_with_a_message_and_no_traceback(logged, tmp_path, mak
     assert message in result.stderr and "Traceback" not in result.stderr
 
 
+def test_read_info_refuses_a_log_of_another_format_version_and_names_both(tmp_path) -> None:
+    path = tmp_path / "old.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.add_metadata(RUN_METADATA, {"format": "valvebench-log", "format_version": str(LOG_FORMAT_VERSION - 1),
+                                           "scenario": "{}"})
+        writer.finish()
+    with pytest.raises(LogError, match=f"log format version '{LOG_FORMAT_VERSION - 1}', this valvebench reads "
+                                       f"version {LOG_FORMAT_VERSION} \\(another valvebench wrote it"):
+        read_info(path)
+
+
 def test_read_info_refuses_a_log_whose_scenario_is_damaged(tmp_path) -> None:
     path = tmp_path / "bad.mcap"
     with open(path, "wb") as stream:

@@ -210,7 +210,8 @@ def read_info(path: str | os.PathLike[str]) -> LogInfo:
     metadata = dict(records[0].metadata)
     if metadata.get("format_version") != str(LOG_FORMAT_VERSION):
         raise LogError(f"{path}: log format version {metadata.get('format_version')!r}, this valvebench reads "
-                       f"version {LOG_FORMAT_VERSION}")
+                       f"version {LOG_FORMAT_VERSION} (another valvebench wrote it: run or record it again with "
+                       "this one, or replay it with the valvebench that wrote it)")
     try:
         scenario = Scenario.from_dict(json.loads(metadata["scenario"]))
     except (KeyError, ValueError, TypeError) as exc:  # a ScenarioError is a ValueError
