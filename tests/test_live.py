@@ -247,11 +247,10 @@ def test_a_native_viewer_that_cannot_open_leaves_the_bench_running(tmp_path):
 def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
     """`up --log`: the services wait for the bridge, so the log holds cycle 0's command and schedule (CPU1
     used to open the run before the bridge listened: the replayed CPU2 lacked them and its ζ̂ drifted); the
-    law and estimator `up` was given are the log's. (Set-points in a log: `test_replay.py`; a live one is not
-    here, as the bridge may not hear an operator's first request: docs/replay.md.)"""
-    from valvebench.replay import replay
-
-    from valvebench.message_log import read_info
+    law and estimator `up` was given are the log's; a set-point from the CLI replays where CPU1 applied it
+    (from CPU1's answer, which carries it, should the bridge not have heard the operator's first copy)."""
+    from valvebench.message_log import read_info, read_log
+    from valvebench.replay import replay, setpoint_releases
 
     log = tmp_path / "live.mcap"
     up = Up(tmp_path, "--mode", "lockstep", "--frame-ticks", "250", "--scenario", "paper-cl-1200", "--log", str(log),
@@ -261,6 +260,7 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
         bridge = next(p for p in children_of(up.process.pid) if "valvebench.viewer" in _command(p))
         assert os.getpgid(bridge) != os.getpgid(up.process.pid)  # a Ctrl-C reaches it only through `up`, last
         assert "refused on a lockstep bench" in up.cli("inject", "link-drop", "0.2", "--topic", "estimates", code=2)
+        assert "applied" in up.cli("set", "lift", "7.0")
         up.wait_for_cycle(LOGGED_CYCLES)
         os.killpg(up.process.pid, signal.SIGINT)  # Ctrl-C at a terminal: the whole foreground group
         assert up.process.wait(timeout=60) == 0
@@ -272,6 +272,9 @@ def test_a_live_lockstep_log_replays_bit_for_bit_from_its_first_cycle(tmp_path):
         result = replay(log, service)
         assert result.identical, result.markdown()
         assert all(t.compared >= LOGGED_CYCLES for t in result.topics.values()), result.markdown()
+    assert [len(items) for items in setpoint_releases(log).values()] == [1]  # heard, or rebuilt from CPU1's answer
+    commands = [m for _, topic, m in read_log(log, ("command",))]
+    assert {round(m.ref_lift_m * 1e3, 6) for m in commands if m.closed_loop} == {9.0, 7.0}  # the set-point took
 
 
 def test_compose_asks_the_viewer_for_every_interface_and_publishes_its_ports_one_to_one():
