@@ -375,7 +375,8 @@ def setpoint_releases(path: str | os.PathLike[str]) -> dict[int, list[tuple[int,
         elif topic == "ack" and msg.header.sender == "cpu1":
             key = (g, msg.request_sender, msg.request_seq)
             answered.setdefault(key, msg.header.t_ns)
-            requests.setdefault(key, msg.request())
+            if key not in requests:
+                requests[key] = msg.request()
     return _by_group((key[0], answered[key], n, msg) for n, (key, msg) in enumerate(requests.items())
                      if key in answered)
 

@@ -468,24 +468,22 @@ class PlantCore:
                 self._live.discard(name)
                 if name in self._script:  # back to the script: its value now, then on along its ramp
                     script = self._script[name]
-                    target, ramp_s = script.value(t_s), 0.0
-                    rest_s = script.start_s + script.duration_s - t_s
-                    if rest_s > 0.0 and name == "rpm":
-                        self._change_speed(target, 0.0)
-                        target, ramp_s = script.end_value, rest_s
-                    elif rest_s > 0.0:
-                        self._ramps[name] = script
-                        continue
+                    self._move(name, script.value(t_s), 0.0)
+                    target, ramp_s = script.end_value, max(script.start_s + script.duration_s - t_s, 0.0)
             else:
                 self._live.add(name)
-            if name == "rpm":
-                self._change_speed(target, ramp_s)
-            elif ramp_s > 0.0:
-                self._ramps[name] = _Ramp(t_s, self.values[name], target, ramp_s)
-            else:
-                self._ramps.pop(name, None)
-                self.values[name] = target
+            self._move(name, target, ramp_s)
         self._pending = still
+
+    def _move(self, name: str, target: float, ramp_s: float) -> None:
+        """Quantity ``name`` goes to ``target`` from this tick on, at once or over ``ramp_s`` seconds."""
+        if name == "rpm":
+            self._change_speed(target, ramp_s)
+        elif ramp_s > 0.0:
+            self._ramps[name] = _Ramp(self.tick * TICK_S, self.values[name], target, ramp_s)
+        else:
+            self._ramps.pop(name, None)
+            self.values[name] = target
 
     def _change_speed(self, rpm: float, ramp_s: float) -> None:
         """The engine speed goes to ``rpm`` from this tick on, at once or over ``ramp_s`` seconds."""
