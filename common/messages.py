@@ -65,8 +65,9 @@ class Header:
     sample_t_ns: int = wire("ns", default=0)
     sender: str = wire(length=TEXT, default="")
     wall_ns: int = wire("ns", default=0)
-    """Realtime latency stamp: the sender's wall clock (ns since the epoch) when the
-    data it answers arrived; 0 in lockstep and in process. Never used by control."""
+    """Latency stamp: the sender's wall clock (ns since the epoch) when the data it answers
+    arrived, stamped by the services' shells (lockstep and realtime); 0 in process. Never used
+    by control."""
     rx_wall_ns: int = field(default=0, compare=False)
     """Wall clock (ns since the epoch) at which the receiving bus got the payload;
     set by the receiver, never sent (0 for a message that did not travel)."""

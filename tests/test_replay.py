@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from common.codec import decode, encode
+from common.timebase import TICK_NS
 from common.scenario import parse_scenario
 from common.topics import NODES, TOPICS
 from services.cpu2_fast import mras
@@ -245,16 +246,53 @@ def test_read_info_refuses_a_log_whose_scenario_is_damaged(tmp_path) -> None:
         read_info(path)
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--transport", "zenoh"], "--log needs --transport inproc"),
-    ([], "cannot write there"),
-])
-def test_run_refuses_a_log_it_cannot_write(tmp_path, args, message) -> None:
-    log = tmp_path / ("run.mcap" if args else "no/such/folder/run.mcap")
+@pytest.mark.parametrize("transport", ["inproc", "zenoh"])
+def test_run_refuses_a_log_it_cannot_write(tmp_path, transport) -> None:
+    log = tmp_path / "no/such/folder/run.mcap"
     result = cli("run", "paper-steps-1200", "--cycles", "3", "--out", str(tmp_path / "run"), "--no-rrd",
-                 "--no-progress", "--log", str(log), *args)
+                 "--no-progress", "--log", str(log), "--transport", transport)
     assert result.returncode == 2, result.stdout + result.stderr
-    assert message in result.stderr and "Traceback" not in result.stderr and not log.exists()
+    assert "cannot write there" in result.stderr and "Traceback" not in result.stderr and not log.exists()
+    assert not (tmp_path / "run" / "report.json").exists()  # refused before anything ran
+
+
+def _by_group_and_topic(log: Path) -> dict[tuple[int, str], list[bytes]]:
+    """Each group's messages of each topic, in the order logged, in the bench's encoding with the services'
+    wall-clock stamps left out (``header.wall_ns``: latency figures, not results)."""
+    out: dict[tuple[int, str], list[bytes]] = {}
+    for group, topic, msg in read_log(log):
+        msg.header.wall_ns = 0
+        out.setdefault((group, topic), []).append(encode(msg))
+    return out
+
+
+def test_a_lockstep_run_logs_what_the_same_run_in_process_logs_and_replays_bit_for_bit(tmp_path) -> None:
+    (tmp_path / "groups.toml").write_text(GROUPS_TOML)
+    logs = {}
+    for transport in ("inproc", "zenoh"):
+        logs[transport] = tmp_path / f"{transport}.mcap"
+        result = cli("run", str(tmp_path / "groups.toml"), "--out", str(tmp_path / transport), "--no-rrd",
+                     "--no-progress", "--transport", transport, "--log", str(logs[transport]))
+        assert result.returncode == 0, result.stdout + result.stderr
+    inproc, zenoh = (_by_group_and_topic(logs[t]) for t in ("inproc", "zenoh"))
+    assert set(zenoh) == set(inproc) == {(g, t) for g in (0, 1) for t in ("frame", "schedule", "estimates", "command",
+                                                                         "truth")}
+    for key in sorted(inproc):
+        if key[1] != "frame":  # every command, schedule, estimate and truth, in the same order
+            assert zenoh[key] == inproc[key], key
+    for group in (0, 1):
+        # the frames up to the one the last truth came with: the in-process run's, but for the one-tick frame
+        # with which it lets that truth arrive
+        frames, ran = zenoh[(group, "frame")], inproc[(group, "frame")]
+        assert frames == ran[:len(frames)] and len(frames) >= len(ran) - 1, group
+        last_frame = decode(frames[-1])
+        last_sample_ns = decode(inproc[(group, "estimates")][-1]).header.sample_t_ns
+        assert (last_frame.tick0 + last_frame.n_ticks) * TICK_NS > last_sample_ns, group
+    for service, topic in (("cpu2", "estimates"), ("cpu1", "command")):
+        result = replay(logs["zenoh"], service)
+        assert result.identical, result.markdown()
+        assert result.topics[topic].compared == result.topics[topic].identical == 2 * parse_scenario(
+            GROUPS_TOML, "<groups>").cycles
 
 
 class _Publish:

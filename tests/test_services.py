@@ -508,8 +508,9 @@ def test_a_realtime_bench_shares_one_core_and_holds_idle_cores_polling_only_whil
     finally:
         bench.stop()
     assert not set(pids.values()) & _latency_request_holders()
-    if not _latency_request_holders():
-        assert _cpu_latency_request_us() == before
+    if not _latency_request_holders():  # with nobody's request open, the kernel's figure is its default again
+        after = _cpu_latency_request_us()
+        assert after == before if not others else after > 0, (before, after)
     # a bench told not to poll leaves the kernel's default alone
     bench = start_bench(["--scenario", "paper-cl-5000"], "qos2", "realtime", 25, log_dir=str(tmp_path),
                         poll_idle=False, placement="split")

@@ -115,7 +115,7 @@ def main() -> None:
               "(about 4 MB per simulated second).")
 @click.option("--log", "log_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write every message that crossed the bus to this MCAP file, for `valvebench replay` "
-                   "(in process only; docs/replay.md).")
+                   "(docs/replay.md).")
 @click.option("--law", default=None,
               help="CPU1's control law instead of the scenario's [control] law: paper, paper-raw, a name registered "
                    "in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
@@ -157,9 +157,6 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         _fail_input("--router joins a Zenoh router: it needs --transport zenoh")
     if router is None and connect_timeout_s is not None:
         _fail_input("--connect-timeout is how long to wait for --router: give a router")
-    if log_path is not None and transport != "inproc":
-        _fail_input("--log needs --transport inproc: the lockstep runner does not see the frames (results are the "
-                    "same bit for bit in process; `valvebench up --log` logs a live bench)")
     from common.zenoh_conf import CONNECT_TIMEOUT_S
     from valvebench import report as report_mod
     from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
@@ -211,7 +208,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         try:
             return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or INPROC_FRAME_TICKS, router=router,
                              log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
-                             connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S)
+                             connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S, tracer=message_log)
         except BenchFailure as exc:
             n = exc.cycles_done
             failures = {}

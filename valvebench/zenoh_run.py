@@ -300,8 +300,14 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
                                                  preexec_fn=die_with_parent(), process_group=0)
 
 
-def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -> None:
-    """Subscribe to the runner's topics, and declare liveliness only once every service is reachable.
+LOGGED_TOPICS = ("frame", "schedule", "estimates", "command", "truth")
+"""What a batch run's message log holds (`valvebench.message_log`): every message the in-process
+runner hands its tracer, and so, over Zenoh, the runner's topics and the plant's frames."""
+
+
+def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0, also: tuple[str, ...] = ()) -> None:
+    """Subscribe to the runner's topics (and the topics ``also``), and declare liveliness only once every
+    service is reachable.
 
     A peer session's links come up in the background after ``open()``. The token is
     declared once the three services' tokens were seen (their links are up); each service
@@ -311,7 +317,7 @@ def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -
     propagate was a sixth of a lockstep run.)
     """
     bus.watch_alive()
-    for topic in NODES["runner"].subscribes:
+    for topic in dict.fromkeys((*NODES["runner"].subscribes, *also)):
         bus.subscribe(topic)
     deadline = time.monotonic() + timeout_s
     while not set(CONTROL_PATH) <= bus.alive():
@@ -323,14 +329,24 @@ def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0) -
     bus.declare_alive()
 
 
-def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> None:
-    """Fill ``log`` from the bus until cycle ``n_cycles − 1`` is reported with its truth."""
+def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None, tracer=None) -> None:
+    """Fill ``log`` from the bus until cycle ``n_cycles − 1`` is reported with its truth.
+
+    ``tracer``, if given, gets the messages of `LOGGED_TOPICS` in the order they came, as far as they
+    belong to the run: the cycles' own (not the next cycle's command or schedule, in flight as the
+    run ends) and the frames up to the one the last truth came with (the plant sends a frame, then the
+    truths it completed, in one stream): what the same run in process hands its tracer.
+    """
     last_news = time.monotonic()
+    last = n_cycles - 1
     while True:
         try:
-            _, msg = bus.inbox.get(timeout=0.2)
+            topic, msg = bus.inbox.get(timeout=0.2)
         except queue.Empty:
-            msg = None
+            topic, msg = None, None
+        if tracer is not None and topic in LOGGED_TOPICS and (
+                msg.cycle < n_cycles if topic != "frame" else last not in log.truths):
+            tracer.on_message(topic, msg)
         if isinstance(msg, (EventEstimates, EventCommand, GroundTruth, SolenoidSchedule)):
             last_news = time.monotonic()  # the run moved on (other messages, such as liveliness, do not say so)
         else:  # nothing came, or nothing of the run: has it stalled?
@@ -353,7 +369,6 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
             log.truths[msg.cycle] = msg
         elif isinstance(msg, SolenoidSchedule):
             log.schedules[msg.cycle] = msg
-        last = n_cycles - 1
         if last in log.estimates and last in log.truths and all(c in log.commands for c in range(n_cycles)):
             return
 
@@ -361,12 +376,13 @@ def collect(bus, log: CycleLog, n_cycles: int, bench: Bench, on_cycle=None) -> N
 def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_ticks: int, bench_id: str,
               router: str | None, log_dir: str | None, on_cycle=None,
               credentials: dict[str, str] | None = None, log: CycleLog | None = None,
-              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> CycleLog:
+              connect_timeout_s: float = CONNECT_TIMEOUT_S, tracer=None) -> CycleLog:
     """One seeded group of ``scenario`` over Zenoh in lockstep; returns the log of the run's own cycles
     (`CycleLog.upto`).
 
     ``on_cycle(done)`` as cycles are reported; ``log``, if given, is filled. A router
-    that does not answer within ``connect_timeout_s`` is a `BenchFailure`.
+    that does not answer within ``connect_timeout_s`` is a `BenchFailure`. ``tracer`` (a message log),
+    if given, gets the group's start (``begin_run``, as in process) and every message of `LOGGED_TOPICS`.
     """
     from common.bus import ZenohBus, ZenohOpenError
 
@@ -389,8 +405,10 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
             hint = " (is a Zenoh router, e.g. `valvebench router`, listening there?)" if exc.unreachable else ""
             raise BenchFailure(f"{'the router: ' if router else ''}{exc}{hint}", log) from None
         try:
-            join_as_listener(bus, bench)
-            collect(bus, log, scenario.cycles, bench, on_cycle)
+            join_as_listener(bus, bench, also=LOGGED_TOPICS if tracer is not None else ())
+            if tracer is not None:
+                tracer.begin_run(f"group {group}, seed {scenario.seed + group}")
+            collect(bus, log, scenario.cycles, bench, on_cycle, tracer)
         finally:
             bus.close()
     finally:
@@ -401,11 +419,12 @@ def run_group(scenario: Scenario, scenario_arg: list[str], group: int, frame_tic
 def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25, bench_id: str | None = None,
               router: str | None = None, log_dir: str | None = None, on_cycle=None,
               credentials: dict[str, str] | None = None, checkpoint=None, checkpoint_every_s: float = CHECKPOINT_EVERY_S,
-              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> RunResult:
+              connect_timeout_s: float = CONNECT_TIMEOUT_S, tracer=None) -> RunResult:
     """Run every group of ``scenario`` over Zenoh in lockstep (a fresh bench per group).
 
     ``checkpoint(columns, sim_s)`` every ``checkpoint_every_s`` wall seconds, as in process
-    (`valvebench.runner.run_inproc`): a runner killed midway leaves a report.
+    (`valvebench.runner.run_inproc`): a runner killed midway leaves a report. ``tracer`` (a message
+    log, `valvebench.message_log.McapTracer`) gets what an in-process run's gets; the caller closes it.
     """
     groups = scenario.statistics.groups if scenario.statistics is not None else 1
     total = groups * scenario.cycles
@@ -423,7 +442,7 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
 
         try:
             ran = run_group(scenario, scenario_arg, g, frame_ticks, bench_id if groups == 1 else f"{bench_id}-g{g}",
-                            router, log_dir, progress, credentials, log, connect_timeout_s)
+                            router, log_dir, progress, credentials, log, connect_timeout_s, tracer)
         except BenchFailure as exc:  # what the run did: the groups before and this one's reported cycles
             exc.columns = merge_columns([*done.columns, exc.columns])
             exc.sim_s += done.sim_s
@@ -434,5 +453,5 @@ def run_zenoh(scenario: Scenario, scenario_arg: list[str], frame_ticks: int = 25
     return RunResult(merge_columns(done.columns), done.sim_s, wall, *counts)
 
 
-__all__ = ["BenchFailure", "Bench", "LogsInUse", "claim_log_dir", "collect", "die_with_parent", "free_ports",
+__all__ = ["LOGGED_TOPICS", "BenchFailure", "Bench", "LogsInUse", "claim_log_dir", "collect", "die_with_parent", "free_ports",
            "join_as_listener", "ports_in_use", "run_group", "run_zenoh", "start_bench"]
