@@ -139,6 +139,18 @@ def test_run_records_when_asked(tmp_path: Path) -> None:
     assert result.recording == tmp_path / "rec" / "recording.rrd" and result.recording.stat().st_size > 0
 
 
+def test_run_writes_a_message_log_when_asked_and_it_replays_bit_for_bit(tmp_path: Path) -> None:
+    from valvebench.message_log import read_info
+    from valvebench.replay import replay
+
+    log = tmp_path / "run.mcap"
+    result = valvebench.run("paper-steps-5000", cycles=70, seed=3, out=tmp_path / "logged", log=log)
+    info = read_info(log)
+    assert info.scenario.name == "paper-steps-5000" and info.scenario.seed == 3 and info.scenario.cycles == 70
+    replayed = replay(log, "cpu1")
+    assert replayed.identical and replayed.topics["command"].compared == result.report["n_cycles"] == 70
+
+
 def test_load_refuses_what_is_not_a_run(tmp_path: Path) -> None:
     with pytest.raises(valvebench.RunFolderError, match="no such folder"):
         valvebench.load(tmp_path / "nowhere")

@@ -192,7 +192,7 @@ def _read_cycles(path: Path, report: Mapping[str, Any]) -> pd.DataFrame:
 def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int | None = None,
         out: str | os.PathLike[str] | None = None, record: bool = False, transport: str = "inproc",
         frame_ticks: int | None = None, router: str | None = None, law: str | None = None,
-        estimator: str | None = None) -> Result:
+        estimator: str | None = None, log: str | os.PathLike[str] | None = None) -> Result:
     """Run a scenario as ``valvebench run`` does and return its result.
 
     Parameters
@@ -208,6 +208,9 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
         (kept: ``result.path``).
     record : bool
         Write ``recording.rrd`` (compact, about 0.2 MB per simulated second); off by default.
+    log : str or PathLike, optional
+        Also write the message log of the run to this MCAP file, as ``--log`` does, for
+        ``valvebench replay`` (docs/replay.md).
 
     Returns
     -------
@@ -229,7 +232,8 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
     out = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="valvebench-"))
     # each option is the flag of the same name of `valvebench run`, passed on when set
     options = {"--seed": seed, "--cycles": cycles, "--transport": transport, "--frame-ticks": frame_ticks,
-               "--router": router, "--law": law, "--estimator": estimator}
+               "--router": router, "--law": law, "--estimator": estimator,
+               "--log": None if log is None else os.fspath(log)}
     args = [os.fspath(scenario), "--out", str(out), "--no-progress", "--rrd" if record else "--no-rrd",
             *(token for flag, value in options.items() if value is not None for token in (flag, str(value)))]
     code, stderr = _run_command(["run", *args])
