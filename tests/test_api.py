@@ -119,6 +119,7 @@ def test_a_guard_on_real_runs_fails_just_inside_the_worsening_and_passes_just_ou
     ({"scenario": "no-such-scenario"}, "no-such-scenario"),
     ({"scenario": "paper-steps-1200", "cycles": 0}, "--cycles"),
     ({"scenario": "paper-steps-1200", "transport": "carrier-pigeon"}, "carrier-pigeon"),
+    ({"scenario": "paper-steps-1200", "log": "no/such/folder/run.mcap"}, "folder no/such/folder does not exist"),
 ])
 def test_bad_input_raises_value_error_and_runs_nothing(tmp_path: Path, kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=re.escape(message)) as caught:

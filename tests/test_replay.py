@@ -252,8 +252,8 @@ def test_run_refuses_a_log_it_cannot_write(tmp_path, transport) -> None:
     result = cli("run", "paper-steps-1200", "--cycles", "3", "--out", str(tmp_path / "run"), "--no-rrd",
                  "--no-progress", "--log", str(log), "--transport", transport)
     assert result.returncode == 2, result.stdout + result.stderr
-    assert "cannot write there" in result.stderr and "Traceback" not in result.stderr and not log.exists()
-    assert not (tmp_path / "run" / "report.json").exists()  # refused before anything ran
+    assert "does not exist" in result.stderr and "Traceback" not in result.stderr and not log.exists()
+    assert not (tmp_path / "run").exists()  # refused before anything ran or was made
 
 
 def _by_group_and_topic(log: Path) -> dict[tuple[int, str], list[bytes]]:

@@ -71,6 +71,12 @@ def _room_for_a_recording(folder: Path) -> None:
                     "(about 0.2 MB per simulated second); free some space or add --no-rrd")
 
 
+def _check_log_folder(log_path: Path | None) -> None:
+    """Exit 2 if ``--log`` names a file in a folder that does not exist (before anything is made)."""
+    if log_path is not None and not log_path.resolve().parent.is_dir():
+        _fail_input(f"--log {log_path}: folder {log_path.parent} does not exist")
+
+
 def _writable_folder(folder: Path) -> None:
     """Exit 2 unless ``folder`` is (or can be made) a folder this process can write in."""
     import tempfile
@@ -162,6 +168,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     from valvebench.runner import INPROC_FRAME_TICKS, run_inproc, software_versions, warm_up
 
     out = out_dir or Path("runs") / f"{sc.name}-s{sc.seed}"
+    _check_log_folder(log_path)  # before the output folder is made
     _writable_folder(out)  # before anything runs, not after
     if transport == "inproc" and record:
         _room_for_a_recording(out)
@@ -567,8 +574,7 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path,
     source = _scenario_argument(sc)
     if log_path is not None and not viewer:
         _fail_input("--log is written by the viewer bridge: drop --no-viewer")
-    if log_path is not None and not log_path.resolve().parent.is_dir():
-        _fail_input(f"--log {log_path}: folder {log_path.parent} does not exist")
+    _check_log_folder(log_path)
     ports = [port_base + i for i in range(3)]
     logs_lock = _claim_ports_and_logs(bench_id, ports, log_dir)  # noqa: F841 - held while the bench runs
     stopping = {"now": False}
