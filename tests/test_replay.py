@@ -247,12 +247,14 @@ def test_read_info_refuses_a_log_whose_scenario_is_damaged(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("transport", ["inproc", "zenoh"])
-def test_run_refuses_a_log_it_cannot_write(tmp_path, transport) -> None:
-    log = tmp_path / "no/such/folder/run.mcap"
+@pytest.mark.parametrize("folder, message", [("no/such/folder", "does not exist"),
+                                             ("/proc", "cannot write there")])  # not even root may add a file
+def test_run_refuses_a_log_it_cannot_write(tmp_path, transport, folder, message) -> None:
+    log = (tmp_path / folder if not folder.startswith("/") else Path(folder)) / "run.mcap"
     result = cli("run", "paper-steps-1200", "--cycles", "3", "--out", str(tmp_path / "run"), "--no-rrd",
                  "--no-progress", "--log", str(log), "--transport", transport)
     assert result.returncode == 2, result.stdout + result.stderr
-    assert "does not exist" in result.stderr and "Traceback" not in result.stderr and not log.exists()
+    assert message in result.stderr and "Traceback" not in result.stderr and not log.exists()
     assert not (tmp_path / "run").exists()  # refused before anything ran or was made
 
 

@@ -72,9 +72,20 @@ def _room_for_a_recording(folder: Path) -> None:
 
 
 def _check_log_folder(log_path: Path | None) -> None:
-    """Exit 2 if ``--log`` names a file in a folder that does not exist (before anything is made)."""
-    if log_path is not None and not log_path.resolve().parent.is_dir():
+    """Exit 2 if ``--log`` names a file in a folder that does not exist or cannot be written in (before
+    anything is made)."""
+    import tempfile
+
+    if log_path is None:
+        return
+    folder = log_path.resolve().parent
+    if not folder.is_dir():
         _fail_input(f"--log {log_path}: folder {log_path.parent} does not exist")
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".valvebench-write-test-"):
+            pass
+    except OSError as exc:
+        _fail_input(f"--log {log_path}: cannot write there ({exc.strerror or exc})")
 
 
 def _writable_folder(folder: Path) -> None:
