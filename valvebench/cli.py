@@ -74,32 +74,34 @@ def _room_for_a_recording(folder: Path) -> None:
 def _check_log_folder(log_path: Path | None) -> None:
     """Exit 2 if ``--log`` names a file in a folder that does not exist or cannot be written in (before
     anything is made)."""
-    import tempfile
-
     if log_path is None:
         return
     folder = log_path.resolve().parent
     if not folder.is_dir():
         _fail_input(f"--log {log_path}: folder {log_path.parent} does not exist")
-    try:
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".valvebench-write-test-"):
-            pass
-    except OSError as exc:
-        _fail_input(f"--log {log_path}: cannot write there ({exc.strerror or exc})")
+    _write_test(folder, f"--log {log_path}")
 
 
 def _writable_folder(folder: Path) -> None:
     """Exit 2 unless ``folder`` is (or can be made) a folder this process can write in."""
-    import tempfile
-
     if folder.exists() and not folder.is_dir():
         _fail_input(f"--out {folder}: is a file, not a folder")
     try:
         folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _fail_input(f"--out {folder}: cannot write there ({exc.strerror or exc})")
+    _write_test(folder, f"--out {folder}")
+
+
+def _write_test(folder: Path, option: str) -> None:
+    """Exit 2, saying so for ``option``, unless a file can be made (and is removed) in ``folder``."""
+    import tempfile
+
+    try:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".valvebench-write-test-"):
             pass
     except OSError as exc:
-        _fail_input(f"--out {folder}: cannot write there ({exc.strerror or exc})")
+        _fail_input(f"{option}: cannot write there ({exc.strerror or exc})")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
