@@ -86,18 +86,17 @@ def _writable_folder(folder: Path) -> None:
     """Exit 2 unless ``folder`` is (or can be made) a folder this process can write in."""
     if folder.exists() and not folder.is_dir():
         _fail_input(f"--out {folder}: is a file, not a folder")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        _fail_input(f"--out {folder}: cannot write there ({exc.strerror or exc})")
-    _write_test(folder, f"--out {folder}")
+    _write_test(folder, f"--out {folder}", make=True)
 
 
-def _write_test(folder: Path, option: str) -> None:
-    """Exit 2, saying so for ``option``, unless a file can be made (and is removed) in ``folder``."""
+def _write_test(folder: Path, option: str, make: bool = False) -> None:
+    """Exit 2, saying so for ``option``, unless a file can be made (and is removed) in ``folder`` (made first,
+    with its parents, if ``make``)."""
     import tempfile
 
     try:
+        if make:
+            folder.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".valvebench-write-test-"):
             pass
     except OSError as exc:

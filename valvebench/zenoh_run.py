@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from common.messages import EventCommand, EventEstimates, GroundTruth, SolenoidSchedule
 from common.scenario import Scenario
 from common.processes import die_with_parent
-from common.topics import CONTROL_PATH, NODES
+from common.topics import CONTROL_PATH, NODES, TOPICS
 from common.zenoh_conf import CONNECT_TIMEOUT_S, ZenohOptions, loopback_endpoint
 from valvebench.service_processes import ServiceProcess
 from valvebench.runner import CHECKPOINT_EVERY_S, Checkpoints, CycleLog, RunResult, merge_columns
@@ -300,9 +300,10 @@ def start_viewer(bench: Bench, bench_id: str, sink_args: list[str], log_dir: str
                                                  preexec_fn=die_with_parent(), process_group=0)
 
 
-LOGGED_TOPICS = ("frame", "schedule", "estimates", "command", "truth")
-"""What a batch run's message log holds (`valvebench.message_log`): every message the in-process
-runner hands its tracer, and so, over Zenoh, the runner's topics and the plant's frames."""
+LOGGED_TOPICS = tuple(topic.name for topic in TOPICS.values() if topic.publisher in CONTROL_PATH)
+"""What a batch run's message log holds (`valvebench.message_log`): the topics the three services
+publish, every message the in-process runner hands its tracer (frame, truth, schedule, estimates,
+command); over Zenoh the runner's own topics and the plant's frames."""
 
 
 def join_as_listener(bus, bench: Bench | None = None, timeout_s: float = 60.0, also: tuple[str, ...] = ()) -> None:
