@@ -158,8 +158,8 @@ class Identification:
     mras_gain: float | None = _key(None, low=0.01, high=1.0)
     """CPU2's MIT-rule gain until ζ̂ settles; None: the estimator's own (0.12 for "paper", 0.3 for "fast")."""
     estimator: str = _key("paper")
-    """CPU2's estimator of ζ_o and ζ_c: a built-in ("paper", "fast"), a name a package registers
-    in the entry-point group ``valvebench.estimators``, or ``package.module:Class``
+    """CPU2's estimator of ζ_o and ζ_c: a built-in (`valvebench estimators` lists them), a name a
+    package registers in the entry-point group ``valvebench.estimators``, or ``package.module:Class``
     (docs/estimators.md). Resolved by CPU2, not here: this module imports no service."""
 
 
@@ -178,8 +178,8 @@ class Control:
     open_deg: float | None = _key(None, bounds=ANGLE_DEG)
     close_deg: float | None = _key(None, bounds=ANGLE_DEG)
     law: str = _key("paper")
-    """The control law of closed loop: a built-in ("paper", "paper-raw"), a name a package
-    registers in the entry-point group ``valvebench.laws``, or ``package.module:Class``
+    """The control law of closed loop: a built-in (`valvebench laws` lists them), a name a
+    package registers in the entry-point group ``valvebench.laws``, or ``package.module:Class``
     (docs/laws.md). Resolved by CPU1, not here: this module imports no service."""
 
 

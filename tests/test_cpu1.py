@@ -273,6 +273,50 @@ def test_event_filter_converges_to_a_constant_and_ignores_nan():
     assert f.update(3.0) == pytest.approx(before + 0.2 * (3.0 - before))
 
 
+def _tracking_error(drift_per_sqrt_s: float, noise: float, period_s: float, seed: int = 3) -> tuple[float, float]:
+    """RMS error of a `DriftFilter` and of the raw samples on a random walk seen through white noise."""
+    rng = np.random.default_rng(seed)
+    f = control.DriftFilter(drift_per_sqrt_s=drift_per_sqrt_s)
+    level, errors, raw = 0.0, [], []
+    for k in range(3000):
+        level += drift_per_sqrt_s * math.sqrt(period_s) * rng.standard_normal()
+        sample = level + noise * rng.standard_normal()
+        f.update(sample, period_s)
+        if k >= 500:
+            errors.append(f.value - level)
+            raw.append(sample - level)
+    return float(np.sqrt(np.mean(np.square(errors)))), float(np.sqrt(np.mean(np.square(raw))))
+
+
+def test_drift_filter_weighs_events_by_the_noise_it_sees_and_the_time_between_them():
+    # noisy samples, little time between them: the filter averages many events
+    filtered, raw = _tracking_error(15e-6, 80e-6, 0.024)
+    assert filtered < 0.3 * raw
+    # clean samples far apart: it follows them (an average over many events would lag the drift)
+    filtered, raw = _tracking_error(15e-6, 2e-6, 0.1)
+    assert filtered < 1.2 * raw
+    # better than an event filter of one fixed weight in both regimes
+    for noise, period in ((80e-6, 0.024), (2e-6, 0.1)):
+        rng = np.random.default_rng(3)
+        fixed, level, errors = control.EventFilter(0.2), 0.0, []
+        for k in range(3000):
+            level += 15e-6 * math.sqrt(period) * rng.standard_normal()
+            fixed.update(level + noise * rng.standard_normal())
+            if k >= 500:
+                errors.append(fixed.value - level)
+        assert _tracking_error(15e-6, noise, period)[0] < float(np.sqrt(np.mean(np.square(errors))))
+
+
+def test_drift_filter_takes_its_first_sample_and_ignores_nan():
+    f = control.DriftFilter(drift_per_sqrt_s=1e-5)
+    assert math.isnan(f.update(math.nan, 0.1))
+    assert f.update(2e-3, 0.1) == 2e-3
+    assert f.update(math.nan, 0.1) == f.update(math.inf, 0.1) == 2e-3
+    assert f.update(2e-3, math.nan) == 2e-3  # no time known: no drift assumed
+    moved = f.update(3e-3, 0.1)
+    assert 2e-3 < moved < 3e-3
+
+
 def test_the_next_events_speed_carries_a_ramp_on_and_a_step_not():
     nan = math.nan
     assert control.next_event_rpm(3000.0, 2800.0, 2600.0) == 3200.0  # a ramp goes on

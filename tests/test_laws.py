@@ -251,7 +251,7 @@ def test_a_law_that_changes_its_inputs_changes_nothing_else(on_path):
     (f"{PACKAGE}.faulty:OnlyTheBase", "is not a control law: it has no command(self, ...) method"),
     (f"{PACKAGE}.faulty:TwoArguments", "command(self, event, extra) does not take one argument besides self"),
     (f"{PACKAGE}.faulty:SetupFails", "SetupFails(setup) failed: RuntimeError: no gains file (faulty.py, line"),
-    ("pid", ("unknown law 'pid': not a built-in (paper, paper-raw), no installed package registers it in the"
+    ("pid", (f"unknown law 'pid': not a built-in ({', '.join(BUILTIN_LAWS)}), no installed package registers it in the"
              " entry-point group 'valvebench.laws' (registered: broken-import, flaky, integral)")),
 ])
 def test_a_bad_plug_in_is_refused_before_anything_runs(tmp_path, user_site, law, message):
@@ -283,7 +283,7 @@ def test_laws_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with
                           timeout=120, env=env_with_path(user_site))
     assert done.returncode == 0, done.stderr
     lines = {line.split()[0]: line for line in done.stdout.splitlines()}
-    assert list(lines) == ["paper", "paper-raw", "broken-import", "flaky", "integral"]
+    assert list(lines) == [*BUILTIN_LAWS, "broken-import", "flaky", "integral"]
     assert "services.cpu1_event.paper:PaperRawLaw: The paper's law as published" in lines["paper-raw"]
     assert f"{PACKAGE}:IntegralLaw: The lag integrates the relative lift error" in lines["integral"]
     assert "cannot be used: " in lines["broken-import"] and "ZeroDivisionError" in lines["broken-import"]

@@ -135,12 +135,13 @@ def main() -> None:
               help="Also write every message that crossed the bus to this MCAP file, for `valvebench replay` "
                    "(docs/replay.md).")
 @click.option("--law", default=None,
-              help="CPU1's control law instead of the scenario's [control] law: paper, paper-raw, a name registered "
-                   "in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
+              help="CPU1's control law instead of the scenario's [control] law: a built-in or a name registered in "
+                   "the entry-point group valvebench.laws (`valvebench laws` lists them), or package.module:Class "
+                   "(docs/laws.md).")
 @click.option("--estimator", default=None,
-              help="CPU2's estimator of zeta instead of the scenario's [identification] estimator: paper, fast, a "
-                   "name registered in the entry-point group valvebench.estimators, or package.module:Class "
-                   "(docs/estimators.md).")
+              help="CPU2's estimator of zeta instead of the scenario's [identification] estimator: a built-in or a "
+                   "name registered in the entry-point group valvebench.estimators (`valvebench estimators` lists "
+                   "them), or package.module:Class (docs/estimators.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,

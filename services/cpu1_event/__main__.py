@@ -15,8 +15,9 @@ from services.cpu1_event.core import warm_up
 @click.command()
 @service_options
 @click.option("--law", default=None, envvar="VALVEBENCH_LAW",
-              help="The control law, instead of the scenario's [control] law: a built-in (paper, paper-raw), a name "
-                   "registered in the entry-point group valvebench.laws, or package.module:Class (docs/laws.md).")
+              help="The control law, instead of the scenario's [control] law: a built-in or a name registered in the "
+                   "entry-point group valvebench.laws (`valvebench laws` lists them), or package.module:Class "
+                   "(docs/laws.md).")
 def main(law: str | None, **options) -> None:
     """CPU1: once-per-event feedforward + PI, crank-synchronised commands."""
 

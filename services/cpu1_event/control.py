@@ -92,10 +92,50 @@ class EventFilter:
     alpha: float = 0.2
     value: float = math.nan
 
-    def update(self, sample: float) -> float:
-        """Take one event's value (NaN: none); return the filtered value."""
+    def update(self, sample: float, period_s: float = math.nan) -> float:
+        """Take one event's value (NaN: none); return the filtered value. ``period_s``, the
+        time since the last event, is not used: the weight is per event."""
         if math.isfinite(sample):
             self.value = sample if not math.isfinite(self.value) else self.value + self.alpha * (sample - self.value)
+        return self.value
+
+
+@dataclass
+class DriftFilter:
+    """Scalar Kalman filter of a quantity that drifts in time, seen through per-event noise
+    whose variance is not known and changes with the operating point.
+
+    Model: the quantity is a random walk, ``drift_per_sqrt_s`` its spread after one second;
+    each event's sample adds white noise. The noise variance R is learnt from the
+    innovations ν (sample − estimate), whose variance is P + R: an exponential mean of ν²
+    with weight ``innovation_weight`` per event, less P. The gain K = P/(P + R) is then small
+    where the samples are noisy (δ̂2 at short lags: at 6 mm its jitter dominates) and large
+    where they are clean and the drift shows (long lags, slow speeds: more time passes per
+    event). An `EventFilter` uses one weight for both.
+    """
+
+    drift_per_sqrt_s: float
+    innovation_weight: float = 0.02
+    value: float = math.nan
+    variance: float = 0.0
+    """P: the estimate's variance."""
+    innovation_variance: float = math.nan
+
+    def update(self, sample: float, period_s: float) -> float:
+        """Take one event's value (NaN: none), ``period_s`` after the last; return the estimate."""
+        if not math.isfinite(sample):
+            return self.value
+        if not math.isfinite(self.value):
+            self.value, self.variance = sample, 0.0
+            return self.value
+        self.variance += self.drift_per_sqrt_s ** 2 * max(period_s, 0.0) if math.isfinite(period_s) else 0.0
+        nu = sample - self.value
+        s = self.innovation_variance
+        self.innovation_variance = nu * nu if not math.isfinite(s) else s + self.innovation_weight * (nu * nu - s)
+        noise = max(self.innovation_variance - self.variance, 1e-3 * self.innovation_variance, 1e-30)
+        gain = self.variance / (self.variance + noise)
+        self.value += gain * nu
+        self.variance *= 1.0 - gain
         return self.value
 
 

@@ -43,6 +43,7 @@ ENTRY_POINT_GROUP = "valvebench.laws"
 BUILTIN_LAWS = {
     "paper": "services.cpu1_event.paper:PaperLaw",
     "paper-raw": "services.cpu1_event.paper:PaperRawLaw",
+    "paper-kf": "services.cpu1_event.paper:PaperKfLaw",
 }
 """The laws the bench ships, by name; ``paper`` is the default."""
 

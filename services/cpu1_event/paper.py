@@ -11,6 +11,11 @@ bench's addition, which took the 6 mm error at 5000 r/min under the paper's bar 
 ``PaperRawLaw`` ("paper-raw"): the same law with each event's delays used as detected
 (α = 1), as the paper describes it.
 
+``PaperKfLaw`` ("paper-kf"): the same law with the delays and the supply pressure tracked by
+Kalman filters (``control.DriftFilter``) that drift in time and learn each event's noise from
+what they see: heavy filtering where a delay's jitter is large (short lags), light where it
+is small and more time passes per event (low speeds).
+
 The numerics are in ``control.py``; the references, the mode logic and the limits are the
 core's (``law.py`` says who does what).
 """
@@ -22,7 +27,7 @@ from dataclasses import dataclass
 
 from common.messages import EventEstimates
 from common.quantities import LAG_CONTROL_MS
-from common.timebase import quantise_deg, quantise_s_to_tick
+from common.timebase import cycle_period_s, quantise_deg, quantise_s_to_tick
 from services.cpu1_event import control
 from services.cpu1_event.law import Law, LawCommand, LawEvent, LawSetup
 
@@ -56,18 +61,24 @@ class PaperLaw(Law):
         self._lift = _Loop()
         self._open = _Loop()
         self._close = _Loop()
-        alpha = self.delay_filter_alpha
-        self._delay_diff = control.EventFilter(alpha)
-        self._delta1 = control.EventFilter(alpha)
-        self._delta1_off = control.EventFilter(alpha)
+        self._delay_diff, self._delta1, self._delta1_off = (self._new_filter("delay") for _ in range(3))
+        self._supply = self._new_filter("supply")
         self._timing_saturated = False
 
+    def _new_filter(self, quantity: str) -> control.EventFilter | control.DriftFilter | None:
+        """The filter over events of a detected delay (``"delay"``) or of the supply pressure
+        (``"supply"``); None: the event's own value is used."""
+        return control.EventFilter(self.delay_filter_alpha) if quantity == "delay" else None
+
     def observe(self, estimates: EventEstimates) -> None:
-        """Filter the delays of every measured event (open loop too)."""
+        """Filter the delays (and the supply pressure, where filtered) of every measured event, open loop too."""
         if estimates.valid:
-            self._delay_diff.update(estimates.delta1_hat_s - estimates.delta2_hat_s)
-            self._delta1.update(estimates.delta1_hat_s)
-            self._delta1_off.update(estimates.delta1_off_hat_s)
+            period_s = cycle_period_s(estimates.rpm) if estimates.rpm > 0.0 else math.nan
+            self._delay_diff.update(estimates.delta1_hat_s - estimates.delta2_hat_s, period_s)
+            self._delta1.update(estimates.delta1_hat_s, period_s)
+            self._delta1_off.update(estimates.delta1_off_hat_s, period_s)
+            if self._supply is not None:
+                self._supply.update(estimates.supply_pa, period_s)
 
     def command(self, event: LawEvent) -> LawCommand:
         setup, est = self.setup, event.estimates
@@ -75,7 +86,8 @@ class PaperLaw(Law):
         self._timing_saturated = False
         delay_diff = control.finite_or(self._delay_diff.value, est.delta1_hat_s - est.delta2_hat_s if est.valid else
                          NOMINAL_DELAY_DIFF_S)
-        supply = est.supply_pa if math.isfinite(est.supply_pa) else nominal.supply_pressure_pa
+        supply = self._supply.value if self._supply is not None else est.supply_pa
+        supply = supply if math.isfinite(supply) else nominal.supply_pressure_pa
         x_ss = (nominal.piston_area_m2 * supply + nominal.cap_area_m2 * nominal.oil_pressure_pa
                 - nominal.spring_preload_n) / nominal.spring_rate_n_m
         ff = control.lift_feedforward_s(setup.feedforward, event.lift_ref_m, event.zeta_open, nominal, x_ss,
@@ -146,3 +158,17 @@ class PaperRawLaw(PaperLaw):
     """The paper's law as published: each event's detected delays used as they come (α = 1)."""
 
     delay_filter_alpha = 1.0
+
+
+class PaperKfLaw(PaperLaw):
+    """The paper's law on delays and supply pressure tracked by Kalman filters that learn their noise."""
+
+    delay_drift_per_sqrt_s = 15e-6
+    """How far the actuator's delays wander in one second (random-walk spread, s/√s)."""
+    supply_drift_per_sqrt_s = 0.0025
+    """How far the supply pressure wanders in one second, relative to its nominal value (1/√s)."""
+
+    def _new_filter(self, quantity: str) -> control.DriftFilter:
+        if quantity == "delay":
+            return control.DriftFilter(self.delay_drift_per_sqrt_s)
+        return control.DriftFilter(self.supply_drift_per_sqrt_s * self.setup.nominal.supply_pressure_pa)

@@ -15,9 +15,9 @@ from services.cpu2_fast.core import warm_up
 @click.command()
 @service_options
 @click.option("--estimator", default=None, envvar="VALVEBENCH_ESTIMATOR",
-              help="The estimator of zeta, instead of the scenario's [identification] estimator: a built-in (paper, "
-                   "fast), a name registered in the entry-point group valvebench.estimators, or "
-                   "package.module:Class (docs/estimators.md).")
+              help="The estimator of zeta, instead of the scenario's [identification] estimator: a built-in or a name "
+                   "registered in the entry-point group valvebench.estimators (`valvebench estimators` lists them), "
+                   "or package.module:Class (docs/estimators.md).")
 def main(estimator: str | None, **options) -> None:
     """CPU2: the 40 µs loop (MRAS, delay detection, solenoid edges)."""
 
