@@ -14,6 +14,7 @@ import signal
 import subprocess
 import threading
 import time
+import warnings
 from collections import defaultdict
 
 import numpy as np
@@ -684,7 +685,11 @@ def live_recorded(tmp_path_factory):
         sent_after = tracer.live_stats()
     finally:
         _stop_saving(saver)
-    return {"live": _Recording(saved), "file": _Recording(tmp / "file.rrd"), "sent": sent, "sent_after": sent_after,
+    with warnings.catch_warnings():
+        # `rerun --save` stopped by a signal writes no footer, and Rerun's reader warns that it scans the file
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        live = _Recording(saved)
+    return {"live": live, "file": _Recording(tmp / "file.rrd"), "sent": sent, "sent_after": sent_after,
             "result": result}
 
 
