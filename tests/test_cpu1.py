@@ -273,10 +273,11 @@ def test_event_filter_converges_to_a_constant_and_ignores_nan():
     assert f.update(3.0) == pytest.approx(before + 0.2 * (3.0 - before))
 
 
-def _tracking_error(drift_per_sqrt_s: float, noise: float, period_s: float, seed: int = 3) -> tuple[float, float]:
-    """RMS error of a `DriftFilter` and of the raw samples on a random walk seen through white noise."""
+def _tracking_error(make_filter, noise: float, period_s: float, drift_per_sqrt_s: float = 15e-6,
+                    seed: int = 3) -> tuple[float, float]:
+    """RMS error of a filter and of the raw samples on a random walk seen through white noise."""
     rng = np.random.default_rng(seed)
-    f = control.DriftFilter(drift_per_sqrt_s=drift_per_sqrt_s)
+    f = make_filter()
     level, errors, raw = 0.0, [], []
     for k in range(3000):
         level += drift_per_sqrt_s * math.sqrt(period_s) * rng.standard_normal()
@@ -289,22 +290,19 @@ def _tracking_error(drift_per_sqrt_s: float, noise: float, period_s: float, seed
 
 
 def test_drift_filter_weighs_events_by_the_noise_it_sees_and_the_time_between_them():
+    def drift():
+        return control.DriftFilter(drift_per_sqrt_s=15e-6)
+
     # noisy samples, little time between them: the filter averages many events
-    filtered, raw = _tracking_error(15e-6, 80e-6, 0.024)
+    filtered, raw = _tracking_error(drift, 80e-6, 0.024)
     assert filtered < 0.3 * raw
     # clean samples far apart: it follows them (an average over many events would lag the drift)
-    filtered, raw = _tracking_error(15e-6, 2e-6, 0.1)
+    filtered, raw = _tracking_error(drift, 2e-6, 0.1)
     assert filtered < 1.2 * raw
     # better than an event filter of one fixed weight in both regimes
     for noise, period in ((80e-6, 0.024), (2e-6, 0.1)):
-        rng = np.random.default_rng(3)
-        fixed, level, errors = control.EventFilter(0.2), 0.0, []
-        for k in range(3000):
-            level += 15e-6 * math.sqrt(period) * rng.standard_normal()
-            fixed.update(level + noise * rng.standard_normal())
-            if k >= 500:
-                errors.append(fixed.value - level)
-        assert _tracking_error(15e-6, noise, period)[0] < float(np.sqrt(np.mean(np.square(errors))))
+        fixed, _ = _tracking_error(lambda: control.EventFilter(0.2), noise, period)
+        assert _tracking_error(drift, noise, period)[0] < fixed
 
 
 def test_drift_filter_takes_its_first_sample_and_ignores_nan():

@@ -31,3 +31,11 @@ def assert_meets_its_expectations(name: str, law: str) -> None:
 @pytest.mark.parametrize("name", builtin_names())
 def test_every_built_in_scenario_meets_its_expectations(name: str) -> None:
     assert_meets_its_expectations(name, "paper")
+
+
+@pytest.mark.parametrize("rpm", [1200, 5000])
+def test_closed_loop_lift_3sigma_at_9mm_is_at_most_0p45_and_30pct_below_open_loop(rpm: int) -> None:
+    open_loop = max(g["sigma3_mm"] for g in report_of(f"paper-ol-{rpm}")["groups"])
+    closed_loop = max(g["sigma3_mm"] for g in report_of(f"paper-cl-{rpm}")["groups"])
+    assert closed_loop <= 0.45
+    assert closed_loop <= 0.7 * open_loop, (closed_loop, open_loop)

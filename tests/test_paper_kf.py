@@ -34,11 +34,3 @@ def test_paper_kf_beats_the_default_law_at_6mm_and_in_lift_integral_3sigma(rpm: 
     paper, kf = (report_of(f"paper-cl-{rpm}", law) for law in ("paper", "paper-kf"))
     for metric in ("area_sigma3_pct", "sigma3_mm"):
         assert max(g[metric] for g in kf["groups"]) < max(g[metric] for g in paper["groups"]), metric
-
-
-@pytest.mark.parametrize("rpm", [1200, 5000])
-def test_closed_loop_lift_3sigma_at_9mm_is_at_most_0p45_and_30pct_below_open_loop(rpm: int) -> None:
-    open_loop = max(g["sigma3_mm"] for g in report_of(f"paper-ol-{rpm}")["groups"])
-    closed_loop = max(g["sigma3_mm"] for g in report_of(f"paper-cl-{rpm}")["groups"])
-    assert closed_loop <= 0.45
-    assert closed_loop <= 0.7 * open_loop, (closed_loop, open_loop)

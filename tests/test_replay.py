@@ -250,7 +250,7 @@ def test_read_info_refuses_a_log_whose_scenario_is_damaged(tmp_path) -> None:
 @pytest.mark.parametrize("folder, message", [("no/such/folder", "does not exist"),
                                              ("/proc", "cannot write there")])  # not even root may add a file
 def test_run_refuses_a_log_it_cannot_write(tmp_path, transport, folder, message) -> None:
-    log = (tmp_path / folder if not folder.startswith("/") else Path(folder)) / "run.mcap"
+    log = tmp_path / folder / "run.mcap"  # an absolute folder replaces tmp_path
     result = cli("run", "paper-steps-1200", "--cycles", "3", "--out", str(tmp_path / "run"), "--no-rrd",
                  "--no-progress", "--log", str(log), "--transport", transport)
     assert result.returncode == 2, result.stdout + result.stderr
