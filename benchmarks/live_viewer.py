@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import os
 import queue
 import shutil
@@ -132,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/live-viewer"))
     parser.add_argument("--viewport", default="1600x1000")
     parser.add_argument("--scenario", default="paper-steps-1200")
+    parser.add_argument("--up-options", default="", metavar="OPTIONS",
+                        help="further options for `valvebench up`, as one string (e.g. \"--frame-ticks 250\")")
     parser.add_argument("--nice", type=int, default=0,
                         help="run the browser at this niceness (negative needs root): a desktop favours the "
                              "window in front, a shared machine's other jobs compete with it at 0")
@@ -152,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", bench_id, "--port-base", str(base),
                            "--web-port", str(web_port), "--grpc-port", str(grpc_port), "--logs", str(args.out / "logs"),
-                           "--scenario", args.scenario], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+                           "--scenario", args.scenario, *shlex.split(args.up_options)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     endpoints = tuple(loopback_endpoint(p) for p in range(base, base + 3))
     load_start = os.getloadavg()
     address = None
@@ -253,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "benchmark": "live web viewer behind the bench", "minutes": args.minutes, "viewport": args.viewport,
         "browser_nice": args.nice,
+        "up_options": args.up_options,
         "load_average_start": [round(x, 2) for x in load_start], "load_average_end": [round(x, 2) for x in load_end],
         "address": address, "address_printed_after_s": round(printed_after_s, 1),
         "first_data_after_open_s": round((first["page_ms"] - opened_wall_ms) / 1e3, 1) if first else None,
