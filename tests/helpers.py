@@ -214,6 +214,41 @@ def env_with_path(folder: Path) -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(folder), os.environ.get("PYTHONPATH")) if p))
 
 
+HOW_IT_RAN = ("wall_s", "rtf", "transport", "startup_s")
+"""Report keys that say how and how fast a run ran, not what it found: left out where reports are compared."""
+
+
+def report_in(folder: Path) -> dict:
+    """``folder``'s report.json without the keys of `HOW_IT_RAN`."""
+    import json
+
+    report = json.loads((folder / "report.json").read_text())
+    for key in HOW_IT_RAN:
+        report.pop(key, None)
+    return report
+
+
+def cli_with_user_site(tmp_path: Path, user_site: Path, *args: str):
+    """``valvebench ARGS`` in ``tmp_path`` with the user's plug-in package on ``PYTHONPATH``; no traceback."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True,
+                          timeout=600, env=env_with_path(user_site), cwd=tmp_path)
+    assert "Traceback" not in done.stderr + done.stdout, done.stderr
+    return done
+
+
+def run_with_user_site(tmp_path: Path, user_site: Path, scenario: Path, out: str, *args: str,
+                       transport: str = "inproc"):
+    """`cli_with_user_site` of ``valvebench run SCENARIO`` (no recording) into ``tmp_path / out``;
+    the finished process and that folder."""
+    folder = tmp_path / out
+    done = cli_with_user_site(tmp_path, user_site, "run", str(scenario), "--transport", transport, "--no-rrd",
+                              "--no-progress", "--out", str(folder), *args)
+    return done, folder
+
+
 def wait_or_dump(proc, timeout_s: float) -> int:
     """``proc.wait(timeout_s)``; if it does not exit by then, fail with the Python stacks of its
     threads (``kill -USR1`` makes a valvebench process write them to its stderr, which must be a

@@ -21,7 +21,8 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import assert_same_columns, closed_loop_9mm, env_with_path, short_steps, user_package_fixtures
+from helpers import (assert_same_columns, cli_with_user_site, closed_loop_9mm, env_with_path, report_in,
+                     run_with_user_site, short_steps, user_package_fixtures)
 from services.cpu2_fast.estimator import (BUILTIN_ESTIMATORS, EstimatorSetup, EstimatorWindow, ZetaEstimate,
                                           load_estimator)
 from services.cpu2_fast.mras import ZETA_START
@@ -137,26 +138,10 @@ def _scenario_file(tmp_path: Path, estimator: str | None = None) -> Path:
     return path
 
 
-def _cli(tmp_path: Path, user_site: Path, *args: str) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-m", "valvebench.cli", *args], capture_output=True, text=True,
-                          timeout=600, env=env_with_path(user_site), cwd=tmp_path)
-    assert "Traceback" not in done.stderr + done.stdout, done.stderr
-    return done
-
-
 def _run(tmp_path: Path, user_site: Path, out: str, *args: str, scenario: Path | None = None,
          transport: str = "inproc") -> tuple[subprocess.CompletedProcess, Path]:
-    folder = tmp_path / out
-    done = _cli(tmp_path, user_site, "run", str(scenario or _scenario_file(tmp_path)), "--transport", transport,
-                "--no-rrd", "--no-progress", "--out", str(folder), *args)
-    return done, folder
-
-
-def _report(folder: Path) -> dict:
-    report = json.loads((folder / "report.json").read_text())
-    for key in ("wall_s", "rtf", "transport", "startup_s"):
-        report.pop(key, None)
-    return report
+    return run_with_user_site(tmp_path, user_site, scenario or _scenario_file(tmp_path), out, *args,
+                              transport=transport)
 
 
 # -- a user's estimator, installed: by entry point and by module:Class, in process and over Zenoh ----------
@@ -169,7 +154,7 @@ def test_a_users_estimator_runs_by_entry_point_and_by_module_class_in_process_an
             done, folder = _run(tmp_path, user_site, f"{transport}-{estimator.replace(':', '-')}",
                                 "--estimator", estimator, transport=transport)
             assert done.returncode in (0, 1), done.stderr
-            report = _report(folder)
+            report = report_in(folder)
             assert report["estimator"] == report["scenario"]["identification"]["estimator"] == estimator
             assert report["estimator_target"] == f"{PACKAGE}:HalfwayEstimator"
             assert report["estimator_errors"] == 0
@@ -192,7 +177,7 @@ def test_an_estimator_that_fails_windows_is_counted_and_zeta_kept_the_same_way_i
     for transport in ("inproc", "zenoh"):
         done, folder = _run(tmp_path, user_site, transport, "--estimator", "flaky", transport=transport)
         assert done.returncode in (0, 1), done.stderr
-        reports.append(_report(folder))
+        reports.append(report_in(folder))
         tables.append(pd.read_parquet(folder / "cycles.parquet"))
         if transport == "inproc":  # the first five are logged, by name and cycle, then counted only
             assert ("estimator 'flaky' failed for the event of cycle 5: opening() raised ZeroDivisionError: bad luck"
@@ -277,7 +262,7 @@ def test_the_cpu2_service_refuses_a_bad_estimator_before_it_connects(tmp_path, u
 
 def test_estimators_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with_a_broken_one(
         tmp_path, user_site):
-    done = _cli(tmp_path, user_site, "estimators")
+    done = cli_with_user_site(tmp_path, user_site, "estimators")
     assert done.returncode == 0, done.stderr
     lines = {line.split()[0]: line for line in done.stdout.splitlines()}
     assert list(lines) == ["paper", "fast", "broken-import", "flaky", "halfway"]
@@ -302,15 +287,15 @@ def test_replay_of_cpu2_takes_another_estimator_and_reports_its_differences(tmp_
     log = tmp_path / "run.mcap"
     done, _ = _run(tmp_path, user_site, "logged", "--log", str(log))
     assert done.returncode == 0, done.stderr
-    same = _cli(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "paper")
+    same = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "paper")
     assert same.returncode == 0, same.stdout + same.stderr  # the logged run's own estimator, named
-    changed = _cli(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "fast", "--json")
+    changed = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "fast", "--json")
     assert changed.returncode == 1, changed.stdout + changed.stderr
     fields_ = json.loads(changed.stdout)["outputs"]["estimates"]["fields"]
     assert fields_["zeta_open_hat"]["events"] > 0 and fields_["zeta_close_hat"]["events"] > 0
-    refused = _cli(tmp_path, user_site, "replay", str(log), "--service", "cpu1", "--estimator", "fast")
+    refused = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu1", "--estimator", "fast")
     assert refused.returncode == 2 and "cpu2" in refused.stderr
-    unknown = _cli(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "rls")
+    unknown = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "rls")
     assert unknown.returncode == 2 and "unknown estimator 'rls'" in unknown.stderr
 
 
@@ -325,7 +310,7 @@ def test_the_default_estimator_is_paper_and_naming_it_changes_nothing(tmp_path, 
                                 ("scenario", (), named)):
         done, folder = _run(tmp_path, user_site, out, *args, scenario=scenario)
         assert done.returncode == 0, done.stderr
-        report = _report(folder)
+        report = report_in(folder)
         report["scenario"].pop("source")
         reports.append(report)
     assert reports[0] == reports[1] == reports[2]

@@ -8,7 +8,6 @@ finds an installed package's (the folder goes on ``PYTHONPATH``; no pip).
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
@@ -19,7 +18,8 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import assert_same_columns, env_with_path, short_steps, user_package_fixtures
+from helpers import (assert_same_columns, env_with_path, report_in, run_with_user_site, short_steps,
+                     user_package_fixtures)
 from services.cpu1_event.law import BUILTIN_LAWS, LawCommand, LawEvent, LawSetup, load_law
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
@@ -141,19 +141,8 @@ def _scenario_file(tmp_path: Path, extra: str = "") -> Path:
 
 def _run(tmp_path: Path, user_site: Path, out: str, *args: str, scenario: Path | None = None,
          transport: str = "inproc") -> tuple[subprocess.CompletedProcess, Path]:
-    folder = tmp_path / out
-    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(scenario or _scenario_file(tmp_path)),
-                           "--transport", transport, "--no-rrd", "--no-progress", "--out", str(folder), *args],
-                          capture_output=True, text=True, timeout=600, env=env_with_path(user_site), cwd=tmp_path)
-    assert "Traceback" not in done.stderr + done.stdout, done.stderr
-    return done, folder
-
-
-def _report(folder: Path) -> dict:
-    report = json.loads((folder / "report.json").read_text())
-    for key in ("wall_s", "rtf", "transport", "startup_s"):
-        report.pop(key, None)
-    return report
+    return run_with_user_site(tmp_path, user_site, scenario or _scenario_file(tmp_path), out, *args,
+                              transport=transport)
 
 
 # -- a user's law, installed: by entry point and by module:Class, in process and over Zenoh ------
@@ -166,7 +155,7 @@ def test_a_users_law_runs_by_entry_point_and_by_module_class_in_process_and_over
             done, folder = _run(tmp_path, user_site, f"{transport}-{law.replace(':', '-')}", "--law", law,
                                 transport=transport)
             assert done.returncode in (0, 1), done.stderr
-            report = _report(folder)
+            report = report_in(folder)
             assert report["law"] == report["scenario"]["control"]["law"] == law
             assert report["law_target"] == f"{PACKAGE}:IntegralLaw"
             assert report["law_errors"] == 0
@@ -188,7 +177,7 @@ def test_a_law_that_fails_events_is_counted_and_stood_in_for_the_same_way_in_pro
     for transport in ("inproc", "zenoh"):
         done, folder = _run(tmp_path, user_site, transport, "--law", "flaky", transport=transport)
         assert done.returncode in (0, 1), done.stderr
-        reports.append(_report(folder))
+        reports.append(report_in(folder))
         tables.append(pd.read_parquet(folder / "cycles.parquet"))
     assert reports[0] == reports[1]
     failed = [63, 67, 71, 73, 77, 81, 83, 87]
@@ -339,7 +328,7 @@ def test_the_default_law_is_paper_and_naming_it_changes_nothing(tmp_path, user_s
                                 ("scenario", (), named)):
         done, folder = _run(tmp_path, user_site, out, *args, scenario=scenario)
         assert done.returncode == 0, done.stderr
-        report = _report(folder)
+        report = report_in(folder)
         report["scenario"].pop("source")
         reports.append(report)
     assert reports[0] == reports[1] == reports[2]

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from common.scenario import parse_scenario
 from common.timebase import cycle_period_s
+from helpers import HOW_IT_RAN, report_in
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
 
@@ -101,7 +102,7 @@ def test_a_speed_profile_gives_the_same_report_in_process_and_over_zenoh(tmp_pat
     here = run_text(text)
     there = zenoh_report(tmp_path, text, f"z{abs(hash(text)) % 10**8}")
     for report in (here, there):
-        for key in ("wall_s", "rtf", "transport", "startup_s", "versions", "seed"):
+        for key in (*HOW_IT_RAN, "versions", "seed"):
             report.pop(key, None)
         report["scenario"].pop("source")  # a file there, a string here
     assert there == here
@@ -118,10 +119,7 @@ def test_the_built_in_speed_scenarios_give_the_same_report_in_process_and_over_z
                                "--no-rrd", "--no-progress", "--out", str(out), "--cycles", "400"],
                               capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, done.stdout + done.stderr
-        report = json.loads((out / "report.json").read_text())
-        for key in ("wall_s", "rtf", "transport", "startup_s"):
-            report.pop(key, None)
-        reports.append(report)
+        reports.append(report_in(out))
     assert reports[0] == reports[1]
     assert reports[0]["deadline_misses"] == 0 and np.isfinite(reports[0]["levels"][0]["max_ss_open_error_deg"])
 
