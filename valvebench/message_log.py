@@ -90,7 +90,7 @@ class McapTracer:
 
         self.path = os.fspath(path)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, compression=CompressionType.LZ4)
         self._writer.start(profile="", library=f"valvebench {software_versions()['valvebench']}")
         metadata = {"format": LOG_FORMAT, "format_version": str(LOG_FORMAT_VERSION), **run}
         self._writer.add_metadata(RUN_METADATA, {str(k): v if isinstance(v, str) else json.dumps(v)
