@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import os
 import queue
+import shlex
 import shutil
 import signal
 import subprocess
@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", bench_id, "--port-base", str(base),
                            "--web-port", str(web_port), "--grpc-port", str(grpc_port), "--logs", str(args.out / "logs"),
-                           "--scenario", args.scenario, *shlex.split(args.up_options)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+                           "--scenario", args.scenario, *shlex.split(args.up_options)],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     endpoints = tuple(loopback_endpoint(p) for p in range(base, base + 3))
     load_start = os.getloadavg()
     address = None
