@@ -52,6 +52,8 @@ log = logging.getLogger("viewer")
 SERVICE = "viewer"
 INBOX_LIMIT = 2000
 """Messages waiting in the bridge (2 s of 1 ms frames) beyond which it drops frames until it has caught up."""
+INBOX_PERIOD_S = 0.02
+"""How often the bridge takes in what the bus has queued (the live viewer gets a batch a second)."""
 STOP_QUIET_S = 0.25
 """On stop the bridge takes in messages until none has come for this long..."""
 STOP_DRAIN_MAX_S = 3.0
@@ -314,10 +316,14 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
             log.debug("could not publish the bridge's statistics", exc_info=True)
 
     while not stop.is_set():
-        try:
-            handle(*bus.inbox.get(timeout=0.05))
-        except queue.Empty:
-            pass
+        # what has queued since the last look, then a wait: one wake-up a period, where a wait for each
+        # message (1000 frames a second) cost the bridge a context switch and a GIL hand-over each
+        for _ in range(bus.inbox.qsize()):
+            try:
+                handle(*bus.inbox.get_nowait())
+            except queue.Empty:
+                break
+        stop.wait(INBOX_PERIOD_S)
         now_ns = clock.now_ns()
         if now_ns >= next_stats_ns:
             next_stats_ns = now_ns + int(stats_period_s * 1e9)
