@@ -36,6 +36,9 @@ CURRENT_NOISE_A = 0.004
 SUPPLY_NOISE_PA = 1000.0
 _NOISE_CHANNELS = 4
 """Sensor generators whose draws `draw_ahead` may make early: lift, coil 1, coil 2, supply."""
+NOISE_BLOCK_TICKS = 2500
+"""Normals a sensor generator draws at the least when it draws (a 100 ms frame's): the same numbers in
+the same order whatever the block, so results do not change."""
 
 
 @dataclass(frozen=True)
@@ -291,10 +294,11 @@ class PlantCore:
             self._top_up(channel, n_ticks)
 
     def _top_up(self, channel: int, n: int) -> None:
-        """At least ``n`` standard normals of sensor generator ``channel`` drawn ahead."""
+        """At least ``n`` standard normals of sensor generator ``channel`` drawn ahead, in blocks of at
+        least `NOISE_BLOCK_TICKS` (a call per 1 ms frame cost more than its 25 numbers)."""
         ahead = self._ahead[channel]
         if ahead.shape[0] < n:
-            more = self._sensor_rng[channel].standard_normal(n - ahead.shape[0])
+            more = self._sensor_rng[channel].standard_normal(max(n - ahead.shape[0], NOISE_BLOCK_TICKS))
             self._ahead[channel] = np.concatenate((ahead, more)) if ahead.shape[0] else more
 
     def step(self, n_ticks: int) -> tuple[Frame, list[GroundTruth]]:
