@@ -289,7 +289,8 @@ def test_replay_of_cpu2_takes_another_estimator_and_reports_its_differences(tmp_
     assert done.returncode == 0, done.stderr
     same = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "paper")
     assert same.returncode == 0, same.stdout + same.stderr  # the logged run's own estimator, named
-    changed = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "fast", "--json")
+    changed = cli_with_user_site(tmp_path, user_site, "replay", str(log), "--service", "cpu2", "--estimator", "fast",
+                                 "--json")
     assert changed.returncode == 1, changed.stdout + changed.stderr
     fields_ = json.loads(changed.stdout)["outputs"]["estimates"]["fields"]
     assert fields_["zeta_open_hat"]["events"] > 0 and fields_["zeta_close_hat"]["events"] > 0

@@ -18,8 +18,8 @@ import pandas as pd
 import pytest
 
 from common.scenario import parse_scenario
-from helpers import (assert_same_columns, env_with_path, report_in, run_with_user_site, short_steps,
-                     user_package_fixtures)
+from helpers import (assert_same_columns, cli_with_user_site, env_with_path, report_in, run_with_user_site,
+                     short_steps, user_package_fixtures)
 from services.cpu1_event.law import BUILTIN_LAWS, LawCommand, LawEvent, LawSetup, load_law
 from valvebench.report import compute_report
 from valvebench.runner import run_inproc
@@ -267,9 +267,8 @@ def test_the_cpu1_service_refuses_a_bad_law_before_it_connects(tmp_path, user_si
     assert "session" not in done.stderr  # it never opened its Zenoh session
 
 
-def test_laws_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with_a_broken_one(user_site):
-    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "laws"], capture_output=True, text=True,
-                          timeout=120, env=env_with_path(user_site))
+def test_laws_lists_the_built_ins_and_the_installed_ones_with_what_is_wrong_with_a_broken_one(tmp_path, user_site):
+    done = cli_with_user_site(tmp_path, user_site, "laws")
     assert done.returncode == 0, done.stderr
     lines = {line.split()[0]: line for line in done.stdout.splitlines()}
     assert list(lines) == [*BUILTIN_LAWS, "broken-import", "flaky", "integral"]
