@@ -128,7 +128,9 @@ def preload_plots() -> None:
 
 def draw_plots(cycles: Mapping[str, np.ndarray], report: Mapping[str, Any], out_dir: Path) -> dict[str, str]:
     """Draw every plot into ``out_dir``, the shares after the first (`PLOT_SHARES`) in forked copies of this
-    process at once (here where forking is not safe); the ones that could not be written, with why."""
+    process at once (here where forking is not safe); the ones that could not be written, with why.
+    Matplotlib is imported before the forks, so that the copies share its import."""
+    preload_plots()
     others = [(names, fork_call(lambda names=names: _plot_failures(cycles, report, out_dir, names)))
               for names in PLOT_SHARES[1:]]
     failures = _plot_failures(cycles, report, out_dir, PLOT_SHARES[0])
