@@ -22,6 +22,7 @@ from services.cpu1_event.paper import PaperLaw
 from services.cpu2_fast.mras import ZETA_START
 
 from helpers import event_estimates as _estimates
+from oracles import first_crossing, integrate
 
 NOMINAL = ActuatorParams().nominal()
 WN = NOMINAL.omega_n_rad_s
@@ -143,15 +144,10 @@ def test_dominant_pole_is_continuous_at_critical_damping():
 
 
 def _first_order_crossing_s(a: float, y0: float, y_inf: float, y_level: float) -> float:
-    """When ẏ = a (y_inf − y) from y0 reaches y_level, by scipy's integrator (an independent oracle)."""
-    from scipy.integrate import solve_ivp
-
-    def reached(t, y):
-        return y[0] - y_level
-
-    reached.terminal = True
-    sol = solve_ivp(lambda t, y: a * (y_inf - y), (0.0, 1.0), [y0], events=reached, rtol=1e-11, atol=1e-15)
-    return float(sol.t_events[0][0])
+    """When ẏ = a (y_inf − y) from y0 reaches y_level, by numerical integration (an independent oracle;
+    steps of a two-thousandth of 1/a)."""
+    return first_crossing(lambda t, y: (a * (y_inf - y[0]),), (y0,), 1.0, 1.0 / a / 2000.0,
+                          lambda y: y[0] - y_level)[0]
 
 
 @settings(max_examples=40, deadline=None)
@@ -180,29 +176,24 @@ def test_exact_feedforward_gives_the_target_com_peak(x_mm, zeta, diff_ms):
     lag = control.lift_feedforward_s("exact", x, zeta, NOMINAL, X_SS, diff)
     pulse = lag - diff
     assert 0.0 < pulse < 0.012
-    peak = _com_pulse_peak_by_scipy(zeta, -X_E0, X_SS - X_E0, pulse) + X_E0
+    peak = _com_pulse_peak_by_integration(zeta, -X_E0, X_SS - X_E0, pulse) + X_E0
     assert abs(peak - x) < 1e-6
 
 
-def _com_pulse_peak_by_scipy(zeta: float, y0: float, u: float, pulse_s: float) -> float:
+def _com_pulse_peak_by_integration(zeta: float, y0: float, u: float, pulse_s: float) -> float:
     """Peak of ÿ + 2ζω_n ẏ + ω_n² y = ω_n² u(t), u a pulse of width ``pulse_s``, from rest at y0:
-    scipy's integrator through the pulse, then on until ẏ = 0 (an independent oracle)."""
-    from scipy.integrate import solve_ivp
-
+    integrated numerically through the pulse (every ẏ = 0 within it is a candidate), then on until
+    ẏ = 0 (an independent oracle; steps of a thousandth of 1/ω_n)."""
     def com_ode(height):
-        return lambda t, z: [z[1], WN * WN * (height - z[0]) - 2.0 * zeta * WN * z[1]]
+        return lambda t, z: (z[1], WN * WN * (height - z[0]) - 2.0 * zeta * WN * z[1])
 
-    def stops(t, z):
-        return z[1]
-
-    on = solve_ivp(com_ode(u), (0.0, pulse_s), [y0, 0.0], events=stops, rtol=1e-12, atol=1e-15)
-    y, v = on.y[0, -1], on.y[1, -1]
-    peak = max([y0, y] + [float(z[0]) for z in on.y_events[0]])  # an overshoot within the pulse
-    if v <= 0.0:
-        return peak
-    stops.terminal = True
-    off = solve_ivp(com_ode(0.0), (0.0, 0.05), [y, v], events=stops, rtol=1e-12, atol=1e-15)
-    return max(peak, float(off.y_events[0][0][0]))
+    h = 1.0 / WN / 1000.0
+    candidates = [y0]
+    _, (y, v) = integrate(com_ode(u), (y0, 0.0), pulse_s, h, lambda z: z[1], lambda t, z: candidates.append(z[0]) or False)
+    candidates.append(y)
+    if v > 0.0:
+        candidates.append(first_crossing(com_ode(0.0), (y, v), 0.05, h, lambda z: z[1])[1][0])
+    return max(candidates)
 
 
 @settings(max_examples=40, deadline=None)
@@ -211,7 +202,7 @@ def test_the_com_pulse_peak_is_the_peak_of_the_second_order_model(zeta, pulse_ms
     peak = com.pulse_peak(zeta, WN, -X_E0, X_SS - X_E0, pulse_ms * 1e-3)
     # the peak is taken on the 10 µs steps, so it may lie below the true one by ½·ÿ·(5 µs)²:
     # up to 0.3 µm here (the sensor's quantum is 15 µm)
-    expected = _com_pulse_peak_by_scipy(zeta, -X_E0, X_SS - X_E0, pulse_ms * 1e-3)
+    expected = _com_pulse_peak_by_integration(zeta, -X_E0, X_SS - X_E0, pulse_ms * 1e-3)
     assert expected - 3e-7 <= peak <= expected + 1e-9
 
 

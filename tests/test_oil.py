@@ -13,6 +13,8 @@ from common.params import ActuatorParams
 from services.plant_bench import oil
 from valvebench.sweep import sweep_point
 
+from oracles import bisect_root, first_crossing
+
 TEMPS = st.floats(-30.0, 150.0)
 
 
@@ -72,26 +74,20 @@ def test_electrical_delay_is_longer_when_hotter(a, b, delay_ms):
 
 
 def _rl_threshold_time_s(inductance_h: float, resistance_ohm: float, volts: float, threshold_a: float) -> float:
-    """When the current of L di/dt = V − R i from 0 reaches ``threshold_a``, by scipy's integrator."""
-    from scipy.integrate import solve_ivp
-
-    def reached(t, i):
-        return i[0] - threshold_a
-
-    reached.terminal = True
-    sol = solve_ivp(lambda t, i: (volts - resistance_ohm * i) / inductance_h, (0.0, 0.1), [0.0], events=reached,
-                    rtol=1e-11, atol=1e-14)
-    return float(sol.t_events[0][0]) if sol.t_events[0].size else math.inf
+    """When the current of L di/dt = V − R i from 0 reaches ``threshold_a``, by numerical integration
+    (steps of a two-thousandth of L/R)."""
+    hit = first_crossing(lambda t, i: ((volts - resistance_ohm * i[0]) / inductance_h,), (0.0,), 0.1,
+                         inductance_h / resistance_ohm / 2000.0, lambda i: i[0] - threshold_a)
+    return hit[0] if hit is not None else math.inf
 
 
 def test_electrical_delay_is_an_rl_circuit_reaching_a_fixed_threshold():
     """The coil as a circuit: V = 12 V, R_40 = 3 Ω (4 A), threshold 60 % of 4 A, L chosen so
     that 40 °C gives 1 ms; warmer copper (R = R_40 (1 + 0.00393 ΔT)) reaches it later."""
-    from scipy.optimize import brentq
-
     volts, r40 = 12.0, 3.0
     threshold = 0.6 * volts / r40
-    inductance = brentq(lambda ell: _rl_threshold_time_s(ell, r40, volts, threshold) - 1.0e-3, 1e-4, 1e-1, xtol=1e-14)
+    inductance = bisect_root(lambda ell: _rl_threshold_time_s(ell, r40, volts, threshold) - 1.0e-3, 1e-4, 1e-1,
+                             xtol=1e-14)
     for temp_c in (0.0, 40.0, 90.0, 140.0):
         resistance = r40 * (1.0 + 0.00393 * (temp_c - 40.0))
         expected = _rl_threshold_time_s(inductance, resistance, volts, threshold)
