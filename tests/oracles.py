@@ -68,7 +68,12 @@ def first_crossing(f: Derivative, z0: Sequence[float], t_end: float, h: float,
                    event: Callable[[State], float]) -> tuple[float, State] | None:
     """The first ``(t, z)`` within ``t_end`` at which ``event(z)`` changes sign; None if it does not."""
     found: list[tuple[float, State]] = []
-    integrate(f, z0, t_end, h, event, lambda t, z: found.append((t, z)) or True)
+
+    def stop(t: float, z: State) -> bool:
+        found.append((t, z))
+        return True
+
+    integrate(f, z0, t_end, h, event, stop)
     return found[0] if found else None
 
 

@@ -189,7 +189,12 @@ def _com_pulse_peak_by_integration(zeta: float, y0: float, u: float, pulse_s: fl
 
     h = 1.0 / WN / 1000.0
     candidates = [y0]
-    _, (y, v) = integrate(com_ode(u), (y0, 0.0), pulse_s, h, lambda z: z[1], lambda t, z: candidates.append(z[0]) or False)
+
+    def stationary(t, z) -> bool:
+        candidates.append(z[0])
+        return False  # not the end: the pulse goes on
+
+    _, (y, v) = integrate(com_ode(u), (y0, 0.0), pulse_s, h, lambda z: z[1], stationary)
     candidates.append(y)
     if v > 0.0:
         candidates.append(first_crossing(com_ode(0.0), (y, v), 0.05, h, lambda z: z[1])[1][0])
