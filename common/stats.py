@@ -76,7 +76,10 @@ class LoopStats:
         self.values: dict[str, float | int | str | None] = {}
 
     def latency(self, name: str, seconds: float) -> None:
-        self.latencies.setdefault(name, LatencyHistogram()).add(seconds)
+        histogram = self.latencies.get(name)
+        if histogram is None:  # not setdefault: that would build (and zero) a 40 kB histogram per sample
+            histogram = self.latencies[name] = LatencyHistogram()
+        histogram.add(seconds)
 
     def link(self, name: str, header, now_wall_ns: int) -> int:
         """Record a message's time from its sender's wall stamp (``header.wall_ns``) to its
