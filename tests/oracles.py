@@ -17,10 +17,6 @@ from collections.abc import Callable, Sequence
 State = tuple[float, ...]
 Derivative = Callable[[float, State], Sequence[float]]
 
-BISECTIONS = 80
-"""Halvings of an event's step: far below a double's resolution of the time."""
-
-
 def _rk4(f: Derivative, t: float, z: State, h: float) -> State:
     k1 = f(t, z)
     k2 = f(t + 0.5 * h, tuple(a + 0.5 * h * b for a, b in zip(z, k1)))
@@ -35,7 +31,8 @@ def integrate(f: Derivative, z0: Sequence[float], t_end: float, h: float,
     """Integrate ż = f(t, z) from z0 at t = 0 to ``t_end`` in RK4 steps of about ``h``.
 
     Where ``event(z)`` changes sign within a step, the crossing is found by bisecting that
-    step (each trial one RK4 step of the shorter length from the step's start) and handed to
+    step to a double's resolution (each trial one RK4 step of the shorter length from the
+    step's start, `bisect_root`) and handed to
     ``on_event(t, z)``; when it returns True the integration ends there. Returns the final
     ``(t, z)``.
     """
@@ -49,16 +46,11 @@ def integrate(f: Derivative, z0: Sequence[float], t_end: float, h: float,
         if event is not None:
             g_next = event(z_next)
             if (g < 0.0 <= g_next) or (g > 0.0 >= g_next):
-                lo, hi = 0.0, t_next - t
-                for _ in range(BISECTIONS):
-                    mid = 0.5 * (lo + hi)
-                    if (event(_rk4(f, t, z, mid)) > 0.0) == (g > 0.0):
-                        lo = mid
-                    else:
-                        hi = mid
-                hit = _rk4(f, t, z, hi)
-                if on_event is not None and on_event(t + hi, hit):
-                    return t + hi, hit
+                start_t, start_z = t, z
+                s = bisect_root(lambda s: event(_rk4(f, start_t, start_z, s)), 0.0, t_next - t, xtol=0.0)
+                hit = _rk4(f, t, z, s)
+                if on_event is not None and on_event(t + s, hit):
+                    return t + s, hit
             g = g_next
         t, z = t_next, z_next
     return t, z
@@ -78,9 +70,10 @@ def first_crossing(f: Derivative, z0: Sequence[float], t_end: float, h: float,
 
 
 def bisect_root(g: Callable[[float], float], lo: float, hi: float, xtol: float) -> float:
-    """A root of ``g`` between ``lo`` and ``hi`` (where g's signs differ), to within ``xtol``."""
+    """A root of ``g`` between ``lo`` and ``hi`` (where g's signs differ, or g is 0 at ``hi``), to within
+    ``xtol`` (0: to a double's resolution)."""
     g_lo = g(lo)
-    if (g_lo > 0.0) == (g(hi) > 0.0):
+    if g_lo * g(hi) > 0.0:
         raise ValueError(f"g has the same sign at {lo} and {hi}")
     while hi - lo > xtol:
         mid = 0.5 * (lo + hi)
