@@ -237,6 +237,9 @@ def main() -> None:
     # reaches this process too); when the run dies, the pipe's end is this one's signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # pyarrow's first `pa.array` of a numpy array imports pandas to look for a pandas type (0.3 s of CPU
+    # beside the run); the SDK converts only numpy and lists here, so this process goes without it
+    sys.modules.setdefault("pandas", None)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # whatever the SDK prints goes to the run's stderr, not into the reply
     exit_now(serve(stdin, stdout))  # the file is closed: the run waits for this exit, not for a teardown
