@@ -512,6 +512,27 @@ def load_kernels() -> None:
     polyline_knots(np.arange(3), np.zeros(3))
 
 
+class _NoPandas:
+    """A finder that answers "not installed" for pandas (first on `sys.meta_path`)."""
+
+    @staticmethod
+    def find_spec(name: str, path=None, target=None):
+        if name.partition(".")[0] == "pandas":
+            raise ModuleNotFoundError(f"No module named {name!r} in this process", name=name)
+        return None
+
+
+def without_pandas() -> None:
+    """Keep pandas out of a process that only records (the recorder's, the viewer bridge's).
+
+    pyarrow's first `pa.array` of a numpy array imports pandas, when it is installed, to look for
+    a pandas type: 0.3-0.5 s of CPU and some 30 MB of memory, in a process whose SDK converts only
+    numpy arrays and lists. (``sys.modules["pandas"] = None`` does not do: pyarrow takes the None
+    for the module and fails on it.)"""
+    if "pandas" not in sys.modules and _NoPandas not in sys.meta_path:
+        sys.meta_path.insert(0, _NoPandas)
+
+
 def warm_up() -> None:
     """Import the SDK and load the kernels, so that a recorder's first frames find them ready."""
     import rerun  # noqa: F401

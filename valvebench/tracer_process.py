@@ -32,7 +32,7 @@ import time
 from typing import BinaryIO
 
 from common.processes import exit_now
-from valvebench.rerun_adapter import RerunSinks
+from valvebench.rerun_adapter import RerunSinks, without_pandas
 
 PIPE_BYTES = 1 << 20
 """The pipe to the recorder is grown to this (Linux allows 1 MiB by default): ten frames of 100 ms."""
@@ -237,9 +237,7 @@ def main() -> None:
     # reaches this process too); when the run dies, the pipe's end is this one's signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # pyarrow's first `pa.array` of a numpy array imports pandas to look for a pandas type (0.3 s of CPU
-    # beside the run); the SDK converts only numpy and lists here, so this process goes without it
-    sys.modules.setdefault("pandas", None)
+    without_pandas()
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # whatever the SDK prints goes to the run's stderr, not into the reply
     exit_now(serve(stdin, stdout))  # the file is closed: the run waits for this exit, not for a teardown
