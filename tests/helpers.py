@@ -245,7 +245,7 @@ def run_with_user_site(tmp_path: Path, user_site: Path, scenario: Path, out: str
     the finished process and that folder."""
     folder = tmp_path / out
     done = cli_with_user_site(tmp_path, user_site, "run", str(scenario), "--transport", transport, "--no-rrd",
-                              "--no-progress", "--out", str(folder), *args)
+                              "--no-plots", "--no-progress", "--out", str(folder), *args)
     return done, folder
 
 

@@ -136,7 +136,7 @@ def test_a_scenario_object_is_refused_with_what_to_give() -> None:
 
 
 def test_run_records_when_asked(tmp_path: Path) -> None:
-    result = valvebench.run("paper-steps-5000", cycles=70, out=tmp_path / "rec", record=True)
+    result = valvebench.run("paper-steps-5000", cycles=70, out=tmp_path / "rec", record=True, plots=False)
     assert result.recording == tmp_path / "rec" / "recording.rrd" and result.recording.stat().st_size > 0
 
 
@@ -145,7 +145,8 @@ def test_run_writes_a_message_log_when_asked_and_it_replays_bit_for_bit(tmp_path
     from valvebench.replay import replay
 
     log = tmp_path / "run.mcap"
-    result = valvebench.run("paper-steps-5000", cycles=70, seed=3, out=tmp_path / "logged", log=log)
+    result = valvebench.run("paper-steps-5000", cycles=70, seed=3, out=tmp_path / "logged", log=log,
+                            plots=False)
     info = read_info(log)
     assert info.scenario.name == "paper-steps-5000" and info.scenario.seed == 3 and info.scenario.cycles == 70
     replayed = replay(log, "cpu1")

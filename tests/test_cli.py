@@ -54,6 +54,28 @@ def test_same_scenario_and_seed_give_the_same_report(tmp_path: Path) -> None:
     assert reports[0]["groups"] and reports[0]["groups"][0]["sigma3_mm"] > 0
 
 
+def test_no_plots_gives_the_same_report_and_leaves_no_plot_of_an_earlier_run(tmp_path: Path) -> None:
+    reports, stale = {}, ("step_response.png", "oil_temperature.png")
+    for flag in ("--plots", "--no-plots"):
+        out = tmp_path / flag
+        out.mkdir()
+        for name in stale:  # an earlier run's plots in the folder
+            (out / name).write_bytes(b"an earlier run's plot")
+        result = cli("run", "paper-steps-1200", "--cycles", "100", "--out", str(out), "--no-progress", "--no-rrd",
+                     flag)
+        assert result.returncode == 0, result.stdout + result.stderr
+        report = json.loads((out / "report.json").read_text())
+        reports[flag] = {key: value for key, value in report.items() if key not in ("wall_s", "rtf", "startup_s")}
+        assert all((out / name).stat().st_size > 0 for name in ("summary.md", "cycles.csv", "cycles.parquet"))
+        pngs = {png.name: png.read_bytes()[:8] for png in out.glob("*.png")}
+        if flag == "--plots":  # drawn anew; the oil plot has no data (the oil stays at 40 °C): gone
+            assert set(pngs) == {"step_response.png", "lift_histograms.png", "zeta_convergence.png", "timing.png"}
+            assert set(pngs.values()) == {b"\x89PNG\r\n\x1a\n"}
+        else:
+            assert pngs == {}
+    assert reports["--plots"] == reports["--no-plots"]
+
+
 def test_a_failed_expectation_exits_1(tmp_path: Path) -> None:
     scenario = tmp_path / "strict.toml"
     scenario.write_text('name = "strict"\nrpm = 1200\ncycles = 100\n[[reference]]\ncycle = 60\nlift_mm = 9.0\n'

@@ -279,7 +279,7 @@ def write_run(folder: Path, change=None, second_step: int = 61) -> Path:
     columns["error_mm"] = columns["ref_mm"] - columns["lift_mm"]
     columns["open_deg"] = 38.0 + 0.3 * np.sin(columns["cycle"])
     columns["close_deg"] = 227.0 + 0.5 * np.cos(columns["cycle"])
-    write_outputs(folder, columns, steps_scenario(second_step=second_step), RUN_INFO)
+    write_outputs(folder, columns, steps_scenario(second_step=second_step), RUN_INFO, plots=False)
     return folder
 
 
@@ -287,7 +287,7 @@ def write_run(folder: Path, change=None, second_step: int = 61) -> Path:
 def folders(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("runs")
     statistics = root / "statistics"
-    write_outputs(statistics, statistics_cycles(False), statistics_scenario("open"), RUN_INFO)
+    write_outputs(statistics, statistics_cycles(False), statistics_scenario("open"), RUN_INFO, plots=False)
     return {"a": write_run(root / "a"), "b": write_run(root / "b", worse_steady_state),
             "late": write_run(root / "late", second_step=70), "statistics": statistics}
 

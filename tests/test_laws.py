@@ -281,7 +281,7 @@ def test_the_python_api_takes_a_law_and_refuses_a_bad_one(tmp_path, user_site, m
     import valvebench
 
     monkeypatch.setenv("PYTHONPATH", env_with_path(user_site)["PYTHONPATH"])
-    result = valvebench.run(_scenario_file(tmp_path), law="integral", out=tmp_path / "api")
+    result = valvebench.run(_scenario_file(tmp_path), law="integral", out=tmp_path / "api", plots=False)
     assert result.report["law"] == "integral" and result.report["law_target"] == f"{PACKAGE}:IntegralLaw"
     with pytest.raises(ValueError, match="unknown law 'pid'"):
         valvebench.run(_scenario_file(tmp_path), law="pid", out=tmp_path / "api-refused")

@@ -51,7 +51,8 @@ def logged(tmp_path_factory) -> tuple[Path, object]:
     folder = tmp_path_factory.mktemp("logged")
     scenario, _ = short_scenario(folder, cycles=CYCLES)
     log = folder / "run.mcap"
-    result = cli("run", scenario.source, "--out", str(folder / "run"), "--no-rrd", "--no-progress", "--log", str(log))
+    result = cli("run", scenario.source, "--out", str(folder / "run"), "--no-rrd", "--no-plots", "--no-progress",
+                 "--log", str(log))
     assert result.returncode == 0, result.stdout + result.stderr
     assert f"message log: {log}" in result.stdout
     return log, scenario
@@ -134,8 +135,8 @@ def test_every_group_replays_on_a_fresh_service(tmp_path) -> None:
     scenario = parse_scenario(GROUPS_TOML, "<groups>")
     log = tmp_path / "groups.mcap"
     (tmp_path / "groups.toml").write_text(GROUPS_TOML)
-    assert cli("run", str(tmp_path / "groups.toml"), "--out", str(tmp_path / "run"), "--no-rrd", "--no-progress",
-               "--log", str(log)).returncode == 0
+    assert cli("run", str(tmp_path / "groups.toml"), "--out", str(tmp_path / "run"), "--no-rrd", "--no-plots",
+               "--no-progress", "--log", str(log)).returncode == 0
     for service, topic in (("cpu2", "estimates"), ("cpu1", "command")):
         result = replay(log, service)
         assert result.identical, result.markdown()
@@ -274,7 +275,7 @@ def test_a_lockstep_run_logs_what_the_same_run_in_process_logs_and_replays_bit_f
     for transport in ("inproc", "zenoh"):
         logs[transport] = tmp_path / f"{transport}.mcap"
         result = cli("run", str(tmp_path / "groups.toml"), "--out", str(tmp_path / transport), "--no-rrd",
-                     "--no-progress", "--transport", transport, "--log", str(logs[transport]))
+                     "--no-plots", "--no-progress", "--transport", transport, "--log", str(logs[transport]))
         assert result.returncode == 0, result.stdout + result.stderr
     inproc, zenoh = (_by_group_and_topic(logs[t]) for t in ("inproc", "zenoh"))
     assert set(zenoh) == set(inproc) == {(g, t) for g in (0, 1) for t in ("frame", "schedule", "estimates", "command",

@@ -425,10 +425,11 @@ def read_report(folder: Path) -> dict:
 
 
 def test_report_json_is_deterministic_apart_from_the_wall_clock(tmp_path: Path) -> None:
-    write_outputs(tmp_path / "a", steps_cycles(), steps_scenario(), RUN_INFO)
-    write_outputs(tmp_path / "b", steps_cycles(), steps_scenario(), RUN_INFO)
+    write_outputs(tmp_path / "a", steps_cycles(), steps_scenario(), RUN_INFO, plots=False)
+    write_outputs(tmp_path / "b", steps_cycles(), steps_scenario(), RUN_INFO, plots=False)
     assert (tmp_path / "a" / "report.json").read_bytes() == (tmp_path / "b" / "report.json").read_bytes()
-    write_outputs(tmp_path / "c", steps_cycles(), steps_scenario(), {**RUN_INFO, "wall_s": 7.5, "rtf": 1.3})
+    write_outputs(tmp_path / "c", steps_cycles(), steps_scenario(), {**RUN_INFO, "wall_s": 7.5, "rtf": 1.3},
+                  plots=False)
     first, other = read_report(tmp_path / "a"), read_report(tmp_path / "c")
     assert {key for key in first if first[key] != other[key]} == {"wall_s", "rtf"}
 
@@ -437,7 +438,7 @@ def test_report_json_has_no_nan(tmp_path: Path) -> None:
     columns = steps_cycles()
     columns["lift_mm"][29:61] = math.nan
     columns["area_mm_ms"][:] = math.nan
-    report = write_outputs(tmp_path, finish(columns), steps_scenario(), {**RUN_INFO, "rtf": math.inf})
+    report = write_outputs(tmp_path, finish(columns), steps_scenario(), {**RUN_INFO, "rtf": math.inf}, plots=False)
     text = (tmp_path / "report.json").read_text(encoding="utf-8")
     assert "NaN" not in text and "Infinity" not in text
     assert read_report(tmp_path) == report

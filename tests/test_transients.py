@@ -88,7 +88,7 @@ def zenoh_report(tmp_path: Path, text: str, name: str) -> dict:
     path.write_text(text)
     out = tmp_path / name
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(path), "--transport", "zenoh",
-                           "--no-rrd", "--no-progress", "--out", str(out)], capture_output=True, text=True,
+                           "--no-rrd", "--no-plots", "--no-progress", "--out", str(out)], capture_output=True, text=True,
                           timeout=600)
     assert done.returncode in (0, 1), done.stdout + done.stderr
     return json.loads((out / "report.json").read_text())
@@ -116,7 +116,7 @@ def test_the_built_in_speed_scenarios_give_the_same_report_in_process_and_over_z
     for transport in ("inproc", "zenoh"):
         out = tmp_path / transport
         done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", name, "--transport", transport,
-                               "--no-rrd", "--no-progress", "--out", str(out), "--cycles", "400"],
+                               "--no-rrd", "--no-plots", "--no-progress", "--out", str(out), "--cycles", "400"],
                               capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, done.stdout + done.stderr
         reports.append(report_in(out))

@@ -27,7 +27,7 @@ def run(tmp_path: Path, text: str, *options: str) -> tuple[subprocess.CompletedP
     path = tmp_path / "scenario.toml"
     path.write_text(text, encoding="utf-8")
     out = tmp_path / "out"
-    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(path), "--no-rrd", "--no-progress",
+    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(path), "--no-rrd", "--no-plots", "--no-progress",
                            "--out", str(out), *options], capture_output=True, text=True, timeout=300)
     report = out / "report.json"
     return done, json.loads(report.read_text()) if report.exists() else None
@@ -69,8 +69,8 @@ def test_an_estimate_that_never_moved_has_not_converged(tmp_path: Path) -> None:
 def test_a_shortened_run_says_what_it_no_longer_checks(tmp_path: Path) -> None:
     out = tmp_path / "short"
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", "paper-steps-1200", "--cycles", "300",
-                           "--no-rrd", "--no-progress", "--out", str(out)], capture_output=True, text=True,
-                          timeout=300)
+                           "--no-rrd", "--no-plots", "--no-progress", "--out", str(out)], capture_output=True,
+                          text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["scenario_cycles"] == 2560 and len(report["not_checked"]) == 8

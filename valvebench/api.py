@@ -192,7 +192,7 @@ def _read_cycles(path: Path, report: Mapping[str, Any]) -> pd.DataFrame:
 def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int | None = None,
         out: str | os.PathLike[str] | None = None, record: bool = False, transport: str = "inproc",
         frame_ticks: int | None = None, router: str | None = None, law: str | None = None,
-        estimator: str | None = None, log: str | os.PathLike[str] | None = None) -> Result:
+        estimator: str | None = None, log: str | os.PathLike[str] | None = None, plots: bool = True) -> Result:
     """Run a scenario as ``valvebench run`` does and return its result.
 
     Parameters
@@ -211,6 +211,8 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
     log : str or PathLike, optional
         Also write the message log of the run to this MCAP file, as ``--log`` does, for
         ``valvebench replay`` (docs/replay.md).
+    plots : bool
+        Draw the paper-style plots (``--no-plots`` when False: the result comes some 1 s sooner).
 
     Returns
     -------
@@ -235,6 +237,7 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
                "--router": router, "--law": law, "--estimator": estimator,
                "--log": None if log is None else os.fspath(log)}
     args = [os.fspath(scenario), "--out", str(out), "--no-progress", "--rrd" if record else "--no-rrd",
+            "--plots" if plots else "--no-plots",
             *(token for flag, value in options.items() if value is not None for token in (flag, str(value)))]
     code, stderr = _run_command(["run", *args])
     if code == 2:

@@ -142,10 +142,13 @@ def main() -> None:
               help="CPU2's estimator of zeta instead of the scenario's [identification] estimator: a built-in or a "
                    "name registered in the entry-point group valvebench.estimators (`valvebench estimators` lists "
                    "them), or package.module:Class (docs/estimators.md).")
+@click.option("--plots/--no-plots", default=True, show_default=True,
+              help="Draw the paper-style plots (PNG); without them the run's outputs are ready some 1 s sooner.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
-        rrd_full_rate: bool, log_path: Path | None, law: str | None, estimator: str | None, progress: bool) -> None:
+        rrd_full_rate: bool, log_path: Path | None, law: str | None, estimator: str | None, plots: bool,
+        progress: bool) -> None:
     """Run SCENARIO (a built-in name or a TOML file) and write its report."""
     import signal as signal_mod
 
@@ -161,8 +164,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         from valvebench.report.files import preload_plots
         from valvebench.service_processes import start_fork_server
 
-        # once Zenoh runs here this process may not fork: the plots would be drawn here, one after another
-        plotter = fork_ready(preload_plots)
+        if plots:  # once Zenoh runs here this process may not fork: the plots would be drawn here, one after another
+            plotter = fork_ready(preload_plots)
         start_fork_server()
     try:
         original = load_scenario(scenario)
@@ -234,7 +237,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
             failures = {}
             if n:
                 _, failures = _write_outputs(report_mod, out, exc.columns, sc, partial_info(exc.sim_s, n, str(exc)),
-                                             plotter)
+                                             plotter, plots)
             click.echo(f"error: {exc}; " + (f"partial report of {n} cycles in {out}" if n else "no cycle was run"),
                        err=True)
             _echo_failures(failures, out)
@@ -265,7 +268,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         **_shortening(original, sc),
     }
     # the report before the recording is finished: a recording that cannot be written loses only itself
-    rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info, plotter)
+    rep, failures = _write_outputs(report_mod, out, result.cycles, sc, run_info, plotter, plots)
     failures.update(_close_recording(tracer))
     failures.update(_close_message_log(message_log))
     _print_outcome(rep, out, "report.json" not in failures)
@@ -307,10 +310,11 @@ def _check_plugins(sc, law: str | None = None, estimator: str | None = None) -> 
             _fail_input(f"{option or f'{sc.source}: {key}'}: {exc}")
 
 
-def _write_outputs(report_mod, out: Path, cycles, sc, run_info, plotter=None) -> tuple[dict, dict[str, str]]:
+def _write_outputs(report_mod, out: Path, cycles, sc, run_info, plotter=None, plots: bool = True
+                   ) -> tuple[dict, dict[str, str]]:
     """Write the run's outputs; the report and the files that could not be written, with why."""
     try:
-        return report_mod.write_outputs(out, cycles, sc, run_info, plotter), {}
+        return report_mod.write_outputs(out, cycles, sc, run_info, plotter, plots), {}
     except report_mod.OutputsNotWritten as exc:
         return exc.report, exc.failures
 

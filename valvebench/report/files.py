@@ -17,7 +17,7 @@ from common.processes import Forked, Ready, fork_call
 from common.scenario import Scenario
 from valvebench.report.markdown import write_summary
 from valvebench.report.metrics import compute_report
-from valvebench.report.plots import PLOT_SHARES, write_plots
+from valvebench.report.plots import PLOT_FILES, PLOT_SHARES, write_plots
 
 def write_cycles_csv(cycles: Mapping[str, np.ndarray], path: str | Path) -> None:
     """Write every column, one row per cycle: NaN as an empty field, booleans as true/false.
@@ -149,6 +149,15 @@ def _drawn(forked: Forked | None, here: Callable[[], dict[str, str]]) -> dict[st
     return here()
 
 
+def _remove_plots(out_dir: Path, failures: dict[str, str]) -> None:
+    """Remove the plot files an earlier run left in ``out_dir``; one that cannot be removed is a failure."""
+    for name in PLOT_FILES:
+        try:
+            (out_dir / name).unlink(missing_ok=True)
+        except OSError as exc:
+            failures[name] = f"an earlier run's file could not be removed ({exc.strerror or exc})"
+
+
 def _attempt(failures: dict[str, str], out_dir: Path, name: str, write: Callable[[], None]) -> None:
     """``write()`` the file ``name``; if it fails (OSError), note why in ``failures`` and leave no half of it."""
     try:
@@ -177,6 +186,7 @@ def write_outputs(
     scenario: Scenario | Mapping[str, Any],
     run_info: Mapping[str, Any],
     plotter: Ready | None = None,
+    plots: bool = True,
 ) -> dict[str, Any]:
     """Write a run's output folder: ``report.json``, ``summary.md``, plots, ``cycles.csv``, ``cycles.parquet``.
 
@@ -198,6 +208,9 @@ def write_outputs(
         A process made ready to draw the plots (``fork_ready(preload_plots)``, before this
         process loaded Zenoh, after which it may not fork); by default a forked copy of this
         process, or this process itself.
+    plots : bool
+        Draw the plots; without them (and for a plot without data) a plot file an earlier run
+        left in the folder is removed, so that every file in it is this run's.
 
     Returns
     -------
@@ -212,14 +225,16 @@ def write_outputs(
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputsNotWritten(report, {str(out_dir): exc.strerror or str(exc)}) from None
+    _remove_plots(out_dir, failures)  # this run's, if any, are drawn anew
     # drawn alongside the files below: by the process made ready for it, else by a forked copy of this one
-    plots = plotter.call(draw_plots, cycles, report, out_dir) if plotter is not None else (
+    drawing = None if not plots else plotter.call(draw_plots, cycles, report, out_dir) if plotter is not None else (
         fork_call(lambda: draw_plots(cycles, report, out_dir)))
     attempt("report.json", lambda: _replace_report_json(report, out_dir))
     attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
     attempt("cycles.parquet", lambda: write_cycles_parquet(cycles, out_dir / "cycles.parquet"))
-    failures.update(_drawn(plots, lambda: draw_plots(cycles, report, out_dir)))
+    if plots:
+        failures.update(_drawn(drawing, lambda: draw_plots(cycles, report, out_dir)))
     if failures:
         raise OutputsNotWritten(report, failures)
     return report
