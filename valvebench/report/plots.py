@@ -179,7 +179,7 @@ def _plot_histograms(plt: Any, cycles: Mapping[str, np.ndarray], window_cycles: 
                 sigma_text = f"3σ = {spread * scale:.2f} {unit}" if spread is not None else "3σ: n < 2"
                 # densities: the two samples may differ in size (40 identification cycles against
                 # hundreds of closed-loop ones), and raw counts would make the larger look wider
-                axes.hist(data, bins=bins, alpha=0.55, density=True,
+                axes.hist(data, bins=bins, alpha=0.55, density=True, histtype="stepfilled",
                           label=f"{label}\n(n = {len(data)}, {sigma_text})")
             axes.legend(fontsize=7)
         axes.set_xlabel(x_label)
