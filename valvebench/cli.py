@@ -143,7 +143,7 @@ def main() -> None:
                    "name registered in the entry-point group valvebench.estimators (`valvebench estimators` lists "
                    "them), or package.module:Class (docs/estimators.md).")
 @click.option("--plots/--no-plots", default=True, show_default=True,
-              help="Draw the paper-style plots (PNG); without them the run's outputs are ready some 1 s sooner.")
+              help="Draw the paper-style plots (PNG); without them the main job ends 1.5-2 s sooner.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,

@@ -526,7 +526,7 @@ def without_pandas() -> None:
     """Keep pandas out of a process that only records (the recorder's, the viewer bridge's).
 
     pyarrow's first `pa.array` of a numpy array imports pandas, when it is installed, to look for
-    a pandas type: 0.3-0.5 s of CPU and some 30 MB of memory, in a process whose SDK converts only
+    a pandas type: 0.3-0.5 s of CPU and some 40 MB of memory, in a process whose SDK converts only
     numpy arrays and lists. (``sys.modules["pandas"] = None`` does not do: pyarrow takes the None
     for the module and fails on it.)"""
     if "pandas" not in sys.modules and _NoPandas not in sys.meta_path:
