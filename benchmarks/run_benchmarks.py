@@ -97,7 +97,8 @@ def bench_zenoh(args) -> dict:
 
 def bench_main_job(args) -> dict:
     """``./scripts/run.sh`` (set up already) from command to report, ``--runs`` times, and
-    the same run without its recording; with the recording's size per simulated second."""
+    the same run without its recording, without its plots and with a full-rate recording; with
+    the recording's size per simulated second."""
     import subprocess
     import tempfile
 
@@ -105,8 +106,8 @@ def bench_main_job(args) -> dict:
     subprocess.run([str(root / "scripts" / "setup.sh")], check=True)
     out: dict = {"benchmark": "main job: ./scripts/run.sh (paper-steps-1200)", "machine": machine()}
     with tempfile.TemporaryDirectory() as tmp:
-        for label, extra in (("", []), ("_without_recording", ["--no-rrd"]), ("_full_rate_recording",
-                                                                              ["--rrd-full-rate"])):
+        for label, extra in (("", []), ("_without_recording", ["--no-rrd"]), ("_without_plots", ["--no-plots"]),
+                             ("_full_rate_recording", ["--rrd-full-rate"])):
             walls = []
             for k in range(args.runs):
                 folder = Path(tmp) / f"run{label}{k}"
