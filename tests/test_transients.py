@@ -88,8 +88,8 @@ def zenoh_report(tmp_path: Path, text: str, name: str) -> dict:
     path.write_text(text)
     out = tmp_path / name
     done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(path), "--transport", "zenoh",
-                           "--no-rrd", "--no-plots", "--no-progress", "--out", str(out)], capture_output=True, text=True,
-                          timeout=600)
+                           "--no-rrd", "--no-plots", "--no-progress", "--out", str(out)], capture_output=True,
+                          text=True, timeout=600)
     assert done.returncode in (0, 1), done.stdout + done.stderr
     return json.loads((out / "report.json").read_text())
 

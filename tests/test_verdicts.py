@@ -27,8 +27,8 @@ def run(tmp_path: Path, text: str, *options: str) -> tuple[subprocess.CompletedP
     path = tmp_path / "scenario.toml"
     path.write_text(text, encoding="utf-8")
     out = tmp_path / "out"
-    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(path), "--no-rrd", "--no-plots", "--no-progress",
-                           "--out", str(out), *options], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, "-m", "valvebench.cli", "run", str(path), "--no-rrd", "--no-plots",
+                           "--no-progress", "--out", str(out), *options], capture_output=True, text=True, timeout=300)
     report = out / "report.json"
     return done, json.loads(report.read_text()) if report.exists() else None
 
