@@ -160,11 +160,12 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
         tracer = TracerProcess()  # opened below; a run refused before that leaves no file
     plotter = None
     if transport == "zenoh":  # it loads the services while this process loads the scenario and the report
-        from common.processes import fork_ready
-        from valvebench.report.files import preload_plots
         from valvebench.service_processes import start_fork_server
 
         if plots:  # once Zenoh runs here this process may not fork: the plots would be drawn here, one after another
+            from common.processes import fork_ready
+            from valvebench.report.files import preload_plots
+
             plotter = fork_ready(preload_plots)
         start_fork_server()
     try:

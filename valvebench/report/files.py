@@ -226,9 +226,10 @@ def write_outputs(
     except OSError as exc:
         raise OutputsNotWritten(report, {str(out_dir): exc.strerror or str(exc)}) from None
     _remove_plots(out_dir, failures)  # this run's, if any, are drawn anew
-    # drawn alongside the files below: by the process made ready for it, else by a forked copy of this one
-    drawing = None if not plots else plotter.call(draw_plots, cycles, report, out_dir) if plotter is not None else (
-        fork_call(lambda: draw_plots(cycles, report, out_dir)))
+    drawing = None
+    if plots:  # drawn alongside the files below: by the process made ready for it, else by a forked copy of this one
+        drawing = (plotter.call(draw_plots, cycles, report, out_dir) if plotter is not None
+                   else fork_call(lambda: draw_plots(cycles, report, out_dir)))
     attempt("report.json", lambda: _replace_report_json(report, out_dir))
     attempt("summary.md", lambda: write_summary(report, out_dir / "summary.md"))
     attempt("cycles.csv", lambda: write_cycles_csv(cycles, out_dir / "cycles.csv"))
