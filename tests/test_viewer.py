@@ -35,7 +35,7 @@ from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, EST
                                       SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope,
                                       polyline_knots)
 from valvebench.viewer import _listening, find_rerun
-from valvebench.tracer_process import TracerProcess
+from valvebench.tracer_process import RecordingIncomplete, TracerProcess
 from valvebench.zenoh_run import free_ports
 from valvebench.runner import CYCLE_COLUMNS, run_cores, run_inproc
 from valvebench import viewer
@@ -439,6 +439,26 @@ def test_a_recorder_that_dies_or_cannot_write_fails_only_the_recording(tmp_path)
         nowhere.close()
     assert "x.rrd" in str(failed.value) or "No such file" in str(failed.value), failed.value
     assert nowhere._process.poll() is not None and tracer._process.poll() is not None  # no process is left
+
+
+def test_a_message_the_sdk_cannot_take_is_reported_and_the_rest_is_recorded(tmp_path, monkeypatch):
+    # outside the suite Rerun's SDK only warns about a value it cannot convert, and drops it: the
+    # recorder makes the SDK strict itself, leaves that message out and says so
+    monkeypatch.delenv("RERUN_STRICT")
+    request = Injection(header=Header(seq=7, sender="operator"), quantity="oil_temp_c", value=90.0)
+    answer = Header(seq=1, t_ns=TICK_NS, sender="plant")
+    path = tmp_path / "lost.rrd"
+    tracer = TracerProcess("lost", RerunSinks(rrd_path=path))
+    tracer.on_message("injection", request)  # (an ack is logged after the request it answers)
+    tracer.on_message("ack", Ack.answering(request, answer, True, "set to 90 °C"))
+    tracer.on_message("ack", Ack.answering(request, answer, True, "set to 90 \ud800C"))  # no UTF-8 for it
+    run_inproc(TWO_GROUPS, frame_ticks=250, tracer=tracer)
+    with pytest.raises(RecordingIncomplete, match=r"^1 message\(s\) could not be recorded \(the first on ack: "
+                                           r"UnicodeEncodeError.*the rest of the run is in the file$"):
+        tracer.close()
+    rec = _Recording(path)
+    assert rec.texts("operator/ack") == ["plant accepted oil_temp_c (operator #7): set to 90 °C"]
+    assert sorted(rec.by_cycle("cpu2/estimates/lift")) == list(range(80))
 
 
 def test_the_run_queues_a_bounded_backlog_ahead_of_a_stalled_recorder(tmp_path, monkeypatch):

@@ -324,8 +324,12 @@ def _close_recording(tracer) -> dict[str, str]:
     """Finish the recording (if any); {"recording.rrd": why} if it could not be written to the end."""
     if tracer is None:
         return {}
+    from valvebench.tracer_process import RecordingIncomplete
+
     try:
         tracer.close()
+    except RecordingIncomplete as exc:
+        return {"recording.rrd": f"incomplete: {exc}"}
     except (RuntimeError, OSError) as exc:
         return {"recording.rrd": f"written only in part (the recorder: {exc}; its own message above says why); "
                                  "Rerun reads it up to where it stops"}

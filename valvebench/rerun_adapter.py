@@ -522,15 +522,22 @@ class _NoPandas:
         return None
 
 
-def without_pandas() -> None:
-    """Keep pandas out of a process that only records (the recorder's, the viewer bridge's).
+def recorder_process() -> None:
+    """Set up a process that only records (the recorder's, the viewer bridge's); before anything imports pandas.
 
-    pyarrow's first `pa.array` of a numpy array imports pandas, when it is installed, to look for
-    a pandas type: 0.3-0.5 s of CPU and some 40 MB of memory, in a process whose SDK converts only
-    numpy arrays and lists. (``sys.modules["pandas"] = None`` does not do: pyarrow takes the None
-    for the module and fails on it.)"""
+    - **pandas kept out**: pyarrow's first `pa.array` of a numpy array imports pandas, when it is
+      installed, to look for a pandas type: 0.3-0.5 s of CPU and some 40 MB of memory, in a process
+      whose SDK converts only numpy arrays and lists. (``sys.modules["pandas"] = None`` does not do:
+      pyarrow takes the None for the module and fails on it.)
+    - **the SDK strict**: a value it cannot convert raises, where by default it logs a warning and
+      drops the value; the recorder counts what it could not record and reports the recording
+      incomplete (`valvebench.tracer_process`), the bridge counts ``trace_errors``.
+    """
     if "pandas" not in sys.modules and _NoPandas not in sys.meta_path:
         sys.meta_path.insert(0, _NoPandas)
+    import rerun as rr
+
+    rr.set_strict_mode(True)
 
 
 def warm_up() -> None:

@@ -12,7 +12,9 @@ on while it is written.
   waits beyond.
 - **Failures are the recorder's own**: a file that cannot be written, or a recorder that dies,
   is reported by `close` (``RuntimeError``/``OSError``, as `RerunTracer.close` reports them);
-  the run itself never fails for it.
+  the run itself never fails for it. A message the recorder cannot record (Rerun's SDK is strict
+  here: a value it cannot convert raises, not only warns) is left out, counted, and reported by
+  `close` as `RecordingIncomplete` (a ``RuntimeError``); the rest of the run is in the file.
 - **Signals**: the recorder ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group;
   the run closes the recording itself). When the run's process dies (SIGKILL), the recorder reads
   what reached the pipe, finishes the file with its footer and exits: what the run had queued
@@ -32,7 +34,7 @@ import time
 from typing import BinaryIO
 
 from common.processes import exit_now
-from valvebench.rerun_adapter import RerunSinks, without_pandas
+from valvebench.rerun_adapter import RerunSinks, recorder_process
 
 PIPE_BYTES = 1 << 20
 """The pipe to the recorder is grown to this (Linux allows 1 MiB by default): ten frames of 100 ms."""
@@ -45,6 +47,10 @@ about a second to start (Rerun's import, the kernels' load), the main job makes 
 frames a second, and the recorder catches up while the report and plots are written."""
 CLOSE_TIMEOUT_S = 600.0
 """How long `close` waits for the recorder to write what it was sent and finish the file."""
+
+
+class RecordingIncomplete(RuntimeError):
+    """The recording was written to its end, without the messages the recorder could not record."""
 
 
 class TracerProcess:
@@ -125,7 +131,7 @@ class TracerProcess:
                 raise RuntimeError(self._failure or f"the recorder process exited (code {code}) before it "
                                                     "closed the recording")
             kind, text = failure
-            raise (OSError if kind == "OSError" else RuntimeError)(text)
+            raise {"OSError": OSError, "Incomplete": RecordingIncomplete}.get(kind, RuntimeError)(text)
 
     def __enter__(self) -> TracerProcess:
         return self
@@ -198,6 +204,7 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
     warm_up()  # while the run loads its scenario and kernels: before the first message, not after
     tracer = None
     outcome: tuple = ("closed",)
+    lost = {"messages": 0, "first": ""}
     try:
         while True:
             try:
@@ -208,14 +215,14 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
                 tracer = RerunTracer(item[1], item[2])
                 continue
             for entry in item[1]:
-                if entry[0] == "message":
-                    tracer.on_message(entry[1], entry[2])
-                elif entry[0] == "begin_run":
-                    tracer.begin_run(entry[1])
+                _record(tracer, entry, lost)
             if item[1] and item[1][-1][0] == "close":
                 break
         if tracer is not None:
             tracer.close()
+        if lost["messages"]:
+            outcome = ("failed", "Incomplete", f"{lost['messages']} message(s) could not be recorded (the first "
+                                                 f"{lost['first']}); the rest of the run is in the file")
     except (OSError, RuntimeError, ValueError) as exc:  # the recording's own failures
         outcome = ("failed", "OSError" if isinstance(exc, OSError) else "RuntimeError", str(exc))
     except Exception as exc:  # noqa: BLE001 - a defect: its traceback goes to the run's stderr
@@ -232,12 +239,33 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
     return code
 
 
+def _record(tracer, entry: tuple, lost: dict) -> None:
+    """Hand one entry of a batch to ``tracer``. A message it cannot record (the SDK, strict here, could
+    not convert a value) is counted in ``lost`` and the recording goes on; the first one's traceback
+    goes to the run's stderr. A file that cannot be written fails the whole recording (raised)."""
+    try:
+        if entry[0] == "message":
+            tracer.on_message(entry[1], entry[2])
+        elif entry[0] == "begin_run":
+            tracer.begin_run(entry[1])
+    except OSError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - one message lost, the rest recorded; close() reports it
+        if not lost["messages"]:
+            import traceback
+
+            traceback.print_exc()
+            what = f"on {entry[1]}" if entry[0] == "message" else "at a run's start"
+            lost["first"] = f"{what}: {type(exc).__name__}: {exc}"
+        lost["messages"] += 1
+
+
 def main() -> None:
     # the run closes the recording on Ctrl-C and SIGTERM (a signal to the whole process group
     # reaches this process too); when the run dies, the pipe's end is this one's signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    without_pandas()
+    recorder_process()
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # whatever the SDK prints goes to the run's stderr, not into the reply
     exit_now(serve(stdin, stdout))  # the file is closed: the run waits for this exit, not for a teardown

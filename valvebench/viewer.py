@@ -45,7 +45,7 @@ from common.messages import Frame
 from common.service_cli import pin_cpus, service_options, setup_logging, stop_on_signals, zenoh_options
 
 from valvebench.rerun_adapter import (LIVE_BATCH_S, NULL_TRACER, SERVER_MEMORY_LIMIT, VIEWER_MEMORY_LIMIT, RerunSinks,
-                                      RerunTracer, Tracer, has_display, web_viewer_address, without_pandas)
+                                      RerunTracer, Tracer, has_display, web_viewer_address, recorder_process)
 
 log = logging.getLogger("viewer")
 
@@ -383,7 +383,7 @@ def main(bench_id, mode, zenoh_mode, connect, listen, scenario, log_level, rrd_p
     """
     setup_logging(log_level, SERVICE)
     pin_cpus(cpus)
-    without_pandas()
+    recorder_process()
     message_log = NULL_TRACER if log_path is None else _open_message_log(
         log_path, bench_id, mode, scenario, {**core_options, "law": law, "estimator": estimator})
     if spawn and not has_display():
