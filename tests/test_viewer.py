@@ -33,7 +33,7 @@ from valvebench.rerun_adapter import (COMMAND_SERIES, ENVELOPE_BUCKET_TICKS, EST
                                       FRAME_ROOT, FRAME_SERIES, LIVE_BATCH_S, LIVE_ENTITIES, LIVE_EVENT_WINDOW_S,
                                       LIVE_FAST_WINDOW_S, LIVE_PLOTS, NULL_TRACER, PLOTS, REF_HELD, SIM_TIME, STATS_ROOT,
                                       SOLENOID_SERIES, TRUTH_SERIES, RerunSinks, RerunTracer, envelope,
-                                      polyline_knots)
+                                      polyline_knots, _check_complete)
 from valvebench.viewer import _listening, find_rerun
 from valvebench.tracer_process import RecordingIncomplete, TracerProcess
 from valvebench.zenoh_run import free_ports
@@ -453,12 +453,24 @@ def test_a_message_the_sdk_cannot_take_is_reported_and_the_rest_is_recorded(tmp_
     tracer.on_message("ack", Ack.answering(request, answer, True, "set to 90 °C"))
     tracer.on_message("ack", Ack.answering(request, answer, True, "set to 90 \ud800C"))  # no UTF-8 for it
     run_inproc(TWO_GROUPS, frame_ticks=250, tracer=tracer)
-    with pytest.raises(RecordingIncomplete, match=r"^1 message\(s\) could not be recorded \(the first on ack: "
-                                           r"UnicodeEncodeError.*the rest of the run is in the file$"):
+    with pytest.raises(RecordingIncomplete, match=r"^the recorder failed on 1 message\(s\) .*\(the first on ack: "
+                                                  r"UnicodeEncodeError.*the rest of the run is in the file$"):
         tracer.close()
     rec = _Recording(path)
     assert rec.texts("operator/ack") == ["plant accepted oil_temp_c (operator #7): set to 90 °C"]
     assert sorted(rec.by_cycle("cpu2/estimates/lift")) == list(range(80))
+    # an ack whose request never came is logged at the close: the file is still finished, with its footer
+    # (here, before any exit handler of the process could finish it)
+    for late, tracer, failure, says in (
+            (tmp_path / "late.rrd", TracerProcess, RecordingIncomplete, r"\(the first at the close: UnicodeEncodeError"),
+            (tmp_path / "late-here.rrd", RerunTracer, UnicodeEncodeError, "surrogates not allowed")):
+        tracer = tracer("late", RerunSinks(rrd_path=late))
+        run_inproc(TWO_GROUPS, frame_ticks=250, tracer=tracer)
+        tracer.on_message("ack", Ack.answering(request, answer, True, "set to 90 \ud800C"))
+        with pytest.raises(failure, match=says):
+            tracer.close()
+        _check_complete(late)  # raises without the footer
+        assert sorted(_Recording(late).by_cycle("cpu2/estimates/lift")) == list(range(80))
 
 
 def test_the_run_queues_a_bounded_backlog_ahead_of_a_stalled_recorder(tmp_path, monkeypatch):

@@ -932,17 +932,19 @@ class RerunTracer:
         """Send what is buffered, then finish the file (its footer) and the live stream."""
         if self._closed:
             return
-        self._flush(final=True)
-        for ack, _ in self._held_acks:  # acks whose injection never came by
-            self._log_ack(ack, self._marker_tick())
-        self._held_acks.clear()
         self._closed = True
-        if self._file is not None:
-            self._file.flush()
-            self._file.disconnect()
-            _check_complete(self.sinks.rrd_path)
-        if self._live is not None and not self._live.close():
-            log.warning("live viewer: it stopped reading; what was still queued for it is lost")
+        try:
+            self._flush(final=True)
+            for ack, _ in self._held_acks:  # acks whose injection never came by
+                self._log_ack(ack, self._marker_tick())
+        finally:  # the file is finished even when the SDK could not take the last of it
+            self._held_acks.clear()
+            if self._file is not None:
+                self._file.flush()
+                self._file.disconnect()
+                _check_complete(self.sinks.rrd_path)
+            if self._live is not None and not self._live.close():
+                log.warning("live viewer: it stopped reading; what was still queued for it is lost")
 
     def __enter__(self) -> RerunTracer:
         return self

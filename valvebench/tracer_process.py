@@ -219,10 +219,11 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
             if item[1] and item[1][-1][0] == "close":
                 break
         if tracer is not None:
-            tracer.close()
+            _record(tracer, ("close",), lost)
         if lost["messages"]:
-            outcome = ("failed", "Incomplete", f"{lost['messages']} message(s) could not be recorded (the first "
-                                                 f"{lost['first']}); the rest of the run is in the file")
+            outcome = ("failed", "Incomplete", f"the recorder failed on {lost['messages']} message(s) and left out "
+                                                 f"what they carried (the first {lost['first']}); the rest of the run "
+                                                 "is in the file")
     except (OSError, RuntimeError, ValueError) as exc:  # the recording's own failures
         outcome = ("failed", "OSError" if isinstance(exc, OSError) else "RuntimeError", str(exc))
     except Exception as exc:  # noqa: BLE001 - a defect: its traceback goes to the run's stderr
@@ -240,14 +241,17 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
 
 
 def _record(tracer, entry: tuple, lost: dict) -> None:
-    """Hand one entry of a batch to ``tracer``. A message it cannot record (the SDK, strict here, could
-    not convert a value) is counted in ``lost`` and the recording goes on; the first one's traceback
-    goes to the run's stderr. A file that cannot be written fails the whole recording (raised)."""
+    """Hand one entry of a batch (or ``("close",)``) to ``tracer``. A message it cannot record (the SDK,
+    strict here, could not convert a value) is counted in ``lost`` and the recording goes on; the first
+    one's traceback goes to the run's stderr. A file that cannot be written fails the whole recording
+    (raised)."""
     try:
         if entry[0] == "message":
             tracer.on_message(entry[1], entry[2])
         elif entry[0] == "begin_run":
             tracer.begin_run(entry[1])
+        elif entry[0] == "close":
+            tracer.close()  # the file is finished even when the last of it could not be taken
     except OSError:
         raise
     except Exception as exc:  # noqa: BLE001 - one message lost, the rest recorded; close() reports it
@@ -255,7 +259,8 @@ def _record(tracer, entry: tuple, lost: dict) -> None:
             import traceback
 
             traceback.print_exc()
-            what = f"on {entry[1]}" if entry[0] == "message" else "at a run's start"
+            what = (f"on {entry[1]}" if entry[0] == "message" else "at a run's start" if entry[0] == "begin_run"
+                    else "at the close")
             lost["first"] = f"{what}: {type(exc).__name__}: {exc}"
         lost["messages"] += 1
 
