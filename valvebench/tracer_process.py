@@ -215,11 +215,14 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
                 tracer = RerunTracer(item[1], item[2])
                 continue
             for entry in item[1]:
-                _record(tracer, entry, lost)
+                if entry[0] == "message":
+                    _guarded(lost, "on " + entry[1], tracer.on_message, entry[1], entry[2])
+                elif entry[0] == "begin_run":
+                    _guarded(lost, "at a run's start", tracer.begin_run, entry[1])
             if item[1] and item[1][-1][0] == "close":
                 break
-        if tracer is not None:
-            _record(tracer, ("close",), lost)
+        if tracer is not None:  # the file is finished even when the last of it could not be taken
+            _guarded(lost, "at the close", tracer.close)
         if lost["messages"]:
             outcome = ("failed", "Incomplete", f"the recorder failed on {lost['messages']} message(s) and left out "
                                                  f"what they carried (the first {lost['first']}); the rest of the run "
@@ -240,18 +243,12 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
     return code
 
 
-def _record(tracer, entry: tuple, lost: dict) -> None:
-    """Hand one entry of a batch (or ``("close",)``) to ``tracer``. A message it cannot record (the SDK,
-    strict here, could not convert a value) is counted in ``lost`` and the recording goes on; the first
-    one's traceback goes to the run's stderr. A file that cannot be written fails the whole recording
-    (raised)."""
+def _guarded(lost: dict, where: str, call, *args) -> None:
+    """``call(*args)`` into the recording. What it cannot record (the SDK, strict here, could not convert a
+    value) is counted in ``lost`` and the recording goes on; the first failure's traceback goes to the
+    run's stderr. A file that cannot be written fails the whole recording (raised)."""
     try:
-        if entry[0] == "message":
-            tracer.on_message(entry[1], entry[2])
-        elif entry[0] == "begin_run":
-            tracer.begin_run(entry[1])
-        elif entry[0] == "close":
-            tracer.close()  # the file is finished even when the last of it could not be taken
+        call(*args)
     except OSError:
         raise
     except Exception as exc:  # noqa: BLE001 - one message lost, the rest recorded; close() reports it
@@ -259,9 +256,7 @@ def _record(tracer, entry: tuple, lost: dict) -> None:
             import traceback
 
             traceback.print_exc()
-            what = (f"on {entry[1]}" if entry[0] == "message" else "at a run's start" if entry[0] == "begin_run"
-                    else "at the close")
-            lost["first"] = f"{what}: {type(exc).__name__}: {exc}"
+            lost["first"] = f"{where}: {type(exc).__name__}: {exc}"
         lost["messages"] += 1
 
 
