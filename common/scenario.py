@@ -259,7 +259,10 @@ class Scenario:
     oil_temp_c: float = _key(40.0, bounds=BY_FILE_KEY["oil_temp_c"].bounds)
     cycles: int = _key(low=1, high=MAX_CYCLES, computed=True)
     """A file may leave it out (see `_default_cycles`)."""
-    frame_ticks: int = _key(25, low=1, high=2500)
+    frame_ticks: int | None = _key(None, low=1, high=2500)
+    """Ticks per frame the plant service publishes on a bench over Zenoh (``up``, ``run --transport
+    zenoh``); None: a realtime bench's frames span 36° of crank (`common.timebase.frame_ticks_at`), a
+    lockstep run's 100 ms. In process the frame size is ``run --frame-ticks``. Results do not depend on it."""
     noise: bool = _key(True)
     identification: Identification = field(default_factory=Identification)
     control: Control = field(default_factory=Control)
@@ -282,7 +285,7 @@ class Scenario:
         dict
             The scenario, for ``report.json``.
         """
-        document: dict[str, Any] = {key: getattr(self, key) for key in _TOP_KEYS}
+        document: dict[str, Any] = {key: getattr(self, key) for key in _TOP_KEYS if getattr(self, key) is not None}
         document["identification"] = _set_fields(self.identification)
         document["control"] = _set_fields(self.control)
         if self.statistics is not None:

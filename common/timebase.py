@@ -18,6 +18,17 @@ CRANK_RESOLUTION_DEG: float = 1.0 / 3.0
 """CPU1's digital outputs are synchronised to crank angle at 1/3 degree (docs/control.md §3.9)."""
 
 
+FRAME_CRANK_DEG: float = 36.0
+"""A realtime bench's frame (what the plant publishes at once) spans this much crank: a frame
+delays what CPU2 sees of an event by up to its length, so at a fixed angle it costs every engine
+speed the same share of the controllers' margin, and the bench's load (nearly all of it per frame)
+falls with the speed: 5 ms frames at 1200 r/min, 1.2 ms at 5000 (`frame_ticks_at`)."""
+FRAME_TICKS_RANGE: tuple[int, int] = (25, 125)
+"""The frames of `FRAME_CRANK_DEG` are kept within 1 and 5 ms (ticks): at most 5 ms, so that below
+1200 r/min too a live view and an injection act within a few milliseconds; at least 1 ms (above
+6000 r/min), the frame rate the services' timing was measured at."""
+
+
 def s_to_ticks(t_s: float) -> int:
     """Round a duration in seconds to the nearest whole tick (halves away from zero,
     so that a bound on the 40 µs grid, 2.5 ms say, stays on it)."""
@@ -58,3 +69,9 @@ def ticks_to_reach(angle_from_deg: float, angle_to_deg: float, rpm: float) -> in
     this one rule, so they agree to the tick.
     """
     return int(math.ceil((angle_to_deg - angle_from_deg) / deg_per_tick(rpm) - 1e-9))
+
+
+def frame_ticks_at(rpm: float) -> int:
+    """Ticks of a realtime frame at ``rpm``: `FRAME_CRANK_DEG` of crank, within `FRAME_TICKS_RANGE`."""
+    low, high = FRAME_TICKS_RANGE
+    return min(max(round(FRAME_CRANK_DEG / deg_per_tick(rpm)), low), high)

@@ -164,6 +164,36 @@ class _StallingClock:
         self.t = max(self.t, t_ns) + (self.stall_ns if self.calls == self.stall_at_call else 0)
 
 
+@pytest.mark.parametrize(("rpm", "frame_ticks", "expected_ticks"), [
+    (1200.0, None, 125),  # 36° of crank: 5 ms
+    (5000.0, None, 30),  # 1.2 ms
+    (600.0, None, 125),  # 10 ms of crank, held to 5 ms
+    (7000.0, None, 25),  # 0.86 ms, held to 1 ms
+    (1200.0, 25, 25),  # a frame size given wins
+])
+def test_a_realtime_plant_publishes_frames_of_a_crank_angle(rpm: float, frame_ticks: int | None,
+                                                            expected_ticks: int) -> None:
+    """A realtime frame spans 36° of crank at the engine's speed (within 1-5 ms) unless a size is given."""
+    import threading
+
+    from common.bus import LocalNetwork
+    from services.plant_bench import shell
+
+    network = LocalNetwork()
+    bus, listener = network.bus("t", "plant"), network.bus("t", "cpu2")
+    listener.subscribe("frame")
+    listener.subscribe("stats")
+    settings = shell.PlantShellSettings(mode="realtime", frame_ticks=frame_ticks, participants=(), max_cycles=2)
+    shell.run(bus, _StallingClock(stall_at_call=-1, stall_ns=0), PlantCore(PlantConfig(rpm=rpm)), settings,
+              threading.Event())
+    frames, stats = [], []
+    while not listener.inbox.empty():
+        topic, msg = listener.inbox.get_nowait()
+        (frames if topic == "frame" else stats).append(msg)
+    assert len(frames) > 10 and {f.n_ticks for f in frames} == {expected_ticks}
+    assert stats[-1]["values"]["frame_ms"] == pytest.approx(expected_ticks * 0.04)
+
+
 @pytest.mark.parametrize("stall_ms", [0.6, 2, 50])
 def test_a_stalled_realtime_plant_slips_rather_than_bursting_frames(stall_ms: float, caplog) -> None:
     """Up to max_catch_up_s the plant catches up; a longer stall is an overrun and time slips."""

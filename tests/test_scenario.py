@@ -331,7 +331,7 @@ def test_from_dict_is_as_strict_as_a_file() -> None:
 def test_minimal_scenario_gets_the_documented_defaults() -> None:
     scenario = parse_scenario('name = "minimal"\nrpm = 1200\n')
     assert (scenario.description, scenario.seed, scenario.oil_temp_c) == ("", 1, 40.0)
-    assert (scenario.frame_ticks, scenario.noise) == (25, True)
+    assert (scenario.frame_ticks, scenario.noise) == (None, True)
     assert scenario.identification == Identification(cycles=60, lag_ms=5.0)
     assert scenario.control == Control(mode="closed", feedforward="first", lag_ms=5.0, timing_control=True)
     assert (scenario.references, scenario.disturbances, scenario.expectations) == ((), (), ())

@@ -208,12 +208,22 @@ def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int)
     assert alive(children) == []
 
 
-@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
-def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int) -> None:
+@pytest.mark.parametrize(("how", "frame_ticks", "frame_ms"), [
+    (signal.SIGTERM, None, 1.2),  # 36° of crank at 5000 r/min
+    (signal.SIGINT, 50, 2.0),  # the scenario's frame_ticks
+])
+def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int,
+                                                                         frame_ticks: int | None,
+                                                                         frame_ms: float) -> None:
+    """And the plant's frames are the scenario's ``frame_ticks``, or by default 36° of crank."""
     base = free_ports(3, contiguous=True)[0]
     web_port, grpc_port = free_ports(2)
+    scenario = "paper-cl-5000"
+    if frame_ticks is not None:
+        scenario = str(tmp_path / "frames.toml")
+        Path(scenario).write_text(f'name = "frames"\nrpm = 5000\nframe_ticks = {frame_ticks}\n')
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "uptest", "--port-base",
-                           str(base), "--logs", str(tmp_path), "--scenario", "paper-cl-5000",
+                           str(base), "--logs", str(tmp_path), "--scenario", scenario,
                            "--web-port", str(web_port), "--grpc-port", str(grpc_port)],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -234,6 +244,7 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
         children = children_of(up.pid)
         assert len(children) == 4  # plant, cpu2, cpu1 and the viewer bridge
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
+        assert st["stats"]["plant"]["values"]["frame_ms"] == pytest.approx(frame_ms)
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
         cores = {Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2].decode(): os.sched_getaffinity(pid)
                  for pid in children}

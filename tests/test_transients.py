@@ -180,6 +180,8 @@ def test_a_live_speed_ramp_on_a_realtime_bench_misses_nothing(tmp_path: Path) ->
             return (plant.get("rpm") or 0.0) >= 4500.0 - 1e-6
 
         assert _wait_for(at_speed, 90.0), "the engine never reached 4500 r/min"
+        frames = _status(bench + connect)["stats"]["plant"]["values"]["frame_ms"]
+        assert frames == pytest.approx(1.32), "frames of 36° of crank: 4 ms at 1500 r/min, 1.32 ms at 4500"
         stats: dict = {}
 
         def every_service_reported() -> bool:

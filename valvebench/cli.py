@@ -121,7 +121,8 @@ def main() -> None:
 @click.option("--transport", type=click.Choice(["inproc", "zenoh"]), default="inproc", show_default=True,
               help="inproc: the three cores in this process; zenoh: three service processes in lockstep.")
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
-              help="Ticks per plant frame (default 2500, 100 ms; results do not depend on it).")
+              help="Ticks per plant frame (default 2500, 100 ms; over Zenoh the scenario's frame_ticks if it "
+                   "sets one; results do not depend on it).")
 @click.option("--router", default=None, callback=_endpoints(),
               help="With --transport zenoh: join this router instead of peer-to-peer.")
 @click.option("--connect-timeout", "connect_timeout_s", type=click.FloatRange(min=0.1, max=86400.0), default=None,
@@ -230,8 +231,8 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
         source = _scenario_argument(sc)
         try:
-            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or INPROC_FRAME_TICKS, router=router,
-                             log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
+            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or sc.frame_ticks or INPROC_FRAME_TICKS,
+                             router=router, log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
                              connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S, tracer=message_log)
         except BenchFailure as exc:
             n = exc.cycles_done
@@ -547,7 +548,9 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--scenario", default="paper-steps-1200", show_default=True,
               help="Scenario that configures the cores (references, oil temperature, speed).")
 @click.option("--bench-id", default="bench", show_default=True)
-@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True)
+@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
+              help="40 µs ticks per plant frame [default: the scenario's frame_ticks, else frames of 36° of crank at "
+                   "the engine's speed, within 1-5 ms: 5 ms at 1200 r/min, 1.2 ms at 5000].")
 @click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/up"),
               show_default=True, help="Folder for the services' logs.")
 @click.option("--port-base", type=click.IntRange(1024, 65000), default=7447, show_default=True,
@@ -578,7 +581,7 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--law", default=None, help="CPU1's control law instead of the scenario's (as `valvebench run --law`).")
 @click.option("--estimator", default=None,
               help="CPU2's estimator instead of the scenario's (as `valvebench run --estimator`).")
-def up(mode: str, scenario: str, bench_id: str, frame_ticks: int, log_dir: Path, port_base: int, viewer: bool,
+def up(mode: str, scenario: str, bench_id: str, frame_ticks: int | None, log_dir: Path, port_base: int, viewer: bool,
        web: bool, rrd_path: Path | None, rrd_full_rate: bool, log_path: Path | None, bind: str, web_port: int,
        grpc_port: int, poll_idle: bool, placement: str, law: str | None, estimator: str | None) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""

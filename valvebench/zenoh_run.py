@@ -231,7 +231,7 @@ def realtime_cores(placement: str, allowed: set[int]) -> dict[str, int]:
     return {name: ordered[NODES[name].cores[placement]] for name in CONTROL_PATH}
 
 
-def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int,
+def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: int | None,
                 router: str | None = None, log_dir: str | None = None,
                 extra: dict[str, list[str]] | None = None, ports: list[int] | None = None,
                 credentials: dict[str, str] | None = None, poll_idle: bool = True,
@@ -242,6 +242,8 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
     Realtime benches are pinned and run under SCHED_FIFO; every bench (``poll_idle``) keeps
     idle cores polling, each where the system permits it. Lockstep services are forked from
     a warm fork server (`valvebench.service_processes`), realtime ones are programs of their own.
+    ``frame_ticks`` None leaves the frame size to the plant (the scenario's ``frame_ticks``, else frames
+    of `common.timebase.FRAME_CRANK_DEG`).
     """
     bench = Bench()
     if router is None:
@@ -260,7 +262,7 @@ def start_bench(scenario_arg: list[str], bench_id: str, mode: str, frame_ticks: 
                 args += ["--connect", ep]
         else:
             args += ["--zenoh-mode", "client", "--connect", router, "--connect-timeout", f"{connect_timeout_s:g}"]
-        if name == "plant":
+        if name == "plant" and frame_ticks is not None:
             args += ["--frame-ticks", str(frame_ticks)]
         if mode == "realtime":
             if name in cores:

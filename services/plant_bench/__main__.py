@@ -16,13 +16,14 @@ from services.plant_bench.core import warm_up
 
 @click.command()
 @service_options
-@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=25, show_default=True,
-              envvar="VALVEBENCH_FRAME_TICKS", help="40 µs ticks per published frame.")
+@click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None, envvar="VALVEBENCH_FRAME_TICKS",
+              help="40 µs ticks per published frame [default: the scenario's frame_ticks, else frames of 36° of "
+                   "crank at the engine's speed, within 1-5 ms: 5 ms at 1200 r/min, 1.2 ms at 5000].")
 def main(frame_ticks: int, **options) -> None:
     """The EPVA plant: physics, sensors, crank; the bench's time master."""
     with ServiceContext("plant", options, True, warm_up) as ctx:
         sc = ctx.scenario
-        settings = shell.PlantShellSettings(mode=ctx.mode, frame_ticks=frame_ticks,
+        settings = shell.PlantShellSettings(mode=ctx.mode, frame_ticks=frame_ticks or sc.frame_ticks,
                                             participants=(*CONTROLLERS, *options["wait_for"]),
                                             max_cycles=None if options["cycles"] is None else sc.cycles + 1)
         try:

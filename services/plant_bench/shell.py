@@ -23,7 +23,7 @@ from common.clock import MonotonicClock
 from common.link_faults import answer_link_injection
 from common.messages import SETPOINT_QUANTITIES, Ack, Frame, Header, Injection, SolenoidSchedule
 from common.stats import LoopStats
-from common.timebase import TICK_NS, cycle_period_s
+from common.timebase import TICK_NS, cycle_period_s, frame_ticks_at
 from common.topics import CONTROLLERS
 from services.plant_bench.core import PlantCore
 
@@ -37,7 +37,9 @@ class ParticipantLost(RuntimeError):
 @dataclass(frozen=True)
 class PlantShellSettings:
     mode: str = "realtime"
-    frame_ticks: int = 25
+    frame_ticks: int | None = None
+    """Ticks per frame; None: frames of `common.timebase.FRAME_CRANK_DEG` at the engine's speed
+    (`frame_ticks_at`: 5 ms at 1200 r/min, 1.2 ms at 5000), each frame sized at its start."""
     participants: tuple[str, ...] = CONTROLLERS
     lost_after_s: float = 3.0
     """Lockstep: how long a participant may be missing while the plant waits."""
@@ -135,9 +137,10 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         if settings.max_cycles is not None and core.cycle >= settings.max_cycles:
             break
         if settings.mode == "lockstep":
-            n = core.ticks_before(horizon, settings.frame_ticks)
+            frame_ticks = settings.frame_ticks or frame_ticks_at(core.rpm)
+            n = core.ticks_before(horizon, frame_ticks)
             if n <= 0:
-                core.draw_ahead(settings.frame_ticks)  # the next frame's noise, while the controllers work
+                core.draw_ahead(frame_ticks)  # the next frame's noise, while the controllers work
                 waited = clock.now_ns()
                 got = drain(block_s=0.05)
                 stats.latency("horizon_wait", (clock.now_ns() - waited) * 1e-9)
@@ -154,7 +157,8 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                     stats.count("horizon_waits")
                 continue
         else:
-            n = settings.frame_ticks
+            n = settings.frame_ticks or frame_ticks_at(core.rpm)
+            stats.values["frame_ms"] = n * TICK_NS * 1e-6
             if (core.tick - last_schedule_tick) * TICK_NS > settings.watchdog_cycles * cycle_period_s(core.rpm) * 1e9:
                 if core.watchdog_off():  # CPU2 went quiet: shut the valve, forget stale edges
                     stats.count("watchdog_trips")
