@@ -170,7 +170,7 @@ def realtime_run(args, log_dir: Path) -> dict:
     ports = free_ports(3)
     log_dir.mkdir(parents=True, exist_ok=True)
     stolen_before = steal_s()
-    bench = start_bench(["--scenario", scenario], "rtbench", "realtime", 25, log_dir=str(log_dir), ports=ports,
+    bench = start_bench(["--scenario", scenario], "rtbench", "realtime", None, log_dir=str(log_dir), ports=ports,
                         poll_idle=not args.no_poll_idle, placement=args.placement)
     try:
         # nothing else listens meanwhile: the figures are the three services' own
@@ -206,6 +206,7 @@ def realtime_run(args, log_dir: Path) -> dict:
         "events": stat("cpu1", "counters", "events"),
         "estimate_latency_ms": stat("cpu1", "latency", "estimate_latency"),
         "estimate_compute_ms": stat("cpu2", "latency", "estimate_compute"),
+        "frame_ms": stat("plant", "values", "frame_ms"),
         "frame_lateness_ms": stat("plant", "latency", "frame_lateness"),
         "schedule_margin_min_ms": stat("plant", "values", "schedule_margin_min_ms"),
         "schedule_margin_ms": stat("plant", "latency", "schedule_margin"),
