@@ -261,8 +261,9 @@ class Scenario:
     """A file may leave it out (see `_default_cycles`)."""
     frame_ticks: int | None = _key(None, low=1, high=2500)
     """Ticks per frame the plant service publishes on a bench over Zenoh (``up``, ``run --transport
-    zenoh``); None: a realtime bench's frames span 36° of crank (`common.timebase.frame_ticks_at`), a
-    lockstep run's 100 ms. In process the frame size is ``run --frame-ticks``. Results do not depend on it."""
+    zenoh``; their ``--frame-ticks`` wins); None: ``up``'s frames span `common.timebase.FRAME_CRANK_DEG`
+    of crank (`frame_ticks_at`), ``run --transport zenoh``'s 100 ms. In process the frame size is
+    ``run --frame-ticks``. Results do not depend on it."""
     noise: bool = _key(True)
     identification: Identification = field(default_factory=Identification)
     control: Control = field(default_factory=Control)

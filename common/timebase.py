@@ -75,3 +75,10 @@ def frame_ticks_at(rpm: float) -> int:
     """Ticks of a realtime frame at ``rpm``: `FRAME_CRANK_DEG` of crank, within `FRAME_TICKS_RANGE`."""
     low, high = FRAME_TICKS_RANGE
     return min(max(round(FRAME_CRANK_DEG / deg_per_tick(rpm)), low), high)
+
+
+def frame_rule() -> str:
+    """`frame_ticks_at` in words, for help texts."""
+    low, high = (ticks * TICK_S * 1e3 for ticks in FRAME_TICKS_RANGE)
+    return (f"frames of {FRAME_CRANK_DEG:g}° of crank at the engine's speed, within {low:g}-{high:g} ms: "
+            f"{frame_ticks_at(1200) * TICK_S * 1e3:g} ms at 1200 r/min, {frame_ticks_at(5000) * TICK_S * 1e3:g} ms at 5000")

@@ -19,6 +19,7 @@ from pathlib import Path
 import click
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
+from common.timebase import frame_rule
 from common.topics import CONTROL_PATH, PLACEMENTS
 
 
@@ -549,8 +550,7 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="Scenario that configures the cores (references, oil temperature, speed).")
 @click.option("--bench-id", default="bench", show_default=True)
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None,
-              help="40 µs ticks per plant frame [default: the scenario's frame_ticks, else frames of 36° of crank at "
-                   "the engine's speed, within 1-5 ms: 5 ms at 1200 r/min, 1.2 ms at 5000].")
+              help=f"40 µs ticks per plant frame [default: the scenario's frame_ticks, else {frame_rule()}].")
 @click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/up"),
               show_default=True, help="Folder for the services' logs.")
 @click.option("--port-base", type=click.IntRange(1024, 65000), default=7447, show_default=True,

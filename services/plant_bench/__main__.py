@@ -8,6 +8,7 @@ import click
 
 from common.clock import MonotonicClock
 from common.service_cli import ServiceContext, service_options
+from common.timebase import frame_rule
 from common.topics import CONTROLLERS
 from services.plant_bench import shell
 from services.plant_bench.configure import plant_from_scenario
@@ -17,9 +18,8 @@ from services.plant_bench.core import warm_up
 @click.command()
 @service_options
 @click.option("--frame-ticks", type=click.IntRange(1, 2500), default=None, envvar="VALVEBENCH_FRAME_TICKS",
-              help="40 µs ticks per published frame [default: the scenario's frame_ticks, else frames of 36° of "
-                   "crank at the engine's speed, within 1-5 ms: 5 ms at 1200 r/min, 1.2 ms at 5000].")
-def main(frame_ticks: int, **options) -> None:
+              help=f"40 µs ticks per published frame [default: the scenario's frame_ticks, else {frame_rule()}].")
+def main(frame_ticks: int | None, **options) -> None:
     """The EPVA plant: physics, sensors, crank; the bench's time master."""
     with ServiceContext("plant", options, True, warm_up) as ctx:
         sc = ctx.scenario
