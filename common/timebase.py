@@ -79,6 +79,7 @@ def frame_ticks_at(rpm: float) -> int:
 
 def frame_rule() -> str:
     """`frame_ticks_at` in words, for help texts."""
-    low, high = (ticks * TICK_S * 1e3 for ticks in FRAME_TICKS_RANGE)
+    low, high, at_1200, at_5000 = (ticks * TICK_S * 1e3 for ticks in (*FRAME_TICKS_RANGE, frame_ticks_at(1200),
+                                                                      frame_ticks_at(5000)))
     return (f"frames of {FRAME_CRANK_DEG:g}° of crank at the engine's speed, within {low:g}-{high:g} ms: "
-            f"{frame_ticks_at(1200) * TICK_S * 1e3:g} ms at 1200 r/min, {frame_ticks_at(5000) * TICK_S * 1e3:g} ms at 5000")
+            f"{at_1200:g} ms at 1200 r/min, {at_5000:g} ms at 5000")

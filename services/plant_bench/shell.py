@@ -136,8 +136,8 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         drain()
         if settings.max_cycles is not None and core.cycle >= settings.max_cycles:
             break
+        frame_ticks = _frame_ticks(settings, core)
         if settings.mode == "lockstep":
-            frame_ticks = settings.frame_ticks or frame_ticks_at(core.rpm)
             n = core.ticks_before(horizon, frame_ticks)
             if n <= 0:
                 core.draw_ahead(frame_ticks)  # the next frame's noise, while the controllers work
@@ -157,8 +157,7 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
                     stats.count("horizon_waits")
                 continue
         else:
-            n = settings.frame_ticks or frame_ticks_at(core.rpm)
-            stats.values["frame_ms"] = n * TICK_NS * 1e-6
+            n = frame_ticks
             if (core.tick - last_schedule_tick) * TICK_NS > settings.watchdog_cycles * cycle_period_s(core.rpm) * 1e9:
                 if core.watchdog_off():  # CPU2 went quiet: shut the valve, forget stale edges
                     stats.count("watchdog_trips")
@@ -185,9 +184,9 @@ def run(bus, clock: MonotonicClock, core: PlantCore, settings: PlantShellSetting
         now = clock.now_ns()
         if now >= next_stats:
             next_stats = now + int(settings.stats_period_s * 1e9)
-            _publish_stats(bus, stats, core, now - t_start, epoch_wall, settings.mode)
+            _publish_stats(bus, stats, core, now - t_start, epoch_wall, settings)
             _log_overruns(overruns_unlogged, slipped_ns)
-    _publish_stats(bus, stats, core, clock.now_ns() - t_start, epoch_wall, settings.mode)
+    _publish_stats(bus, stats, core, clock.now_ns() - t_start, epoch_wall, settings)
     _log_overruns(overruns_unlogged, slipped_ns)
     log.info("stopped at tick %d (cycle %d): %s", core.tick, core.cycle,
              "stop requested" if stop.is_set() else "max cycles reached")
@@ -202,7 +201,17 @@ def _log_overruns(stalls_ns: list[int], slipped_ns: int) -> None:
         stalls_ns.clear()
 
 
-def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_wall: int, mode: str) -> None:
+def _frame_ticks(settings: PlantShellSettings, core: PlantCore) -> int:
+    """The next frame's size: the one set, else `frame_ticks_at` the engine's speed (a lockstep frame also stops
+    at the horizon)."""
+    return settings.frame_ticks or frame_ticks_at(core.rpm)
+
+
+def _publish_stats(bus, stats: LoopStats, core: PlantCore, wall_ns: int, epoch_wall: int,
+                   settings: PlantShellSettings) -> None:
+    mode = settings.mode
+    if mode == "realtime":  # the size of the frames it runs at (a lockstep frame stops at the horizon)
+        stats.values["frame_ms"] = _frame_ticks(settings, core) * TICK_NS * 1e-6
     sim_s = core.tick * TICK_NS * 1e-9
     stats.values.update({
         "mode": mode, "tick": core.tick, "cycle": core.cycle, "sim_s": sim_s,
