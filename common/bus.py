@@ -363,15 +363,15 @@ class ZenohBus(_BusBase):
         """Undeclare everything, then close the session."""
         if self._delay_line is not None:
             self._delay_line.close()
-        for sub in self._subscribers:
+        # each undeclared on its own; one that fails (gone with the session, or a publisher still in use by a
+        # handler finishing on a receiving thread: "Already borrowed") is left to the session's close
+        for entity in (*self._subscribers, self._token, *self._publishers.values()):
+            if entity is None:
+                continue
             try:
-                sub.undeclare()
-            except Exception:  # noqa: BLE001 - already gone with the session
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - the session's close undeclares what is left
                 pass
-        if self._token is not None:
-            self._token.undeclare()
-        for pub in self._publishers.values():
-            pub.undeclare()
         self._session.close()
 
 

@@ -686,3 +686,28 @@ def test_a_bench_stops_its_control_path_before_its_viewer_bridge(tmp_path) -> No
     last_service_exit = max(events[(n, "exit")] for n in ("plant", "cpu2", "cpu1"))
     assert events[("viewer", "term")] >= last_service_exit
     assert all(p.returncode == 0 for p in bench.processes.values())
+
+
+def test_a_bus_closes_while_a_handler_still_holds_one_of_its_publishers() -> None:
+    """A lockstep CPU1 died in its exit with `RuntimeError: Already borrowed`: its bus undeclared a publisher
+    that a handler, finishing on a receiving thread, was still putting on. The close goes on past it and
+    closes the session (which undeclares what is left)."""
+    from common.bus import ZenohBus
+    from common.zenoh_conf import ZenohOptions
+
+    bus = ZenohBus.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{free_ports(1)[0]}",)), "closing", "cpu1")
+    bus.publish_map("stats", {"service": "cpu1"})
+    key, publisher = next(iter(bus._publishers.items()))
+
+    class InUse:
+        """The publisher as a putting thread leaves it: borrowed, so it cannot be undeclared now."""
+
+        def undeclare(self) -> None:
+            raise RuntimeError("Already borrowed")
+
+    bus._publishers[key] = InUse()
+    try:
+        bus.close()
+        assert bus._session.is_closed()
+    finally:
+        publisher.undeclare()

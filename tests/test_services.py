@@ -73,7 +73,11 @@ def test_lockstep_through_a_router_equals_in_process(tmp_path: Path) -> None:
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)
     assert_same_columns(through_router.cycles, run_inproc(scenario).cycles)
-    assert all("Traceback" not in text for text in logs.values()), logs
+    tracebacks = {name: text[max(text.index("Traceback") - 300, 0):]
+                  for name, text in logs.items() if "Traceback" in text}
+    for name, text in tracebacks.items():  # in full on the captured stderr (an assertion's message is cut short)
+        print(f"--- {name}.log, from its first traceback:\n{text}", file=sys.stderr)
+    assert not tracebacks, tracebacks
 
 
 def test_a_participant_that_dies_ends_a_lockstep_run_with_a_partial_log(tmp_path: Path) -> None:

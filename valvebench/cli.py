@@ -232,8 +232,9 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
         source = _scenario_argument(sc)
         try:
-            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks or sc.frame_ticks or INPROC_FRAME_TICKS,
-                             router=router, log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
+            return run_zenoh(sc, ["--scenario", source],
+                             frame_ticks=frame_ticks or sc.frame_ticks or INPROC_FRAME_TICKS, router=router,
+                             log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
                              connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S, tracer=message_log)
         except BenchFailure as exc:
             n = exc.cycles_done
