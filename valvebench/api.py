@@ -212,7 +212,7 @@ def run(scenario: str | os.PathLike[str], seed: int | None = None, cycles: int |
         Also write the message log of the run to this MCAP file, as ``--log`` does, for
         ``valvebench replay`` (docs/replay.md).
     plots : bool
-        Draw the paper-style plots (``--no-plots`` when False: the main job ends 1.5-2 s sooner).
+        Draw the paper-style plots (``--no-plots`` when False: the main job ends about 0.7 s sooner).
 
     Returns
     -------

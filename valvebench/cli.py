@@ -145,7 +145,7 @@ def main() -> None:
                    "name registered in the entry-point group valvebench.estimators (`valvebench estimators` lists "
                    "them), or package.module:Class (docs/estimators.md).")
 @click.option("--plots/--no-plots", default=True, show_default=True,
-              help="Draw the paper-style plots (PNG); without them the main job ends 1.5-2 s sooner.")
+              help="Draw the paper-style plots (PNG); without them the main job ends about 0.7 s sooner.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | None, transport: str,
         frame_ticks: int | None, router: str | None, connect_timeout_s: float | None, record: bool,
@@ -155,20 +155,21 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     import signal as signal_mod
 
     _interrupt_on_signals()  # at any stage: the recording is closed, the last checkpoint stays
+    plotter = None
+    if plots:  # a copy of this process imports matplotlib while the run goes on (0.4 s less after it), and with
+        # Zenoh, after which this process may not fork, it is what draws the plots at all
+        from common.processes import fork_ready
+        from valvebench.report.files import preload_plots
+
+        plotter = fork_ready(preload_plots)  # before the recorder: it holds no end of the recorder's pipe
     tracer = None
     if transport == "inproc" and record:  # its process loads Rerun while the scenario and kernels load
         from valvebench.tracer_process import TracerProcess
 
         tracer = TracerProcess()  # opened below; a run refused before that leaves no file
-    plotter = None
     if transport == "zenoh":  # it loads the services while this process loads the scenario and the report
         from valvebench.service_processes import start_fork_server
 
-        if plots:  # once Zenoh runs here this process may not fork: the plots would be drawn here, one after another
-            from common.processes import fork_ready
-            from valvebench.report.files import preload_plots
-
-            plotter = fork_ready(preload_plots)
         start_fork_server()
     try:
         original = load_scenario(scenario)
