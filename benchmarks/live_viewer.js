@@ -2,10 +2,11 @@
 // Started by benchmarks/live_viewer.py (which says how to install playwright-core); not a tool of its own.
 //
 //   node live_viewer.js CONFIG_JSON
-//   CONFIG_JSON: {"url", "seconds", "chromium", "width", "height", "shots": [[seconds, path], ...]}
+//   CONFIG_JSON: {"url", "seconds", "sample_ms", "chromium", "width", "height", "shots": [[seconds, path], ...]}
 //   and on stdin, one JSON object a line: {"shot": path} takes a screenshot after the next sample.
 //
-// Prints one JSON object per line: {"event": "open"|"sample"|"shot"|"error"|"done", "wall_ms", ...}.
+// Prints one JSON object per line: {"event": "open"|"sample"|"shot"|"error"|"done", "wall_ms", ...}, a sample
+// every sample_ms.
 // A sample reads the viewer's own state through the page's viewer handle (window._handle, set by the
 // index page Rerun serves): viewer_state() is the encoded GetStateResponse of Rerun's viewer control
 // API (rerun-sdk 0.41: recordings = field 3; in a recording, timelines = 2 {timeline = 1 {name = 1},
@@ -87,7 +88,7 @@ function simTime(state) {
       await page.screenshot({ path, timeout: 120000 });
       say({ event: 'shot', path, took_ms: Date.now() - s0 });
     }
-    await page.waitForTimeout(Math.max(0, 1000 - (Date.now() - before)));
+    await page.waitForTimeout(Math.max(0, cfg.sample_ms - (Date.now() - before)));
   }
   await browser.close();
   say({ event: 'done' });

@@ -5,7 +5,7 @@
 
 Starts ``valvebench up`` (a realtime bench with its viewer bridge, no display), opens the
 address it prints in headless Chromium (software WebGL, SwiftShader) driven by
-playwright-core (``benchmarks/live_viewer.js``), and once a second reads from the page
+playwright-core (``benchmarks/live_viewer.js``), and every `SAMPLE_EVERY_S` reads from the page
 how far the viewer has got: the newest ``sim_time`` it holds and where its cursor is.
 The bench's own simulated time comes from its estimates on the bus (stamped on arrival),
 so the lag is the bench's time now minus the viewer's, in simulated seconds.
@@ -58,6 +58,11 @@ INJECTIONS = ((120.0, ["inject", "oil-temp", "90", "--ramp", "30s"], "oil", 33.0
 its screenshot shows: the whole ramp, a few events after the step)."""
 SHOT_WAIT_S = 120.0
 """A screenshot waits at most this long for the viewer to reach its time."""
+SAMPLE_EVERY_S = 0.77
+"""Wall seconds between two reads of the page. Not a divisor or multiple of the bridge's batches (one a
+second, `valvebench.rerun_adapter.LIVE_BATCH_S`), so that the reads fall at every point of a batch's
+second: read once a second, every read fell at the same point of its batch for minutes on end (the lag
+read 0.98 s, read after read, where it runs from about 0 to 1 s between two batches)."""
 RPM = 1200.0
 """Engine speed of the scenario (paper-steps-1200): one cycle is 120 / RPM seconds."""
 
@@ -177,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     clock = BenchClock(bench_id, endpoints)
 
     shots = [(60.0, shots_dir / "live-overview.png"), (seconds - 15.0, shots_dir / "live-last-minute.png")]
-    config = {"url": address, "seconds": seconds, "chromium": args.chromium, "width": width, "height": height,
+    config = {"url": address, "seconds": seconds, "sample_ms": SAMPLE_EVERY_S * 1e3, "chromium": args.chromium, "width": width, "height": height,
               "shots": [[t, str(p)] for t, p in shots if t < seconds]}
     driver = subprocess.Popen([node, str(DRIVER), json.dumps(config)], stdout=subprocess.PIPE, stdin=subprocess.PIPE,
                               text=True,
