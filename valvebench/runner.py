@@ -10,6 +10,7 @@ size and however the engine speed changes.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -351,6 +352,13 @@ def warm_up() -> None:
 
 def software_versions() -> dict[str, str]:
     """Versions of the bench and the libraries that shape its results."""
+    return dict(_software_versions())
+
+
+@functools.cache
+def _software_versions() -> dict[str, str]:
+    """`software_versions`, read once a process (each read of the installed packages' metadata took some
+    5 ms, and a run's checkpoints, like a campaign's runs, ask for them again and again)."""
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
