@@ -37,6 +37,7 @@ from common.bus import ZenohBus
 from common.codec import encode
 from common.messages import EventCommand, Frame, Header, Injection, SolenoidSchedule
 from common.zenoh_conf import ZenohOptions
+from valvebench.rerun_adapter import LIVE_BATCH_S
 from valvebench.runner import CycleLog, run_inproc
 from valvebench.zenoh_run import (
     BenchFailure,
@@ -212,14 +213,15 @@ def _stop_leaving_no_orphan(up: subprocess.Popen, children: list[int], how: int)
     assert alive(children) == []
 
 
-@pytest.mark.parametrize(("how", "frame_ticks", "frame_ms"), [
-    (signal.SIGTERM, None, 1.2),  # 36° of crank at 5000 r/min
-    (signal.SIGINT, 50, 2.0),  # the scenario's frame_ticks
+@pytest.mark.parametrize(("how", "frame_ticks", "frame_ms", "viewer_batch_s"), [
+    (signal.SIGTERM, None, 1.2, None),  # 36° of crank at 5000 r/min; the bridge's own batches
+    (signal.SIGINT, 50, 2.0, 0.25),  # the scenario's frame_ticks; `--viewer-batch`
 ])
 def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_path: Path, how: int,
-                                                                         frame_ticks: int | None,
-                                                                         frame_ms: float) -> None:
-    """And the plant's frames are the scenario's ``frame_ticks``, or by default 36° of crank."""
+                                                                         frame_ticks: int | None, frame_ms: float,
+                                                                         viewer_batch_s: float | None) -> None:
+    """And the plant's frames are the scenario's ``frame_ticks``, or by default 36° of crank; the viewer
+    bridge's batches are ``--viewer-batch``, or by default its own."""
     base = free_ports(3, contiguous=True)[0]
     web_port, grpc_port = free_ports(2)
     scenario = "paper-cl-5000"
@@ -228,7 +230,8 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
         Path(scenario).write_text(f'name = "frames"\nrpm = 5000\nframe_ticks = {frame_ticks}\n')
     up = subprocess.Popen([sys.executable, "-m", "valvebench.cli", "up", "--bench-id", "uptest", "--port-base",
                            str(base), "--logs", str(tmp_path), "--scenario", scenario,
-                           "--web-port", str(web_port), "--grpc-port", str(grpc_port)],
+                           "--web-port", str(web_port), "--grpc-port", str(grpc_port),
+                           *(() if viewer_batch_s is None else ("--viewer-batch", str(viewer_batch_s)))],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         connect = [a for p in range(base, base + 3) for a in ("--connect", f"tcp/127.0.0.1:{p}")]
@@ -241,7 +244,8 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
             st = json.loads(status.stdout) if status.stdout.strip() else {}
             seen[:] = [st]
             return (status.returncode == 0 and set(st["alive"]) == {"plant", "cpu2", "cpu1", "viewer"}
-                    and "plant" in st["stats"] and st["stats"].get("cpu1", {}).get("counters", {}).get("events", 0) > 0)
+                    and "plant" in st["stats"] and st["stats"].get("cpu1", {}).get("counters", {}).get("events", 0) > 0
+                    and "live_batch_s" in st["stats"].get("viewer", {}).get("values", {}))
 
         assert wait_until(up_and_running, 90, 0.5), seen
         st = seen[0]
@@ -249,6 +253,7 @@ def test_up_starts_a_bench_status_lists_it_and_a_signal_leaves_no_orphan(tmp_pat
         assert len(children) == 4  # plant, cpu2, cpu1 and the viewer bridge
         assert st["stats"]["plant"]["values"]["mode"] == "realtime"
         assert st["stats"]["plant"]["values"]["frame_ms"] == pytest.approx(frame_ms)
+        assert st["stats"]["viewer"]["values"]["live_batch_s"] == pytest.approx(viewer_batch_s or LIVE_BATCH_S)
         assert st["stats"]["cpu1"]["counters"]["events"] > 0
         cores = {Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2].decode(): os.sched_getaffinity(pid)
                  for pid in children}

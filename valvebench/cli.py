@@ -573,6 +573,11 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
 @click.option("--web-port", type=click.IntRange(1, 65534), default=9090, show_default=True)
 @click.option("--grpc-port", type=click.IntRange(1, 65534), default=9876, show_default=True,
               help="Port the viewer reads the live stream from.")
+@click.option("--viewer-batch", "viewer_batch_s", type=click.FloatRange(0.01, 5.0), default=None,
+              help="Simulated seconds of data the viewer bridge sends the viewer at once [default: the bridge's, "
+                   "`python -m valvebench.viewer --help`]. Shorter batches follow the bench more closely in a "
+                   "viewer that draws many frames a second; one that draws about one (software rendering) "
+                   "takes longer to catch up with them when its page opens (docs/viewer.md).")
 @click.option("--poll-idle/--no-poll-idle", default=True, show_default=True,
               help="Realtime: while the bench runs, idle cores poll instead of halting (PM QoS; needs root). "
                    "On a VM this keeps the host from waking the bench's core late; it costs the cores' "
@@ -585,7 +590,8 @@ def sweep(rpm: str, oil_temp: str, lag_ms: str, as_json: bool) -> None:
               help="CPU2's estimator instead of the scenario's (as `valvebench run --estimator`).")
 def up(mode: str, scenario: str, bench_id: str, frame_ticks: int | None, log_dir: Path, port_base: int, viewer: bool,
        web: bool, rrd_path: Path | None, rrd_full_rate: bool, log_path: Path | None, bind: str, web_port: int,
-       grpc_port: int, poll_idle: bool, placement: str, law: str | None, estimator: str | None) -> None:
+       grpc_port: int, viewer_batch_s: float | None, poll_idle: bool, placement: str, law: str | None,
+       estimator: str | None) -> None:
     """Start plant, CPU2 and CPU1 on loopback Zenoh with a live status line; Ctrl-C stops all."""
     import signal as signal_mod
 
@@ -629,8 +635,9 @@ def up(mode: str, scenario: str, bench_id: str, frame_ticks: int | None, log_dir
         message_log = () if log_path is None else ("--log", str(log_path.resolve()), "--scenario", source,
                                                    "--mode", mode, "--law", sc.control.law,
                                                    "--estimator", sc.identification.estimator)
+        batch = () if viewer_batch_s is None else ("--batch", repr(viewer_batch_s))
         address = _start_viewer_bridge(bench, bench_id, log_dir, web, rrd_path, rrd_full_rate, bind, web_port,
-                                       grpc_port, message_log)
+                                       grpc_port, (*message_log, *batch))
     bus = open_operator(bench_id, bench.endpoints)
     code = 0
     shown = None

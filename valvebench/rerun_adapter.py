@@ -960,11 +960,13 @@ class RerunTracer:
             self._live.abandon()
 
     def live_stats(self) -> dict[str, float]:
-        """What went to the live viewer: messages and bytes sent, batches dropped, the queue's backlog."""
+        """What went to the live viewer: messages and bytes sent, batches dropped, the queue's backlog, and the
+        simulated seconds a batch holds."""
         if self._live is None:
             return {}
         items, behind_s = self._live.backlog()
-        return {"live_messages": self._live.sent_messages, "live_bytes": self._live.sent_bytes,
+        return {"live_batch_s": self._batch_ticks * TICK_S,
+                "live_messages": self._live.sent_messages, "live_bytes": self._live.sent_bytes,
                 "live_dropped_frames": self._live.dropped["frames"], "live_dropped_other": self._live.dropped["other"],
                 "live_queue_items": items, "live_queue_s": behind_s}
 

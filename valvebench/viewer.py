@@ -299,6 +299,7 @@ def run(bus, tracer: Tracer, stop: threading.Event, clock: MonotonicClock | None
             values["live_kB_s"] = round((sent["live_bytes"] - last["bytes"]) / dt / 1e3, 1)
             values["live_queue_s"] = round(sent["live_queue_s"], 3)
             values["live_queue_items"] = sent["live_queue_items"]
+            values["live_batch_s"] = round(sent["live_batch_s"], 6)
             counters["live_dropped_frames"] = sent["live_dropped_frames"]
             counters["live_dropped_other"] = sent["live_dropped_other"]
             last.update(messages=sent["live_messages"], bytes=sent["live_bytes"])
