@@ -182,8 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     clock = BenchClock(bench_id, endpoints)
 
     shots = [(60.0, shots_dir / "live-overview.png"), (seconds - 15.0, shots_dir / "live-last-minute.png")]
-    config = {"url": address, "seconds": seconds, "sample_ms": SAMPLE_EVERY_S * 1e3, "chromium": args.chromium, "width": width, "height": height,
-              "shots": [[t, str(p)] for t, p in shots if t < seconds]}
+    config = {"url": address, "seconds": seconds, "sample_ms": SAMPLE_EVERY_S * 1e3, "chromium": args.chromium,
+              "width": width, "height": height, "shots": [[t, str(p)] for t, p in shots if t < seconds]}
     driver = subprocess.Popen([node, str(DRIVER), json.dumps(config)], stdout=subprocess.PIPE, stdin=subprocess.PIPE,
                               text=True,
                               env=dict(os.environ, NODE_PATH=str(node_modules)),
