@@ -259,6 +259,21 @@ def test_run_refuses_a_log_it_cannot_write(tmp_path, transport, folder, message)
     assert not (tmp_path / "run").exists()  # refused before anything ran or was made
 
 
+@pytest.mark.parametrize("given, logged", [(None, 1250), (500, 500)])
+def test_a_lockstep_run_logs_the_frames_its_plant_published(tmp_path, given, logged) -> None:
+    """The scenario's ``frame_ticks`` sizes the plant service's frames over Zenoh, ``--frame-ticks`` wins; the
+    log's options say what ran (they said 2500 whatever the scenario set)."""
+    scenario = tmp_path / "frames.toml"
+    scenario.write_text('name = "frames"\nrpm = 1200\ncycles = 3\nframe_ticks = 1250\n')
+    log = tmp_path / "run.mcap"
+    result = cli("run", str(scenario), "--out", str(tmp_path / "run"), "--no-rrd", "--no-plots", "--no-progress",
+                 "--transport", "zenoh", "--log", str(log), *(() if given is None else ("--frame-ticks", str(given))))
+    assert result.returncode in (0, 1), result.stdout + result.stderr  # a run this short may fail expectations
+    assert json.loads(read_info(log).metadata["options"]) == {"transport": "zenoh", "frame_ticks": logged}
+    frames = [msg for _, topic, msg in read_log(log) if topic == "frame"]
+    assert frames and max(frame.n_ticks for frame in frames) == logged
+
+
 def _by_group_and_topic(log: Path) -> dict[tuple[int, str], list[bytes]]:
     """Each group's messages of each topic, in the order logged, in the bench's encoding with the services'
     wall-clock stamps left out (``header.wall_ns``: latency figures, not results)."""

@@ -192,8 +192,10 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
     _writable_folder(out)  # before anything runs, not after
     if transport == "inproc" and record:
         _room_for_a_recording(out)
+    # the frames the run's plant publishes: over Zenoh the scenario's if it sets them (the services read it too)
+    frame_ticks = frame_ticks or (sc.frame_ticks if transport == "zenoh" else None) or INPROC_FRAME_TICKS
     message_log = None if log_path is None else _open_message_log(
-        log_path, sc, {"transport": transport, "frame_ticks": frame_ticks or INPROC_FRAME_TICKS})
+        log_path, sc, {"transport": transport, "frame_ticks": frame_ticks})
     if tracer is not None:
         from valvebench.rerun_adapter import RerunSinks
 
@@ -233,8 +235,7 @@ def run(scenario: str, out_dir: Path | None, seed: int | None, cycles: int | Non
 
         source = _scenario_argument(sc)
         try:
-            return run_zenoh(sc, ["--scenario", source],
-                             frame_ticks=frame_ticks or sc.frame_ticks or INPROC_FRAME_TICKS, router=router,
+            return run_zenoh(sc, ["--scenario", source], frame_ticks=frame_ticks, router=router,
                              log_dir=str(out), on_cycle=on_cycle, checkpoint=checkpoint,
                              connect_timeout_s=connect_timeout_s or CONNECT_TIMEOUT_S, tracer=message_log)
         except BenchFailure as exc:
