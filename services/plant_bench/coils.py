@@ -46,16 +46,20 @@ class CoilActivation:
         return CoilActivation(self.t_on_s, t_off_s, self.delta_e_s, self.delta_m_s, self.delta_e40_s, self.temp_c)
 
     @cached_property
-    def _kernel_args(self) -> tuple[float, ...]:
-        """(t_on, t_off, δe, δm, i_ss, τ_L, i_th, i_p2): what `_fill` takes, worked out once
-        per activation rather than once per stretch of samples."""
+    def kernel_params(self) -> np.ndarray:
+        """(t_on, t_off, δe, δm, i_ss, τ_L, i_th, i_p2): what `fill_current` takes, worked out
+        once per activation rather than once per stretch of samples."""
         r_ratio = 1.0 + COIL_TEMPCO_PER_K * (self.temp_c - 40.0)
         i_ss = STEADY_CURRENT_40_A / r_ratio
         tau_l = self.delta_e40_s / -math.log(1.0 - ELECTRICAL_THRESHOLD_FRACTION) / r_ratio
         i_th = ELECTRICAL_THRESHOLD_FRACTION * STEADY_CURRENT_40_A
         i_p2 = SECOND_PEAK_40_A / r_ratio + SECOND_PEAK_OFFSET_A
         t_off = self.t_off_s if math.isfinite(self.t_off_s) else 1e301
-        return self.t_on_s, t_off, self.delta_e_s, self.delta_m_s, i_ss, tau_l, i_th, i_p2
+        return np.array((self.t_on_s, t_off, self.delta_e_s, self.delta_m_s, i_ss, tau_l, i_th, i_p2))
+
+
+NO_CURRENT = np.array((math.inf, 1e301, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0))
+"""`CoilActivation.kernel_params` of a coil not switched on: no current at any time."""
 
 
 @numba.njit(cache=True)
@@ -73,7 +77,11 @@ def _on_current(t, delta_e, delta_m, i_ss, tau_l, i_th, i_p2):
 
 
 @numba.njit(cache=True)
-def _fill(out, tick0, dt, t_on, t_off, delta_e, delta_m, i_ss, tau_l, i_th, i_p2):
+def fill_current(out, tick0, dt, params):
+    """``out[k]`` = the current at run time (tick0 + k)·dt of the activation with ``params``
+    (`CoilActivation.kernel_params`, or `NO_CURRENT`)."""
+    t_on, t_off, delta_e, delta_m, i_ss, tau_l, i_th, i_p2 = (params[0], params[1], params[2], params[3],
+                                                             params[4], params[5], params[6], params[7])
     i_off = _on_current(t_off - t_on, delta_e, delta_m, i_ss, tau_l, i_th, i_p2) if t_off < 1e300 else 0.0
     for k in range(out.shape[0]):
         t = (tick0 + k) * dt
@@ -89,8 +97,5 @@ def coil_current(tick0: int, dt_s: float, n: int, act: CoilActivation | None,
     (written into ``out`` when given)."""
     if out is None:
         out = np.empty(n)
-    if act is None:
-        out[:] = 0.0
-        return out
-    _fill(out, tick0, dt_s, *act._kernel_args)
+    fill_current(out, tick0, dt_s, NO_CURRENT if act is None else act.kernel_params)
     return out

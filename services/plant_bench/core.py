@@ -23,9 +23,10 @@ from common.messages import Frame, GroundTruth, Header, Injection, SolenoidSched
 from common.params import ActuatorParams, Interlocks
 from common.quantities import PLANT_QUANTITIES, Quantity
 from common.quantities import QUANTITIES as ALL_QUANTITIES
-from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s
+from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, cycle_period_s, deg_per_tick
 from services.plant_bench import physics
-from services.plant_bench.coils import CoilActivation, coil_current
+from services.plant_bench.channels import fill_stretch, read_sensors
+from services.plant_bench.coils import NO_CURRENT, CoilActivation
 from services.plant_bench.crank import Segment
 from services.plant_bench.oil import at_temperature
 from services.plant_bench.variation import VariationModel, short_lag_sigma_s
@@ -327,15 +328,18 @@ class PlantCore:
                           count, TICK_S, self.config.substeps, out["lift"][part])
             # what the sensors add is drawn for the whole frame below; here what holds in this part
             v = self._cycle_values
-            lift_offset_m[part] = v["lift_sensor_offset_m"]
             if v["lift_sensor_dropout"] > 0.0:
                 dropouts.append((part, v["lift_sensor_dropout"]))
-            coil_current(self.tick, TICK_S, count, self._coil[1], out["coil1"][part])
-            coil_current(self.tick, TICK_S, count, self._coil[2], out["coil2"][part])
-            out["supply"][part] = (self._event.supply_pa if self._event is not None
-                                   else v["supply_pressure_pa"])
-            self._segment.angles_into(self.tick, out["crank"][part])
-            solenoids[part] = self._sol[1] | (self._sol[2] << 1)
+            segment = self._segment
+            constant_speed = segment.rpm_per_s == 0.0
+            fill_stretch(j, count, self.tick, TICK_S, self._coil_params(1), self._coil_params(2),
+                         self.tick - segment.tick0, deg_per_tick(segment.rpm0) if constant_speed else math.nan,
+                         segment.deg0, v["lift_sensor_offset_m"],
+                         self._event.supply_pa if self._event is not None else v["supply_pressure_pa"],
+                         self._sol[1] | (self._sol[2] << 1),
+                         out["coil1"], out["coil2"], out["crank"], lift_offset_m, out["supply"], solenoids)
+            if not constant_speed:
+                segment.angles_into(self.tick, out["crank"][part])
             self._last_angle = float(out["crank"][j + count - 1])
             self.tick += count
             j += count
@@ -362,6 +366,11 @@ class PlantCore:
         """Header with its own sequence per stream, so gaps in frames mean lost frames."""
         self._seq[stream] += 1
         return Header(seq=self._seq[stream], t_ns=self.tick * TICK_NS, sample_t_ns=tick0 * TICK_NS, sender=self.sender)
+
+    def _coil_params(self, channel: int) -> np.ndarray:
+        """The kernel parameters of coil ``channel``'s present activation (`NO_CURRENT`: none yet)."""
+        act = self._coil[channel]
+        return NO_CURRENT if act is None else act.kernel_params
 
     def _next_cycle_tick(self) -> int | None:
         """Where the next cycle starts, if within the present speed segment."""
@@ -621,16 +630,14 @@ class PlantCore:
         its parts' draws one after another: frame sizes change nothing."""
         n = lift_offset_m.shape[0]
         on = self.config.noise
-        noise = self._normals(0, n) * (LIFT_NOISE_M if on else 0.0)
-        out["lift"] = np.round((out["lift"] + noise + lift_offset_m) / LIFT_QUANTUM_M) * LIFT_QUANTUM_M
+        read_sensors(out["lift"], self._normals(0, n), LIFT_NOISE_M if on else 0.0, lift_offset_m, LIFT_QUANTUM_M,
+                     out["coil1"], self._normals(1, n), out["coil2"], self._normals(2, n),
+                     CURRENT_NOISE_A if on else 0.0, out["supply"], self._normals(3, n), SUPPLY_NOISE_PA if on else 0.0)
         for part, share in dropouts:
             # each sample is lost (reads 0) with probability ``share``; drawn only while the
             # fault is on, one draw per tick, so frame sizes do not change which ones
             reading = out["lift"][part]
             reading[self._sensor_rng[4].random(reading.shape[0]) < share] = 0.0
-        for channel, name in ((1, "coil1"), (2, "coil2")):
-            out[name] += self._normals(channel, n) * (CURRENT_NOISE_A if on else 0.0)
-        out["supply"] += self._normals(3, n) * (SUPPLY_NOISE_PA if on else 0.0)
 
     def _normals(self, channel: int, n: int) -> np.ndarray:
         """The next ``n`` standard normals of sensor generator ``channel``: those drawn ahead first."""

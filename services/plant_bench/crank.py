@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from common.timebase import TICK_S, deg_per_tick, ticks_to_reach
@@ -61,8 +62,7 @@ class Segment:
         if self.rpm_per_s != 0.0:
             out[:] = self.angle_at(np.arange(tick, tick + out.shape[0]))
             return
-        np.multiply(np.arange(tick - self.tick0, tick - self.tick0 + out.shape[0]), deg_per_tick(self.rpm0), out=out)
-        out += self.deg0
+        fill_constant_speed(out, tick - self.tick0, deg_per_tick(self.rpm0), self.deg0)
 
     def rpm_at(self, tick: int) -> float:
         """Engine speed (r/min) at ``tick``."""
@@ -107,3 +107,11 @@ class Segment:
         return Segment(tick, self.angle_at(tick) if deg is None else deg, self.rpm_at(tick) if rpm is None else rpm,
                        self.rpm_per_s if rpm_per_s is None else rpm_per_s,
                        self.end_tick if end_tick is KEEP else end_tick)
+
+
+@numba.njit(cache=True)
+def fill_constant_speed(out, n0, deg_per_tick, deg0):
+    """``out[k]`` = θ₀ + n·Δθ at n = n0 + k ticks from a constant-speed segment's anchor
+    (`Segment.angle_at`'s numbers)."""
+    for k in range(out.shape[0]):
+        out[k] = (n0 + k) * deg_per_tick + deg0
