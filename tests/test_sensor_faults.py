@@ -147,3 +147,24 @@ at_cycle = 80
     assert np.mean(true_lift[65:80]) == pytest.approx(9.0, abs=0.1)
     assert np.mean(measured[160:]) == pytest.approx(9.0, abs=0.1)
     assert np.mean(true_lift[160:]) == pytest.approx(8.0, abs=0.1)
+
+
+def test_whole_number_fault_values_compile_no_plant_kernel_again(clean):
+    """A quantity injected as a whole number (an ``int`` through the Python API) is taken as the
+    float it stands for: a kernel compiled again mid-run for a new argument type would stall a
+    realtime plant for a second."""
+    from services.plant_bench import channels, physics
+
+    kernels = (channels.fill_stretch, channels.read_sensors, physics.advance)
+    before = [set(kernel.signatures) for kernel in kernels]
+    offset, _ = _run({"lift_sensor_offset_m": 0})
+    supply, _ = _run({"supply_pressure_pa": 600_000})
+    idle = PlantCore(PlantConfig(seed=5))  # no event yet: the supply sensor reads the quantity itself
+    idle.apply_injection(Injection(header=Header(sender="test"), quantity="supply_pressure_pa", value=600_000))
+    idle.step(CYCLE_TICKS + 10)
+    frame, _ = idle.step(CYCLE_TICKS)
+    assert [set(kernel.signatures) for kernel in kernels] == before
+    assert abs(float(np.mean(frame.supply_pa)) - 600_000) < 100  # 1 kPa noise, 2 500 samples
+    reference, _ = clean
+    assert all(np.array_equal(a, b) for a, b in zip(offset, reference))  # an offset of 0 changes nothing
+    assert not all(np.array_equal(a, b) for a, b in zip(supply, reference))  # the injection did take effect

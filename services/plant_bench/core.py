@@ -332,10 +332,11 @@ class PlantCore:
                 dropouts.append((part, v["lift_sensor_dropout"]))
             segment = self._segment
             constant_speed = segment.rpm_per_s == 0.0
+            # floats whatever the number's type: a new argument type would compile the kernel again, mid-run
             fill_stretch(j, count, self.tick, TICK_S, self._coil_params(1), self._coil_params(2),
                          self.tick - segment.tick0, deg_per_tick(segment.rpm0) if constant_speed else math.nan,
-                         segment.deg0, v["lift_sensor_offset_m"],
-                         self._event.supply_pa if self._event is not None else v["supply_pressure_pa"],
+                         float(segment.deg0), float(v["lift_sensor_offset_m"]),
+                         float(self._event.supply_pa if self._event is not None else v["supply_pressure_pa"]),
                          self._sol[1] | (self._sol[2] << 1),
                          out["coil1"], out["coil2"], out["crank"], lift_offset_m, out["supply"], solenoids)
             if not constant_speed:
