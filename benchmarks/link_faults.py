@@ -54,7 +54,8 @@ def main() -> None:
     parser.add_argument("--only", default=None, help="Only the rows whose label contains this (and 'none').")
     args = parser.parse_args()
     settings = [row for row in SETTINGS if args.only is None or row[1] is None or args.only in row[0]]
-    bench = start_bench(["--scenario", "paper-cl-5000"], "links", "realtime", 25, ports=free_ports(3))
+    # the frames `valvebench up` runs (36° of crank: 1.2 ms at this speed)
+    bench = start_bench(["--scenario", "paper-cl-5000"], "links", "realtime", None, ports=free_ports(3))
     bus = open_operator("links", bench.endpoints)
     rows = []
     try:
