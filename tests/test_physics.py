@@ -308,6 +308,11 @@ def test_each_sensor_adds_noise_of_its_own_size_from_its_own_generator():
     # the resting valve reads 0 but for 3 µm noise crossing half a 15 µm step: P(|z| > 2.5) = 1.2 %
     readings = noisy["lift_m"] / LIFT_QUANTUM_M
     assert set(np.round(readings).astype(int).tolist()) <= {-1, 0, 1}
+    # and the lift's own draws, with their signs, where they crossed (a noise subtracted instead of
+    # added is the same spread, other readings)
+    steps = np.round(readings).astype(int)
+    crossed = np.flatnonzero(steps)[:6]
+    assert crossed.tolist() == [63, 102, 103, 126, 154, 305] and steps[crossed].tolist() == [-1, 1, 1, -1, 1, -1]
     crossing = 2 * 0.5 * math.erfc(0.5 * LIFT_QUANTUM_M / LIFT_NOISE_M / math.sqrt(2))
     assert np.mean(readings != 0) == pytest.approx(crossing, abs=5 * math.sqrt(crossing / n))
 

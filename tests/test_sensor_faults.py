@@ -8,6 +8,7 @@ sensor (the loop holds the reading, so the valve runs off by the offset).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 from helpers import closed_loop_9mm, solenoid_schedule
@@ -149,6 +150,7 @@ at_cycle = 80
     assert np.mean(true_lift[160:]) == pytest.approx(8.0, abs=0.1)
 
 
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="the kernels run interpreted (NUMBA_DISABLE_JIT): nothing compiles")
 def test_whole_number_fault_values_compile_no_plant_kernel_again(clean):
     """A quantity injected as a whole number (an ``int`` through the Python API) is taken as the
     float it stands for: a kernel compiled again mid-run for a new argument type would stall a
