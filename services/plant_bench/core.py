@@ -332,11 +332,10 @@ class PlantCore:
                 dropouts.append((part, v["lift_sensor_dropout"]))
             segment = self._segment
             constant_speed = segment.rpm_per_s == 0.0
-            # floats whatever the number's type: a new argument type would compile the kernel again, mid-run
             fill_stretch(j, count, self.tick, TICK_S, self._coil_params(1), self._coil_params(2),
                          self.tick - segment.tick0, deg_per_tick(segment.rpm0) if constant_speed else math.nan,
-                         float(segment.deg0), float(v["lift_sensor_offset_m"]),
-                         float(self._event.supply_pa if self._event is not None else v["supply_pressure_pa"]),
+                         segment.deg0, v["lift_sensor_offset_m"],
+                         self._event.supply_pa if self._event is not None else v["supply_pressure_pa"],
                          self._sol[1] | (self._sol[2] << 1),
                          out["coil1"], out["coil2"], out["crank"], lift_offset_m, out["supply"], solenoids)
             if not constant_speed:
@@ -490,7 +489,11 @@ class PlantCore:
         self._pending = still
 
     def _move(self, name: str, target: float, ramp_s: float) -> None:
-        """Quantity ``name`` goes to ``target`` from this tick on, at once or over ``ramp_s`` seconds."""
+        """Quantity ``name`` goes to ``target`` from this tick on, at once or over ``ramp_s`` seconds.
+
+        Held as a float whatever the number given (an ``int`` through the Python API): the
+        kernels take these values, and a new argument type would compile one again mid-run."""
+        target = float(target)
         if name == "rpm":
             self._change_speed(target, ramp_s)
         elif ramp_s > 0.0:
@@ -510,11 +513,12 @@ class PlantCore:
             self._segment = self._segment.at(self.tick, rpm_per_s=rate, end_tick=self.tick + ticks)
 
     def _defaults(self) -> dict[str, float]:
+        """The quantities' values before any change, as floats (as `_move` holds them)."""
         cfg = self.config
         return {
-            "oil_temp_c": cfg.oil_temp_c,
-            "supply_pressure_pa": cfg.actuator.supply_pressure_pa,
-            "oil_pressure_pa": cfg.actuator.oil_pressure_pa,
+            "oil_temp_c": float(cfg.oil_temp_c),
+            "supply_pressure_pa": float(cfg.actuator.supply_pressure_pa),
+            "oil_pressure_pa": float(cfg.actuator.oil_pressure_pa),
             "delay1_offset_s": 0.0,
             "delay2_offset_s": 0.0,
             "lift_sensor_offset_m": 0.0,
