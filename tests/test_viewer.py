@@ -8,6 +8,7 @@ must never change what the bench computes.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 import signal
@@ -909,3 +910,36 @@ def test_a_stalled_viewer_loses_frames_and_never_holds_up_the_bridge(tmp_path):
         rec.disconnect()
         saver.kill()
         saver.wait()
+
+
+def test_the_recorder_gets_each_packed_message_as_it_was_sent():
+    from valvebench.tracer_process import PACKED, _packed, _unpacked
+
+    sent = {}
+
+    class Grab:  # the first message of each kind a run makes
+        def on_message(self, topic_name, msg):
+            sent.setdefault(topic_name, msg)
+
+        def begin_run(self, label):
+            pass
+
+        def close(self):
+            pass
+
+    run_inproc(TWO_GROUPS, frame_ticks=250, tracer=Grab())
+    sent["frame"] = dataclasses.replace(_frame(2500, 250, varied=True), rpm=np.float64(1234.5))  # numpy scalars too
+    sent["estimates"] = dataclasses.replace(sent["estimates"], cycle=np.int64(3), valid=np.bool_(False))
+    assert {type(msg) for msg in sent.values()} == PACKED
+    for topic, msg in sent.items():
+        entry = _packed(topic, msg)
+        assert entry[0] == "packed"
+        got = _unpacked(*entry[2:])
+        assert type(got) is type(msg) and got.header == msg.header
+        for name, value in vars(msg).items():
+            if isinstance(value, np.ndarray):
+                assert vars(got)[name].dtype == value.dtype and vars(got)[name].tobytes() == value.tobytes()
+            elif name != "header":
+                assert vars(got)[name] == value or (math.isnan(value) and math.isnan(vars(got)[name])), (topic, name)
+    unpackable = dataclasses.replace(sent["truth"], cycle=1 << 70)  # no msgpack int that large: pickled instead
+    assert _packed("truth", unpackable) == ("message", "truth", unpackable)

@@ -2,10 +2,14 @@
 
 `RerunTracer` does real work per message (a compact file's polyline knots and envelopes,
 Arrow columns, the SDK's encoding): in the main job it cost as much as the simulation itself,
-on the same core. `TracerProcess` is a `Tracer` that hands every message, pickled, down a
-pipe to ``python -m valvebench.tracer_process``, which feeds them in the same order to a
+on the same core. `TracerProcess` is a `Tracer` that hands every message down a pipe to
+``python -m valvebench.tracer_process``, which feeds them in the same order to a
 `RerunTracer`: the recording is the one the run would have written itself, and the run goes
 on while it is written.
+
+- **Cheap to send**: the messages of every frame and event (`PACKED`) travel as msgpack, a
+  frame's arrays as their raw bytes; anything else, pickled. Their pickles were most of what the
+  recording cost the main job's run (0.3 s of some 3.6 s).
 
 - **Bounded**: the run writes to the pipe as it takes the bytes, without waiting, and queues up
   to `BACKLOG_BYTES` ahead of the recorder (which starts about a second later than the run); it
@@ -24,6 +28,7 @@ on while it is written.
 from __future__ import annotations
 
 import collections
+import functools
 import os
 import pickle
 import select
@@ -33,6 +38,10 @@ import sys
 import time
 from typing import BinaryIO
 
+import msgspec
+import numpy as np
+
+from common import messages
 from common.processes import exit_now
 from valvebench.rerun_adapter import RerunSinks, recorder_process
 
@@ -47,6 +56,10 @@ about a second to start (Rerun's import, the kernels' load), the main job makes 
 frames a second, and the recorder catches up while the report and plots are written."""
 CLOSE_TIMEOUT_S = 600.0
 """How long `close` waits for the recorder to write what it was sent and finish the file."""
+PACKED = frozenset({messages.Frame, messages.GroundTruth, messages.EventEstimates, messages.EventCommand,
+                    messages.SolenoidSchedule})
+"""The messages sent as msgpack: a run's every frame and event (a few microseconds each, where their
+pickles took tens). The rare ones (injections, acks, statistics maps) go pickled."""
 
 
 class RecordingIncomplete(RuntimeError):
@@ -88,7 +101,7 @@ class TracerProcess:
         self._send(("open", recording_name, sinks))
 
     def on_message(self, topic_name: str, msg: object) -> None:
-        self._batch.append(("message", topic_name, msg))
+        self._batch.append(_packed(topic_name, msg))
         # a frame goes at once: held back in a batch, ten frames and their 0.7 MB pickle kept the
         # plant from reusing hot memory, and it ran at half speed
         if len(self._batch) >= BATCH_MESSAGES or topic_name == "frame":
@@ -185,6 +198,44 @@ class TracerProcess:
             self._backlog_bytes = 0
 
 
+def _to_wire(value: object) -> object:
+    """What msgpack cannot carry itself: an array as (dtype, raw bytes), a numpy scalar as its value."""
+    if isinstance(value, np.ndarray):
+        return value.dtype.str, memoryview(np.ascontiguousarray(value)).cast("B")
+    if isinstance(value, np.generic):
+        return value.item()
+    raise NotImplementedError(f"no msgpack for {type(value).__name__}")
+
+
+def _from_wire(kind: type, value: object) -> object:
+    if kind is np.ndarray:
+        return np.frombuffer(value[1], value[0])
+    raise NotImplementedError(f"no msgpack for {kind.__name__}")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_to_wire)
+
+
+def _packed(topic_name: str, msg: object) -> tuple:
+    """A message's entry in a batch: one of `PACKED` as msgpack, anything else as itself (pickled with the batch)."""
+    if type(msg) in PACKED:
+        try:
+            return "packed", topic_name, type(msg).__name__, _ENCODER.encode(msg)
+        except (TypeError, ValueError, OverflowError, NotImplementedError):
+            pass  # a value msgpack cannot carry: the message goes pickled, and the recorder says what it made of it
+    return "message", topic_name, msg
+
+
+@functools.cache
+def _decoder(name: str) -> msgspec.msgpack.Decoder:
+    return msgspec.msgpack.Decoder(getattr(messages, name), dec_hook=_from_wire)
+
+
+def _unpacked(name: str, data: bytes) -> object:
+    """The message `_packed` sent: the same fields, an array read-only over the bytes that came."""
+    return _decoder(name).decode(data)
+
+
 def _grow(pipe: BinaryIO) -> None:
     """Make the pipe hold `PIPE_BYTES` (where the system allows it)."""
     try:
@@ -215,7 +266,9 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
                 tracer = RerunTracer(item[1], item[2])
                 continue
             for entry in item[1]:
-                if entry[0] == "message":
+                if entry[0] == "packed":
+                    _guarded(lost, "on " + entry[1], lambda e=entry: tracer.on_message(e[1], _unpacked(e[2], e[3])))
+                elif entry[0] == "message":
                     _guarded(lost, "on " + entry[1], tracer.on_message, entry[1], entry[2])
                 elif entry[0] == "begin_run":
                     _guarded(lost, "at a run's start", tracer.begin_run, entry[1])

@@ -342,7 +342,7 @@ class Cpu2Core:
         if turned <= 0.0:
             return self._rpm
         # read to 0.01 r/min, a tachometer's resolution: the float noise of the difference goes
-        self._rpm = round(turned / (span * TICK_S) / 6.0, 2)
+        self._rpm = float(round(turned / (span * TICK_S) / 6.0, 2))  # numpy's rounding, as a float
         return self._rpm
 
     def _scan(self) -> EventEstimates | None:
@@ -450,7 +450,7 @@ class Cpu2Core:
         mask = RING_TICKS - 1
         before = self._crank[(plan.t1_tick + sample) & mask]
         after = self._crank[(plan.t1_tick + sample + 1) & mask]
-        return before + (position - sample) * (after - before) - DEG_PER_CYCLE * plan.cycle
+        return float(before + (position - sample) * (after - before) - DEG_PER_CYCLE * plan.cycle)
 
     def _opening_ready_tick(self, plan: _Plan) -> int | None:
         """Last sample the opening stage needs: the peak window and both coil windows

@@ -601,7 +601,7 @@ class PlantCore:
         release = self.events[physics.E_RELEASE] if self._event is ev else math.nan
 
         def rel(t: float) -> float:
-            return t - t1 if math.isfinite(t) else math.nan
+            return float(t - t1) if math.isfinite(t) else math.nan
 
         return GroundTruth(
             header=self._header("truth", self.tick),
@@ -611,7 +611,7 @@ class PlantCore:
             area_m_s=float(r[physics.R_AREA]),
             open_s=rel(r[physics.R_OPEN_T]),
             peak_s=rel(r[physics.R_PEAK_T]),
-            dwell_s=release - r[physics.R_PEAK_T] if math.isfinite(release) else math.nan,
+            dwell_s=float(release - r[physics.R_PEAK_T]) if math.isfinite(release) else math.nan,
             close_s=rel(r[physics.R_DAMPER_T]),
             seat_s=rel(r[physics.R_SEAT_T]),
             seat_speed_m_s=float(r[physics.R_SEAT_V]),
