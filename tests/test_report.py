@@ -557,6 +557,45 @@ def test_histograms_of_a_statistics_run(tmp_path: Path) -> None:
     assert_png(tmp_path / "lift_histograms.png")
 
 
+def test_every_plot_keeps_all_it_draws_inside_its_figure(tmp_path: Path, monkeypatch) -> None:
+    # the margins are fixed (MARGINS_IN), not worked out per plot: wide labels (five-digit speeds, long
+    # lifts), a two-line title and every plot must still fit, nothing cut at an edge
+    from matplotlib.figure import Figure
+
+    cycles = steps_cycles()
+    cycles["oil_temp_c"] = np.linspace(25.0, 75.0, 100)
+    cycles["rpm"] = np.linspace(9_000.0, 10_000.0, 100)
+    cycles["lift_mm"] = cycles["lift_mm"] * 1000.0
+    for edge, angle in (("open", 120.0), ("close", 355.0)):
+        cycles[f"ref_{edge}_deg"] = np.full(100, angle)
+        cycles[f"{edge}_deg"] = np.full(100, angle + 1.0)
+    cycles["timing_saturated"] = np.zeros(100, dtype=bool)
+    unlike = blank_group(300)  # 40 open-loop cycles against 230 steady closed-loop ones: a two-line title
+    set_level(unlike, 60, 300, 9.0, [])
+    unlike["lift_mm"][::2] += 0.1
+    checked = []
+    save = Figure.savefig
+
+    def savefig(figure, *args, **kwargs):
+        renderer = figure.canvas.get_renderer()
+        inside = figure.get_tightbbox(renderer)
+        width, height = figure.get_size_inches()
+        assert 0 <= inside.x0 and inside.x1 <= width and 0 <= inside.y0 and inside.y1 <= height, (
+            figure.get_suptitle(), inside, (width, height))
+        title = next(text for text in figure.texts if text.get_text() == figure.get_suptitle())
+        assert not any(title.get_window_extent(renderer).overlaps(axes.get_tightbbox(renderer))
+                       for axes in figure.axes), figure.get_suptitle()  # nor does the title cover a plot
+        checked.append(figure.get_suptitle())
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    written = write_plots(cycles, compute_report(cycles, steps_scenario(), RUN_INFO), tmp_path)
+    (tmp_path / "unlike").mkdir()
+    written += write_plots(finish(unlike), compute_report(unlike, steps_scenario(), RUN_INFO), tmp_path / "unlike",
+                           names=["lift_histograms.png"])
+    assert len(written) == len(checked) == 6 and "\nnot like for like" in checked[-1]
+
+
 def test_write_outputs_writes_every_file(tmp_path: Path) -> None:
     folder = tmp_path / "out" / "run"
     report = write_outputs(folder, steps_cycles(), steps_scenario(), RUN_INFO)

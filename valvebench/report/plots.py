@@ -25,7 +25,7 @@ HISTOGRAMS_PNG, STEP_RESPONSE_PNG, ZETA_PNG, OIL_PNG, TIMING_PNG = PLOT_FILES = 
     "lift_histograms.png", "step_response.png", "zeta_convergence.png", "oil_temperature.png", "timing.png")
 """The plots `write_plots` draws, in its order."""
 PLOT_SHARES = ((HISTOGRAMS_PNG, ZETA_PNG), (STEP_RESPONSE_PNG, OIL_PNG, TIMING_PNG))
-"""The plots split in two of about equal work (0.6 s each here), for two processes to draw at once."""
+"""The plots split in two of about equal work, for two processes to draw at once."""
 HISTOGRAM_SKIP_CYCLES = 20
 """Open-loop cycles of each group left out of the histograms while ζ̂ and the rig settle."""
 
@@ -34,6 +34,13 @@ ZETA_PLOT_CYCLES = 150
 
 OIL_VARIATION_C = 1.0
 """The oil-temperature plot is drawn when group 0's oil temperature spans more than this."""
+
+MARGINS_IN = {"left": 0.85, "right": 0.15, "bottom": 0.6, "top": 0.47}
+"""The plots' margins in inches, fixed: what matplotlib's ``tight_layout`` chose for their labels, with the
+widest tick labels seen (5000 r/min) on the left. Working them out at every plot took a third of the plots'
+time; a suptitle's further line and axes titles add `LINE_IN` each at the top."""
+LINE_IN = 0.2
+"""The height of a line of title text, inches."""
 
 
 def write_plots(
@@ -190,7 +197,7 @@ def _plot_histograms(plt: Any, cycles: Mapping[str, np.ndarray], window_cycles: 
     figure.suptitle("Lift histograms of the samples named in the legends (cf. paper Figs. 12–13)"
                     + ("" if like_for_like else f"\nnot like for like: {' against '.join(map(str, sizes))} cycles,"
                        " over different lengths of time (slow drift widens the longer one)"), fontsize=10)
-    figure.tight_layout()
+    _lay_out(figure, title_lines=1 if like_for_like else 2, axes_titles=True)
     return figure
 
 
@@ -214,7 +221,7 @@ def _plot_step_response(plt: Any, view: Mapping[str, np.ndarray]) -> Any:
     lag_axes.set_xlabel("engine cycle")
     lag_axes.legend(fontsize=8)
     figure.suptitle("Step responses, group 0 (cf. paper Figs. 15–16)")
-    figure.tight_layout()
+    _lay_out(figure)
     return figure
 
 
@@ -241,7 +248,7 @@ def _plot_zeta(plt: Any, view: Mapping[str, np.ndarray], identification_cycles: 
         axes.legend(fontsize=8)
     all_axes[-1].set_xlabel("engine cycle (identification ends at the grey line)")
     figure.suptitle("Damping-ratio identification, group 0 (cf. paper Fig. 14)")
-    figure.tight_layout()
+    _lay_out(figure)
     return figure
 
 
@@ -264,7 +271,7 @@ def _plot_timing(plt: Any, view: Mapping[str, np.ndarray]) -> Any:
     speed_axes.set_ylabel("engine speed (r/min)")
     speed_axes.set_xlabel("engine cycle")
     figure.suptitle("Valve timing against its references, group 0 (the paper shows no timing results)")
-    figure.tight_layout()
+    _lay_out(figure)
     return figure
 
 
@@ -287,5 +294,13 @@ def _plot_oil(plt: Any, view: Mapping[str, np.ndarray]) -> Any:
     zeta_axes.set_xlabel("engine cycle")
     zeta_axes.legend(fontsize=8)
     figure.suptitle("Oil temperature, lift and closing damping, group 0 (no counterpart in the paper)")
-    figure.tight_layout()
+    _lay_out(figure)
     return figure
+
+
+def _lay_out(figure: Any, title_lines: int = 1, axes_titles: bool = False) -> None:
+    """Place the axes within `MARGINS_IN`, with room for ``title_lines`` of suptitle (and axes titles)."""
+    width, height = figure.get_size_inches()
+    top = MARGINS_IN["top"] + LINE_IN * (title_lines - 1 + axes_titles)
+    figure.subplots_adjust(left=MARGINS_IN["left"] / width, right=1 - MARGINS_IN["right"] / width,
+                           bottom=MARGINS_IN["bottom"] / height, top=1 - top / height, wspace=0.17, hspace=0.12)
