@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
+from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 
@@ -173,3 +177,40 @@ def test_lockstep_holds_the_plant_at_the_horizon_with_any_frame_size():
         assert sorted(log.estimates) == [0, 1, 2]
         assert sorted(log.commands) == [0, 1, 2]
         assert cores.plant.late_edges == 0
+
+
+WARM_UP_CHECK = """
+import sys
+import numba
+from numba.core.registry import CPUDispatcher
+from services.plant_bench.core import warm_up as warm_plant
+from services.cpu2_fast.core import warm_up as warm_cpu2
+from services.cpu1_event.core import warm_up as warm_cpu1
+from common.scenario import parse_scenario
+from valvebench.runner import run_inproc
+
+def kernels():
+    return {f"{name}.{attr}": len(value.signatures) for name, module in list(sys.modules.items())
+            if name.split(".")[0] in ("services", "common") and module is not None
+            for attr, value in list(vars(module).items()) if isinstance(value, CPUDispatcher)}
+
+for warm in (warm_plant, warm_cpu2, warm_cpu1):
+    warm()
+before = kernels()
+scenario = parse_scenario('name = "w"\\nrpm = 5000\\ncycles = 12\\n[identification]\\ncycles = 4\\n'
+                          '[[reference]]\\ncycle = 4\\nlift_mm = 8.0\\n', "<w>")
+run_inproc(scenario, frame_ticks=30)
+after = kernels()
+print(sorted(name for name, n in after.items() if n != before.get(name, 0)))
+"""
+
+
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="the kernels run interpreted (NUMBA_DISABLE_JIT): nothing loads")
+def test_the_services_warm_ups_load_every_kernel_their_events_call():
+    # a kernel first loaded at a bench's first event takes milliseconds there (6-7 ms for CPU2's delay
+    # detection, over its 2 ms frame budget): each service's warm-up must load every one its loop calls.
+    # A fresh process, where no other test has called them.
+    done = subprocess.run([sys.executable, "-c", WARM_UP_CHECK], capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", f"loaded only at the first events: {done.stdout.strip()}"

@@ -36,7 +36,7 @@ from common.params import Interlocks, NominalModel
 from common.plugins import describe_exception
 from common.quantities import LAG_COMMAND_MS
 from common.timebase import DEG_PER_CYCLE, TICK_NS, TICK_S, ticks_to_reach
-from services.cpu2_fast import mras, windows
+from services.cpu2_fast import delays, mras, windows
 from services.cpu2_fast.delays import detect_delays
 from services.cpu2_fast.estimator import (DEFAULT_ESTIMATOR, EstimatorSetup, EstimatorWindow, LoadedEstimator,
                                           ZetaEstimate, estimate_problem, load_estimator)
@@ -555,5 +555,5 @@ def warm_up() -> None:
     """Load the compiled kernels (COM, delay detection) before the loop must keep up."""
     y = np.empty(8)
     mras.window_step(1.5, 651.0, y, 0.005, 0.0, 0.02, 0.003, 0.0, TICK_S)
-    detect_delays(np.zeros(64), TICK_S)
+    delays.warm_up()
     windows.warm_up()

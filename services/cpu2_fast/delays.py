@@ -101,3 +101,12 @@ def detect_delays(current_a: np.ndarray, dt_s: float) -> tuple[float, float]:
         return math.nan, math.nan
     delta = _kink_index(i, k2) * dt_s
     return (math.nan if k1 < 0 else _kink_index(i, k1) * dt_s), delta
+
+
+def warm_up() -> None:
+    """Load the compiled kernels from numba's cache (or compile them) once, before a bench must keep up.
+    Each is called itself: `detect_delays` turns a flat trace away before either runs, and the first
+    event then loaded them (6–7 ms, over CPU2's frame budget at every bench's start)."""
+    x = np.zeros(64)
+    _peaks(x)
+    _kink_index(x, 2 * LEFT_SAMPLES)
