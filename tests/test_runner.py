@@ -183,9 +183,7 @@ WARM_UP_CHECK = """
 import sys
 import numba
 from numba.core.registry import CPUDispatcher
-from services.plant_bench.core import warm_up as warm_plant
-from services.cpu2_fast.core import warm_up as warm_cpu2
-from services.cpu1_event.core import warm_up as warm_cpu1
+import valvebench.service_preload  # noqa: F401 - the three services' warm-ups, as their fork server runs them
 from common.scenario import parse_scenario
 from valvebench.runner import run_inproc
 
@@ -194,8 +192,6 @@ def kernels():
             if name.split(".")[0] in ("services", "common") and module is not None
             for attr, value in list(vars(module).items()) if isinstance(value, CPUDispatcher)}
 
-for warm in (warm_plant, warm_cpu2, warm_cpu1):
-    warm()
 before = kernels()
 scenario = parse_scenario('name = "w"\\nrpm = 5000\\ncycles = 12\\n[identification]\\ncycles = 4\\n'
                           '[[reference]]\\ncycle = 4\\nlift_mm = 8.0\\n', "<w>")

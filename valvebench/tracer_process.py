@@ -236,6 +236,10 @@ def _unpacked(name: str, data: bytes) -> object:
     return _decoder(name).decode(data)
 
 
+def _take_packed(tracer, topic_name: str, name: str, data: bytes) -> None:
+    tracer.on_message(topic_name, _unpacked(name, data))
+
+
 def _grow(pipe: BinaryIO) -> None:
     """Make the pipe hold `PIPE_BYTES` (where the system allows it)."""
     try:
@@ -267,7 +271,7 @@ def serve(source: BinaryIO, reply: BinaryIO) -> int:
                 continue
             for entry in item[1]:
                 if entry[0] == "packed":
-                    _guarded(lost, "on " + entry[1], lambda e=entry: tracer.on_message(e[1], _unpacked(e[2], e[3])))
+                    _guarded(lost, "on " + entry[1], _take_packed, tracer, *entry[1:])
                 elif entry[0] == "message":
                     _guarded(lost, "on " + entry[1], tracer.on_message, entry[1], entry[2])
                 elif entry[0] == "begin_run":
